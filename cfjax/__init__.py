@@ -1,0 +1,28 @@
+"""cfjax: continuity-consistent chunked robot policies (ChunkFlow) in JAX and MuJoCo-MJX."""
+
+from cfjax import _platform  # noqa: F401  (sets XLA_FLAGS before jax is imported)
+
+import importlib as _importlib
+
+__version__ = "0.1.0"
+
+_SUBMODULES = (
+    "chunking", "losses", "history", "metrics", "networks", "rollouts", "data", "bc",
+    "awac", "checkpoint", "train", "evaluation", "distributed",
+)
+
+
+def __getattr__(name):
+  # Lazy submodules keep `import cfjax` cheap and let the CLI set flags first.
+  if name in _SUBMODULES:
+    return _importlib.import_module(f"cfjax.{name}")
+  if name == "ChunkSpec":
+    return _importlib.import_module("cfjax.chunking").ChunkSpec
+  if name in ("rollout", "Trajectory", "make_rollout"):
+    return getattr(_importlib.import_module("cfjax.rollouts"), name)
+  if name == "evaluate":
+    return _importlib.import_module("cfjax.evaluation").evaluate
+  raise AttributeError(f"module 'cfjax' has no attribute {name!r}")
+
+
+__all__ = ["ChunkSpec", "rollout", "evaluate", "Trajectory", "make_rollout", *_SUBMODULES]
