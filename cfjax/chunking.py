@@ -2,11 +2,33 @@
 
 Indices are 0-based. Chunk k is requested at control time ``t_k = k*S`` and covers
 ``[t_k, t_k + L)``. Zones of a chunk: frozen ``[0, d)``, editable ``[d, O)``, future ``[O, L)``.
+
+Geometry helpers (``frozen_mask``, ``blend_weights``, ...) are functions of the static
+:class:`ChunkSpec` and return host ``numpy`` constants, usable inside ``jit``. ``blend`` and
+``seam_discrepancy`` are pure JAX functions on one pair of chunks; vmap them for batches.
+
+Executors turn a stream of raw chunks into one executed action per control step. They share
+one mechanism (see :class:`Executor`): a store of chunks with their ages, read at their ages
+by ``act``; ``none``/``latest``/``blend`` keep one committed *plan* that ``update`` rebuilds from
+the new chunk with per-position weights (``latest``: weight 1 on the new chunk outside the
+frozen zone; ``blend``: the ChunkFlow ramp); ``temporal_ensemble`` keeps the last L raw chunks
+and averages their predictions for the current step; ``ema`` and ``blend_ema`` add an
+exponential post-filter on the executed action.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+from typing import Any
+
+import cfjax  # noqa: F401  (sets XLA_FLAGS before jax is imported)
+
+import chex
+from flax import struct
+import jax
+import jax.numpy as jnp
+import numpy as np
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,3 +63,490 @@ class ChunkSpec:
   def S(self) -> int:  # pylint: disable=invalid-name
     """Stride: control steps each chunk commits, ``L - O``."""
     return self.L - self.O
+
+
+SCHEDULES = ("linear", "cosine")
+BLEND_AGAINST = ("raw", "plan")
+EXECUTOR_NAMES = ("none", "latest", "blend", "temporal_ensemble", "ema", "blend_ema")
+
+# Paper Table A2's best combination uses EMA alpha = 0.3; ACT's temporal-ensemble default m.
+DEFAULT_EMA_ALPHA = 0.3
+DEFAULT_ENSEMBLE_M = 0.01
+
+
+def _check_spec(spec) -> None:
+  if not isinstance(spec, ChunkSpec):
+    raise ValueError(f"spec must be a cfjax.chunking.ChunkSpec, got {type(spec).__name__}: "
+                     f"{spec!r}")
+
+
+def _check_schedule(schedule) -> None:
+  if schedule not in SCHEDULES:
+    raise ValueError(f"unknown blend schedule {schedule!r}; allowed: {SCHEDULES}")
+
+
+# --------------------------------------------------------------------------- zones
+
+
+def frozen_mask(spec: ChunkSpec) -> np.ndarray:
+  """``bool[L]``: True on the frozen zone ``[0, d)``."""
+  _check_spec(spec)
+  return np.arange(spec.L) < spec.d
+
+
+def editable_mask(spec: ChunkSpec) -> np.ndarray:
+  """``bool[L]``: True on the editable zone ``[d, O)``."""
+  _check_spec(spec)
+  j = np.arange(spec.L)
+  return (j >= spec.d) & (j < spec.O)
+
+
+def future_mask(spec: ChunkSpec) -> np.ndarray:
+  """``bool[L]``: True on the future zone ``[O, L)``."""
+  _check_spec(spec)
+  return np.arange(spec.L) >= spec.O
+
+
+def _check_chunk(name: str, chunk, spec: ChunkSpec) -> None:
+  shape = tuple(np.shape(chunk))
+  if len(shape) != 2 or shape[0] != spec.L:
+    raise ValueError(f"{name} must have shape [L={spec.L}, A], got {shape}")
+
+
+def _check_pair(prev_chunk, new_chunk, spec: ChunkSpec) -> None:
+  _check_chunk("prev_chunk", prev_chunk, spec)
+  _check_chunk("new_chunk", new_chunk, spec)
+  if np.shape(prev_chunk) != np.shape(new_chunk):
+    raise ValueError(f"prev_chunk and new_chunk must have the same shape [L, A], got "
+                     f"{tuple(np.shape(prev_chunk))} and {tuple(np.shape(new_chunk))}")
+
+
+def _shift(chunk: jax.Array, spec: ChunkSpec) -> jax.Array:
+  """``[L, A] -> [L, A]``: entry j is ``chunk[j + S]`` for ``j < O`` and 0 on the future zone.
+
+  Aligns an older chunk (or plan) with the new chunk's time axis.
+  """
+  pad = jnp.zeros((spec.S,) + chunk.shape[1:], chunk.dtype)
+  return jnp.concatenate([chunk[spec.S:], pad], axis=0)
+
+
+def seam_discrepancy(prev_chunk: jax.Array, new_chunk: jax.Array, spec: ChunkSpec) -> jax.Array:
+  """Raw (pre-blend) seam discrepancy ``δ_k[j] = c_k[j] - c_{k-1}[j+S]``, ``j < O``.
+
+  Args:
+    prev_chunk: ``[L, A]`` raw chunk k-1.
+    new_chunk: ``[L, A]`` raw chunk k.
+    spec: chunk geometry.
+
+  Returns:
+    ``[O, A]`` (empty when O = 0).
+  """
+  _check_spec(spec)
+  _check_pair(prev_chunk, new_chunk, spec)
+  return new_chunk[:spec.O] - prev_chunk[spec.S:]
+
+
+# --------------------------------------------------------------------------- weights
+
+
+def blend_weights(spec: ChunkSpec, schedule: str = "linear") -> np.ndarray:
+  """Weights ``w_j`` on the NEW chunk over the overlap, ``float32[O]``.
+
+  ``w_j = 0`` on the frozen zone ``[0, d)``; on the editable zone ``[d, O)`` a ramp from 0 to 1:
+  ``r_j = (j - d) / (O - 1 - d)`` when ``O - 1 - d > 0`` and ``r_j = 0`` when the editable zone
+  has one entry. ``linear``: ``w_j = r_j``; ``cosine``: ``w_j = (1 - cos(π r_j)) / 2`` (same
+  endpoints, zero slope at both ends). For ``d = 0`` and ``linear`` this is the paper's
+  Eq. overlap_weight: ``w_j = j/(O-1)`` for O > 1, ``w_0 = 0`` for O = 1, empty for O = 0.
+  """
+  _check_spec(spec)
+  _check_schedule(schedule)
+  j = np.arange(spec.O, dtype=np.float64)
+  span = spec.O - 1 - spec.d
+  ramp = np.clip((j - spec.d) / span, 0.0, 1.0) if span > 0 else np.zeros_like(j)
+  if schedule == "cosine":
+    ramp = 0.5 * (1.0 - np.cos(np.pi * ramp))
+  return ramp.astype(np.float32)
+
+
+def chunk_weights(spec: ChunkSpec, schedule: str = "linear") -> np.ndarray:
+  """Weights on the NEW chunk over the whole chunk, ``float32[L]``.
+
+  ``blend_weights`` on the overlap ``[0, O)`` and 1 on the future zone ``[O, L)``, so that
+  ``plan = w * new + (1 - w) * shift(prev)`` for every position.
+  """
+  return np.concatenate([blend_weights(spec, schedule),
+                         np.ones(spec.L - spec.O, np.float32)])
+
+
+def _combine(ref: jax.Array, new: jax.Array, weights: np.ndarray, spec: ChunkSpec,
+             frozen_from: jax.Array | None) -> jax.Array:
+  """Shared plan builder: ``w*new + (1-w)*ref[j+S]``, frozen zone from ``frozen_from[j+S]``."""
+  w = jnp.asarray(weights, new.dtype)[:, None]
+  plan = w * new + (1.0 - w) * _shift(ref.astype(new.dtype), spec)
+  if frozen_from is not None and spec.d > 0:
+    frozen = jnp.asarray(frozen_mask(spec))[:, None]
+    plan = jnp.where(frozen, _shift(frozen_from.astype(new.dtype), spec), plan)
+  return plan
+
+
+def blend(prev_chunk: jax.Array, new_chunk: jax.Array, spec: ChunkSpec,
+          schedule: str = "linear", *, frozen_from: jax.Array | None = None) -> jax.Array:
+  """ChunkFlow overlap blend (paper Eq. blend; DESIGN.md §1).
+
+  ``plan[j] = w_j new[j] + (1 - w_j) prev[j + S]`` for ``j < O``, ``plan[j] = new[j]`` for
+  ``j >= O``, with ``w = blend_weights(spec, schedule)``. O = 0 returns ``new_chunk`` itself.
+
+  Args:
+    prev_chunk: ``[L, A]`` the older chunk the overlap is blended against (the previous raw
+      chunk in the paper; a previous plan works the same way).
+    new_chunk: ``[L, A]`` the new raw chunk.
+    spec: chunk geometry.
+    schedule: one of ``SCHEDULES``.
+    frozen_from: optional ``[L, A]`` previous *plan*. When given (and d > 0), the frozen zone
+      ``[0, d)`` takes ``frozen_from[j + S]`` (what was executing during the inference delay)
+      instead of ``prev_chunk[j + S]`` (which is what the weight 0 there gives).
+
+  Returns:
+    ``[L, A]`` the plan.
+  """
+  _check_spec(spec)
+  _check_schedule(schedule)
+  _check_pair(prev_chunk, new_chunk, spec)
+  if frozen_from is not None and np.shape(frozen_from) != np.shape(new_chunk):
+    raise ValueError(f"frozen_from must have the chunk shape {tuple(np.shape(new_chunk))}, "
+                     f"got {tuple(np.shape(frozen_from))}")
+  if spec.O == 0:
+    return new_chunk
+  return _combine(prev_chunk, new_chunk, chunk_weights(spec, schedule), spec, frozen_from)
+
+
+# --------------------------------------------------------------------------- executors
+
+
+@struct.dataclass
+class ExecState:
+  """Per-stream executor state (fixed shapes; a pytree). M = 1 for plan executors, L for
+  ``temporal_ensemble``.
+
+  Attributes:
+    chunks: ``[M, L, A]`` stored chunks, newest first. Plan executors: slot 0 is the committed
+      plan (post-blend). ``temporal_ensemble``: the last M raw chunks.
+    age: ``int32[M]`` control steps each slot has been acted on since it arrived, i.e. the
+      index of the slot's entry for the current step.
+    valid: ``bool[M]`` slot holds a chunk.
+    sync: ``bool[M]`` slot's chunk came from the synchronous first query (usable at once).
+    raw: ``[L, A]`` the newest raw chunk (blend against raw; equals ``chunks[0]`` for the
+      ensemble).
+    num_updates: ``int32[]`` chunks received so far.
+    num_acts: ``int32[]`` actions executed so far.
+    last: ``[A]`` the last action before the post-filter (held when no prediction exists).
+    filtered: ``[A]`` the last output of the EMA post-filter (``y_{t-1}``).
+  """
+
+  chunks: jax.Array
+  age: jax.Array
+  valid: jax.Array
+  sync: jax.Array
+  raw: jax.Array
+  num_updates: jax.Array
+  num_acts: jax.Array
+  last: jax.Array
+  filtered: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Executor:
+  """A chunk executor: pure, per stream, jittable; hashable, so it can be a static argument.
+
+  Build with :func:`make_executor`. Per stream the loop is (docs/interfaces.md)::
+
+    for t: if t % ex.query_period == 0: state = ex.update(state, chunk)
+           state, a_t = ex.act(state)
+
+  The first update is synchronous for every executor (its chunk is usable at once, whole).
+
+  Plan executors (``none``, ``latest``, ``blend``, ``ema``, ``blend_ema``; query_period = S).
+  At query k >= 1 the new raw chunk ``c_k`` [L, A] replaces the plan by ``plan_k``, whose
+  index j is absolute time ``t_k + j``; ``plan_{k-1}[S + j]`` is the old plan's entry for the
+  same time:
+
+  * frozen zone ``[0, d)``: ``plan_k[j] = plan_{k-1}[S + j]`` always. "Frozen" means these
+    steps were already committed: ``c_k`` was computed from the observation at ``t_k`` but
+    only arrives at ``t_k + d``, so during ``[t_k, t_k + d)`` the robot kept executing the
+    previous *plan* (the post-blend actions, not ``c_{k-1}``). ``c_k[0:d]`` is discarded.
+  * editable zone ``[d, O)``: ``latest`` / ``ema``: ``plan_k[j] = c_k[j]``. ``blend`` /
+    ``blend_ema``: ``plan_k[j] = w_j c_k[j] + (1 - w_j) ref[S + j]`` with ``w`` from
+    :func:`blend_weights` (0 at j = d rising to 1 at j = O - 1) and ``ref`` the previous raw
+    chunk ``c_{k-1}`` (``blend_against="raw"``, the paper's equation, default) or the previous
+    plan ``plan_{k-1}`` (``blend_against="plan"``).
+  * future zone ``[O, L)``: ``plan_k[j] = c_k[j]``.
+
+  ``act`` executes ``plan_k[0], ..., plan_k[S-1]`` (it holds ``plan[L-1]`` if called more than
+  L times without an update). ``none`` is ``latest`` restricted to O = 0 (raw chunks back to
+  back).
+
+  ``temporal_ensemble`` (ACT; query_period = 1): the action at step t averages, over the
+  stored chunks queried at ``t' > t - L``, their entry ``t - t'``. A chunk queried at ``t'``
+  is usable from ``t' + d`` (the first, synchronous query from ``t' = 0``). Weights
+  ``exp(-m i')`` with ``i' = 0`` for the OLDEST usable prediction (1 for the next, ...),
+  normalised. With no usable prediction it holds the previous action.
+
+  EMA post-filter (``ema``, ``blend_ema``): ``y_t = (1 - alpha) y_{t-1} + alpha x_t``,
+  ``y_0 = x_0``, where x is the action of the ``latest`` (``ema``) or ``blend``
+  (``blend_ema``) stream and ``alpha`` the weight on the NEW action (alpha = 1: no filter).
+
+  Attributes:
+    name: one of ``EXECUTOR_NAMES``.
+    spec: chunk geometry.
+    query_period: control steps between updates: ``spec.S`` (1 for ``temporal_ensemble``).
+    weights: per-position weight on the new chunk, ``L`` floats (plan executors; frozen
+      zone 0, future zone 1). Empty for ``temporal_ensemble``.
+    blend_against: ``"raw"`` or ``"plan"`` (blend executors), else None (irrelevant: the
+      new chunk has weight 1 outside the frozen zone).
+    schedule: blend schedule (blend executors), else None.
+    alpha: EMA weight on the new action, or None (no post-filter).
+    m: temporal-ensemble decay, or None.
+  """
+
+  name: str
+  spec: ChunkSpec
+  query_period: int
+  weights: tuple[float, ...] = ()
+  blend_against: str | None = None
+  schedule: str | None = None
+  alpha: float | None = None
+  m: float | None = None
+
+  @property
+  def is_ensemble(self) -> bool:
+    return self.name == "temporal_ensemble"
+
+  @property
+  def num_slots(self) -> int:
+    """M, the number of stored chunks."""
+    return self.spec.L if self.is_ensemble else 1
+
+  def config(self) -> dict[str, Any]:
+    """JSON-friendly description (name, geometry and the options in effect)."""
+    out = {"name": self.name, "L": self.spec.L, "O": self.spec.O, "d": self.spec.d,
+           "query_period": self.query_period}
+    for key in ("blend_against", "schedule", "alpha", "m"):
+      if getattr(self, key) is not None:
+        out[key] = getattr(self, key)
+    return out
+
+  def init(self, action_size: int, dtype=jnp.float32) -> ExecState:
+    """Empty per-stream state for actions of size ``action_size``."""
+    if isinstance(action_size, bool) or not isinstance(action_size, (int, np.integer)) \
+        or action_size < 1:
+      raise ValueError(f"action_size must be a positive int, got {action_size!r}")
+    m, length, a = self.num_slots, self.spec.L, int(action_size)
+    zeros_a = jnp.zeros((a,), dtype)
+    return ExecState(
+        chunks=jnp.zeros((m, length, a), dtype),
+        age=jnp.zeros((m,), jnp.int32),
+        valid=jnp.zeros((m,), bool),
+        sync=jnp.zeros((m,), bool),
+        raw=jnp.zeros((length, a), dtype),
+        num_updates=jnp.zeros((), jnp.int32),
+        num_acts=jnp.zeros((), jnp.int32),
+        last=zeros_a,
+        filtered=zeros_a)
+
+  def _check_state(self, state: ExecState) -> None:
+    if not isinstance(state, ExecState):
+      raise ValueError(f"state must be an ExecState from {self.name}.init, got "
+                       f"{type(state).__name__}")
+    shape = tuple(state.chunks.shape)
+    if len(shape) != 3 or shape[:2] != (self.num_slots, self.spec.L):
+      raise ValueError(f"state.chunks must have shape [{self.num_slots}, {self.spec.L}, A] "
+                       f"for executor {self.name!r}, got {shape}")
+    chex.assert_shape([state.age, state.valid, state.sync], (self.num_slots,))
+    chex.assert_shape([state.last, state.filtered], shape[2:])
+
+  def update(self, state: ExecState, chunk: jax.Array) -> ExecState:
+    """A new raw chunk ``[L, A]`` arrives (the first one included)."""
+    self._check_state(state)
+    action_size = state.chunks.shape[-1]
+    if tuple(np.shape(chunk)) != (self.spec.L, action_size):
+      raise ValueError(f"chunk must have shape [L={self.spec.L}, A={action_size}], got "
+                       f"{tuple(np.shape(chunk))}")
+    chunk = jnp.asarray(chunk, state.chunks.dtype)
+    first = state.num_updates == 0
+    if self.is_ensemble:
+      # Push the new chunk into slot 0; the oldest slot falls off.
+      new_state = state.replace(
+          chunks=jnp.concatenate([chunk[None], state.chunks[:-1]], axis=0),
+          age=jnp.concatenate([jnp.zeros((1,), jnp.int32), state.age[:-1]]),
+          valid=jnp.concatenate([jnp.ones((1,), bool), state.valid[:-1]]),
+          sync=jnp.concatenate([first[None], state.sync[:-1]]))
+    else:
+      prev_plan = state.chunks[0]
+      ref = state.raw if self.blend_against == "raw" else prev_plan
+      plan = _combine(ref, chunk, np.asarray(self.weights, np.float32), self.spec, prev_plan)
+      plan = jnp.where(first, chunk, plan)
+      new_state = state.replace(
+          chunks=plan[None],
+          age=jnp.zeros((1,), jnp.int32),
+          valid=jnp.ones((1,), bool),
+          sync=first[None])
+    return new_state.replace(raw=chunk, num_updates=state.num_updates + 1)
+
+  def _ensemble_action(self, state: ExecState) -> jax.Array:
+    length = self.spec.L
+    idx = jnp.clip(state.age, 0, length - 1)
+    preds = state.chunks[jnp.arange(self.num_slots), idx]  # [M, A]
+    usable = state.valid & (state.age < length) & ((state.age >= self.spec.d) | state.sync)
+    # i' = number of usable predictions older than this one (0 for the oldest).
+    older = usable[None, :] & (state.age[None, :] > state.age[:, None])  # [M, M]
+    rank = jnp.sum(older, axis=1).astype(preds.dtype)
+    w = jnp.where(usable, jnp.exp(-self.m * rank), 0.0).astype(preds.dtype)
+    total = jnp.sum(w)
+    mean = jnp.sum(w[:, None] * preds, axis=0) / jnp.where(total > 0, total, 1.0)
+    return jnp.where(total > 0, mean, state.last)
+
+  def act(self, state: ExecState) -> tuple[ExecState, jax.Array]:
+    """Executed action ``[A]`` for this control step; advances the state one step."""
+    self._check_state(state)
+    if self.is_ensemble:
+      x = self._ensemble_action(state)
+    else:
+      x = state.chunks[0, jnp.clip(state.age[0], 0, self.spec.L - 1)]
+    if self.alpha is None:
+      y = x
+    else:
+      # y_0 = x_0: the filter starts from the first executed action.
+      smoothed = (1.0 - self.alpha) * state.filtered + self.alpha * x
+      y = jnp.where(state.num_acts > 0, smoothed, x)
+    new_state = state.replace(age=state.age + 1, num_acts=state.num_acts + 1, last=x,
+                              filtered=y)
+    return new_state, y
+
+
+# Options each executor accepts, with their defaults.
+_EXECUTOR_OPTIONS: dict[str, dict[str, Any]] = {
+    "none": {},
+    "latest": {},
+    "blend": {"schedule": "linear", "blend_against": "raw"},
+    "temporal_ensemble": {"m": DEFAULT_ENSEMBLE_M},
+    "ema": {"alpha": DEFAULT_EMA_ALPHA},
+    "blend_ema": {"schedule": "linear", "blend_against": "raw", "alpha": DEFAULT_EMA_ALPHA},
+}
+
+
+def _as_real(name: str, value) -> float:
+  if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+    raise ValueError(f"{name} must be a real number, got {value!r}")
+  value = float(value)
+  if not math.isfinite(value):
+    raise ValueError(f"{name} must be finite, got {value!r}")
+  return value
+
+
+def make_executor(name: str, spec: ChunkSpec, **options) -> Executor:
+  """Builds an executor (see :class:`Executor` for the exact semantics of each).
+
+  Args:
+    name: one of ``EXECUTOR_NAMES``: ``none`` (raw chunks back to back; requires O = 0),
+      ``latest`` (newest chunk overrides), ``blend`` (ChunkFlow overlap blend),
+      ``temporal_ensemble`` (ACT), ``ema`` (EMA over ``latest``), ``blend_ema`` (EMA over
+      ``blend``; paper Table A2).
+    spec: chunk geometry.
+    **options: ``schedule`` in ``SCHEDULES`` (blend, blend_ema; default ``"linear"``),
+      ``blend_against`` in ``BLEND_AGAINST`` (blend, blend_ema; default ``"raw"``, the
+      paper's equation), ``alpha`` in (0, 1], the EMA weight on the NEW action (ema,
+      blend_ema; default 0.3), ``m >= 0`` (temporal_ensemble; default 0.01, ACT's).
+
+  Returns:
+    A frozen, hashable :class:`Executor`.
+  """
+  if name not in EXECUTOR_NAMES:
+    raise ValueError(f"unknown executor {name!r}; allowed: {EXECUTOR_NAMES}")
+  _check_spec(spec)
+  allowed = _EXECUTOR_OPTIONS[name]
+  unknown = sorted(set(options) - set(allowed))
+  if unknown:
+    raise ValueError(f"executor {name!r} got unknown options {unknown}; allowed: "
+                     f"{tuple(sorted(allowed)) or 'none'}")
+  opts = {**allowed, **options}
+  if name == "none" and spec.O != 0:
+    raise ValueError(f"executor 'none' requires spec.O == 0, got O={spec.O}; use 'latest' "
+                     f"for overlapping chunks or a spec with O = 0")
+
+  fields: dict[str, Any] = {}
+  if "schedule" in opts:
+    _check_schedule(opts["schedule"])
+    fields["schedule"] = opts["schedule"]
+  if "blend_against" in opts:
+    if opts["blend_against"] not in BLEND_AGAINST:
+      raise ValueError(f"blend_against must be one of {BLEND_AGAINST}, got "
+                       f"{opts['blend_against']!r}")
+    fields["blend_against"] = opts["blend_against"]
+  if "alpha" in opts:
+    alpha = _as_real("alpha", opts["alpha"])
+    if not 0.0 < alpha <= 1.0:
+      raise ValueError(f"alpha (EMA weight on the new action) must be in (0, 1], got {alpha}")
+    fields["alpha"] = alpha
+  if "m" in opts:
+    m = _as_real("m", opts["m"])
+    if m < 0.0:
+      raise ValueError(f"m (temporal-ensemble decay) must be >= 0, got {m}")
+    fields["m"] = m
+
+  if name == "temporal_ensemble":
+    return Executor(name=name, spec=spec, query_period=1, **fields)
+  if name in ("blend", "blend_ema"):
+    weights = chunk_weights(spec, fields["schedule"])
+  else:  # none, latest, ema: the new chunk wins outside the frozen zone.
+    # Weight 1 on the new chunk outside the frozen zone (which reads the old plan).
+    weights = np.where(frozen_mask(spec), 0.0, 1.0).astype(np.float32)
+  return Executor(name=name, spec=spec, query_period=spec.S,
+                  weights=tuple(float(w) for w in weights), **fields)
+
+
+def num_queries(executor: Executor, num_steps: int) -> int:
+  """Policy queries the per-stream loop makes in ``num_steps`` control steps."""
+  return -(-num_steps // executor.query_period)
+
+
+def execute_chunks(executor: Executor, chunks: jax.Array, num_steps: int) -> jax.Array:
+  """Runs the per-stream executor loop over a fixed chunk sequence.
+
+  Chunk k is fed at the k-th query time ``k * query_period``; one flat ``lax.scan`` over
+  control steps with the update under ``lax.cond``. Jit with ``static_argnums=(0, 2)``.
+
+  Args:
+    executor: from :func:`make_executor`.
+    chunks: ``[K, L, A]`` raw chunks, ``K >= ceil(num_steps / query_period)``.
+    num_steps: control steps to run (T).
+
+  Returns:
+    ``[T, A]`` executed actions.
+  """
+  if not isinstance(executor, Executor):
+    raise ValueError(f"executor must come from make_executor, got {type(executor).__name__}")
+  if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) \
+      or num_steps < 0:
+    raise ValueError(f"num_steps must be a non-negative int, got {num_steps!r}")
+  spec = executor.spec
+  shape = tuple(np.shape(chunks))
+  if len(shape) != 3 or shape[1] != spec.L:
+    raise ValueError(f"chunks must have shape [K, L={spec.L}, A], got {shape}")
+  needed = num_queries(executor, int(num_steps))
+  if shape[0] < needed:
+    raise ValueError(f"executor {executor.name!r} (query_period={executor.query_period}) needs "
+                     f"K >= {needed} chunks for num_steps={num_steps}, got K={shape[0]}")
+  chunks = jnp.asarray(chunks)
+  if not jnp.issubdtype(chunks.dtype, jnp.floating):
+    chunks = chunks.astype(jnp.float32)
+  period = executor.query_period
+
+  def step(state, t):
+    state = jax.lax.cond(t % period == 0,
+                         lambda s: executor.update(s, chunks[t // period]),
+                         lambda s: s, state)
+    return executor.act(state)
+
+  state = executor.init(shape[2], chunks.dtype)
+  _, actions = jax.lax.scan(step, state, jnp.arange(int(num_steps), dtype=jnp.int32))
+  return actions
