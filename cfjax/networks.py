@@ -1,0 +1,514 @@
+"""Chunked Gaussian policy and twin-Q / V critics (DESIGN.md §1-§3).
+
+The policy is ``π(c | o, h, l)``: a diagonal Gaussian over an ``[L, A]`` action chunk,
+conditioned on the observation ``o``, the ``p``-step executed-action history ``h`` with its
+validity mask, and the instruction tokens ``l`` (embedded, masked mean over non-pad tokens;
+token id 0 is padding). The log-std is state dependent and bounded:
+``log_std = lo + (hi - lo) * (tanh(x) + 1) / 2``.
+
+The critics act on the paper's decision state ``s = (o, h̃, l)``. ``Q(s, a, j)`` scores one
+executed action ``a [A]`` together with ``j``, the step's position inside the plan of the
+chunk that produced it (one-hot over ``L``); twin Q heads with independent parameters.
+``V(s)`` scores the state only.
+
+Factories ``make_policy`` / ``make_critics`` close over a frozen :class:`NetworkConfig`
+and return frozen, hashable objects with ``init(key) -> params`` and pure ``apply``
+functions (batched inputs, leading axis ``B``), so they can be static jit arguments.
+
+Observation normalisation is a separate pure piece (:class:`RunningStats`,
+:func:`init_running_stats`, :func:`update_running_stats`, :func:`normalize`) in the style of
+Brax's running statistics; the networks take whatever observation they are given.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, Callable, Sequence
+
+from cfjax import _platform  # noqa: F401  (XLA flags before jax)
+
+import chex
+import flax.linen as nn
+from flax import struct
+import jax
+import jax.numpy as jnp
+
+_ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "relu": nn.relu,
+    "gelu": nn.gelu,
+    "swish": nn.swish,
+    "silu": nn.silu,
+    "tanh": jnp.tanh,
+    "elu": nn.elu,
+}
+_TRUNKS = ("mlp", "transformer")
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+  """Static network configuration; frozen and hashable (a valid static jit argument).
+
+  Attributes:
+    L: chunk length the policy emits.
+    p: history length (executed actions) the networks read.
+    hidden_sizes: MLP widths (policy trunk, critic trunks).
+    activation: one of ``relu, gelu, swish, silu, tanh, elu``.
+    trunk: policy trunk, ``"mlp"`` (default) or ``"transformer"`` over chunk positions.
+    log_std_min, log_std_max: bounds of the tanh-squashed log-std.
+    embed_size: instruction token embedding size.
+    squash_mean: if True the chunk mean goes through ``tanh`` (actions in [-1, 1]).
+    layer_norm: LayerNorm after each hidden Dense of the MLPs (a common critic stabiliser).
+    transformer_dim, transformer_layers, transformer_heads: size of the optional
+      transformer trunk (``transformer_dim`` divisible by ``transformer_heads``).
+    num_q: number of Q heads (2 = twin Q).
+  """
+
+  L: int = 10
+  p: int = 4
+  hidden_sizes: tuple[int, ...] = (256, 256)
+  activation: str = "swish"
+  trunk: str = "mlp"
+  log_std_min: float = -5.0
+  log_std_max: float = 0.5
+  embed_size: int = 32
+  squash_mean: bool = False
+  layer_norm: bool = False
+  transformer_dim: int = 64
+  transformer_layers: int = 2
+  transformer_heads: int = 4
+  num_q: int = 2
+
+  def __post_init__(self):
+    for name in ("L", "embed_size", "transformer_dim", "transformer_layers",
+                 "transformer_heads", "num_q"):
+      value = getattr(self, name)
+      if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"NetworkConfig.{name} must be an int >= 1, got {value!r}")
+    if isinstance(self.p, bool) or not isinstance(self.p, int) or self.p < 0:
+      raise ValueError(f"NetworkConfig.p must be an int >= 0, got {self.p!r}")
+    if isinstance(self.hidden_sizes, list):
+      object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
+    if (not isinstance(self.hidden_sizes, tuple) or not self.hidden_sizes or
+        any(isinstance(h, bool) or not isinstance(h, int) or h < 1
+            for h in self.hidden_sizes)):
+      raise ValueError(
+          f"NetworkConfig.hidden_sizes must be a non-empty tuple of ints >= 1, "
+          f"got {self.hidden_sizes!r}")
+    if self.activation not in _ACTIVATIONS:
+      raise ValueError(f"NetworkConfig.activation must be one of {sorted(_ACTIVATIONS)}, "
+                       f"got {self.activation!r}")
+    if self.trunk not in _TRUNKS:
+      raise ValueError(f"NetworkConfig.trunk must be one of {_TRUNKS}, got {self.trunk!r}")
+    if not float(self.log_std_min) < float(self.log_std_max):
+      raise ValueError(
+          f"NetworkConfig.log_std_min must be < log_std_max, got "
+          f"log_std_min={self.log_std_min!r}, log_std_max={self.log_std_max!r}")
+    if self.transformer_dim % self.transformer_heads:
+      raise ValueError(
+          f"NetworkConfig.transformer_dim={self.transformer_dim} must be divisible by "
+          f"transformer_heads={self.transformer_heads}")
+
+  def to_dict(self) -> dict[str, Any]:
+    """JSON-friendly dict that rebuilds the config via ``NetworkConfig(**d)``."""
+    d = dataclasses.asdict(self)
+    d["hidden_sizes"] = list(self.hidden_sizes)
+    return d
+
+  @classmethod
+  def from_dict(cls, d: dict[str, Any]) -> "NetworkConfig":
+    d = dict(d)
+    if "hidden_sizes" in d:
+      d["hidden_sizes"] = tuple(d["hidden_sizes"])
+    return cls(**d)
+
+
+# ----------------------------------------------------------------------------------------
+# Encoders and trunks (flax.linen)
+# ----------------------------------------------------------------------------------------
+
+
+def pool_instruction(embeddings: jax.Array, tokens: jax.Array) -> jax.Array:
+  """Masked mean of token embeddings over non-pad tokens (id 0 = pad).
+
+  Args:
+    embeddings: ``[B, W, E]`` token embeddings.
+    tokens: ``[B, W]`` int token ids.
+
+  Returns:
+    ``[B, E]``; all-pad instructions pool to zeros.
+  """
+  mask = (tokens != 0).astype(embeddings.dtype)[..., None]
+  count = jnp.maximum(mask.sum(axis=-2), 1.0)
+  return (embeddings * mask).sum(axis=-2) / count
+
+
+class _MLP(nn.Module):
+  hidden_sizes: tuple[int, ...]
+  activation: str
+  layer_norm: bool = False
+
+  @nn.compact
+  def __call__(self, x):
+    act = _ACTIVATIONS[self.activation]
+    for i, h in enumerate(self.hidden_sizes):
+      x = nn.Dense(h, name=f"dense_{i}", kernel_init=nn.initializers.lecun_uniform())(x)
+      if self.layer_norm:
+        x = nn.LayerNorm(name=f"ln_{i}")(x)
+      x = act(x)
+    return x
+
+
+class _StateEncoder(nn.Module):
+  """Flattens the decision state (o, h (masked), mask, pooled instruction) to ``[B, F]``."""
+
+  vocab_size: int
+  embed_size: int
+
+  @nn.compact
+  def __call__(self, obs, history, history_mask, instruction):
+    hm = history_mask.astype(obs.dtype)
+    # Padded history entries are zeroed, so their values cannot reach the output.
+    hist = (history * hm[..., None]).reshape(history.shape[0], -1)
+    emb = nn.Embed(self.vocab_size, self.embed_size, name="instruction_embed")(instruction)
+    lang = pool_instruction(emb, instruction)
+    return jnp.concatenate([obs, hist, hm, lang], axis=-1)
+
+
+def _bounded_log_std(x, lo: float, hi: float):
+  return lo + 0.5 * (hi - lo) * (jnp.tanh(x) + 1.0)
+
+
+class _TransformerBlock(nn.Module):
+  dim: int
+  heads: int
+  activation: str
+
+  @nn.compact
+  def __call__(self, x, attn_mask):
+    y = nn.LayerNorm(name="ln_attn")(x)
+    y = nn.MultiHeadDotProductAttention(num_heads=self.heads, qkv_features=self.dim,
+                                        out_features=self.dim, name="attn")(
+                                            y, y, mask=attn_mask)
+    x = x + y
+    y = nn.LayerNorm(name="ln_mlp")(x)
+    y = nn.Dense(4 * self.dim, name="mlp_in")(y)
+    y = _ACTIVATIONS[self.activation](y)
+    y = nn.Dense(self.dim, name="mlp_out")(y)
+    return x + y
+
+
+class _PolicyModule(nn.Module):
+  """``(obs [B,O], history [B,p,A], mask [B,p], tokens [B,W]) -> mean, log_std [B,L,A]``."""
+
+  config: NetworkConfig
+  action_size: int
+  vocab_size: int
+
+  @nn.compact
+  def __call__(self, obs, history, history_mask, instruction):
+    cfg = self.config
+    L, A = cfg.L, self.action_size
+    if cfg.trunk == "mlp":
+      x = _StateEncoder(self.vocab_size, cfg.embed_size, name="encoder")(
+          obs, history, history_mask, instruction)
+      x = _MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="trunk")(x)
+      mean = nn.Dense(L * A, name="mean")(x).reshape(-1, L, A)
+      raw_log_std = nn.Dense(L * A, name="log_std")(x).reshape(-1, L, A)
+    else:
+      mean, raw_log_std = self._transformer(obs, history, history_mask, instruction)
+    if cfg.squash_mean:
+      mean = jnp.tanh(mean)
+    log_std = _bounded_log_std(raw_log_std, cfg.log_std_min, cfg.log_std_max)
+    return mean, log_std
+
+  def _transformer(self, obs, history, history_mask, instruction):
+    """Tokens: [context, p history actions, L chunk queries]; outputs read off the queries."""
+    cfg = self.config
+    B, p = history.shape[0], history.shape[1]
+    L, A, D = cfg.L, self.action_size, cfg.transformer_dim
+    hm = history_mask.astype(obs.dtype)
+    emb = nn.Embed(self.vocab_size, cfg.embed_size, name="instruction_embed")(instruction)
+    lang = pool_instruction(emb, instruction)
+    context = _MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="context_mlp")(
+        jnp.concatenate([obs, lang], axis=-1))
+    context = nn.Dense(D, name="context_proj")(context)[:, None, :]            # [B,1,D]
+    hist_pos = self.param("history_pos", nn.initializers.normal(0.02), (max(p, 1), D))[:p]
+    hist_tok = nn.Dense(D, name="history_proj")(history * hm[..., None]) + hist_pos
+    query_pos = self.param("chunk_pos", nn.initializers.normal(0.02), (L, D))
+    queries = jnp.broadcast_to(query_pos, (B, L, D)) + context                  # [B,L,D]
+    x = jnp.concatenate([context, hist_tok, queries], axis=1)                  # [B,1+p+L,D]
+    key_valid = jnp.concatenate(
+        [jnp.ones((B, 1), bool), history_mask.astype(bool), jnp.ones((B, L), bool)], axis=1)
+    attn_mask = nn.make_attention_mask(jnp.ones_like(key_valid), key_valid)  # [B,1,N,N]
+    for i in range(cfg.transformer_layers):
+      x = _TransformerBlock(D, cfg.transformer_heads, cfg.activation, name=f"block_{i}")(
+          x, attn_mask)
+    x = nn.LayerNorm(name="ln_out")(x[:, 1 + p:, :])                          # [B,L,D]
+    mean = nn.Dense(A, name="mean")(x)
+    raw_log_std = nn.Dense(A, name="log_std")(x)
+    return mean, raw_log_std
+
+
+class _QModule(nn.Module):
+  config: NetworkConfig
+  vocab_size: int
+
+  @nn.compact
+  def __call__(self, obs, history, history_mask, instruction, action, position):
+    cfg = self.config
+    s = _StateEncoder(self.vocab_size, cfg.embed_size, name="encoder")(
+        obs, history, history_mask, instruction)
+    pos = jax.nn.one_hot(position, cfg.L, dtype=obs.dtype)
+    x = jnp.concatenate([s, action, pos], axis=-1)
+    qs = []
+    for i in range(cfg.num_q):
+      h = _MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name=f"q{i}_trunk")(x)
+      qs.append(nn.Dense(1, name=f"q{i}_out")(h)[:, 0])
+    return jnp.stack(qs, axis=-1)
+
+
+class _VModule(nn.Module):
+  config: NetworkConfig
+  vocab_size: int
+
+  @nn.compact
+  def __call__(self, obs, history, history_mask, instruction):
+    cfg = self.config
+    s = _StateEncoder(self.vocab_size, cfg.embed_size, name="encoder")(
+        obs, history, history_mask, instruction)
+    h = _MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="trunk")(s)
+    return nn.Dense(1, name="out")(h)[:, 0]
+
+
+# ----------------------------------------------------------------------------------------
+# Public objects
+# ----------------------------------------------------------------------------------------
+
+
+def _vocab_size(instruction_vocab) -> int:
+  if isinstance(instruction_vocab, bool):
+    raise ValueError(f"instruction_vocab must be an int >= 1 or a sequence of words, "
+                     f"got {instruction_vocab!r}")
+  if isinstance(instruction_vocab, int):
+    size = instruction_vocab
+  elif isinstance(instruction_vocab, Sequence) and not isinstance(instruction_vocab, str):
+    size = len(instruction_vocab)
+  else:
+    raise ValueError(f"instruction_vocab must be an int >= 1 or a sequence of words, "
+                     f"got {instruction_vocab!r}")
+  if size < 1:
+    raise ValueError(f"instruction_vocab must hold at least one token (id 0 = pad), "
+                     f"got size {size}")
+  return size
+
+
+def _check_size(name, value):
+  if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+    raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+
+
+def _check_state(obs, history, history_mask, instruction, obs_size, action_size, p):
+  chex.assert_rank([obs, history, history_mask, instruction], [2, 3, 2, 2])
+  B = obs.shape[0]
+  chex.assert_shape(obs, (B, obs_size))
+  chex.assert_shape(history, (B, p, action_size))
+  chex.assert_shape(history_mask, (B, p))
+  chex.assert_shape(instruction, (B, None))
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+  """Chunked Gaussian policy. Hashable: a valid static jit argument.
+
+  ``apply(params, obs [B, obs], history [B, p, A], history_mask [B, p], instruction [B, W])
+  -> (mean [B, L, A], log_std [B, L, A])`` with
+  ``log_std`` in ``[config.log_std_min, config.log_std_max]``.
+  """
+
+  config: NetworkConfig
+  obs_size: int
+  action_size: int
+  vocab_size: int
+
+  @functools.cached_property
+  def module(self) -> nn.Module:
+    return _PolicyModule(self.config, self.action_size, self.vocab_size)
+
+  @property
+  def chunk_shape(self) -> tuple[int, int]:
+    return (self.config.L, self.action_size)
+
+  def dummy_inputs(self, batch_size: int = 1, instruction_length: int = 1):
+    """Zero inputs of the right shapes: ``(obs, history, history_mask, instruction)``."""
+    p, A = self.config.p, self.action_size
+    return (jnp.zeros((batch_size, self.obs_size)), jnp.zeros((batch_size, p, A)),
+            jnp.zeros((batch_size, p)), jnp.zeros((batch_size, instruction_length), jnp.int32))
+
+  def init(self, key: jax.Array):
+    """Returns the parameter pytree (a flax variables dict)."""
+    return self.module.init(key, *self.dummy_inputs())
+
+  def apply(self, params, obs, history, history_mask, instruction):
+    """``-> (mean [B, L, A], log_std [B, L, A])``; see the class docstring."""
+    _check_state(obs, history, history_mask, instruction, self.obs_size, self.action_size,
+                 self.config.p)
+    return self.module.apply(params, obs, history, history_mask, instruction)
+
+
+@dataclasses.dataclass(frozen=True)
+class QNetwork:
+  """Twin Q on the decision state and one executed action.
+
+  ``apply(params, obs [B, obs], history [B, p, A], history_mask [B, p], instruction [B, W],
+  action [B, A], position [B] int) -> q [B, num_q]``; ``position`` is the step's index
+  ``j`` within its chunk's plan (``0 <= j < L``; ``t - t_k`` for the step at time ``t``).
+  """
+
+  config: NetworkConfig
+  obs_size: int
+  action_size: int
+  vocab_size: int
+
+  @functools.cached_property
+  def module(self) -> nn.Module:
+    return _QModule(self.config, self.vocab_size)
+
+  def init(self, key: jax.Array):
+    p, A = self.config.p, self.action_size
+    return self.module.init(key, jnp.zeros((1, self.obs_size)), jnp.zeros((1, p, A)),
+                            jnp.zeros((1, p)), jnp.zeros((1, 1), jnp.int32),
+                            jnp.zeros((1, A)), jnp.zeros((1,), jnp.int32))
+
+  def apply(self, params, obs, history, history_mask, instruction, action, position):
+    _check_state(obs, history, history_mask, instruction, self.obs_size, self.action_size,
+                 self.config.p)
+    chex.assert_shape(action, (obs.shape[0], self.action_size))
+    chex.assert_shape(position, (obs.shape[0],))
+    return self.module.apply(params, obs, history, history_mask, instruction, action,
+                             position)
+
+
+@dataclasses.dataclass(frozen=True)
+class VNetwork:
+  """State value. ``apply(params, obs [B, obs], history [B, p, A], history_mask [B, p],
+  instruction [B, W]) -> v [B]``."""
+
+  config: NetworkConfig
+  obs_size: int
+  action_size: int
+  vocab_size: int
+
+  @functools.cached_property
+  def module(self) -> nn.Module:
+    return _VModule(self.config, self.vocab_size)
+
+  def init(self, key: jax.Array):
+    p, A = self.config.p, self.action_size
+    return self.module.init(key, jnp.zeros((1, self.obs_size)), jnp.zeros((1, p, A)),
+                            jnp.zeros((1, p)), jnp.zeros((1, 1), jnp.int32))
+
+  def apply(self, params, obs, history, history_mask, instruction):
+    _check_state(obs, history, history_mask, instruction, self.obs_size, self.action_size,
+                 self.config.p)
+    return self.module.apply(params, obs, history, history_mask, instruction)
+
+
+@dataclasses.dataclass(frozen=True)
+class Critics:
+  """The critic pair. ``init(key) -> {"q": q_params, "v": v_params}``."""
+
+  q: QNetwork
+  v: VNetwork
+
+  def init(self, key: jax.Array):
+    key_q, key_v = jax.random.split(key)
+    return {"q": self.q.init(key_q), "v": self.v.init(key_v)}
+
+
+def make_policy(config: NetworkConfig, obs_size: int, action_size: int,
+                instruction_vocab) -> Policy:
+  """Builds the chunked policy.
+
+  Args:
+    config: :class:`NetworkConfig`.
+    obs_size: observation size.
+    action_size: action size ``A``.
+    instruction_vocab: vocabulary size (id 0 = pad included) or the vocabulary itself
+      (a sequence of words, e.g. ``env.vocab``).
+  """
+  if not isinstance(config, NetworkConfig):
+    raise ValueError(f"config must be a NetworkConfig, got {type(config).__name__}")
+  _check_size("obs_size", obs_size)
+  _check_size("action_size", action_size)
+  return Policy(config, obs_size, action_size, _vocab_size(instruction_vocab))
+
+
+def make_critics(config: NetworkConfig, obs_size: int, action_size: int,
+                 instruction_vocab) -> Critics:
+  """Builds the twin-Q and V critics (arguments as :func:`make_policy`)."""
+  if not isinstance(config, NetworkConfig):
+    raise ValueError(f"config must be a NetworkConfig, got {type(config).__name__}")
+  _check_size("obs_size", obs_size)
+  _check_size("action_size", action_size)
+  vocab = _vocab_size(instruction_vocab)
+  return Critics(q=QNetwork(config, obs_size, action_size, vocab),
+                 v=VNetwork(config, obs_size, action_size, vocab))
+
+
+def param_count(params) -> int:
+  """Number of scalar parameters in a pytree."""
+  return int(sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(params)))
+
+
+# ----------------------------------------------------------------------------------------
+# Observation normalisation (separate pure piece, Brax running statistics)
+# ----------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class RunningStats:
+  """Running mean / variance (Welford, parallel form). ``mean, var [obs]``, ``count []``."""
+
+  mean: jax.Array
+  summed_var: jax.Array
+  count: jax.Array
+
+  @property
+  def std(self) -> jax.Array:
+    return jnp.sqrt(self.summed_var / jnp.maximum(self.count, 1.0))
+
+
+def init_running_stats(obs_size: int) -> RunningStats:
+  _check_size("obs_size", obs_size)
+  return RunningStats(mean=jnp.zeros((obs_size,)), summed_var=jnp.zeros((obs_size,)),
+                      count=jnp.zeros(()))
+
+
+def update_running_stats(stats: RunningStats, obs: jax.Array,
+                         mask: jax.Array | None = None) -> RunningStats:
+  """Adds a batch of observations ``[N, obs]`` (optional ``mask [N]``) to the statistics."""
+  chex.assert_rank(obs, 2)
+  chex.assert_shape(obs, (None,) + stats.mean.shape)
+  w = jnp.ones(obs.shape[:1]) if mask is None else mask.astype(obs.dtype)
+  chex.assert_shape(w, obs.shape[:1])
+  n = w.sum()
+  batch_mean = (w[:, None] * obs).sum(0) / jnp.maximum(n, 1.0)
+  batch_m2 = (w[:, None] * (obs - batch_mean) ** 2).sum(0)
+  total = stats.count + n
+  delta = batch_mean - stats.mean
+  mean = stats.mean + delta * n / jnp.maximum(total, 1.0)
+  m2 = stats.summed_var + batch_m2 + delta ** 2 * stats.count * n / jnp.maximum(total, 1.0)
+  return RunningStats(mean=mean, summed_var=m2, count=total)
+
+
+def normalize(stats: RunningStats, obs: jax.Array, std_min: float = 1e-6,
+              max_abs: float = 10.0) -> jax.Array:
+  """``clip((obs - mean) / max(std, std_min), ±max_abs)``; identity at count 0.
+
+  ``obs [..., obs]``.
+  """
+  chex.assert_shape(obs, (..., stats.mean.shape[-1]))
+  std = jnp.where(stats.count > 0, jnp.maximum(stats.std, std_min), 1.0)
+  return jnp.clip((obs - stats.mean) / std, -max_abs, max_abs)
