@@ -130,7 +130,8 @@ class SlicerTest(chex.TestCase):
 
 class SamplerTest(chex.TestCase):
 
-  @chex.variants(with_jit=True, without_jit=True)
+  # Eager op-by-op dispatch is covered by the slicer test; the sampler is used jitted.
+  @chex.variants(with_jit=True)
   def test_samples_valid_pairs_uniformly(self):
     demos = _hand_demos().as_jax()
     sample = self.variant(lambda k, d: data.sample_chunk_pairs(k, d, SPEC, P, 2000))
@@ -149,19 +150,19 @@ class SamplerTest(chex.TestCase):
       assert abs(c - 250) < 6 * 14.8, (pair, c)
     _assert_matches_reference(jax.tree.map(lambda x: x[:64], b), ep[:64], t[:64])
 
-  def test_jit_factory_and_eager_agree(self):
+  def test_jit_and_factory_agree(self):
     demos = _hand_demos()
     key = jax.random.key(7)
-    eager = data.sample_chunk_pairs(key, demos, SPEC, P, 16)  # numpy arrays in, eager
     jitted = jax.jit(data.sample_chunk_pairs, static_argnums=(2, 3, 4))(
         key, demos.as_jax(), SPEC, P, 16)
-    sampler = data.make_chunk_pair_sampler(demos, SPEC, P, 16)
+    sampler = data.make_chunk_pair_sampler(demos, SPEC, P, 16)  # numpy demos in
     factory = sampler(key)
-    chex.assert_trees_all_equal(eager, jitted, factory)
+    chex.assert_trees_all_equal(jitted, factory)
+    _assert_matches_reference(factory, factory.episode, factory.t)
     assert not np.array_equal(sampler(jax.random.key(8)).t, factory.t)
 
   def test_no_history(self):
-    b = data.sample_chunk_pairs(jax.random.key(0), _hand_demos(), SPEC, 0, 4)
+    b = data.make_chunk_pair_sampler(_hand_demos(), SPEC, 0, 4)(jax.random.key(0))
     chex.assert_shape(b.history, (4, 2, 0, A))
     chex.assert_shape(b.history_mask, (4, 2, 0))
 
@@ -487,7 +488,7 @@ def test_generate_keeps_successes_only(toy_env, all_demos, tmp_path):
   data.save_demos(tmp_path / "gen.h5", kept)
   loaded = data.load_demos(tmp_path / "gen.h5", env_name="point_line", action_size=2)
   chex.assert_trees_all_equal(loaded, kept)
-  b = data.sample_chunk_pairs(jax.random.key(0), loaded, ChunkSpec(L=3, O=2), 2, 8)
+  b = data.make_chunk_pair_sampler(loaded, ChunkSpec(L=3, O=2), 2, 8)(jax.random.key(0))
   assert np.all(b.t < loaded.length[b.episode])
 
 
