@@ -31,7 +31,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from cfjax.chunking import ChunkSpec
+from cfjax.chunking import ChunkSpec, seam_discrepancy  # δ_k[j] = c_k[j] - c_{k-1}[j+S]
 
 # Paper defaults (DESIGN.md §2).
 LAMBDA_TV = 0.005
@@ -338,24 +338,6 @@ def continuity_loss_batch(chunk: jax.Array, mask: jax.Array, lambda_tv: float = 
   """:func:`continuity_loss` over a batch: ``chunk [B, L, A]``, ``mask [B, L]``."""
   _batch_dim("continuity_loss_batch", ("chunk", "mask"), (chunk, mask), (3, 2))
   return _batch(lambda c, m: continuity_loss(c, m, lambda_tv, lambda_d2), chunk, mask)
-
-
-def seam_discrepancy(prev_chunk: jax.Array, new_chunk: jax.Array, spec: ChunkSpec) -> jax.Array:
-  """Raw seam discrepancy ``δ[j] = c_k[j] - c_{k-1}[j+S]`` for ``j < O`` (same absolute time).
-
-  Args:
-    prev_chunk: ``c_{k-1}`` ``[L, A]``.
-    new_chunk: ``c_k`` ``[L, A]``.
-    spec: chunk geometry (uses ``spec.L``, ``spec.O``, ``spec.S``).
-
-  Returns:
-    ``[O, A]`` (``[0, A]`` when O = 0).
-  """
-  _check_spec("seam_discrepancy", spec)
-  _expect("seam_discrepancy", f"new_chunk must be [L={spec.L}, A], got shape "
-          f"{jnp.shape(new_chunk)}", chex.assert_shape, new_chunk, (spec.L, None))
-  _same_shape("seam_discrepancy", ("prev_chunk", "new_chunk"), (prev_chunk, new_chunk))
-  return new_chunk[:spec.O] - prev_chunk[spec.S:]
 
 
 def seam_sq_error(prev_chunk: jax.Array, new_chunk: jax.Array, spec: ChunkSpec,
