@@ -1,0 +1,212 @@
+"""Behaviour cloning with seam and continuity losses (DESIGN.md §2; paper Sec. history_policy).
+
+One update on a batch of consecutive chunk-window pairs ``(k-1, k)`` (``cfjax.data``):
+
+1. History corruption (paper Eq. history_dropout) of both windows' executed-action histories,
+   one key per example. Scheduled sampling mixes window k's history toward the EMA actor's
+   own prediction ``sg(â)`` of chunk k-1 where that chunk covers the step (history step
+   ``t - p + i`` sits at position ``S - p + i`` of the chunk started at ``t - S``); window
+   k-1's history is covered by nothing we compute, so α = 0 there.
+2. The policy predicts both raw chunks; ``L_sup = L_BC + L_cont + L_bdry``
+   (:func:`cfjax.losses.supervised_loss`) plus the L1 parameter prior.
+3. Adam with global-norm clipping; the EMA actor follows with ``optax.incremental_update``.
+
+``make_bc_update`` returns one jitted function that runs ``updates_per_call`` such updates in a
+``lax.scan`` (one jit at the outer boundary, the train state donated).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import cfjax  # noqa: F401  (XLA flags before jax)
+import chex
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from cfjax import data as data_lib
+from cfjax import history as history_lib
+from cfjax import losses
+from cfjax.chunking import ChunkSpec
+
+
+@dataclasses.dataclass(frozen=True)
+class BCConfig:
+  """Settings of the BC stage; frozen and hashable (a static jit argument).
+
+  Attributes:
+    batch_size: chunk-window pairs per update.
+    learning_rate: Adam step size.
+    grad_clip: global gradient-norm clip.
+    ema_decay: decay of the EMA actor used for scheduled sampling.
+    lambda_prior: L1 parameter prior coefficient (paper 2e-4).
+    updates_per_call: updates fused in one jitted call (a ``lax.scan``).
+    loss: the ``L_sup`` weights.
+    history: history corruption and the α schedule (in BC update steps).
+  """
+
+  batch_size: int = 256
+  learning_rate: float = 3e-4
+  grad_clip: float = 1.0
+  ema_decay: float = 0.995
+  lambda_prior: float = losses.LAMBDA_PRIOR
+  updates_per_call: int = 50
+  loss: losses.SupervisedLossConfig = losses.SupervisedLossConfig()
+  history: history_lib.HistoryConfig = history_lib.HistoryConfig()
+
+  def __post_init__(self):
+    for name in ("batch_size", "updates_per_call"):
+      value = getattr(self, name)
+      if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"BCConfig.{name} must be an int >= 1, got {value!r}")
+    if not self.learning_rate > 0:
+      raise ValueError(f"BCConfig.learning_rate must be > 0, got {self.learning_rate!r}")
+    if not self.grad_clip > 0:
+      raise ValueError(f"BCConfig.grad_clip must be > 0, got {self.grad_clip!r}")
+    if not 0.0 <= self.ema_decay < 1.0:
+      raise ValueError(f"BCConfig.ema_decay must be in [0, 1), got {self.ema_decay!r}")
+    if not self.lambda_prior >= 0:
+      raise ValueError(f"BCConfig.lambda_prior must be >= 0, got {self.lambda_prior!r}")
+
+
+@struct.dataclass
+class BCState:
+  """Everything the BC stage carries (and checkpoints).
+
+  Attributes:
+    params: policy parameters.
+    ema_params: EMA copy of the actor (scheduled-sampling predictions).
+    opt_state: optax state.
+    step: ``[] int32`` updates done.
+  """
+
+  params: Any
+  ema_params: Any
+  opt_state: Any
+  step: jax.Array
+
+
+def make_optimizer(learning_rate: float, grad_clip: float) -> optax.GradientTransformation:
+  """Adam with global-norm clipping (BC and AWAC actor)."""
+  return optax.chain(optax.clip_by_global_norm(grad_clip), optax.adam(learning_rate))
+
+
+def init_bc_state(policy, key: jax.Array, config: BCConfig, params: Any = None) -> BCState:
+  """Fresh BC state (new parameters unless ``params`` is given)."""
+  if params is None:
+    params = policy.init(key)
+  opt_state = make_optimizer(config.learning_rate, config.grad_clip).init(params)
+  ema_params = jax.tree_util.tree_map(jnp.copy, params)  # own buffers: the state is donated
+  return BCState(params=params, ema_params=ema_params, opt_state=opt_state,
+                 step=jnp.zeros((), jnp.int32))
+
+
+def covering_positions(spec: ChunkSpec, p: int) -> tuple[jax.Array, jax.Array]:
+  """Where chunk k-1 (started at ``t - S``) covers window k's history steps ``t-p..t-1``.
+
+  Returns:
+    ``(positions [p] int32, covered [p] float32)``: entry i (time ``t - p + i``) sits at
+    position ``S - p + i`` of chunk k-1; covered where that position is in ``[0, L)``.
+  """
+  pos = spec.S - p + jnp.arange(p)
+  covered = (pos >= 0) & (pos < spec.L)
+  return jnp.clip(pos, 0, spec.L - 1).astype(jnp.int32), covered.astype(jnp.float32)
+
+
+def corrupted_histories(key: jax.Array, batch: data_lib.ChunkPairBatch, prev_prediction,
+                        spec: ChunkSpec, alpha, config: history_lib.HistoryConfig):
+  """Corrupts both windows' histories.
+
+  Args:
+    key: PRNG key for the whole batch.
+    batch: window pairs, ``history [B, 2, p, A]``, ``history_mask [B, 2, p]``.
+    prev_prediction: the EMA actor's chunk k-1 ``[B, L, A]``.
+    spec: chunk geometry.
+    alpha: scheduled-sampling ratio (scalar, may be traced).
+    config: corruption rates.
+
+  Returns:
+    ``[B, 2, p, A]`` corrupted histories.
+  """
+  chex.assert_rank([batch.history, prev_prediction], [4, 3])
+  num, p = batch.history.shape[0], batch.history.shape[2]
+  key_prev, key_new = jax.random.split(key)
+  if p == 0:
+    return batch.history
+  pos, covered = covering_positions(spec, p)
+  prediction = prev_prediction[:, pos]  # [B, p, A]
+  prediction_valid = jnp.broadcast_to(covered, (num, p))
+  hist_prev = history_lib.corrupt_history_batch(
+      key_prev, batch.history[:, 0], batch.history_mask[:, 0], q=config.q, sigma=config.sigma,
+      alpha=0.0)
+  hist_new = history_lib.corrupt_history_batch(
+      key_new, batch.history[:, 1], batch.history_mask[:, 1], prediction, prediction_valid,
+      q=config.q, sigma=config.sigma, alpha=alpha)
+  return jnp.stack([hist_prev, hist_new], axis=1)
+
+
+def apply_pair(policy, params, batch: data_lib.ChunkPairBatch, history: jax.Array):
+  """Policy on both windows in one call: ``(mean, log_std)`` each ``[B, 2, L, A]``."""
+  num = batch.obs.shape[0]
+  flat = lambda x: x.reshape((num * 2,) + x.shape[2:])  # noqa: E731
+  instruction = jnp.repeat(batch.instruction, 2, axis=0)
+  mean, log_std = policy.apply(params, flat(batch.obs), flat(history),
+                               flat(batch.history_mask), instruction)
+  unflat = lambda x: x.reshape((num, 2) + x.shape[1:])  # noqa: E731
+  return unflat(mean), unflat(log_std)
+
+
+def bc_loss(params, ema_params, batch: data_lib.ChunkPairBatch, key: jax.Array, step,
+            *, policy, spec: ChunkSpec, config: BCConfig):
+  """``L_sup`` + prior on one batch of window pairs; returns ``(loss, metrics)``."""
+  mean_ema, _ = policy.apply(ema_params, batch.obs[:, 0], batch.history[:, 0],
+                             batch.history_mask[:, 0], batch.instruction)
+  hc = config.history
+  alpha = history_lib.alpha_schedule(step, warmup_steps=hc.warmup_steps,
+                                     ramp_steps=hc.ramp_steps, alpha_max=hc.alpha_max)
+  history = corrupted_histories(key, batch, jax.lax.stop_gradient(mean_ema), spec, alpha, hc)
+  mean, log_std = apply_pair(policy, params, batch, history)
+  sup, metrics = losses.supervised_loss_batch(
+      mean[:, 0], log_std[:, 0], batch.target[:, 0], batch.target_mask[:, 0],
+      mean[:, 1], log_std[:, 1], batch.target[:, 1], batch.target_mask[:, 1], spec, config.loss)
+  prior, prior_metrics = losses.l1_prior(params, config.lambda_prior)
+  metrics.update(prior_metrics)
+  loss = sup + prior
+  metrics["bc/loss"] = loss
+  metrics["bc/alpha"] = alpha
+  metrics["bc/mean_abs_err"] = losses.masked_mean(
+      jnp.mean(jnp.abs(mean[:, 1] - batch.target[:, 1]), -1), batch.target_mask[:, 1])
+  return loss, metrics
+
+
+def make_bc_update(policy, spec: ChunkSpec, config: BCConfig):
+  """Returns jitted ``update(state, demos, key) -> (state, metrics)``.
+
+  ``demos`` is a :class:`cfjax.data.DemoSet` of jax arrays (passed, not baked in); one call
+  runs ``config.updates_per_call`` updates and returns the metrics averaged over them.
+  """
+  optimizer = make_optimizer(config.learning_rate, config.grad_clip)
+  p = policy.config.p
+
+  def one_update(state: BCState, key, demos):
+    key_batch, key_hist = jax.random.split(key)
+    batch = data_lib.sample_chunk_pairs(key_batch, demos, spec, p, config.batch_size)
+    grad_fn = jax.value_and_grad(bc_loss, has_aux=True)
+    (_, metrics), grads = grad_fn(state.params, state.ema_params, batch, key_hist, state.step,
+                                  policy=policy, spec=spec, config=config)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    ema_params = optax.incremental_update(params, state.ema_params, 1.0 - config.ema_decay)
+    metrics["bc/grad_norm"] = optax.global_norm(grads)
+    return BCState(params=params, ema_params=ema_params, opt_state=opt_state,
+                   step=state.step + 1), metrics
+
+  def update(state: BCState, demos: data_lib.DemoSet, key: jax.Array):
+    keys = jax.random.split(key, config.updates_per_call)
+    state, metrics = jax.lax.scan(lambda s, k: one_update(s, k, demos), state, keys)
+    return state, jax.tree_util.tree_map(jnp.mean, metrics)
+
+  return jax.jit(update, donate_argnums=(0,))
