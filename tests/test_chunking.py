@@ -393,7 +393,7 @@ class ExecutorTest(chex.TestCase):
   @chex.variants(with_jit=True, without_jit=True)
   def test_update_act_vmapped_over_streams(self):
     spec = ChunkSpec(6, 4, 2)
-    num_streams, num_steps = 2, 6
+    num_streams, num_steps = 2, 5  # 3 blend queries (2 seams), 5 ensemble queries
     for ex in (chunking.make_executor("blend_ema", spec, alpha=0.6),
                chunking.make_executor("temporal_ensemble", spec, m=0.2)):
       num_chunks = chunking.num_queries(ex, num_steps)
