@@ -42,6 +42,21 @@ Python ``int``/``float``/``bool`` leaves are saved as 0-d scalars and come back 
 target holds (python scalars for python scalars, jax arrays for jax arrays). Functions and other
 objects are refused: checkpoints hold arrays only, the network is rebuilt from ``meta``.
 
+Garbled array data is only found when the arrays are read: :func:`restore` then raises
+:class:`CheckpointCorruptError`, and :func:`restore_latest` falls back to the next older step.
+
+Typical trainer use::
+
+  ckpts = ck.open_run_checkpoints(run_dir, max_to_keep=3)
+  meta = ck.make_meta(env=..., observation_size=..., action_size=..., spec=spec,
+                      history_length=p, network=net_cfg, run_config=cfg)
+  found = ck.restore_latest(ckpts, init_state, expect=ck.expect_from(meta))
+  if found is not None:
+    step, state, stored_meta = found     # stored_meta["stage"]: where to continue
+  ...
+  ck.save(ckpts, step, stage="bc", state_pytree=state, meta=meta)
+  ck.save(ckpts, step, stage="bc_final", state_pytree=state, meta=meta)   # end of BC, kept
+
 Logging: orbax logs dozens of INFO lines per save through absl. Importing this module installs a
 filter on the ``absl`` logger that drops orbax's records below WARNING (others' absl records pass
 untouched); :func:`set_orbax_log_level` changes the threshold.
@@ -60,8 +75,7 @@ import tempfile
 import time
 from typing import Any, Iterable, Mapping, Sequence
 
-import cfjax
-from cfjax import _platform  # noqa: F401  (XLA flags before jax)
+import cfjax  # noqa: F401  (sets XLA flags before jax is imported)
 
 import jax
 import numpy as np
