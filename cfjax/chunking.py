@@ -48,8 +48,9 @@ class ChunkSpec:
   def __post_init__(self):
     for name in ("L", "O", "d"):
       value = getattr(self, name)
-      if isinstance(value, bool) or not isinstance(value, int):
+      if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise ValueError(f"ChunkSpec.{name} must be an int, got {value!r}")
+      object.__setattr__(self, name, int(value))  # numpy ints (from files) become Python ints
     if self.L < 1:
       raise ValueError(f"ChunkSpec.L must be >= 1, got L={self.L}")
     if not 0 <= self.O < self.L:
