@@ -1,0 +1,460 @@
+"""The jitted chunked-policy rollout (DESIGN.md §1, §5).
+
+``make_rollout`` binds the static structure (env, policy, executor, horizon, history length,
+sampling mode, jitter, loop structure) and returns a :class:`RolloutFn`, one ``jax.jit`` over the
+whole batched rollout: arrays (params, keys) flow through, nothing leaves the device until the
+:class:`Trajectory` is complete. ``rollout`` is a convenience that caches the compiled
+function on its static arguments.
+
+Per stream the protocol is the one of docs/interfaces.md::
+
+  for t in range(T):
+    if t % ex.query_period == 0:                  # query k = t // query_period
+      chunk_k = policy(o_t, h_t, l)                # h_t: the last p executed actions
+      state = ex.update(state, chunk_k)
+    state, ã_t = ex.act(state)
+    env_state = env.step(env_state, applied(ã_t))  # applied = ã_t unless jitter holds ã_{t-1}
+
+The inference delay ``d`` lives in the executor (frozen zone); the rollout queries the policy
+at the query times with the observation and history of that time.
+
+Loop structure. ``loop="flat"`` (default): one ``lax.scan`` over control steps; the policy
+runs under ``lax.cond`` whose predicate is the *unbatched* step counter (``vmap`` is applied
+inside the scan body, so the cond stays a real branch and does not become a select that runs
+the policy every step). ``loop="unrolled"``: a ``lax.scan`` over query periods with the
+period's control steps unrolled in Python (no cond; the env step is traced ``query_period``
+times, so compile time grows with the stride). A scan over periods with a *nested* scan over
+the steps is deliberately not offered (14-99x slower than raw stepping on an H200;
+docs/rollout.md has the CPU profile).
+
+Control-delay jitter (``jitter`` = j ms, the paper's ±j ms). Each control step draws a delay
+``δ_t ~ U(-j, j)`` ms for the command ``ã_t``; an early command (δ <= 0) is applied at its tick
+as usual; a late one (δ > 0) is not there yet for the first ``δ`` ms of the control period
+``Δ = 1000 / env.control_hz`` ms, during which the actuator still holds ``ã_{t-1}``. The env
+interface applies one action per control step, so the fraction is modelled stochastically: with
+probability ``min(δ_t, Δ) / Δ`` the env receives ``ã_{t-1}`` for the whole step instead of
+``ã_t`` (the expected applied action equals the time average over the period). Marginal hold
+probability ``j / (4Δ)`` for ``j <= Δ``. Delays beyond one period are clipped to one period.
+The executed stream ``ã`` (the commands, which the history and the metrics use) is unaffected;
+``Trajectory.applied_actions`` records what the env received. The first step is never held.
+
+Episodes do not auto-reset: after the step that sets ``done`` the env keeps stepping, but
+those steps are marked invalid (``valid = 0``), rewards there are zeroed, and success and
+``final_metrics`` are read at the last valid step.
+"""
+
+from __future__ import annotations
+
+import collections
+from typing import Any
+
+import cfjax  # noqa: F401  (sets XLA_FLAGS before jax is imported)
+
+import chex
+from flax import struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cfjax import chunking
+
+LOOPS = ("flat", "unrolled")
+
+
+@struct.dataclass
+class Trajectory:
+  """A batch of rollouts. ``K = ceil(T / query_period)`` policy queries.
+
+  Attributes:
+    actions: ``[B, T, A]`` executed (post-executor) actions ``ã_t``.
+    applied_actions: ``[B, T, A]`` what the env received (differs from ``actions`` only
+      under jitter).
+    chunks: ``[B, K, L, A]`` raw chunks (the mean, or the sample when not deterministic).
+    history: ``[B, K, p, A]`` the executed-action history chunk k saw (oldest first).
+    history_mask: ``[B, K, p]`` its validity (0 = zero padding before the episode start).
+    rewards: ``[B, T]`` env rewards, zeroed on invalid steps.
+    done: ``[B, T]`` latched done after step t.
+    valid: ``[B, T]`` 1 until and including the step that set done.
+    chunk_valid: ``[B, K]`` 1 where the query time ``k * query_period`` is a valid step.
+    success: ``[B]`` latched success at the last valid step.
+    instruction: ``[B, W]`` the episode's instruction tokens.
+    final_metrics: dict of ``[B]``: ``State.metrics`` at the last valid step.
+    observations: ``[B, T, obs]`` the observation each ``ã_t`` was chosen at (``o_t``), or
+      None unless ``record_obs``.
+    final_observation: ``[B, obs]`` ``o_T`` after the last step, or None unless ``record_obs``.
+    query_period: control steps between queries (static); step t came from chunk
+      ``t // query_period`` at plan position ``t % query_period``.
+  """
+
+  actions: jax.Array
+  applied_actions: jax.Array
+  chunks: jax.Array
+  history: jax.Array
+  history_mask: jax.Array
+  rewards: jax.Array
+  done: jax.Array
+  valid: jax.Array
+  chunk_valid: jax.Array
+  success: jax.Array
+  instruction: jax.Array
+  final_metrics: dict[str, jax.Array]
+  observations: jax.Array | None = None
+  final_observation: jax.Array | None = None
+  query_period: int = struct.field(pytree_node=False, default=1)
+
+  @property
+  def num_steps(self) -> int:
+    return self.actions.shape[1]
+
+  @property
+  def num_chunks(self) -> int:
+    return self.chunks.shape[1]
+
+
+@struct.dataclass
+class _Carry:
+  env_state: Any          # batched env State
+  exec_state: Any         # batched ExecState
+  history: jax.Array      # [B, p, A]
+  history_mask: jax.Array  # [B, p]
+  prev_action: jax.Array  # [B, A] executed action of the previous step
+  done: jax.Array         # [B] latched
+  success: jax.Array      # [B]
+  final_metrics: dict
+
+
+def _check_int(name, value, minimum):
+  if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+    raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+  return int(value)
+
+
+class RolloutFn:
+  """Jitted batched rollout with static structure bound (build with :func:`make_rollout`).
+
+  ``fn(params, key, num_envs)`` resets ``num_envs`` envs from keys split off ``key``;
+  ``fn(params, key, reset_keys=reset_keys)`` resets from the given ``[B, 2]`` keys (the same
+  episodes for different executors) and uses ``key`` only for sampling and jitter. Returns a
+  :class:`Trajectory`. ``trace_count`` counts how often the rollout was traced.
+  """
+
+  def __init__(self, env, policy, executor, *, horizon, history_len, deterministic=True,
+               record_obs=False, jitter=None, loop="flat"):
+    if not isinstance(executor, chunking.Executor):
+      raise ValueError(f"executor must come from cfjax.chunking.make_executor, got "
+                       f"{type(executor).__name__}")
+    if loop not in LOOPS:
+      raise ValueError(f"loop must be one of {LOOPS}, got {loop!r}")
+    self.env = env
+    self.policy = policy
+    self.executor = executor
+    self.horizon = _check_int("horizon", horizon, 1)
+    self.history_len = _check_int("history_len", history_len, 0)
+    self.deterministic = bool(deterministic)
+    self.record_obs = bool(record_obs)
+    self.loop = loop
+    if jitter is not None:
+      jitter = float(jitter)
+      if not jitter >= 0.0:
+        raise ValueError(f"jitter (ms) must be >= 0 or None, got {jitter!r}")
+      control_hz = getattr(env, "control_hz", None)
+      if control_hz is None or not float(control_hz) > 0:
+        raise ValueError(f"jitter needs env.control_hz > 0, got {control_hz!r}")
+      self.control_period_ms = 1000.0 / float(control_hz)
+    self.jitter = jitter
+    self.spec = executor.spec
+    self.query_period = executor.query_period
+    self.num_queries = chunking.num_queries(executor, self.horizon)
+    self.trace_count = 0
+    self._jitted = jax.jit(self._run)
+
+  # ------------------------------------------------------------------ public
+
+  def __call__(self, params, key, num_envs=None, *, reset_keys=None) -> Trajectory:
+    if reset_keys is None:
+      if num_envs is None:
+        raise ValueError("pass num_envs or reset_keys")
+      num_envs = _check_int("num_envs", num_envs, 1)
+      key_reset, key = jax.random.split(key)
+      reset_keys = jax.random.split(key_reset, num_envs)
+    elif num_envs is not None and num_envs != reset_keys.shape[0]:
+      raise ValueError(f"num_envs={num_envs} disagrees with reset_keys of shape "
+                       f"{tuple(reset_keys.shape)}")
+    return self._jitted(params, reset_keys, key)
+
+  def lower(self, params, reset_keys, key):
+    """``jax.jit(...).lower`` of the rollout (for cost analysis / HLO dumps)."""
+    return self._jitted.lower(params, reset_keys, key)
+
+  # ------------------------------------------------------------------ pieces
+
+  def _query(self, params, carry: _Carry, t, key):
+    """Queries the policy at step t (batched) and hands the chunk to the executors."""
+    state = carry.env_state
+    obs = state.obs
+    instruction = state.info["instruction"]
+    mean, log_std = self.policy.apply(params, obs, carry.history, carry.history_mask,
+                                      instruction)
+    B, A = obs.shape[0], carry.prev_action.shape[-1]
+    if tuple(mean.shape) != (B, self.spec.L, A):
+      raise ValueError(f"policy.apply returned a chunk mean of shape {tuple(mean.shape)}; the "
+                       f"executor's spec needs [B={B}, L={self.spec.L}, A={A}]")
+    if self.deterministic:
+      chunk = mean
+    else:
+      key_chunk = jax.random.fold_in(jax.random.fold_in(key, t), 0)
+      noise = jax.vmap(lambda k: jax.random.normal(k, mean.shape[1:], mean.dtype))(
+          jax.random.split(key_chunk, B))
+      chunk = mean + jnp.exp(log_std) * noise
+    exec_state = jax.vmap(self.executor.update)(carry.exec_state, chunk)
+    return carry.replace(exec_state=exec_state), (chunk, carry.history, carry.history_mask)
+
+  def _act_and_step(self, carry: _Carry, t, key):
+    """Executes one control step (batched); returns the new carry and the step's outputs."""
+    exec_state, action = jax.vmap(self.executor.act)(carry.exec_state)
+    applied = action
+    if self.jitter is not None and self.jitter > 0:
+      key_jit = jax.random.fold_in(jax.random.fold_in(key, t), 1)
+      key_delay, key_hold = jax.random.split(key_jit)
+      B = action.shape[0]
+      delay = jax.random.uniform(key_delay, (B,), minval=-self.jitter, maxval=self.jitter)
+      p_hold = jnp.clip(delay, 0.0, self.control_period_ms) / self.control_period_ms
+      hold = (jax.random.uniform(key_hold, (B,)) < p_hold) & (t > 0)
+      applied = jnp.where(hold[:, None], carry.prev_action, action)
+    obs = carry.env_state.obs
+    env_state = jax.vmap(self.env.step)(carry.env_state, applied)
+    valid = 1.0 - carry.done
+    done = jnp.maximum(carry.done, env_state.done.astype(carry.done.dtype))
+    success = jnp.maximum(carry.success,
+                          valid * env_state.info["success"].astype(carry.success.dtype))
+    final_metrics = jax.tree.map(
+        lambda new, old: jnp.where(valid.astype(bool).reshape((-1,) + (1,) * (new.ndim - 1)),
+                                   new, old), env_state.metrics, carry.final_metrics)
+    if self.history_len > 0:
+      history = jnp.concatenate([carry.history[:, 1:], action[:, None]], axis=1)
+      history_mask = jnp.concatenate(
+          [carry.history_mask[:, 1:], jnp.ones_like(carry.history_mask[:, :1])], axis=1)
+    else:
+      history, history_mask = carry.history, carry.history_mask
+    new_carry = _Carry(env_state=env_state, exec_state=exec_state, history=history,
+                       history_mask=history_mask, prev_action=action, done=done,
+                       success=success, final_metrics=final_metrics)
+    out = {"actions": action, "applied_actions": applied,
+           "rewards": env_state.reward * valid, "done": done, "valid": valid}
+    if self.record_obs:
+      out["observations"] = obs
+    return new_carry, out
+
+  # ------------------------------------------------------------------ loops
+
+  def _flat(self, params, carry, key):
+    K = self.num_queries
+    P = self.query_period
+    B = carry.prev_action.shape[0]
+    p, A, L = self.history_len, carry.prev_action.shape[-1], self.spec.L
+    dtype = carry.prev_action.dtype
+    buffers = (jnp.zeros((K, B, L, A), dtype), jnp.zeros((K, B, p, A), dtype),
+               jnp.zeros((K, B, p), carry.history_mask.dtype))
+
+    def body(state, t):
+      carry, buffers = state
+
+      def replan(operand):
+        carry, buffers = operand
+        carry, outs = self._query(params, carry, t, key)
+        k = t // P
+        buffers = tuple(jax.lax.dynamic_update_index_in_dim(buf, x, k, 0)
+                        for buf, x in zip(buffers, outs))
+        return carry, buffers
+
+      if P == 1:  # every step queries (temporal_ensemble): no branch needed
+        carry, buffers = replan((carry, buffers))
+      else:
+        carry, buffers = jax.lax.cond(t % P == 0, replan, lambda op: op, (carry, buffers))
+      carry, out = self._act_and_step(carry, t, key)
+      return (carry, buffers), out
+
+    (carry, buffers), outs = jax.lax.scan(
+        body, (carry, buffers), jnp.arange(self.horizon, dtype=jnp.int32))
+    return carry, buffers, outs
+
+  def _unrolled(self, params, carry, key):
+    P = self.query_period
+    T = self.horizon
+    num_full, rest = divmod(T, P)
+
+    def period(carry, k):
+      t0 = k * P
+      carry, q = self._query(params, carry, t0, key)
+      steps = []
+      for i in range(P):
+        carry, out = self._act_and_step(carry, t0 + i, key)
+        steps.append(out)
+      return carry, (q, jax.tree.map(lambda *xs: jnp.stack(xs), *steps))
+
+    queries, step_outs = [], []
+    if num_full:
+      carry, (q, s) = jax.lax.scan(period, carry, jnp.arange(num_full, dtype=jnp.int32))
+      queries.append(q)
+      step_outs.append(jax.tree.map(lambda x: x.reshape((num_full * P,) + x.shape[2:]), s))
+    if rest:
+      t0 = jnp.asarray(num_full * P, jnp.int32)
+      carry, q = self._query(params, carry, t0, key)
+      queries.append(jax.tree.map(lambda x: x[None], q))
+      steps = []
+      for i in range(rest):
+        carry, out = self._act_and_step(carry, t0 + i, key)
+        steps.append(out)
+      step_outs.append(jax.tree.map(lambda *xs: jnp.stack(xs), *steps))
+    cat = lambda *xs: jnp.concatenate(xs, axis=0)  # noqa: E731
+    return carry, jax.tree.map(cat, *queries), jax.tree.map(cat, *step_outs)
+
+  # ------------------------------------------------------------------ whole rollout
+
+  def _run(self, params, reset_keys, key) -> Trajectory:
+    self.trace_count += 1
+    chex.assert_rank(reset_keys, 2)
+    env_state = jax.vmap(self.env.reset)(reset_keys)
+    B = reset_keys.shape[0]
+    A = self.env.action_size
+    p = self.history_len
+    dtype = env_state.obs.dtype
+    metrics0 = jax.tree.map(jnp.asarray, env_state.metrics)
+    carry = _Carry(
+        env_state=env_state,
+        exec_state=jax.vmap(lambda _: self.executor.init(A, dtype))(jnp.arange(B)),
+        history=jnp.zeros((B, p, A), dtype),
+        history_mask=jnp.zeros((B, p), dtype),
+        prev_action=jnp.zeros((B, A), dtype),
+        done=jnp.zeros((B,), dtype),
+        success=jnp.asarray(env_state.info["success"], dtype),
+        final_metrics=metrics0)
+    if self.loop == "flat":
+      carry, (chunks, hist, hmask), outs = self._flat(params, carry, key)
+    else:
+      carry, (chunks, hist, hmask), outs = self._unrolled(params, carry, key)
+    swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, B, ...] -> [B, T, ...]
+    outs = jax.tree.map(swap, outs)
+    valid = outs["valid"]
+    chunk_valid = valid[:, ::self.query_period]
+    return Trajectory(
+        actions=outs["actions"],
+        applied_actions=outs["applied_actions"],
+        chunks=swap(chunks),
+        history=swap(hist),
+        history_mask=swap(hmask),
+        rewards=outs["rewards"],
+        done=outs["done"],
+        valid=valid,
+        chunk_valid=chunk_valid,
+        success=carry.success,
+        instruction=env_state.info["instruction"],
+        final_metrics=carry.final_metrics,
+        observations=outs.get("observations"),
+        final_observation=carry.env_state.obs if self.record_obs else None,
+        query_period=self.query_period)
+
+
+def make_rollout(env, policy, executor, *, horizon: int, history_len: int | None = None,
+                 deterministic: bool = True, record_obs: bool = False,
+                 jitter: float | None = None, loop: str = "flat") -> RolloutFn:
+  """Builds the jitted batched rollout.
+
+  Args:
+    env: unbatched Brax-style env (``reset``, ``step``, ``action_size``; ``State.info`` with
+      ``instruction [W]`` and ``success []``; ``control_hz`` when ``jitter`` is used).
+    policy: object with ``apply(params, obs [B, obs], history [B, p, A], history_mask [B, p],
+      instruction [B, W]) -> (mean [B, L, A], log_std [B, L, A])`` (``cfjax.networks``).
+    executor: a ``cfjax.chunking.Executor`` (any of them); its spec gives L, O, d.
+    horizon: control steps T.
+    history_len: p; defaults to ``policy.config.p``.
+    deterministic: execute the chunk mean (True) or a sample (one key per env and query).
+    record_obs: also return the observations.
+    jitter: control-delay jitter amplitude in ms (module docstring), or None.
+    loop: ``"flat"`` (default) or ``"unrolled"`` (module docstring).
+
+  Returns:
+    A :class:`RolloutFn`: ``fn(params, key, num_envs)`` or ``fn(params, key,
+    reset_keys=[B, 2])`` -> :class:`Trajectory`.
+  """
+  if history_len is None:
+    config = getattr(policy, "config", None)
+    if config is None or not hasattr(config, "p"):
+      raise ValueError("history_len is required when the policy has no config.p")
+    history_len = config.p
+  return RolloutFn(env, policy, executor, horizon=horizon, history_len=history_len,
+                   deterministic=deterministic, record_obs=record_obs, jitter=jitter,
+                   loop=loop)
+
+
+_CACHE: "collections.OrderedDict[tuple, RolloutFn]" = collections.OrderedDict()
+_CACHE_SIZE = 32
+
+
+def _cache_token(obj):
+  try:
+    hash(obj)
+    return ("h", obj)
+  except TypeError:
+    return ("id", id(obj))  # the cached RolloutFn keeps obj alive, so the id stays unique
+
+
+def rollout(env, policy, params, key, *, executor, num_envs: int | None = None,
+            horizon: int | None = None, history_len: int | None = None,
+            deterministic: bool = True, record_obs: bool = False,
+            jitter: float | None = None, loop: str = "flat", reset_keys=None) -> Trajectory:
+  """One-call rollout; caches the compiled :class:`RolloutFn` on its static arguments.
+
+  ``horizon`` defaults to ``env.horizon``; other arguments as :func:`make_rollout` and
+  :meth:`RolloutFn.__call__`.
+  """
+  if horizon is None:
+    horizon = getattr(env, "horizon", None)
+    if horizon is None:
+      raise ValueError("horizon is required when the env has no .horizon")
+  token = (_cache_token(env), _cache_token(policy), executor, horizon, history_len,
+           bool(deterministic), bool(record_obs), jitter, loop)
+  fn = _CACHE.get(token)
+  if fn is None:
+    fn = make_rollout(env, policy, executor, horizon=horizon, history_len=history_len,
+                      deterministic=deterministic, record_obs=record_obs, jitter=jitter,
+                      loop=loop)
+    _CACHE[token] = fn
+    while len(_CACHE) > _CACHE_SIZE:
+      _CACHE.popitem(last=False)
+  else:
+    _CACHE.move_to_end(token)
+  return fn(params, key, num_envs, reset_keys=reset_keys)
+
+
+def clear_cache() -> None:
+  """Drops the compiled functions cached by :func:`rollout`."""
+  _CACHE.clear()
+
+
+def raw_env_rollout(env, horizon: int):
+  """Jitted baseline: raw env stepping with a fixed action sequence in one flat scan.
+
+  Returns ``fn(reset_keys [B, 2], actions [T, B, A]) -> rewards [T, B]`` (the benchmark's
+  reference for what the env alone costs at the same batch size).
+  """
+  horizon = _check_int("horizon", horizon, 1)
+
+  @jax.jit
+  def run(reset_keys, actions):
+    chex.assert_rank([reset_keys, actions], [2, 3])
+    chex.assert_shape(actions, (horizon, reset_keys.shape[0], env.action_size))
+    state = jax.vmap(env.reset)(reset_keys)
+
+    def body(state, action):
+      state = jax.vmap(env.step)(state, action)
+      return state, state.reward
+
+    _, rewards = jax.lax.scan(body, state, actions)
+    return rewards
+
+  return run
+
+
+__all__ = ["Trajectory", "RolloutFn", "make_rollout", "rollout", "clear_cache",
+           "raw_env_rollout", "LOOPS"]
