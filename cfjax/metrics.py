@@ -1,0 +1,864 @@
+"""Evaluation metrics for chunked execution (DESIGN.md §4): **metric definition version 1**.
+
+The paper's released code disagrees with itself about several of these metrics; this module
+implements the one definition of each that DESIGN.md §4 fixes. Any change of definition is a
+breaking change and must bump :data:`METRICS_VERSION`.
+
+Notation: executed (post-blend) actions ``ã_t ∈ R^A`` for the valid steps ``t`` of an episode;
+raw chunks ``c_k ∈ R^{L×A}``, chunk k requested at time ``k*S`` (so an episode of T steps holds
+``K = ceil(T / S)`` chunks); ``Δ`` the backward difference. Per-episode values are averaged over
+the episodes where they are defined.
+
+* ``msd1, msd2, msd3``: ``mean_t ||Δ^n ã_t||²`` over the steps where the n-th difference exists,
+  i.e. where all of its n+1 samples are valid.
+* ``tv_l1``: ``mean_t ||Δã_t||_1`` likewise.
+* ``bjump``: mean over valid seams k >= 1 (both chunks k-1 and k valid) and overlap positions
+  ``j < O`` of ``||c_k[j] - c_{k-1}[j+S]||_2`` (raw chunks, same absolute time; all O positions
+  of a valid seam count, also those past the episode end). Undefined for O = 0.
+* ``bratio``: ``bjump / max(mean_t ||ã_t||_2, EPS)`` per episode (the paper's text).
+* ``bratio_step``: per valid seam, its own Bjump over ``max(s_k, EPS)`` with
+  ``s_k = mean_{1<=j<O} ||c_k[j] - c_k[j-1]||_2`` the mean L2 step inside the new chunk's
+  overlap (the released code's normalisation), then averaged over seams. Undefined for O < 2.
+* ``hf_ratio``: per episode, per action dimension remove the mean over the valid steps, take the
+  length-n DFT of the n valid steps, drop DC and keep the one-sided bins ``1 <= m <= n/2``; the
+  ratio of the energy at frequencies ``f_m = m * control_hz / n >= f_c`` over the total, with
+  energies summed over dimensions before the ratio. ``f_c = hf_cutoff * control_hz / 2``
+  (a fraction of Nyquist, default 0.5; a bin exactly at f_c counts as high), so the ratio does
+  not depend on control_hz itself. Bins are Parseval-weighted: each bin below Nyquist counts
+  twice (it stands for itself and its mirror) and the Nyquist bin of an even n once, so the
+  ratio equals the fraction of the signal's variance in the high band. A signal with zero
+  energy after mean removal (constant up to float rounding: ``Σ (ã - mean)² <= (16 eps)² Σ ã²``)
+  has ``hf_ratio = 0`` by definition. Undefined for fewer than 2 valid steps.
+* ``hf_ratio_delta``: the same on ``Δã`` (n - 1 valid samples).
+
+Masks. ``mask [B, T]`` marks valid steps; episodes are valid prefixes (checked when the mask is
+concrete; under ``jit`` a non-prefix mask is not detected and HF ratios then use the first
+``sum(mask)`` steps). Masked HF ratios are computed *exactly* on the valid prefix, not on a
+zero-padded signal: zeroing the invalid tail after mean removal and taking the length-T FFT (the
+cheap jittable route) would interpolate the spectrum and make an episode's HF ratio depend on
+how much padding its batch carries. Instead the length-n DFT of the zeroed signal is computed
+with Bluestein's chirp-z algorithm on fixed-size FFTs (n traced, shapes static), which matches
+``rfft`` of the prefix to float rounding. Without a mask the plain ``rfft`` is used.
+``chunk_mask [B, K]`` marks valid chunks; by default chunk k is valid where step ``k*S`` is.
+
+Undefined values (no valid difference, no valid seam, O too small) are NaN per episode and are
+left out of the episode average; a batch value is NaN only when no episode defines it. NaNs in
+the inputs propagate. ``EPS = 1e-8`` (action units) guards the two Bratio denominators.
+
+Also here: ARL and a wall-time helper for policy calls, success rate, post-hoc filters of
+executed actions (scipy; the paper's filter table), PSDs for plots and a markdown table writer.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import math
+import numbers
+import time
+from typing import Any, Callable, Mapping, Sequence
+
+from cfjax import _platform  # noqa: F401  (XLA flags before jax)
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import interpolate as sp_interpolate
+from scipy import signal as sp_signal
+
+from cfjax import chunking
+from cfjax.chunking import ChunkSpec
+
+METRICS_VERSION = 1
+EPS = 1e-8
+METRIC_KEYS = ("msd1", "msd2", "msd3", "tv_l1", "bjump", "bratio", "bratio_step", "hf_ratio",
+               "hf_ratio_delta")
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _is_tracer(x) -> bool:
+  return isinstance(x, jax.core.Tracer)
+
+
+def _check_spec(spec) -> None:
+  if not isinstance(spec, ChunkSpec):
+    raise ValueError(f"spec must be a cfjax.chunking.ChunkSpec, got {spec!r}")
+
+
+def _check_static_real(name: str, value, low: float, high: float, low_open: bool,
+                       high_open: bool) -> float:
+  if isinstance(value, bool) or not isinstance(value, numbers.Real) or _is_tracer(value):
+    raise ValueError(f"{name} must be a static Python real number, got {value!r}")
+  value = float(value)
+  ok_low = value > low if low_open else value >= low
+  ok_high = value < high if high_open else value <= high
+  if not (math.isfinite(value) and ok_low and ok_high):
+    interval = f"{'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
+    raise ValueError(f"{name} must lie in {interval}, got {name}={value}")
+  return value
+
+
+def _check_hf_cutoff(hf_cutoff) -> float:
+  return _check_static_real("hf_cutoff", hf_cutoff, 0.0, 1.0, low_open=True, high_open=False)
+
+
+def _check_control_hz(control_hz) -> float:
+  return _check_static_real("control_hz", control_hz, 0.0, math.inf, low_open=True,
+                            high_open=True)
+
+
+def _as_float(x) -> jax.Array:
+  x = jnp.asarray(x)
+  if not jnp.issubdtype(x.dtype, jnp.floating):
+    x = x.astype(jnp.float32)
+  return x
+
+
+def _as_bool(x) -> jax.Array:
+  x = jnp.asarray(x)
+  return x if x.dtype == jnp.bool_ else x != 0
+
+
+def _check_prefix_mask(mask, what: str = "mask") -> None:
+  """Raises when a concrete ``[B, T]`` mask is not a valid prefix per row (no-op under jit)."""
+  if _is_tracer(mask):
+    return
+  m = np.asarray(mask) != 0
+  lengths = m.sum(axis=-1)
+  prefix = np.arange(m.shape[-1]) < lengths[..., None]
+  bad = np.nonzero(np.any(m != prefix, axis=-1))[0]
+  if bad.size:
+    raise ValueError(
+        f"{what} rows must be valid prefixes (episodes are valid prefixes); rows {bad[:8].tolist()}"
+        f" have invalid steps before valid ones")
+
+
+def _num_chunks(num_steps: int, spec: ChunkSpec) -> int:
+  return -(-num_steps // spec.S)
+
+
+def _check_batch(executed, chunks, spec, mask, chunk_mask):
+  """Shape checks of :func:`compute`; returns (B, T, K, A)."""
+  _check_spec(spec)
+  if executed.ndim != 3:
+    raise ValueError(f"executed must be [B, T, A], got shape {tuple(executed.shape)}")
+  if chunks.ndim != 4:
+    raise ValueError(f"chunks must be [B, K, L, A], got shape {tuple(chunks.shape)}")
+  b, t, a = executed.shape
+  bc, k, l, ac = chunks.shape
+  if t < 1 or a < 1:
+    raise ValueError(f"executed needs T >= 1 and A >= 1, got shape {tuple(executed.shape)}")
+  if bc != b or ac != a:
+    raise ValueError(
+        f"executed [B, T, A] = {tuple(executed.shape)} and chunks [B, K, L, A] = "
+        f"{tuple(chunks.shape)} disagree on B or A")
+  if l != spec.L:
+    raise ValueError(f"chunks [B, K, L, A] = {tuple(chunks.shape)} has L={l}, spec has L={spec.L}")
+  k_expected = _num_chunks(t, spec)
+  if k != k_expected:
+    raise ValueError(
+        f"chunks [B, K, L, A] = {tuple(chunks.shape)} has K={k}; executed [B, T, A] = "
+        f"{tuple(executed.shape)} with stride S={spec.S} (spec {spec}) needs "
+        f"K = ceil(T/S) = {k_expected} (chunk k starts at step k*S)")
+  if mask is not None and tuple(mask.shape) != (b, t):
+    raise ValueError(
+        f"mask must be [B, T] = {(b, t)} to match executed {tuple(executed.shape)}, got shape "
+        f"{tuple(mask.shape)}")
+  if chunk_mask is not None and tuple(chunk_mask.shape) != (b, k):
+    raise ValueError(
+        f"chunk_mask must be [B, K] = {(b, k)} to match chunks {tuple(chunks.shape)}, got shape "
+        f"{tuple(chunk_mask.shape)}")
+  return b, t, k, a
+
+
+# --------------------------------------------------------------------------- one episode
+
+
+def _masked_mean(values: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Mean of ``values`` over ``valid`` (same shape); returns (mean, defined)."""
+  count = jnp.sum(valid)
+  total = jnp.sum(jnp.where(valid, values, jnp.zeros_like(values)))
+  return total / jnp.maximum(count, 1).astype(values.dtype), count > 0
+
+
+def _differences(x: jax.Array, valid: jax.Array, order: int):
+  """``x [T, A]``, ``valid [T]`` -> (Δ^order x ``[T-order, A]``, validity ``[T-order]``)."""
+  d, v = x, valid
+  for _ in range(order):
+    d = d[1:] - d[:-1]
+    v = v[1:] & v[:-1]
+  return d, v
+
+
+def _norm(x: jax.Array) -> jax.Array:
+  return jnp.sqrt(jnp.sum(jnp.square(x), axis=-1))
+
+
+def _first_high_bins(max_len: int, hf_cutoff: float) -> np.ndarray:
+  """``int32[max_len + 1]``: for each DFT length n, the first bin m with ``f_m >= f_c``.
+
+  ``f_m >= f_c`` ⟺ ``m / n >= hf_cutoff / 2`` ⟺ ``m >= hf_cutoff * n / 2``; computed in float64
+  with a 1e-9 tolerance so a bin exactly on the cutoff counts as high.
+  """
+  n = np.arange(max_len + 1, dtype=np.float64)
+  return np.ceil(hf_cutoff * n / 2.0 - 1e-9).astype(np.int32)
+
+
+def _prefix_dft(xc: jax.Array, n: jax.Array) -> jax.Array:
+  """Length-n DFT of ``xc[:n]`` (Bluestein chirp-z; n traced), bins ``m = 0..T-1``.
+
+  ``X_m = Σ_{t<n} x_t e^{-2πi mt/n} = e^{-iπm²/n} Σ_t (x_t e^{-iπt²/n}) e^{iπ(m-t)²/n}``: a
+  convolution, done with FFTs of the static size ``M >= 2T - 1``. Phases use ``t² mod 2n`` in
+  integers, so they stay exact for long episodes. Entries ``m >= n`` are meaningless.
+
+  Args:
+    xc: ``[T, A]`` real signal, zero at and past step n.
+    n: ``int32[]`` valid length, ``0 <= n <= T``.
+
+  Returns:
+    ``[T, A]`` complex.
+  """
+  num_steps = xc.shape[0]
+  size = 1 << max(0, 2 * num_steps - 2).bit_length()  # >= 2T - 1
+  real = xc.dtype
+  n_safe = jnp.maximum(n, 1).astype(jnp.int32)
+  n_real = n_safe.astype(real)
+  t = jnp.arange(num_steps, dtype=jnp.int32)
+  chirp = jnp.exp(-1j * (jnp.pi * ((t * t) % (2 * n_safe)).astype(real) / n_real))
+  idx = jnp.arange(size, dtype=jnp.int32)
+  inside = (idx < num_steps) | (idx > size - num_steps)
+  tau = jnp.where(idx < num_steps, idx, size - idx)
+  tau = jnp.where(inside, tau, 0)
+  kernel = jnp.exp(1j * (jnp.pi * ((tau * tau) % (2 * n_safe)).astype(real) / n_real))
+  kernel = jnp.where(inside, kernel, 0)
+  conv = jnp.fft.ifft(jnp.fft.fft(xc * chirp[:, None], n=size, axis=0)
+                      * jnp.fft.fft(kernel)[:, None], axis=0)[:num_steps]
+  return conv * chirp[:, None]
+
+
+def _hf_ratio(x: jax.Array, n: jax.Array | None, first_high: np.ndarray):
+  """HF ratio of ``x [T, A]`` over its valid prefix (n traced) or all of it (n None).
+
+  Returns (ratio, defined).
+  """
+  num_steps = x.shape[0]
+  if n is None:
+    valid = jnp.ones((num_steps,), dtype=bool)
+    length = num_steps
+  else:
+    valid = jnp.arange(num_steps) < n
+    length = n
+  mean = jnp.sum(jnp.where(valid[:, None], x, 0), axis=0) / jnp.maximum(length, 1).astype(x.dtype)
+  xc = jnp.where(valid[:, None], x - mean, 0)
+  if n is None:
+    spectrum = jnp.fft.rfft(xc, axis=0)
+  else:
+    spectrum = _prefix_dft(xc, n)
+  power = jnp.sum(jnp.square(jnp.real(spectrum)) + jnp.square(jnp.imag(spectrum)), axis=-1)
+  m = jnp.arange(power.shape[0])
+  in_band = (m >= 1) & (2 * m <= length)
+  weight = jnp.where(in_band, jnp.where(2 * m == length, 1.0, 2.0), 0.0).astype(x.dtype)
+  high = m >= jnp.asarray(first_high)[length]
+  total = jnp.sum(weight * power)
+  high_energy = jnp.sum(jnp.where(high, weight * power, 0))
+  scale = jnp.sum(jnp.where(valid[:, None], jnp.square(x), 0))
+  tol = (16 * jnp.finfo(x.dtype).eps) ** 2
+  zero = (jnp.sum(jnp.square(xc)) <= tol * scale) | (total <= 0)
+  ratio = jnp.where(zero, jnp.zeros_like(total), high_energy / jnp.where(zero, 1, total))
+  return ratio, jnp.asarray(length >= 2)
+
+
+def _episode(executed, chunks, valid, chunk_valid, use_prefix: bool, spec: ChunkSpec,
+             hf_cutoff: float):
+  """Per-episode metric values and definedness (two dicts of scalars)."""
+  chex.assert_rank([executed, chunks, valid, chunk_valid], [2, 3, 1, 1])
+  num_steps, action_size = executed.shape
+  chex.assert_shape(chunks, (None, spec.L, action_size))
+  chex.assert_shape(valid, (num_steps,))
+  chex.assert_shape(chunk_valid, (chunks.shape[0],))
+  values, defined = {}, {}
+  for order in (1, 2, 3):
+    d, v = _differences(executed, valid, order)
+    values[f"msd{order}"], defined[f"msd{order}"] = _masked_mean(jnp.sum(jnp.square(d), -1), v)
+  d, v = _differences(executed, valid, 1)
+  values["tv_l1"], defined["tv_l1"] = _masked_mean(jnp.sum(jnp.abs(d), -1), v)
+
+  seam_valid = chunk_valid[1:] & chunk_valid[:-1]                          # [K-1]
+  delta = jax.vmap(lambda p, c: chunking.seam_discrepancy(p, c, spec))(chunks[:-1], chunks[1:])
+  seam_norm = _norm(delta)                                                 # [K-1, O]
+  if spec.O >= 1:
+    values["bjump"], defined["bjump"] = _masked_mean(
+        seam_norm, jnp.broadcast_to(seam_valid[:, None], seam_norm.shape))
+  else:
+    values["bjump"], defined["bjump"] = jnp.zeros((), executed.dtype), jnp.asarray(False)
+  mean_norm, any_valid = _masked_mean(_norm(executed), valid)
+  values["bratio"] = values["bjump"] / jnp.maximum(mean_norm, EPS)
+  defined["bratio"] = defined["bjump"] & any_valid
+  if spec.O >= 2:
+    steps = _norm(chunks[1:, 1:spec.O] - chunks[1:, :spec.O - 1])          # [K-1, O-1]
+    per_seam = jnp.mean(seam_norm, axis=1) / jnp.maximum(jnp.mean(steps, axis=1), EPS)
+    values["bratio_step"], defined["bratio_step"] = _masked_mean(per_seam, seam_valid)
+  else:
+    values["bratio_step"], defined["bratio_step"] = (jnp.zeros((), executed.dtype),
+                                                     jnp.asarray(False))
+
+  first_high = _first_high_bins(num_steps, hf_cutoff)
+  n = jnp.sum(valid).astype(jnp.int32) if use_prefix else None
+  values["hf_ratio"], defined["hf_ratio"] = _hf_ratio(executed, n, first_high)
+  if num_steps >= 2:
+    dn = None if n is None else jnp.maximum(n - 1, 0)
+    values["hf_ratio_delta"], defined["hf_ratio_delta"] = _hf_ratio(
+        executed[1:] - executed[:-1], dn, first_high)
+  else:
+    values["hf_ratio_delta"], defined["hf_ratio_delta"] = (jnp.zeros((), executed.dtype),
+                                                           jnp.asarray(False))
+  return values, defined
+
+
+def _batch(executed, chunks, spec, mask, chunk_mask, control_hz, hf_cutoff):
+  """Validated, vmapped per-episode values; returns (values, defined, has_steps)."""
+  executed, chunks = _as_float(executed), _as_float(chunks)
+  mask = None if mask is None else _as_bool(mask)
+  chunk_mask = None if chunk_mask is None else _as_bool(chunk_mask)
+  b, t, k, _ = _check_batch(executed, chunks, spec, mask, chunk_mask)
+  _check_control_hz(control_hz)
+  hf_cutoff = _check_hf_cutoff(hf_cutoff)
+  use_prefix = mask is not None
+  if mask is None:
+    valid = jnp.ones((b, t), dtype=bool)
+  else:
+    _check_prefix_mask(mask)
+    valid = mask
+  if chunk_mask is None:
+    chunk_mask = valid[:, np.arange(k) * spec.S]
+  fn = functools.partial(_episode, use_prefix=use_prefix, spec=spec, hf_cutoff=hf_cutoff)
+  values, defined = jax.vmap(fn)(executed, chunks, valid, chunk_mask)
+  return values, defined, jnp.any(valid, axis=1)
+
+
+def episode_metrics(executed: jax.Array, chunks: jax.Array, spec: ChunkSpec,
+                    mask: jax.Array | None = None, chunk_mask: jax.Array | None = None,
+                    hf_cutoff: float = 0.5) -> dict[str, jax.Array]:
+  """All metrics of ONE episode (vmap it, or use :func:`compute_per_episode`).
+
+  Args:
+    executed: ``[T, A]`` executed actions.
+    chunks: ``[K, L, A]`` raw chunks, ``K = ceil(T / S)``.
+    spec: chunk geometry (static).
+    mask: optional ``[T]`` valid-step prefix mask.
+    chunk_mask: optional ``[K]`` valid chunks (default: chunk k valid where step k*S is).
+    hf_cutoff: HF cutoff as a fraction of Nyquist (static).
+
+  Returns:
+    ``{key: float[]}`` for :data:`METRIC_KEYS`; NaN where undefined.
+  """
+  chex.assert_rank([executed, chunks], [2, 3])
+  values, defined, _ = _batch(
+      jnp.asarray(executed)[None], jnp.asarray(chunks)[None], spec,
+      None if mask is None else jnp.asarray(mask)[None],
+      None if chunk_mask is None else jnp.asarray(chunk_mask)[None], 10.0, hf_cutoff)
+  return {key: jnp.where(defined[key][0], values[key][0], jnp.nan) for key in METRIC_KEYS}
+
+
+def compute_per_episode(executed: jax.Array, chunks: jax.Array, spec: ChunkSpec,
+                        mask: jax.Array | None = None, chunk_mask: jax.Array | None = None,
+                        control_hz: float = 10.0, hf_cutoff: float = 0.5) -> dict[str, jax.Array]:
+  """Per-episode metrics (definition version 1), for tables that show spread.
+
+  Same arguments as :func:`compute`. Returns ``{key: float[B]}`` for :data:`METRIC_KEYS` plus
+  ``num_valid_steps: int32[B]``; NaN where a metric is undefined for an episode (an episode with
+  no valid step is NaN everywhere).
+  """
+  values, defined, _ = _batch(executed, chunks, spec, mask, chunk_mask, control_hz, hf_cutoff)
+  out = {key: jnp.where(defined[key], values[key], jnp.nan) for key in METRIC_KEYS}
+  if mask is None:
+    out["num_valid_steps"] = jnp.full((executed.shape[0],), executed.shape[1], jnp.int32)
+  else:
+    out["num_valid_steps"] = jnp.sum(_as_bool(mask), axis=1).astype(jnp.int32)
+  return out
+
+
+def compute(executed: jax.Array, chunks: jax.Array, spec: ChunkSpec,
+            mask: jax.Array | None = None, chunk_mask: jax.Array | None = None,
+            control_hz: float = 10.0, hf_cutoff: float = 0.5) -> dict[str, jax.Array]:
+  """Smoothness and seam metrics (definition version 1), averaged over episodes.
+
+  Jittable with ``spec``, ``control_hz`` and ``hf_cutoff`` static (or use :func:`make_compute`).
+
+  Args:
+    executed: ``[B, T, A]`` executed (post-blend) actions.
+    chunks: ``[B, K, L, A]`` raw chunks, chunk k requested at step ``k*S``; ``K = ceil(T/S)``.
+      Pass the spec whose stride is the executor's query period (temporal ensembling: S = 1).
+    spec: chunk geometry.
+    mask: optional ``[B, T]`` valid steps, a prefix per episode.
+    chunk_mask: optional ``[B, K]`` valid chunks; default: chunk k valid where step k*S is.
+    control_hz: control rate; ``f_c = hf_cutoff * control_hz / 2`` in Hz (the HF ratio itself
+      only depends on the fraction).
+    hf_cutoff: HF cutoff as a fraction of Nyquist, in (0, 1].
+
+  Returns:
+    ``{key: float[]}`` for :data:`METRIC_KEYS` (mean over the episodes defining each; NaN when
+    none does) plus ``num_episodes: int32[]``, the episodes with at least one valid step.
+
+  Raises:
+    ValueError: on shapes that disagree (named in the message) or bad parameters.
+  """
+  values, defined, has_steps = _batch(executed, chunks, spec, mask, chunk_mask, control_hz,
+                                      hf_cutoff)
+  out = {}
+  for key in METRIC_KEYS:
+    mean, any_defined = _masked_mean(values[key], defined[key])
+    out[key] = jnp.where(any_defined, mean, jnp.nan)
+  out["num_episodes"] = jnp.sum(has_steps).astype(jnp.int32)
+  return out
+
+
+def make_compute(spec: ChunkSpec, *, control_hz: float = 10.0, hf_cutoff: float = 0.5,
+                 per_episode: bool = False) -> Callable[..., dict[str, jax.Array]]:
+  """Jitted ``fn(executed, chunks, mask=None, chunk_mask=None) -> dict`` with static config.
+
+  ``per_episode`` selects :func:`compute_per_episode` instead of :func:`compute`.
+  """
+  _check_spec(spec)
+  _check_control_hz(control_hz)
+  _check_hf_cutoff(hf_cutoff)
+  base = compute_per_episode if per_episode else compute
+
+  def fn(executed, chunks, mask=None, chunk_mask=None):
+    return base(executed, chunks, spec, mask, chunk_mask, control_hz, hf_cutoff)
+
+  return jax.jit(fn)
+
+
+def hf_ratio(signal: jax.Array, hf_cutoff: float = 0.5, mask: jax.Array | None = None) -> jax.Array:
+  """HF energy ratio of one signal (definition in the module docstring).
+
+  Args:
+    signal: ``[T, A]`` (one episode; vmap for batches).
+    hf_cutoff: cutoff as a fraction of Nyquist, in (0, 1] (static).
+    mask: optional ``[T]`` valid-step prefix mask.
+
+  Returns:
+    ``float[]``; 0 for zero energy, NaN for fewer than 2 valid steps.
+  """
+  chex.assert_rank(signal, 2)
+  signal = _as_float(signal)
+  hf_cutoff = _check_hf_cutoff(hf_cutoff)
+  num_steps = signal.shape[0]
+  if mask is None:
+    n = None
+  else:
+    chex.assert_shape(mask, (num_steps,))
+    _check_prefix_mask(jnp.asarray(mask)[None])
+    n = jnp.sum(_as_bool(mask)).astype(jnp.int32)
+  ratio, defined = _hf_ratio(signal, n, _first_high_bins(num_steps, hf_cutoff))
+  return jnp.where(defined, ratio, jnp.nan)
+
+
+def summarize(per_episode: Mapping[str, Any]) -> dict[str, dict[str, float]]:
+  """Host-side mean / std / standard error / count of per-episode values, NaNs left out.
+
+  Args:
+    per_episode: ``{key: [B]}``, e.g. from :func:`compute_per_episode`.
+
+  Returns:
+    ``{key: {"mean", "std", "sem", "n"}}`` (std with ddof=1 where n >= 2, else 0).
+  """
+  out = {}
+  for key, value in per_episode.items():
+    v = np.asarray(value, dtype=np.float64).reshape(-1)
+    v = v[~np.isnan(v)]
+    n = int(v.size)
+    mean = float(v.mean()) if n else float("nan")
+    std = float(v.std(ddof=1)) if n >= 2 else 0.0
+    out[key] = {"mean": mean, "std": std, "sem": std / math.sqrt(n) if n else float("nan"),
+                "n": n}
+  return out
+
+
+# --------------------------------------------------------------------------- success, latency
+
+
+def success_rate(success: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+  """Fraction of successful episodes.
+
+  Args:
+    success: ``[B]`` 0/1 (float or bool; the env's latched success).
+    mask: optional ``[B]`` episodes to count.
+
+  Returns:
+    ``float[]``; NaN when no episode counts.
+  """
+  chex.assert_rank(success, 1)
+  success = _as_float(success)
+  valid = jnp.ones(success.shape, bool) if mask is None else _as_bool(mask)
+  if mask is not None:
+    chex.assert_equal_shape([success, valid])
+  mean, defined = _masked_mean(success, valid)
+  return jnp.where(defined, mean, jnp.nan)
+
+
+def arl(call_times_s, spec: ChunkSpec) -> float:
+  """Average Reasoning Latency ``Σ_c T_c / Σ_c |a_c|``, ``|a_1| = L``, ``|a_c| = S`` (c >= 2).
+
+  Args:
+    call_times_s: ``[C]`` wall seconds of the C policy calls of one episode, or ``[N, C]`` for N
+      episodes (each row restarts with a first call worth L actions). For a batched call, T_c is
+      the wall time of the whole call, so this is the latency every stream sees; divide by the
+      batch size for the amortised compute per action. For an executor that queries every step
+      (temporal ensembling) pass the spec with S = 1.
+    spec: chunk geometry.
+
+  Returns:
+    Seconds per executed action.
+  """
+  _check_spec(spec)
+  times = np.asarray(call_times_s, dtype=np.float64)
+  if times.ndim not in (1, 2) or times.shape[-1] < 1:
+    raise ValueError(f"call_times_s must be [C] or [N, C] with C >= 1, got shape {times.shape}")
+  if not np.all(np.isfinite(times)) or np.any(times < 0):
+    raise ValueError(f"call_times_s must be finite and >= 0, got {times}")
+  rows = times.reshape(-1, times.shape[-1])
+  num_actions = rows.shape[0] * (spec.L + (rows.shape[1] - 1) * spec.S)
+  return float(rows.sum() / num_actions)
+
+
+def time_policy_calls(fn: Callable[..., Any], args: Sequence[Any], n: int,
+                      warmup: int = 1) -> np.ndarray:
+  """Wall time of ``fn(*args)`` per call, each waited for with ``jax.block_until_ready``.
+
+  Args:
+    fn: the policy call (jitted, normally).
+    args: its positional arguments.
+    n: timed calls (>= 1).
+    warmup: untimed calls first (compilation, caches), >= 0.
+
+  Returns:
+    ``float64[n]`` seconds.
+  """
+  if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+    raise ValueError(f"n must be an int >= 1, got n={n!r}")
+  if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
+    raise ValueError(f"warmup must be an int >= 0, got warmup={warmup!r}")
+  for _ in range(warmup):
+    jax.block_until_ready(fn(*args))
+  times = np.empty((n,), np.float64)
+  for i in range(n):
+    start = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    times[i] = time.perf_counter() - start
+  return times
+
+
+# --------------------------------------------------------------------------- post-hoc filters
+# Each filter maps one episode's valid prefix, float64 [n, A], to [n, A] along time.
+
+
+def _check_int(filter_name: str, name: str, value, low: int) -> int:
+  if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+    raise ValueError(f"{filter_name}: {name} must be an int >= {low}, got {name}={value!r}")
+  return int(value)
+
+
+def savgol(x: np.ndarray, control_hz: float, window_length: int = 5, polyorder: int = 2,
+           mode: str = "interp") -> np.ndarray:
+  """Savitzky–Golay smoothing (``scipy.signal.savgol_filter``) of ``x [n, A]`` along time."""
+  del control_hz  # in steps
+  window_length = _check_int("savgol", "window_length", window_length, 1)
+  polyorder = _check_int("savgol", "polyorder", polyorder, 0)
+  if polyorder >= window_length:
+    raise ValueError(f"savgol: polyorder={polyorder} must be < window_length={window_length}")
+  if window_length > x.shape[0]:
+    raise ValueError(
+        f"savgol: window_length={window_length} is longer than the episode ({x.shape[0]} valid "
+        f"steps)")
+  modes = ("mirror", "constant", "nearest", "wrap", "interp")
+  if mode not in modes:
+    raise ValueError(f"savgol: mode={mode!r} is not one of {modes}")
+  return sp_signal.savgol_filter(x, window_length, polyorder, axis=0, mode=mode)
+
+
+def butterworth(x: np.ndarray, control_hz: float, cutoff_hz: float = 2.5,
+                order: int = 2) -> np.ndarray:
+  """Zero-phase Butterworth low-pass (``scipy.signal.butter`` + ``sosfiltfilt``) along time.
+
+  ``cutoff_hz`` in Hz, ``0 < cutoff_hz < control_hz / 2`` (Nyquist). Default 2.5 Hz: the lower
+  edge of the paper's HF band at 10 Hz control.
+  """
+  order = _check_int("butterworth", "order", order, 1)
+  nyquist = control_hz / 2.0
+  if (isinstance(cutoff_hz, bool) or not isinstance(cutoff_hz, numbers.Real)
+      or not 0.0 < float(cutoff_hz) < nyquist):
+    raise ValueError(
+        f"butterworth: cutoff_hz={cutoff_hz!r} must lie in (0, Nyquist = control_hz/2 = {nyquist})")
+  sos = sp_signal.butter(order, float(cutoff_hz), btype="low", fs=control_hz, output="sos")
+  # sosfiltfilt's default edge padding; the episode must be longer than it.
+  padlen = 3 * (2 * len(sos) + 1 - min(int((sos[:, 2] == 0).sum()), int((sos[:, 5] == 0).sum())))
+  if x.shape[0] <= padlen:
+    raise ValueError(
+        f"butterworth: order={order} pads {padlen} steps at each edge and needs an episode longer "
+        f"than that, got {x.shape[0]} valid steps")
+  return sp_signal.sosfiltfilt(sos, x, axis=0)
+
+
+def smoothing_spline(x: np.ndarray, control_hz: float, lam: float | None = None) -> np.ndarray:
+  """Cubic smoothing spline (``scipy.interpolate.make_smoothing_spline``) per action dimension.
+
+  Abscissa: time in seconds (``t / control_hz``). ``lam`` is the curvature penalty λ (>= 0);
+  None picks it per dimension by generalised cross-validation. Needs >= 5 valid steps.
+  """
+  if lam is not None and (isinstance(lam, bool) or not isinstance(lam, numbers.Real)
+                          or not float(lam) >= 0.0):
+    raise ValueError(f"smoothing_spline: lam must be None or a real >= 0, got lam={lam!r}")
+  if x.shape[0] < 5:
+    raise ValueError(
+        f"smoothing_spline: needs at least 5 valid steps per episode, got {x.shape[0]}")
+  t = np.arange(x.shape[0], dtype=np.float64) / control_hz
+  out = np.empty_like(x)
+  for a in range(x.shape[1]):
+    out[:, a] = sp_interpolate.make_smoothing_spline(t, x[:, a], lam=lam)(t)
+  return out
+
+
+def knot_spline(x: np.ndarray, control_hz: float, knot_every: int = 4) -> np.ndarray:
+  """Cubic interpolating spline (``scipy.interpolate.CubicSpline``, not-a-knot) through every
+  ``knot_every``-th step (and the last step), evaluated at every step."""
+  del control_hz  # knots in steps
+  knot_every = _check_int("knot_spline", "knot_every", knot_every, 1)
+  n = x.shape[0]
+  if knot_every > n - 1:
+    raise ValueError(
+        f"knot_spline: knot_every={knot_every} leaves fewer than 2 knots in an episode of {n} "
+        f"valid steps (need knot_every <= n - 1 = {n - 1})")
+  knots = np.arange(0, n, knot_every)
+  if knots[-1] != n - 1:
+    knots = np.append(knots, n - 1)
+  return sp_interpolate.CubicSpline(knots, x[knots], axis=0)(np.arange(n))
+
+
+FILTERS: dict[str, Callable[..., np.ndarray]] = {
+    "savgol": savgol,
+    "butterworth": butterworth,
+    "smoothing_spline": smoothing_spline,
+    "knot_spline": knot_spline,
+}
+
+
+def apply_filter(name: str, executed, mask=None, control_hz: float = 10.0,
+                 **params) -> np.ndarray:
+  """Post-hoc filter of executed actions along time (numpy in, numpy out).
+
+  Args:
+    name: a key of :data:`FILTERS` (``savgol``, ``butterworth``, ``smoothing_spline``,
+      ``knot_spline``).
+    executed: ``[B, T, A]`` (or ``[T, A]``) executed actions.
+    mask: optional ``[B, T]`` (or ``[T]``) valid-step prefix mask; each episode's valid prefix is
+      filtered on its own, steps past it are returned unchanged, empty episodes untouched.
+    control_hz: control rate (Butterworth cutoff and spline abscissa are in Hz / seconds).
+    **params: the filter's parameters (see each filter).
+
+  Returns:
+    float64 array of ``executed``'s shape.
+
+  Raises:
+    ValueError: unknown filter or parameter, or a parameter the data cannot take (window
+      longer than an episode, cutoff at or above Nyquist, ...), named in the message.
+  """
+  if name not in FILTERS:
+    raise ValueError(f"unknown filter {name!r}; choose one of {sorted(FILTERS)}")
+  fn = FILTERS[name]
+  allowed = [p for p in inspect.signature(fn).parameters if p not in ("x", "control_hz")]
+  unknown = sorted(set(params) - set(allowed))
+  if unknown:
+    raise ValueError(f"filter {name!r} got unknown parameters {unknown}; allowed: {allowed}")
+  control_hz = _check_control_hz(control_hz)
+  x = np.asarray(executed, dtype=np.float64)
+  single = x.ndim == 2
+  if single:
+    x = x[None]
+  if x.ndim != 3:
+    raise ValueError(f"executed must be [B, T, A] or [T, A], got shape {np.shape(executed)}")
+  if mask is None:
+    lengths = np.full((x.shape[0],), x.shape[1])
+  else:
+    m = np.asarray(mask) != 0
+    if single:
+      m = m[None]
+    if m.shape != x.shape[:2]:
+      raise ValueError(
+          f"mask shape {np.shape(mask)} does not match executed {np.shape(executed)} on [B, T]")
+    _check_prefix_mask(m)
+    lengths = m.sum(axis=1)
+  out = x.copy()
+  for i, n in enumerate(lengths):
+    if n == 0:
+      continue
+    try:
+      out[i, :n] = fn(x[i, :n], control_hz, **params)
+    except ValueError as err:
+      raise ValueError(f"episode {i}: {err}") from err
+  return out[0] if single else out
+
+
+# --------------------------------------------------------------------------- spectra
+
+
+def psd(signal, control_hz: float = 10.0, order: int = 0, mask=None, nperseg: int | None = None,
+        return_sem: bool = False):
+  """Welch power spectral density of the actions or of their differences, for plots.
+
+  Per episode (valid prefix) and action dimension: ``Δ^order`` (differences per control step,
+  not divided by dt), ``scipy.signal.welch`` (Hann window, constant detrend, density scaling,
+  50% overlap), then the mean over episodes and dimensions.
+
+  Args:
+    signal: ``[T, A]`` or ``[B, T, A]``.
+    control_hz: sample rate in Hz.
+    order: 0 (actions), 1 (Δã), 2 (Δ²ã) or 3 (Δ³ã).
+    mask: optional ``[T]`` / ``[B, T]`` valid-step prefix mask.
+    nperseg: Welch segment length (one grid for all episodes); default
+      ``min(64, shortest differenced episode)``.
+    return_sem: also return the standard error over episode × dimension spectra.
+
+  Returns:
+    ``(freqs [F], power [F])`` or ``(freqs, power, sem)``, numpy float64; power in units² / Hz.
+  """
+  control_hz = _check_control_hz(control_hz)
+  if isinstance(order, bool) or order not in (0, 1, 2, 3):
+    raise ValueError(f"order must be 0, 1, 2 or 3, got order={order!r}")
+  x = np.asarray(signal, dtype=np.float64)
+  if x.ndim == 2:
+    x = x[None]
+    m = None if mask is None else (np.asarray(mask) != 0)[None]
+  else:
+    m = None if mask is None else np.asarray(mask) != 0
+  if x.ndim != 3:
+    raise ValueError(f"signal must be [T, A] or [B, T, A], got shape {np.shape(signal)}")
+  if m is not None:
+    if m.shape != x.shape[:2]:
+      raise ValueError(f"mask shape {np.shape(mask)} does not match signal {np.shape(signal)}")
+    _check_prefix_mask(m)
+    lengths = m.sum(axis=1)
+  else:
+    lengths = np.full((x.shape[0],), x.shape[1])
+  diff_lengths = np.maximum(lengths - order, 0)
+  usable = diff_lengths >= 2
+  if not usable.any():
+    raise ValueError(
+        f"psd needs an episode with at least {order + 2} valid steps for order={order}; "
+        f"valid lengths are {lengths.tolist()}")
+  shortest = int(diff_lengths[usable].min())
+  if nperseg is None:
+    nperseg = min(64, shortest)
+  nperseg = _check_int("psd", "nperseg", nperseg, 2)
+  if nperseg > shortest:
+    raise ValueError(
+        f"psd: nperseg={nperseg} is longer than the shortest differenced episode ({shortest} "
+        f"samples at order={order})")
+  spectra = []
+  freqs = None
+  for i in np.nonzero(usable)[0]:
+    d = np.diff(x[i, :lengths[i]], n=order, axis=0)
+    freqs, p = sp_signal.welch(d, fs=control_hz, nperseg=nperseg, axis=0, detrend="constant",
+                               scaling="density")
+    spectra.append(p.T)                                                     # [A, F]
+  spectra = np.concatenate(spectra, axis=0)                                 # [episodes*A, F]
+  power = spectra.mean(axis=0)
+  if not return_sem:
+    return freqs, power
+  count = spectra.shape[0]
+  sem = spectra.std(axis=0, ddof=1) / math.sqrt(count) if count >= 2 else np.zeros_like(power)
+  return freqs, power, sem
+
+
+# --------------------------------------------------------------------------- tables
+
+# (key, header, +1 higher is better / -1 lower is better), in table order.
+_COLUMNS = (
+    ("success", "Success", +1),
+    ("msd1", "MSD-Δa", -1),
+    ("msd2", "MSD-Δ²a", -1),
+    ("msd3", "MSD-Δ³a", -1),
+    ("bjump", "Bjump", -1),
+    ("bratio", "Bratio", -1),
+    ("bratio_step", "Bratio_step", -1),
+    ("hf_ratio", "HF_ratio", -1),
+    ("hf_ratio_delta", "HF_ratio_Δ", -1),
+    ("tv_l1", "TV-L1", -1),
+    ("arl", "ARL (ms)", -1),
+)
+_ALIASES = {alias.lower(): key for key, header, _ in _COLUMNS for alias in (key, header)}
+_ALIASES.update({"arl (ms)": "arl", "success_rate": "success"})
+
+
+def _cell(value, spread, precision: int, scale: float) -> str:
+  v = float(value)
+  if math.isnan(v):
+    return "n/a"
+  text = f"{v * scale:.{precision}f}"
+  if spread is not None and not math.isnan(float(spread)):
+    text += f" ± {float(spread) * scale:.{precision}f}"
+  return text
+
+
+def to_markdown(table: Mapping[str, Mapping[str, Any]],
+                spread: Mapping[str, Mapping[str, Any]] | None = None, precision: int = 3,
+                bold_best: bool = False) -> str:
+  """A markdown results table: one row per executor, metric columns in the paper's order.
+
+  Columns (where present in any row): Success, MSD-Δa, MSD-Δ²a, MSD-Δ³a, Bjump, Bratio,
+  Bratio_step, HF_ratio, HF_ratio_Δ, TV-L1, ARL (ms); then any other keys as given. Metric keys
+  may be this module's keys (``msd1``, ...) or the headers. ``arl`` is in SECONDS (what
+  :func:`arl` returns) and shown in milliseconds. NaN prints ``n/a``, a missing cell ``—``.
+
+  Args:
+    table: ``{row: {metric: value}}``.
+    spread: optional ``{row: {metric: std or sem}}`` printed as ``mean ± spread``.
+    precision: decimals.
+    bold_best: bold the column best (highest Success, lowest otherwise; extra columns never).
+
+  Returns:
+    The table as a string (no trailing newline).
+  """
+  if not table:
+    raise ValueError("table must hold at least one row")
+  rows = {}
+  extra = []
+  for row, metrics in table.items():
+    rows[row] = {}
+    for name, value in metrics.items():
+      key = _ALIASES.get(str(name).lower(), name)
+      rows[row][key] = value
+      if key not in _ALIASES.values() and key not in extra:
+        extra.append(key)
+  spreads = {}
+  for row, metrics in (spread or {}).items():
+    if row not in rows:
+      raise ValueError(f"spread row {row!r} is not a table row; rows are {list(rows)}")
+    spreads[row] = {_ALIASES.get(str(k).lower(), k): v for k, v in metrics.items()}
+  present = {k for metrics in rows.values() for k in metrics}
+  columns = [(k, h, s) for k, h, s in _COLUMNS if k in present] + [(k, str(k), 0) for k in extra]
+  best = {}
+  if bold_best:
+    for key, _, sense in columns:
+      vals = [float(m[key]) for m in rows.values() if key in m and not math.isnan(float(m[key]))]
+      if sense and vals:
+        best[key] = max(vals) if sense > 0 else min(vals)
+  lines = ["| Executor | " + " | ".join(h for _, h, _ in columns) + " |",
+           "|---|" + "---:|" * len(columns)]
+  for row, metrics in rows.items():
+    cells = []
+    for key, _, _ in columns:
+      if key not in metrics:
+        cells.append("—")
+        continue
+      scale = 1000.0 if key == "arl" else 1.0
+      text = _cell(metrics[key], spreads.get(row, {}).get(key), precision, scale)
+      if key in best and float(metrics[key]) == best[key]:
+        text = f"**{text}**"
+      cells.append(text)
+    lines.append(f"| {row} | " + " | ".join(cells) + " |")
+  return "\n".join(lines)
