@@ -1,0 +1,440 @@
+"""Shared pieces of the cfjax arm environments: vocabulary, the arm, IK, interpolation.
+
+The arm (``arm.xml``) has 6 hinge joints (qpos[0:6]) and two slide fingers (qpos[6:8]), each
+driven by a position servo. The policy action is ``[A] = [7]``:
+
+* ``action[0:6]``: joint-position targets, normalised to [-1, 1] over each joint's range
+  (``-1`` = lower limit, ``+1`` = upper limit), clipped;
+* ``action[6]``: gripper command in [-1, 1]; ``-1`` fully open (each finger 4 cm out),
+  ``+1`` fully closed (both finger targets at 0, squeezing whatever is between them).
+
+Everything here that runs per step is pure JAX, written for one environment and vmapped by
+the caller.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from typing import Any, Sequence
+
+import cfjax  # noqa: F401  (sets the CPU XLA flag before jax is imported)
+from cfjax import _platform
+
+import chex
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+mjx = _platform.import_mjx()  # before brax, which imports mjx itself (and would chatter)
+
+from brax.envs import base as brax_base  # noqa: E402
+
+ASSET_DIR = os.path.dirname(os.path.abspath(__file__))
+
+# One vocabulary shared by every cfjax env, so that token ids mean the same thing everywhere.
+VOCAB: tuple[str, ...] = (
+    "<pad>", "insert", "the", "block", "into", "red", "green", "blue", "fixture", "reach",
+    "target",
+)
+INSTRUCTION_LENGTH = 8
+PAD_ID = 0
+
+NUM_ARM_JOINTS = 6
+ARM_JOINTS = ("base_yaw", "shoulder", "elbow", "forearm_roll", "wrist_pitch", "tool_roll")
+FINGER_JOINTS = ("finger_left", "finger_right")
+FINGER_OPEN = 0.04  # finger slide target (m) at gripper command -1
+ACTION_SIZE = NUM_ARM_JOINTS + 1
+TCP_SITE = "tcp"
+
+
+def tokenize(text: str, length: int = INSTRUCTION_LENGTH) -> np.ndarray:
+  """Token ids of a whitespace-separated instruction, right-padded with ``<pad>`` (id 0).
+
+  Returns:
+    int32 [length].
+  """
+  words = text.lower().split()
+  unknown = [w for w in words if w not in VOCAB]
+  if unknown:
+    raise ValueError(f"instruction words {unknown} are not in the vocabulary {VOCAB}")
+  if len(words) > length:
+    raise ValueError(f"instruction {text!r} has {len(words)} words; at most {length} fit")
+  ids = [VOCAB.index(w) for w in words] + [PAD_ID] * (length - len(words))
+  return np.asarray(ids, np.int32)
+
+
+def detokenize(ids: Sequence[int]) -> str:
+  """Inverse of :func:`tokenize` (drops padding)."""
+  return " ".join(VOCAB[int(i)] for i in ids if int(i) != PAD_ID)
+
+
+# ----------------------------------------------------------------------------- config checks
+
+
+def check_positive(name: str, value: float, allow_zero: bool = False):
+  ok = value >= 0 if allow_zero else value > 0
+  if not (isinstance(value, (int, float)) and not isinstance(value, bool) and ok
+          and math.isfinite(value)):
+    bound = ">= 0" if allow_zero else "> 0"
+    raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
+
+
+def check_int(name: str, value: int, minimum: int):
+  if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+    raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+
+
+def check_vec(name: str, value, size: int):
+  if len(tuple(value)) != size or not all(math.isfinite(float(v)) for v in value):
+    raise ValueError(f"{name} must be {size} finite numbers, got {value!r}")
+
+
+def substeps_for(timestep: float, control_hz: float) -> int:
+  """Physics substeps per control step; raises unless they divide the control period."""
+  n = 1.0 / (control_hz * timestep)
+  if abs(n - round(n)) > 1e-6 or round(n) < 1:
+    raise ValueError(
+        f"timestep={timestep} must divide the control period 1/control_hz={1 / control_hz} "
+        "into a whole number of substeps")
+  return int(round(n))
+
+
+def replace_config(config, overrides: dict):
+  """``dataclasses.replace`` that names the allowed fields when an override is unknown."""
+  names = [f.name for f in dataclasses.fields(config)]
+  unknown = sorted(set(overrides) - set(names))
+  if unknown:
+    raise ValueError(
+        f"unknown override(s) {unknown} for {type(config).__name__}; allowed: {names}")
+  return dataclasses.replace(config, **overrides)
+
+
+# ----------------------------------------------------------------------------- rotations
+
+
+def min_jerk(s: jax.Array) -> jax.Array:
+  """Minimum-jerk time scaling ``10 s^3 - 15 s^4 + 6 s^5`` of s clipped to [0, 1]."""
+  s = jnp.clip(s, 0.0, 1.0)
+  return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+
+
+def rot_z(yaw: jax.Array) -> jax.Array:
+  """[3, 3] rotation about world z."""
+  c, s = jnp.cos(yaw), jnp.sin(yaw)
+  z, o = jnp.zeros_like(c), jnp.ones_like(c)
+  return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
+
+
+def top_down(yaw: jax.Array) -> jax.Array:
+  """[3, 3] tool frame pointing down, as the arm holds it when facing heading ``yaw``.
+
+  ``rot_z(yaw) @ rot_y(pi)``: columns x = (-cos, -sin, 0) (back toward the base),
+  y = (-sin, cos, 0) (the fingers' closing direction), z = (0, 0, -1) (approach).
+  """
+  return rot_z(yaw) @ jnp.diag(jnp.array([-1.0, 1.0, -1.0]))
+
+
+def mat_to_quat(r: jax.Array) -> jax.Array:
+  """[3, 3] rotation -> unit quaternion [4] (w, x, y, z), w >= 0; branch-free (jit-safe)."""
+  chex.assert_shape(r, (3, 3))
+  tr = jnp.trace(r)
+  cands = jnp.stack([
+      jnp.array([1.0 + tr, r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]),
+      jnp.array([r[2, 1] - r[1, 2], 1.0 + r[0, 0] - r[1, 1] - r[2, 2], r[0, 1] + r[1, 0],
+                 r[0, 2] + r[2, 0]]),
+      jnp.array([r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1.0 - r[0, 0] + r[1, 1] - r[2, 2],
+                 r[1, 2] + r[2, 1]]),
+      jnp.array([r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1],
+                 1.0 - r[0, 0] - r[1, 1] + r[2, 2]]),
+  ])
+  diag = jnp.array([tr, r[0, 0], r[1, 1], r[2, 2]])
+  q = cands[jnp.argmax(diag)]
+  q = q / jnp.linalg.norm(q)
+  return q * jnp.where(q[0] < 0, -1.0, 1.0)
+
+
+def quat_to_mat(q: jax.Array) -> jax.Array:
+  """Unit quaternion [4] (w, x, y, z) -> [3, 3] rotation."""
+  w, x, y, z = q[0], q[1], q[2], q[3]
+  return jnp.array([
+      [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+  ])
+
+
+def slerp(q0: jax.Array, q1: jax.Array, s: jax.Array) -> jax.Array:
+  """Spherical interpolation of unit quaternions [4] along the shorter arc, s in [0, 1]."""
+  dot = jnp.dot(q0, q1)
+  q1 = jnp.where(dot < 0, -q1, q1)
+  dot = jnp.abs(dot)
+  theta = jnp.arccos(jnp.clip(dot, -1.0, 1.0))
+  small = theta < 1e-4
+  sin_t = jnp.where(small, 1.0, jnp.sin(theta))
+  w0 = jnp.where(small, 1.0 - s, jnp.sin((1.0 - s) * theta) / sin_t)
+  w1 = jnp.where(small, s, jnp.sin(s * theta) / sin_t)
+  q = w0 * q0 + w1 * q1
+  return q / jnp.linalg.norm(q)
+
+
+def interp_pose(p0, r0, p1, r1, s):
+  """Pose between (p0 [3], r0 [3, 3]) and (p1, r1) at fraction s (already time-scaled)."""
+  p = p0 + (p1 - p0) * s
+  r = quat_to_mat(slerp(mat_to_quat(r0), mat_to_quat(r1), s))
+  return p, r
+
+
+def wrap_angle(a: jax.Array, period: float = 2 * math.pi) -> jax.Array:
+  """Maps an angle to [-period/2, period/2)."""
+  return (a + period / 2) % period - period / 2
+
+
+def yaw_of(r: jax.Array) -> jax.Array:
+  """Heading of a frame's x axis projected on the floor."""
+  return jnp.arctan2(r[1, 0], r[0, 0])
+
+
+# ----------------------------------------------------------------------------- the arm
+
+
+@dataclasses.dataclass(frozen=True)
+class ArmIndex:
+  """Static indices of the arm inside a compiled model."""
+  arm_qpos: np.ndarray      # [6]
+  arm_dof: np.ndarray       # [6]
+  finger_qpos: np.ndarray   # [2]
+  arm_ctrl: np.ndarray      # [6]
+  finger_ctrl: np.ndarray   # [2]
+  joint_low: np.ndarray     # [6] joint (and arm ctrl) lower limits
+  joint_high: np.ndarray    # [6]
+  tcp_site: int
+
+
+def arm_index(m: mujoco.MjModel) -> ArmIndex:
+  jid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ARM_JOINTS]
+  fid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in FINGER_JOINTS]
+  aid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in ARM_JOINTS]
+  gid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in FINGER_JOINTS]
+  if min(jid + fid + aid + gid) < 0:
+    raise ValueError("model is missing arm joints/actuators from arm.xml")
+  low, high = m.jnt_range[jid, 0].copy(), m.jnt_range[jid, 1].copy()
+  if not (np.allclose(m.actuator_ctrlrange[aid, 0], low)
+          and np.allclose(m.actuator_ctrlrange[aid, 1], high)):
+    raise ValueError("arm actuator ctrlrange must equal the joint ranges")
+  return ArmIndex(
+      arm_qpos=m.jnt_qposadr[jid].copy(), arm_dof=m.jnt_dofadr[jid].copy(),
+      finger_qpos=m.jnt_qposadr[fid].copy(), arm_ctrl=np.asarray(aid),
+      finger_ctrl=np.asarray(gid), joint_low=low, joint_high=high,
+      tcp_site=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, TCP_SITE))
+
+
+def normalise_q(idx: ArmIndex, q: jax.Array) -> jax.Array:
+  """Joint angles [6] -> [-1, 1] over the joint ranges."""
+  low, high = jnp.asarray(idx.joint_low), jnp.asarray(idx.joint_high)
+  return 2.0 * (q - low) / (high - low) - 1.0
+
+
+def denormalise_q(idx: ArmIndex, a: jax.Array) -> jax.Array:
+  """[-1, 1] -> joint angles [6] (no clipping here)."""
+  low, high = jnp.asarray(idx.joint_low), jnp.asarray(idx.joint_high)
+  return low + (a + 1.0) * 0.5 * (high - low)
+
+
+def action_to_ctrl(idx: ArmIndex, nu: int, action: jax.Array) -> jax.Array:
+  """Clipped action [7] -> actuator controls [nu]."""
+  chex.assert_shape(action, (ACTION_SIZE,))
+  a = jnp.clip(action, -1.0, 1.0)
+  ctrl = jnp.zeros(nu)
+  ctrl = ctrl.at[idx.arm_ctrl].set(denormalise_q(idx, a[:NUM_ARM_JOINTS]))
+  finger = FINGER_OPEN * 0.5 * (1.0 - a[NUM_ARM_JOINTS])
+  return ctrl.at[idx.finger_ctrl].set(finger)
+
+
+def ik_numpy(m: mujoco.MjModel, idx: ArmIndex, pos, mat, q0, iters: int = 200,
+             damping: float = 1e-3) -> np.ndarray:
+  """Damped least-squares IK in C MuJoCo (construction-time use: home poses).
+
+  Returns:
+    q [6] with the tcp at (pos [3], mat [3, 3]); raises if it does not converge to 1e-6.
+  """
+  d = mujoco.MjData(m)
+  q = np.asarray(q0, np.float64).copy()
+  jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+  mat = np.asarray(mat, np.float64)
+  for _ in range(iters):
+    d.qpos[idx.arm_qpos] = q
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_comPos(m, d)
+    p = d.site_xpos[idx.tcp_site]
+    r = d.site_xmat[idx.tcp_site].reshape(3, 3)
+    err = np.concatenate([pos - p, 0.5 * sum(np.cross(r[:, i], mat[:, i]) for i in range(3))])
+    if np.linalg.norm(err) < 1e-9:
+      break
+    mujoco.mj_jacSite(m, d, jacp, jacr, idx.tcp_site)
+    jac = np.concatenate([jacp, jacr])[:, idx.arm_dof]
+    dq = jac.T @ np.linalg.solve(jac @ jac.T + damping**2 * np.eye(6), err)
+    q = np.clip(q + dq, idx.joint_low, idx.joint_high)
+  if np.linalg.norm(err) > 1e-6:
+    raise ValueError(f"home pose {pos} is unreachable (IK residual {np.linalg.norm(err):.2e})")
+  return q
+
+
+def make_ik(mx, idx: ArmIndex, iterations: int = 6, damping: float = 1e-2,
+            rot_weight: float = 0.2):
+  """Returns ``ik(d, q_init [6], pos [3], mat [3, 3]) -> q [6]`` on MJX kinematics.
+
+  Gauss-Newton with Levenberg damping on the residual ``r(q) = [p(q) - pos;
+  w * vee(mat^T R(q) - R(q)^T mat) / 2]`` (w = ``rot_weight`` metres per radian), with the
+  6x6 Jacobian ``jax.jacfwd(r)`` through ``mjx.kinematics``; clipped to the joint limits after
+  every iteration. ``d`` is any mjx.Data of the model (only its qpos outside the arm is read).
+  """
+  arm_qpos = jnp.asarray(idx.arm_qpos)
+  low, high = jnp.asarray(idx.joint_low), jnp.asarray(idx.joint_high)
+
+  def tcp_pose(d, q):
+    dq = mjx.kinematics(mx, d.replace(qpos=d.qpos.at[arm_qpos].set(q)))
+    return dq.site_xpos[idx.tcp_site], dq.site_xmat[idx.tcp_site]
+
+  def ik(d, q_init, pos, mat):
+    chex.assert_shape([q_init, pos, mat], [(NUM_ARM_JOINTS,), (3,), (3, 3)])
+
+    def residual(q):
+      p, r = tcp_pose(d, q)
+      e = mat.T @ r
+      rot = 0.5 * jnp.array([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])
+      return jnp.concatenate([p - pos, rot_weight * rot])
+
+    def body(_, q):
+      r = residual(q)
+      jac = jax.jacfwd(residual)(q)
+      h = jac.T @ jac + damping**2 * jnp.eye(NUM_ARM_JOINTS)
+      return jnp.clip(q - jnp.linalg.solve(h, jac.T @ r), low, high)
+
+    return jax.lax.fori_loop(0, iterations, body, q_init)
+
+  return ik, tcp_pose
+
+
+# ----------------------------------------------------------------------------- env base
+
+
+class ArmEnv(brax_base.Env):
+  """Base class of the arm tasks: model loading, action mapping, guarded physics step.
+
+  Subclasses set ``self._mj_model`` (via :meth:`_init_model`) and implement ``reset``,
+  ``step``, ``expert``. The env is unbatched and pure; vmap it to batch.
+  """
+
+  name: str = "arm"
+
+  def _init_model(self, mj_model: mujoco.MjModel, timestep: float, control_hz: float,
+                  horizon: int):
+    mj_model.opt.timestep = timestep
+    self._mj_model = mj_model
+    self._mjx_model = mjx.put_model(mj_model, impl="jax")
+    self._idx = arm_index(mj_model)
+    self._n_substeps = substeps_for(timestep, control_hz)
+    self._control_hz = float(control_hz)
+    self._horizon = int(horizon)
+    self._ik, self._tcp_pose = make_ik(self._mjx_model, self._idx)
+
+  # -- the interface of docs/interfaces.md
+  @property
+  def backend(self) -> str:
+    return "mjx"
+
+  @property
+  def action_size(self) -> int:
+    return ACTION_SIZE
+
+  @property
+  def horizon(self) -> int:
+    """Control steps per episode."""
+    return self._horizon
+
+  @property
+  def control_hz(self) -> float:
+    return self._control_hz
+
+  @property
+  def dt(self) -> float:
+    """Control period in seconds."""
+    return 1.0 / self._control_hz
+
+  @property
+  def n_substeps(self) -> int:
+    """Physics steps per control step."""
+    return self._n_substeps
+
+  @property
+  def instruction_length(self) -> int:
+    return INSTRUCTION_LENGTH
+
+  @property
+  def vocab(self) -> tuple[str, ...]:
+    return VOCAB
+
+  @property
+  def mj_model(self) -> mujoco.MjModel:
+    """The compiled C model (what the MJX model was built from)."""
+    return self._mj_model
+
+  @property
+  def mjx_model(self):
+    return self._mjx_model
+
+  # -- shared helpers
+  def _physics(self, mx, d, ctrl: jax.Array):
+    d = d.replace(ctrl=ctrl)
+    return jax.lax.fori_loop(0, self._n_substeps, lambda _, x: mjx.step(mx, x), d)
+
+  def _guarded_step(self, mx, d, action: jax.Array, key_noise: jax.Array,
+                    action_noise: float):
+    """One control step with the non-finite policy.
+
+    A non-finite action is replaced by the previous controls (the arm holds its last
+    target). If the physics itself produces a non-finite qpos/qvel, the pre-step state is
+    kept. Either case returns ``ok = False`` so that the caller marks the episode failed.
+
+    Returns:
+      (new mjx.Data, applied action [7] (clipped, noised), ok: bool[])
+    """
+    finite = jnp.all(jnp.isfinite(action))
+    a = jnp.clip(jnp.where(finite, action, 0.0), -1.0, 1.0)
+    if action_noise > 0:
+      a = jnp.clip(a + action_noise * jax.random.normal(key_noise, a.shape), -1.0, 1.0)
+    ctrl = jnp.where(finite, action_to_ctrl(self._idx, self._mj_model.nu, a), d.ctrl)
+    d_new = self._physics(mx, d, ctrl)
+    physics_ok = jnp.all(jnp.isfinite(d_new.qpos)) & jnp.all(jnp.isfinite(d_new.qvel))
+    d_new = jax.tree.map(lambda n, o: jnp.where(physics_ok, n, o), d_new, d)
+    return d_new, a, finite & physics_ok
+
+  def _arm_obs(self, d) -> jax.Array:
+    """[6 + 6 + 1 + 3 + 6] = [22]: normalised q, qdot, gripper opening in [0, 1],
+    tcp position, first two columns of the tcp rotation."""
+    idx = self._idx
+    q = d.qpos[idx.arm_qpos]
+    qd = d.qvel[idx.arm_dof]
+    opening = jnp.sum(d.qpos[idx.finger_qpos])[None] / (2 * FINGER_OPEN)
+    r = d.site_xmat[idx.tcp_site]
+    return jnp.concatenate([normalise_q(idx, q), 0.1 * qd, opening, d.site_xpos[idx.tcp_site],
+                            r[:, 0], r[:, 1]])
+
+  def _q_to_action(self, q: jax.Array, gripper: jax.Array) -> jax.Array:
+    return jnp.concatenate([normalise_q(self._idx, q), jnp.reshape(gripper, (1,))])
+
+
+def step_done(step: jax.Array, horizon: int, success: jax.Array, failed: jax.Array,
+              terminate_on_success: bool) -> jax.Array:
+  """1.0 at the horizon, after a non-finite failure, and (optionally) after success."""
+  done = (step >= horizon) | (failed > 0)
+  if terminate_on_success:
+    done = done | (success > 0)
+  return done.astype(jnp.float32)
+
+
+def tree_where(cond, a: Any, b: Any):
+  return jax.tree.map(lambda x, y: jnp.where(cond, x, y), a, b)
