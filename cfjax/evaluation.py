@@ -1,0 +1,204 @@
+"""Side-by-side evaluation of executors on the same params and episodes (DESIGN.md §4).
+
+``evaluate`` runs the jitted rollout (:mod:`cfjax.rollouts`) once per executor from the SAME
+reset keys (held-out episodes derived from ``seed``), then computes success and every metric of
+:func:`cfjax.metrics.compute` on the executed actions and raw chunks, with the validity masks
+of the trajectory. Returns an :class:`EvalResult` with ``.table`` (name -> metrics),
+``.spread`` (name -> standard error per metric over episodes), ``.markdown`` and, if asked,
+the trajectories.
+
+Held-out keys: episode ``i`` is reset from ``split(fold_in(PRNGKey(seed), EVAL_STREAM),
+num_envs)[i]``; sampling and jitter use ``fold_in(PRNGKey(seed), EVAL_STREAM + 1)``.
+``EVAL_STREAM`` is a fixed constant so that a trainer that draws its own keys from
+``PRNGKey(seed)`` directly does not replay the evaluation episodes.
+
+Temporal ensembling queries every step: its chunks are handed to the metrics with the spec
+of stride 1 (``ChunkSpec(L, L - 1)``), as :func:`cfjax.metrics.compute` asks, so its Bjump
+compares chunks queried one step apart over ``L - 1`` positions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping, Sequence
+
+import cfjax  # noqa: F401  (sets XLA_FLAGS before jax is imported)
+
+import jax
+import numpy as np
+
+from cfjax import chunking
+from cfjax import metrics as metrics_lib
+from cfjax import rollouts
+
+EVAL_STREAM = 0x5EED_E7A1 & 0x7FFFFFFF
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalResult:
+  """Evaluation of one or several executors on the same params and episodes.
+
+  Attributes:
+    table: ``{executor name: {"success": float, <metrics.METRIC_KEYS>: float,
+      "num_episodes": int, "mean_return": float, "final/<key>": float, ["arl": seconds]}}``;
+      ``final/<key>`` is the episode mean of the env's ``State.metrics[key]`` at the last
+      valid step.
+    spread: ``{executor name: {key: standard error over episodes}}`` for the same keys.
+    markdown: the table via :func:`cfjax.metrics.to_markdown` (``final/*`` and
+      ``mean_return`` left out; mean ± standard error).
+    trajectories: ``{executor name: Trajectory}`` when asked, else None.
+    config: JSON-friendly description of the run (seed, num_envs, horizon, executors, ...).
+  """
+
+  table: dict[str, dict[str, float]]
+  spread: dict[str, dict[str, float]]
+  markdown: str
+  trajectories: dict[str, rollouts.Trajectory] | None
+  config: dict[str, Any]
+
+
+def metrics_spec(executor: chunking.Executor) -> chunking.ChunkSpec:
+  """The spec whose stride is the executor's query period (what the metrics expect)."""
+  spec = executor.spec
+  if executor.query_period == spec.S:
+    return spec
+  return chunking.ChunkSpec(L=spec.L, O=spec.L - executor.query_period, d=0)
+
+
+def eval_keys(seed: int, num_envs: int) -> tuple[jax.Array, jax.Array]:
+  """``(reset_keys [num_envs, 2], key)`` of the held-out evaluation episodes for ``seed``."""
+  base = jax.random.PRNGKey(seed)
+  reset_keys = jax.random.split(jax.random.fold_in(base, EVAL_STREAM), num_envs)
+  return reset_keys, jax.random.fold_in(base, EVAL_STREAM + 1)
+
+
+def _named_executors(executors) -> dict[str, chunking.Executor]:
+  if isinstance(executors, chunking.Executor):
+    executors = [executors]
+  if isinstance(executors, Mapping):
+    named = dict(executors)
+  elif isinstance(executors, Sequence) and not isinstance(executors, str):
+    named = {}
+    for ex in executors:
+      name = getattr(ex, "name", None)
+      if name in named:
+        name = f"{name}#{sum(1 for n in named if n.split('#')[0] == ex.name)}"
+      named[name] = ex
+  else:
+    raise ValueError(f"executors must be an Executor, a list of them or a dict name -> "
+                     f"Executor, got {type(executors).__name__}")
+  if not named:
+    raise ValueError("executors must name at least one executor")
+  for name, ex in named.items():
+    if not isinstance(ex, chunking.Executor):
+      raise ValueError(f"executor {name!r} must come from cfjax.chunking.make_executor, got "
+                       f"{type(ex).__name__}")
+  return named
+
+
+def _policy_call_times(policy, params, env, history_len, batch_size, n):
+  """Wall seconds ``[n]`` of the jitted policy call at ``batch_size`` (metrics.arl input)."""
+  state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), batch_size))
+  A = env.action_size
+  history = jax.numpy.zeros((batch_size, history_len, A), state.obs.dtype)
+  mask = jax.numpy.ones((batch_size, history_len), state.obs.dtype)
+  fn = jax.jit(policy.apply)
+  return metrics_lib.time_policy_calls(
+      fn, (params, state.obs, history, mask, state.info["instruction"]), n=n, warmup=2)
+
+
+def evaluate(env, policy, params, *, executors, num_envs: int, seed: int,
+             horizon: int | None = None, history_len: int | None = None,
+             deterministic: bool = True, jitter: float | None = None,
+             control_hz: float | None = None, hf_cutoff: float = 0.5,
+             return_trajectories: bool = False, record_obs: bool = False,
+             measure_arl: bool = False, arl_calls: int = 20,
+             loop: str = "flat") -> EvalResult:
+  """Evaluates one or several executors side by side on the same params and episodes.
+
+  Args:
+    env: unbatched env (see :func:`cfjax.rollouts.make_rollout`).
+    policy: policy object with ``apply`` (``cfjax.networks.Policy``).
+    params: policy parameters.
+    executors: an Executor, a list (named by ``ex.name``; repeats get ``#1``, ``#2``) or a
+      dict name -> Executor.
+    num_envs: episodes per executor.
+    seed: evaluation seed (module docstring: held-out key derivation).
+    horizon: control steps; default ``env.horizon``.
+    history_len: p; default ``policy.config.p``.
+    deterministic: execute chunk means (default) or samples.
+    jitter: control-delay jitter in ms (``cfjax.rollouts``), or None.
+    control_hz: for the HF ratio; default ``env.control_hz`` (10 if the env has none).
+    hf_cutoff: HF cutoff as a fraction of Nyquist.
+    return_trajectories: keep the trajectories in the result.
+    record_obs: record observations in the kept trajectories.
+    measure_arl: also time the jitted policy call at batch 1 (deployment latency) and add
+      ``arl`` (seconds per executed action, :func:`cfjax.metrics.arl`) to each row.
+    arl_calls: timed policy calls for the ARL.
+    loop: rollout loop structure (``cfjax.rollouts.LOOPS``).
+
+  Returns:
+    :class:`EvalResult`.
+  """
+  named = _named_executors(executors)
+  if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+    raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+  if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+    raise ValueError(f"seed must be an int, got {seed!r}")
+  if horizon is None:
+    horizon = getattr(env, "horizon", None)
+    if horizon is None:
+      raise ValueError("horizon is required when the env has no .horizon")
+  if control_hz is None:
+    control_hz = float(getattr(env, "control_hz", None) or 10.0)
+  reset_keys, key = eval_keys(int(seed), int(num_envs))
+  call_times = None
+  if measure_arl:
+    p = history_len if history_len is not None else policy.config.p
+    call_times = _policy_call_times(policy, params, env, p, 1, arl_calls)
+
+  table, spread, trajectories = {}, {}, {}
+  for name, ex in named.items():
+    traj = rollouts.rollout(env, policy, params, key, executor=ex, horizon=horizon,
+                            history_len=history_len, deterministic=deterministic,
+                            record_obs=record_obs and return_trajectories, jitter=jitter,
+                            loop=loop, reset_keys=reset_keys)
+    spec = metrics_spec(ex)
+    args = (traj.actions, traj.chunks, spec, traj.valid, traj.chunk_valid, control_hz,
+            hf_cutoff)
+    means = jax.device_get(metrics_lib.compute(*args))
+    per_episode = jax.device_get(metrics_lib.compute_per_episode(*args))
+    per_episode.pop("num_valid_steps", None)
+    per_episode["success"] = np.asarray(traj.success)
+    per_episode["mean_return"] = np.asarray(traj.rewards.sum(axis=1))
+    for k, v in traj.final_metrics.items():
+      v = np.asarray(v)
+      if v.ndim == 1:
+        per_episode[f"final/{k}"] = v
+    summary = metrics_lib.summarize(per_episode)
+    row = {"success": float(metrics_lib.success_rate(traj.success))}
+    row.update({k: float(means[k]) for k in metrics_lib.METRIC_KEYS})
+    row["num_episodes"] = int(means["num_episodes"])
+    row["mean_return"] = summary["mean_return"]["mean"]
+    row.update({k: summary[k]["mean"] for k in per_episode if k.startswith("final/")})
+    spread[name] = {k: summary[k]["sem"] for k in per_episode}
+    if call_times is not None:
+      row["arl"] = metrics_lib.arl(call_times, spec)
+    table[name] = row
+    if return_trajectories:
+      trajectories[name] = traj
+
+  shown = {name: {k: v for k, v in row.items()
+                  if not k.startswith("final/") and k not in ("mean_return", "num_episodes")}
+           for name, row in table.items()}
+  markdown = metrics_lib.to_markdown(shown, spread=spread)
+  config = {"seed": int(seed), "num_envs": int(num_envs), "horizon": int(horizon),
+            "deterministic": bool(deterministic), "jitter_ms": jitter,
+            "control_hz": control_hz, "hf_cutoff": hf_cutoff, "eval_stream": EVAL_STREAM,
+            "metrics_version": metrics_lib.METRICS_VERSION,
+            "executors": {name: ex.config() for name, ex in named.items()}}
+  return EvalResult(table=table, spread=spread, markdown=markdown,
+                    trajectories=trajectories if return_trajectories else None, config=config)
+
+
+__all__ = ["EvalResult", "evaluate", "eval_keys", "metrics_spec", "EVAL_STREAM"]

@@ -1,0 +1,91 @@
+"""Tests for cfjax.evaluation: side-by-side executors on the same held-out episodes."""
+
+import cfjax  # noqa: F401  (XLA flags before jax)
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cfjax import chunking
+from cfjax import evaluation
+from cfjax import metrics
+from test_rollout import ToyEnv, ToyPolicy  # tests/ is on sys.path under pytest
+
+T, N, P_HIST = 11, 8, 3
+SPEC = chunking.ChunkSpec(L=5, O=3, d=1)
+PARAMS = {"scale": jnp.float32(1.0)}
+
+
+@pytest.fixture(scope="module")
+def env():
+  return ToyEnv(horizon=T)
+
+
+@pytest.fixture(scope="module")
+def result(env):
+  executors = {"blend": chunking.make_executor("blend", SPEC),
+               "latest": chunking.make_executor("latest", SPEC),
+               "ensemble": chunking.make_executor("temporal_ensemble", SPEC)}
+  return evaluation.evaluate(env, ToyPolicy(SPEC.L), PARAMS, executors=executors,
+                             num_envs=N, seed=4, history_len=P_HIST,
+                             return_trajectories=True, measure_arl=True, arl_calls=4)
+
+
+def test_table_matches_metrics_on_the_trajectories(result, env):
+  assert list(result.table) == ["blend", "latest", "ensemble"]
+  for name, row in result.table.items():
+    traj = result.trajectories[name]
+    ex_spec = evaluation.metrics_spec(
+        chunking.make_executor("temporal_ensemble" if name == "ensemble" else name, SPEC))
+    expected = metrics.compute(traj.actions, traj.chunks, ex_spec, traj.valid,
+                               traj.chunk_valid, env.control_hz)
+    for key in metrics.METRIC_KEYS:
+      np.testing.assert_allclose(row[key], float(expected[key]), rtol=1e-6, equal_nan=True)
+    assert row["num_episodes"] == N
+    assert set(result.spread[name]) >= set(metrics.METRIC_KEYS) | {"success"}
+  # Overlapping toy chunks disagree, so every executor sees a seam.
+  assert result.table["blend"]["bjump"] > 0.1
+  # The ensemble queries every step: its metrics use the stride-1 spec.
+  assert result.trajectories["ensemble"].chunks.shape[1] == T
+  assert evaluation.metrics_spec(chunking.make_executor("temporal_ensemble", SPEC)).S == 1
+
+
+def test_same_held_out_episodes_for_every_executor(result, env):
+  reset_keys, _ = evaluation.eval_keys(4, N)
+  stop_at = np.asarray(jax.vmap(env.reset)(reset_keys).info["stop_at"])
+  success = float(np.mean(stop_at <= T))  # the toy env succeeds at stop_at
+  for name, traj in result.trajectories.items():
+    assert result.table[name]["success"] == pytest.approx(success)
+    np.testing.assert_array_equal(traj.final_metrics["t"], np.minimum(stop_at, T))
+    assert result.table[name]["final/t"] == pytest.approx(np.minimum(stop_at, T).mean())
+  # Held out: not the episodes that PRNGKey(seed) split directly would give.
+  direct = jax.random.split(jax.random.PRNGKey(4), N)
+  assert not np.array_equal(np.asarray(direct), np.asarray(reset_keys))
+
+
+def test_arl_and_markdown(result):
+  # Same timed calls for every row, so ARL ratios are fixed by the action counts:
+  # C = 4 calls, L = 5: blend (S = 2) 5 + 3*2 = 11 actions, ensemble (S = 1) 5 + 3 = 8.
+  blend, ens = result.table["blend"]["arl"], result.table["ensemble"]["arl"]
+  assert blend > 0 and np.isfinite(blend)
+  assert ens / blend == pytest.approx(11 / 8)
+  lines = result.markdown.splitlines()
+  assert lines[0].startswith("| Executor | Success | MSD-Δa")
+  assert "ARL (ms)" in lines[0] and "final/" not in result.markdown
+  assert len(lines) == 2 + 3 and lines[2].startswith("| blend |")
+
+
+def test_list_of_executors_and_errors(env):
+  exs = [chunking.make_executor("blend", SPEC), chunking.make_executor("blend", SPEC,
+                                                                       blend_against="plan")]
+  res = evaluation.evaluate(env, ToyPolicy(SPEC.L), PARAMS, executors=exs, num_envs=2,
+                            seed=0, history_len=P_HIST)
+  assert list(res.table) == ["blend", "blend#1"] and res.trajectories is None
+  assert res.config["executors"]["blend#1"]["blend_against"] == "plan"
+  with pytest.raises(ValueError, match="executors"):
+    evaluation.evaluate(env, ToyPolicy(SPEC.L), PARAMS, executors="blend", num_envs=2,
+                        seed=0, history_len=P_HIST)
+  with pytest.raises(ValueError, match="num_envs"):
+    evaluation.evaluate(env, ToyPolicy(SPEC.L), PARAMS, executors=exs, num_envs=0, seed=0,
+                        history_len=P_HIST)
