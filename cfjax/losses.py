@@ -105,11 +105,23 @@ def _fmask(mask: jax.Array, like: jax.Array) -> jax.Array:
   return jnp.asarray(mask).astype(jnp.result_type(like, jnp.float32))
 
 
-def masked_sum(x: jax.Array, mask: jax.Array) -> jax.Array:
-  """``Σ x·mask``; ``mask`` broadcasts against ``x`` from the left ([L] against [L, A])."""
+def _left_mask(fn_name: str, x: jax.Array, mask: jax.Array) -> jax.Array:
+  """``mask`` as float, reshaped to broadcast against ``x`` from the left."""
+  if tuple(jnp.shape(x))[:jnp.ndim(mask)] != tuple(jnp.shape(mask)):
+    raise ShapeError(f"{fn_name}: mask shape {tuple(jnp.shape(mask))} must be a leading part "
+                     f"of the value shape {tuple(jnp.shape(x))}")
   m = _fmask(mask, x)
-  m = m.reshape(m.shape + (1,) * (jnp.ndim(x) - m.ndim))
-  return jnp.sum(x * m)
+  return jnp.broadcast_to(m.reshape(m.shape + (1,) * (jnp.ndim(x) - m.ndim)), jnp.shape(x))
+
+
+def masked_sum(x: jax.Array, mask: jax.Array) -> jax.Array:
+  """``Σ x·mask``; ``mask`` broadcasts against ``x`` from the left ([L] against [L, A]).
+
+  Masked-out entries are dropped with ``where``, so inf/NaN in padded values never reach the
+  sum; an upstream op that produced them may still back-propagate NaN, so keep padding finite.
+  """
+  m = _left_mask("masked_sum", x, mask)
+  return jnp.sum(jnp.where(m > 0, x * m, 0.0))
 
 
 def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
@@ -124,12 +136,10 @@ def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
   Returns:
     scalar; exactly 0 (with zero gradients) when the mask is all zero.
   """
-  m = _fmask(mask, x)
-  m = m.reshape(m.shape + (1,) * (jnp.ndim(x) - m.ndim))
-  m = jnp.broadcast_to(m, jnp.shape(x))
+  m = _left_mask("masked_mean", x, mask)
   den = jnp.sum(m)
   safe_den = jnp.where(den > 0, den, 1.0)
-  return jnp.where(den > 0, jnp.sum(x * m) / safe_den, 0.0)
+  return jnp.where(den > 0, jnp.sum(jnp.where(m > 0, x * m, 0.0)) / safe_den, 0.0)
 
 
 def _batch(per_example: Callable[..., tuple[jax.Array, Metrics]], *arrays) -> tuple[

@@ -106,8 +106,8 @@ class SeamTest(chex.TestCase):
     np.testing.assert_allclose(losses.seam_sq_error(PREV, NEW, SPEC), 6.0)
     np.testing.assert_allclose(losses.seam_sq_error(PREV, NEW, SPEC, jnp.zeros(4)), 0.0)
     # Positions j >= O never count, whatever their mask or values.
-    np.testing.assert_allclose(
-        losses.seam_sq_error(PREV, np.concatenate([NEW[:2], np.full((2, 2), -7.0, np.float32)]), SPEC, jnp.ones(4)), 6.0)
+    new_tail_changed = np.concatenate([NEW[:2], np.full((2, 2), -7.0, np.float32)])
+    np.testing.assert_allclose(losses.seam_sq_error(PREV, new_tail_changed, SPEC, jnp.ones(4)), 6.0)
 
   def test_no_overlap_is_zero(self):
     loss, metrics = losses.seam_loss(PREV, NEW, ChunkSpec(L=4, O=0), jnp.ones(4))
@@ -308,6 +308,13 @@ class AWACTest(chex.TestCase):
     np.testing.assert_array_equal(g, 0.0)
     g = jax.grad(lambda x: losses.masked_mean(x, jnp.zeros(3)))(jnp.ones(3))
     np.testing.assert_array_equal(g, 0.0)
+    # NaN/inf garbage in padding does not leak into masked sums, means or their gradients.
+    x = jnp.array([[1., 2.], [jnp.nan, jnp.inf]])
+    np.testing.assert_allclose(losses.masked_mean(x, jnp.array([1., 0.])), 1.5)
+    g = jax.grad(lambda x: losses.masked_sum(x, jnp.array([1., 0.])))(x)
+    np.testing.assert_array_equal(g, [[1., 1.], [0., 0.]])
+    with pytest.raises(ValueError, match="leading part"):
+      losses.masked_mean(x, jnp.ones(3))
 
   def test_critic_shape_errors(self):
     with pytest.raises(ValueError, match="batch size"):
