@@ -207,6 +207,16 @@ def _first_high_bins(max_len: int, hf_cutoff: float) -> np.ndarray:
   return np.ceil(hf_cutoff * n / 2.0 - 1e-9).astype(np.int32)
 
 
+_MAX_MASKED_STEPS = 46340  # t² must fit in int32 for the chirp phases
+
+
+def _check_masked_length(num_steps: int) -> None:
+  if num_steps > _MAX_MASKED_STEPS:
+    raise ValueError(
+        f"masked HF ratios support T <= {_MAX_MASKED_STEPS} steps (int32 chirp phases), got "
+        f"T={num_steps}")
+
+
 def _prefix_dft(xc: jax.Array, n: jax.Array) -> jax.Array:
   """Length-n DFT of ``xc[:n]`` (Bluestein chirp-z; n traced), bins ``m = 0..T-1``.
 
@@ -331,6 +341,7 @@ def _batch(executed, chunks, spec, mask, chunk_mask, control_hz, hf_cutoff):
     valid = jnp.ones((b, t), dtype=bool)
   else:
     _check_prefix_mask(mask)
+    _check_masked_length(t)
     valid = mask
   if chunk_mask is None:
     chunk_mask = valid[:, np.arange(k) * spec.S]
@@ -433,6 +444,36 @@ def make_compute(spec: ChunkSpec, *, control_hz: float = 10.0, hf_cutoff: float 
   return jax.jit(fn)
 
 
+def metric_spec(spec: ChunkSpec, query_period: int) -> ChunkSpec:
+  """The geometry the seam metrics use for an executor querying every ``query_period`` steps.
+
+  Chunk k then starts at ``k * query_period``, so consecutive chunks overlap on
+  ``L - query_period`` steps (temporal ensembling: ``query_period = 1``, overlap ``L - 1``).
+  Returns ``spec`` itself when ``query_period == spec.S``; the delay d is irrelevant to metrics.
+  """
+  _check_spec(spec)
+  if isinstance(query_period, bool) or not isinstance(query_period, numbers.Integral) or not (
+      1 <= query_period <= spec.L):
+    raise ValueError(f"query_period must be an int in [1, L={spec.L}], got {query_period!r}")
+  if int(query_period) == spec.S:
+    return spec
+  return ChunkSpec(L=spec.L, O=spec.L - int(query_period))
+
+
+def compute_trajectory(traj, spec: ChunkSpec, control_hz: float = 10.0, hf_cutoff: float = 0.5,
+                       per_episode: bool = False) -> dict[str, jax.Array]:
+  """:func:`compute` (or :func:`compute_per_episode`) on a ``cfjax.rollouts.Trajectory``.
+
+  Uses ``traj.actions [B, T, A]``, ``traj.chunks [B, K, L, A]``, ``traj.valid [B, T]``,
+  ``traj.chunk_valid [B, K]`` and the seam geometry ``metric_spec(spec, traj.query_period)``.
+  Success rate and ARL are separate (:func:`success_rate` on ``traj.success``, :func:`arl`).
+  """
+  mspec = metric_spec(spec, traj.query_period)
+  base = compute_per_episode if per_episode else compute
+  return base(traj.actions, traj.chunks, mspec, traj.valid, traj.chunk_valid, control_hz,
+              hf_cutoff)
+
+
 def hf_ratio(signal: jax.Array, hf_cutoff: float = 0.5, mask: jax.Array | None = None) -> jax.Array:
   """HF energy ratio of one signal (definition in the module docstring).
 
@@ -453,6 +494,7 @@ def hf_ratio(signal: jax.Array, hf_cutoff: float = 0.5, mask: jax.Array | None =
   else:
     chex.assert_shape(mask, (num_steps,))
     _check_prefix_mask(jnp.asarray(mask)[None])
+    _check_masked_length(num_steps)
     n = jnp.sum(_as_bool(mask)).astype(jnp.int32)
   ratio, defined = _hf_ratio(signal, n, _first_high_bins(num_steps, hf_cutoff))
   return jnp.where(defined, ratio, jnp.nan)
@@ -792,6 +834,7 @@ _COLUMNS = (
 )
 _ALIASES = {alias.lower(): key for key, header, _ in _COLUMNS for alias in (key, header)}
 _ALIASES.update({"arl (ms)": "arl", "success_rate": "success"})
+_SKIPPED = ("num_episodes", "num_valid_steps")
 
 
 def _cell(value, spread, precision: int, scale: float) -> str:
@@ -811,8 +854,10 @@ def to_markdown(table: Mapping[str, Mapping[str, Any]],
 
   Columns (where present in any row): Success, MSD-Δa, MSD-Δ²a, MSD-Δ³a, Bjump, Bratio,
   Bratio_step, HF_ratio, HF_ratio_Δ, TV-L1, ARL (ms); then any other keys as given. Metric keys
-  may be this module's keys (``msd1``, ...) or the headers. ``arl`` is in SECONDS (what
-  :func:`arl` returns) and shown in milliseconds. NaN prints ``n/a``, a missing cell ``—``.
+  may be this module's keys (``msd1``, ...) or the headers; the counts ``num_episodes`` and
+  ``num_valid_steps`` of :func:`compute` are skipped, so its output can be passed as a row.
+  ``arl`` is in SECONDS (what :func:`arl` returns) and shown in milliseconds. NaN prints
+  ``n/a``, a missing cell ``—``.
 
   Args:
     table: ``{row: {metric: value}}``.
@@ -830,6 +875,8 @@ def to_markdown(table: Mapping[str, Mapping[str, Any]],
   for row, metrics in table.items():
     rows[row] = {}
     for name, value in metrics.items():
+      if name in _SKIPPED:
+        continue
       key = _ALIASES.get(str(name).lower(), name)
       rows[row][key] = value
       if key not in _ALIASES.values() and key not in extra:

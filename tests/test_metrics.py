@@ -1,6 +1,5 @@
 """Tests of cfjax.metrics (metric definition version 1) against hand-derived values."""
 
-import math
 import time
 
 import chex
@@ -9,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from absl.testing import parameterized
+from flax import struct
 
 from cfjax import metrics
 from cfjax.chunking import ChunkSpec
@@ -179,6 +179,30 @@ def test_vmapped_episode_metrics_match_batch(masked_batch):
       garbage, chunks, mask)
   for key in metrics.METRIC_KEYS:
     np.testing.assert_allclose(vm[key], per[key], rtol=1e-5, err_msg=key)
+
+
+@struct.dataclass
+class _Trajectory:
+  """The fields of cfjax.rollouts.Trajectory that compute_trajectory reads."""
+  actions: jax.Array
+  chunks: jax.Array
+  valid: jax.Array
+  chunk_valid: jax.Array
+  query_period: int = struct.field(pytree_node=False, default=1)
+
+
+def test_compute_trajectory(masked_batch):
+  _, chunks, mask, garbage, per = masked_batch
+  traj = _Trajectory(actions=garbage, chunks=chunks, valid=mask.astype(np.float32),
+                     chunk_valid=mask[:, ::SPEC.S].astype(np.float32), query_period=2)
+  got = jax.jit(lambda tr: metrics.compute_trajectory(tr, SPEC, per_episode=True))(traj)
+  for key in metrics.METRIC_KEYS:
+    np.testing.assert_allclose(got[key], per[key], rtol=1e-6, err_msg=key)
+  # An executor that queries every step (temporal ensembling): chunks overlap on L - 1 steps.
+  assert metrics.metric_spec(SPEC, 1) == ChunkSpec(L=4, O=3)
+  traj = traj.replace(query_period=1)
+  with pytest.raises(ValueError, match=r"K = ceil\(T/S\) = 12"):
+    metrics.compute_trajectory(traj, SPEC)
 
 
 class ShapeErrorTest(parameterized.TestCase):
@@ -360,7 +384,7 @@ class MarkdownTest(chex.TestCase):
     table = {
         "blend": {"arl": 0.0045, "hf_ratio": 0.4312, "msd1": 0.075, "success": 0.9,
                   "bjump": float("nan")},
-        "latest": {"msd1": 0.1, "Success": 0.8, "extra": 2.0},
+        "latest": {"msd1": 0.1, "Success": 0.8, "extra": 2.0, "num_episodes": 8},
     }
     text = metrics.to_markdown(table, spread={"blend": {"msd1": 0.01}}, bold_best=True)
     lines = text.split("\n")
