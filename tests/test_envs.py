@@ -18,7 +18,7 @@ from envs import common
 from brax.envs import base as brax_base
 from brax.envs.wrappers import training as brax_training
 
-B = 4
+B = 8  # same batch as tests/test_experts.py, so the compiled step is shared via the cache
 ENV_NAMES = ("arm_reach", "arm_insert")
 
 
@@ -197,9 +197,10 @@ def test_nonfinite_action_holds_and_fails(compiled):
   good = jnp.zeros((B, env.action_size))
   bad = good.at[0, 2].set(jnp.nan).at[1, 6].set(jnp.inf).at[2, 0].set(-jnp.inf)
   s = compiled.step(s0, bad)
-  # Rows 0-2 are held at their previous targets, failed and done; row 3 steps normally.
-  np.testing.assert_array_equal(s.info["failed"], [1.0, 1.0, 1.0, 0.0])
-  np.testing.assert_array_equal(s.done, [1.0, 1.0, 1.0, 0.0])
+  # Rows 0-2 are held at their previous targets, failed and done; the others step normally.
+  expected = np.array([1.0] * 3 + [0.0] * (B - 3))
+  np.testing.assert_array_equal(s.info["failed"], expected)
+  np.testing.assert_array_equal(s.done, expected)
   np.testing.assert_allclose(s.pipeline_state.ctrl[:3], s0.pipeline_state.ctrl[:3])
   assert not np.allclose(s.pipeline_state.ctrl[3], s0.pipeline_state.ctrl[3])
   assert _finite(s.obs) and _finite(s.pipeline_state.qpos) and _finite(s.reward)
