@@ -1,0 +1,75 @@
+"""Run logging: one readable console line per log interval, JSONL, TensorBoard, progress bars.
+
+``RunLogger(run_dir)`` writes ``metrics.jsonl`` (one JSON object per call of :meth:`scalars`,
+with ``stage``, ``step`` and wall ``time``) and TensorBoard events under ``tb/`` (tensorboardX),
+and prints through ``tqdm.write`` so lines do not tear the progress bars.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import pathlib
+import sys
+import time
+from typing import Iterable, Mapping
+
+import tqdm
+from tensorboardX import SummaryWriter
+
+
+class RunLogger:
+  """Console + JSONL + TensorBoard logger of one run (a context manager)."""
+
+  def __init__(self, run_dir: pathlib.Path | str, *, stream=None):
+    self.run_dir = pathlib.Path(run_dir)
+    self.run_dir.mkdir(parents=True, exist_ok=True)
+    self._jsonl = open(self.run_dir / "metrics.jsonl", "a", encoding="utf-8")
+    self._tb = SummaryWriter(str(self.run_dir / "tb"))
+    self._stream = stream if stream is not None else sys.stdout
+    self._start = time.time()
+
+  def __enter__(self) -> "RunLogger":
+    return self
+
+  def __exit__(self, *exc) -> None:
+    self.close()
+
+  def close(self) -> None:
+    self._jsonl.close()
+    self._tb.close()
+
+  def info(self, text: str) -> None:
+    tqdm.tqdm.write(f"[{time.time() - self._start:7.1f}s] {text}", file=self._stream)
+
+  def scalars(self, stage: str, step: int, metrics: Mapping[str, float],
+              line_keys: Iterable[str] | None = None) -> None:
+    """Logs ``metrics`` of ``stage`` at ``step``; prints ``line_keys`` (all if None) on one line."""
+    record = {"stage": stage, "step": int(step), "time": round(time.time() - self._start, 3)}
+    record.update({k: float(v) for k, v in metrics.items()})
+    self._jsonl.write(json.dumps(record) + "\n")
+    self._jsonl.flush()
+    for k, v in metrics.items():
+      if math.isfinite(float(v)):
+        self._tb.add_scalar(f"{stage}/{k}", float(v), int(step))
+    keys = list(metrics) if line_keys is None else [k for k in line_keys if k in metrics]
+    shown = "  ".join(f"{k}={_fmt(metrics[k])}" for k in keys)
+    self.info(f"{stage} step {step}: {shown}")
+
+  @contextlib.contextmanager
+  def progress(self, stage: str, total: int, initial: int = 0):
+    """A tqdm bar with ETA for one stage."""
+    bar = tqdm.tqdm(total=total, initial=initial, desc=stage, file=self._stream,
+                    dynamic_ncols=True, leave=True, mininterval=1.0)
+    try:
+      yield bar
+    finally:
+      bar.close()
+
+
+def _fmt(value: float) -> str:
+  value = float(value)
+  if value != 0 and (abs(value) >= 1e4 or abs(value) < 1e-3):
+    return f"{value:.3e}"
+  return f"{value:.4f}"

@@ -1,0 +1,237 @@
+"""The stages behind ``python -m cfjax.train``: run folder, demos, BC, AWAC, evaluation.
+
+Each stage resumes from the run folder: demonstrations are generated once and kept in
+``demos.hdf5``; BC and AWAC restore their newest good checkpoint (refusing one written for
+another env, action size, chunk geometry, history length or network); a finished stage's
+``*_final`` checkpoint is taken as is. The AWAC replay of online episodes is not checkpointed:
+a resumed AWAC stage refills it from fresh rollouts of the restored policy.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import pathlib
+import time
+from typing import Any
+
+import cfjax  # noqa: F401  (XLA flags before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cfjax import awac as awac_lib
+from cfjax import bc as bc_lib
+from cfjax import chunking
+from cfjax import checkpoint as ckpt
+from cfjax import data as data_lib
+from cfjax import evaluation
+from cfjax import networks
+from cfjax import report as report_lib
+from cfjax import rollouts
+from cfjax import train as train_lib
+from cfjax.logging_utils import RunLogger
+
+LOG = logging.getLogger("cfjax.train")
+
+
+def _run_dir(config) -> pathlib.Path:
+  if config.out:
+    return pathlib.Path(config.out)
+  return pathlib.Path("runs") / f"{config.env}-{config.preset}-s{config.seed}"
+
+
+def prepare_run_dir(config) -> tuple[pathlib.Path, Any]:
+  """Creates or reopens the run folder; on --resume the stored config is the run's config."""
+  run_dir = _run_dir(config)
+  config_path = run_dir / "config.json"
+  if config.resume:
+    if not config_path.is_file():
+      raise train_lib.RunFolderError(
+          f"--resume: no run to resume in {run_dir} (no config.json); start it without --resume")
+    stored = ckpt.read_json(config_path)
+    stored.update(resume=True, out=str(run_dir))
+    try:
+      resumed = train_lib.TrainConfig(**stored)
+    except (TypeError, ValueError) as e:
+      raise train_lib.RunFolderError(f"--resume: {config_path} is not a valid run config: {e}")
+    return run_dir, resumed
+  if config_path.exists():
+    raise train_lib.RunFolderError(
+        f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
+  run_dir.mkdir(parents=True, exist_ok=True)
+  config = train_lib.TrainConfig(**{**config.to_dict(), "out": str(run_dir)})
+  ckpt.write_json_atomic(config_path, config.to_dict())
+  return run_dir, config
+
+
+def demonstrations(config, env, run_dir: pathlib.Path, log: RunLogger) -> data_lib.DemoSet:
+  """Loads ``demos.hdf5`` of the run, or ``--demos``, or runs the expert (then saves)."""
+  path = run_dir / "demos.hdf5"
+  expect = dict(env_name=config.env, obs_size=env.observation_size,
+                action_size=env.action_size)
+  if path.is_file():
+    demos = data_lib.load_demos(path, **expect)
+    log.info(f"demos: {demos.num_episodes} episodes from {path}")
+    return demos
+  if config.demos:
+    demos = data_lib.load_demos(config.demos, **expect)
+    log.info(f"demos: {demos.num_episodes} episodes from {config.demos}")
+  else:
+    start = time.time()
+    key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 1)
+    demos = data_lib.generate_demos(env, key, config.num_demos, batch_size=config.demo_batch,
+                                    env_name=config.env)
+    attrs = demos.attrs
+    log.info(f"demos: expert kept {demos.num_episodes}/{config.num_demos} episodes "
+             f"(success {attrs.get('success_rate', float('nan')):.1%}) in "
+             f"{time.time() - start:.0f}s")
+    log.scalars("demos", 0, {"expert_success": float(attrs.get("success_rate", 0.0)),
+                             "kept": float(demos.num_episodes)})
+  if demos.num_episodes == 0:
+    raise ValueError("no successful demonstrations to train on")
+  data_lib.save_demos(path, demos)
+  return demos
+
+
+def _meta(config, env, stage_extra: dict | None = None) -> dict:
+  return ckpt.make_meta(env=config.env, observation_size=env.observation_size,
+                        action_size=env.action_size, spec=config.spec,
+                        history_length=config.history_len,
+                        network=train_lib.network_config(config).to_dict(),
+                        run_config=config.to_dict(), **(stage_extra or {}))
+
+
+def _check_finite(stage: str, step: int, metrics: dict, manager) -> None:
+  bad = {k: float(v) for k, v in metrics.items() if not math.isfinite(float(v))}
+  if bad:
+    found = ckpt.latest(manager)
+    last = (f"the last good checkpoint is {found[1]['stage']} step {found[0]}" if found
+            else "no checkpoint was written yet")
+    raise train_lib.NonFiniteLossError(
+        f"non-finite loss in stage {stage} at step {step} ({bad}); the run stopped and "
+        f"{last} in {manager.directory}")
+
+
+def run_bc(config, env, policy, demos, manager, log: RunLogger):
+  """The BC stage; returns the trained policy params (resuming from checkpoints)."""
+  bc_config = train_lib._bc_config(config)  # pylint: disable=protected-access
+  spec = config.spec
+  meta = _meta(config, env)
+  expect = ckpt.expect_from(meta)
+  init_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 2)
+  state = bc_lib.init_bc_state(policy, init_key, bc_config)
+  final = ckpt.latest(manager, "bc_final")
+  if final is not None:
+    state, _ = ckpt.restore(manager, final[0], state, expect=expect, stage="bc_final")
+    log.info(f"bc: finished earlier (step {final[0]}); using bc_final")
+    return state.params
+  found = ckpt.restore_latest(manager, state, expect=expect, stage="bc")
+  if found is not None:
+    step0, state, _ = found
+    log.info(f"bc: resumed from step {step0}")
+  update = bc_lib.make_bc_update(policy, spec, bc_config)
+  demos_jax = demos.as_jax()
+  step = int(state.step)
+  key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 3)
+  with log.progress("bc", total=config.bc_steps, initial=step) as bar:
+    while step < config.bc_steps:
+      state, metrics = update(state, demos_jax, jax.random.fold_in(key, step))
+      step = int(state.step)
+      metrics = {k: float(v) for k, v in metrics.items()}
+      _check_finite("bc", step, metrics, manager)
+      bar.update(bc_config.updates_per_call)
+      log.scalars("bc", step, metrics, line_keys=("bc/loss", "bc/mean_abs_err", "seam/loss",
+                                                  "bc/alpha"))
+      if step % config.ckpt_every < bc_config.updates_per_call or step >= config.bc_steps:
+        ckpt.save(manager, step, stage="bc", state_pytree=state, meta=meta)
+  ckpt.save(manager, step, stage="bc_final", state_pytree=state, meta=meta)
+  return state.params
+
+
+def run_awac(config, env, policy, critics, params, demos, manager, log: RunLogger):
+  """The AWAC stage from BC params; returns the fine-tuned params."""
+  if config.awac_iters == 0:
+    return params
+  awac_config = train_lib._awac_config(config)  # pylint: disable=protected-access
+  meta = _meta(config, env)
+  expect = ckpt.expect_from(meta)
+  key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 4)
+  state = awac_lib.init_awac_state(critics, params, jax.random.fold_in(key, 0), awac_config)
+  final = ckpt.latest(manager, "awac_final")
+  if final is not None:
+    state, _ = ckpt.restore(manager, final[0], state, expect=expect, stage="awac_final")
+    log.info(f"awac: finished earlier (iteration {final[0]}); using awac_final")
+    return state.params
+  found = ckpt.restore_latest(manager, state, expect=expect, stage="awac")
+  iteration = 0
+  if found is not None:
+    iteration, state, _ = found
+    log.info(f"awac: resumed after iteration {iteration}")
+  executor = train_lib.executors(config)["chunkflow"]
+  collect = rollouts.make_rollout(env, policy, executor, horizon=env.horizon,
+                                  history_len=config.history_len, deterministic=False,
+                                  record_obs=True)
+  demo_eps = awac_lib.episodes_from_demos(demos)
+  replay = None
+  update = awac_lib.make_awac_update(policy, critics, config.spec, awac_config)
+  with log.progress("awac", total=config.awac_iters, initial=iteration) as bar:
+    while iteration < config.awac_iters:
+      iteration += 1
+      traj = collect(state.params, jax.random.fold_in(key, iteration), config.num_envs)
+      episodes = awac_lib.episodes_from_trajectory(traj)
+      if replay is None:
+        replay = awac_lib.init_replay(config.replay_episodes, episodes)
+      replay = awac_lib.add_episodes(replay, episodes)
+      state, metrics = update(state, demo_eps, replay, jax.random.fold_in(key, 10_000 + iteration))
+      metrics = {k: float(v) for k, v in metrics.items()}
+      metrics["rollout/success"] = float(jnp.mean(traj.success))
+      _check_finite("awac", iteration, metrics, manager)
+      bar.update(1)
+      log.scalars("awac", iteration, metrics,
+                  line_keys=("rollout/success", "awac/loss", "critic/q_loss", "awac/adv_mean",
+                             "awac/kl"))
+      ckpt.save(manager, iteration, stage="awac", state_pytree=state, meta=meta)
+  ckpt.save(manager, iteration, stage="awac_final", state_pytree=state, meta=meta)
+  return state.params
+
+
+def run(config) -> dict:
+  """The whole pipeline (see :mod:`cfjax.train`)."""
+  import envs  # pylint: disable=import-outside-toplevel
+
+  run_dir, config = prepare_run_dir(config)
+  started = time.time()
+  with RunLogger(run_dir) as log:
+    log.info(f"run folder {run_dir} ({'resumed' if config.resume else 'new'}); "
+             f"devices {jax.devices()}")
+    env = envs.make(config.env)
+    net_config = train_lib.network_config(config)
+    policy = networks.make_policy(net_config, env.observation_size, env.action_size, env.vocab)
+    critics = networks.make_critics(net_config, env.observation_size, env.action_size,
+                                    env.vocab)
+    demos = demonstrations(config, env, run_dir, log)
+    with ckpt.open_run_checkpoints(run_dir, max_to_keep=config.keep) as manager:
+      bc_params = run_bc(config, env, policy, demos, manager, log)
+      eval_kw = dict(num_envs=config.eval_envs, seed=config.seed + train_lib.EVAL_SEED_OFFSET,
+                     horizon=env.horizon)
+      executors = train_lib.executors(config)
+      log.info("evaluating the BC policy")
+      bc_eval = evaluation.evaluate(env, policy, bc_params,
+                                    executors={"chunkflow": executors["chunkflow"]}, **eval_kw)
+      log.scalars("eval_bc", 0, _flat_table(bc_eval.table))
+      params = run_awac(config, env, policy, critics, bc_params, demos, manager, log)
+      log.info("evaluating the final policy with every executor")
+      final_eval = evaluation.evaluate(env, policy, params, executors=executors,
+                                       return_trajectories=True, measure_arl=True, **eval_kw)
+      log.scalars("eval", 0, _flat_table(final_eval.table))
+    elapsed = time.time() - started
+    report = report_lib.write_report(run_dir, config, env, final_eval, bc_eval, elapsed)
+    log.info(f"done in {elapsed / 60:.1f} min; report {report}")
+  return {"run_dir": str(run_dir), "report": str(report), "results": final_eval.table,
+          "bc_results": bc_eval.table, "elapsed_s": elapsed, "config": config}
+
+
+def _flat_table(table: dict) -> dict:
+  return {f"{name}/{metric}": float(value) for name, row in table.items()
+          for metric, value in row.items() if np.isscalar(value)}

@@ -1,0 +1,113 @@
+"""``report.md`` and the plots of a training run.
+
+* ``psd.png``: Welch PSD of the executed actions' first differences per executor (the paper's
+  spectrum figure, Fig. smoothness_spectrum), on the held-out evaluation episodes.
+* ``trace.png``: one joint's executed action over one evaluation episode for ChunkFlow and for
+  ``none (O=0)``, with the chunk seams (query times) marked (the paper's teaser figure).
+"""
+
+from __future__ import annotations
+
+import pathlib
+import platform
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jax  # noqa: E402
+
+from cfjax import checkpoint as ckpt  # noqa: E402
+from cfjax import metrics as metrics_lib  # noqa: E402
+
+
+def machine_description() -> str:
+  """``"<device kind> (<platform>), <n> CPU cores"`` of this process."""
+  import os  # pylint: disable=import-outside-toplevel
+  dev = jax.devices()[0]
+  return (f"{getattr(dev, 'device_kind', dev.platform)} ({dev.platform}, "
+          f"{jax.device_count()} device(s)), {os.cpu_count()} CPU cores, {platform.machine()}")
+
+
+def plot_psd(trajectories: dict, path: pathlib.Path, control_hz: float) -> None:
+  fig, ax = plt.subplots(figsize=(6, 4))
+  for name, traj in trajectories.items():
+    actions, valid = np.asarray(traj.actions), np.asarray(traj.valid)
+    try:
+      freqs, power = metrics_lib.psd(actions, control_hz, order=1, mask=valid)
+    except ValueError:
+      continue
+    ax.semilogy(freqs[1:], power[1:], label=name)
+  ax.axvspan(control_hz / 4, control_hz / 2, color="0.9", zorder=0, label="HF band (f ≥ f_N/2)")
+  ax.set_xlabel("frequency (Hz)")
+  ax.set_ylabel("PSD of Δã (units²/Hz)")
+  ax.set_title("Spectrum of executed action differences")
+  ax.legend(fontsize=7)
+  fig.tight_layout()
+  fig.savefig(path, dpi=120)
+  plt.close(fig)
+
+
+def plot_trace(trajectories: dict, path: pathlib.Path, control_hz: float, joint: int = 0,
+               names=("chunkflow", "none")) -> None:
+  names = [n for n in names if n in trajectories]
+  # The episode that runs longest under every shown executor (the most to look at).
+  shortest = np.min([np.asarray(trajectories[n].valid).sum(1) for n in names], axis=0)
+  episode = int(np.argmax(shortest))
+  fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.4 * len(names)), sharex=True,
+                           squeeze=False)
+  for ax, name in zip(axes[:, 0], names):
+    traj = trajectories[name]
+    valid = np.asarray(traj.valid[episode]) > 0
+    steps = int(valid.sum())
+    t = np.arange(steps) / control_hz
+    ax.plot(t, np.asarray(traj.actions[episode, :steps, joint]), lw=1.5, label="executed ã")
+    period = traj.query_period
+    for k in range(1, (steps + period - 1) // period):
+      ax.axvline(k * period / control_hz, color="0.8", lw=0.6, zorder=0)
+    label = "none (O=0)" if name == "none" else name
+    ax.set_title(f"{label}: joint {joint}, episode {episode} (grey lines: chunk seams)",
+                 fontsize=9)
+    ax.set_ylabel("action")
+  axes[-1, 0].set_xlabel("time (s)")
+  fig.tight_layout()
+  fig.savefig(path, dpi=120)
+  plt.close(fig)
+
+
+def write_report(run_dir: pathlib.Path, config, env, final_eval, bc_eval, elapsed_s: float):
+  """Writes ``report.md`` (+ plots) and returns its path."""
+  run_dir = pathlib.Path(run_dir)
+  control_hz = float(getattr(env, "control_hz", 10.0))
+  trajectories = getattr(final_eval, "trajectories", None) or {}
+  if trajectories:
+    plot_psd(trajectories, run_dir / "psd.png", control_hz)
+    plot_trace(trajectories, run_dir / "trace.png", control_hz)
+  rows = {("none (O=0)" if k == "none" else k): v for k, v in final_eval.table.items()}
+  rows.update({f"BC only, {k}": v for k, v in bc_eval.table.items()})
+  lines = [
+      f"# cfjax run: {config.env}, preset {config.preset}, seed {config.seed}",
+      "",
+      f"Machine: {machine_description()}. Wall time {elapsed_s / 60:.1f} min.",
+      f"Chunk geometry L={config.chunk_len}, O={config.overlap}, d={config.delay}, "
+      f"p={config.history_len}; blending against the previous {config.blend_against} chunk.",
+      f"Evaluation: {config.eval_envs} held-out episodes per executor (reset seed "
+      f"{config.seed} + offset), the same resets for every row; metrics per cfjax.metrics v1 "
+      "(Bratio = Bjump / mean ||ã||; Bratio_step = the released code's normalisation).",
+      "",
+      metrics_lib.to_markdown(rows),
+      "",
+  ]
+  if trajectories:
+    lines += ["![PSD of action differences](psd.png)", "", "![joint trace](trace.png)", ""]
+  lines += ["Command: `python -m cfjax.train " + " ".join(
+      f"--{k.replace('_', '-')}={v}" for k, v in config.to_dict().items()
+      if k in ("env", "preset", "seed")) + "`", ""]
+  path = run_dir / "report.md"
+  path.write_text("\n".join(lines), encoding="utf-8")
+  ckpt.write_json_atomic(run_dir / "results.json",
+                         {"final": final_eval.table, "bc": bc_eval.table,
+                          "elapsed_s": elapsed_s, "machine": machine_description()})
+  return path

@@ -1,0 +1,336 @@
+"""``python -m cfjax.train --env=arm_insert``: the ChunkFlow pipeline end to end.
+
+demonstrations (the env's scripted expert, or a file) -> BC with ``L_sup = L_BC + L_cont +
+L_bdry`` on consecutive chunk-window pairs, history corruption and scheduled sampling toward an
+EMA actor -> AWAC fine-tuning on batched rollouts of the current policy with the blending
+executor plus the demonstrations -> evaluation on held-out seeds with ChunkFlow's executor and
+the baselines on the same checkpoint -> ``report.md`` and plots.
+
+Run folder (``--out``)::
+
+  config.json        the resolved config (rebuilds everything; read back by --resume)
+  demos.hdf5         the demonstrations used (cfjax.data format)
+  checkpoints/       orbax checkpoints per stage (cfjax.checkpoint): bc, bc_final, awac, awac_final
+  metrics.jsonl      one JSON object per log interval and per evaluation
+  tb/                TensorBoard event files
+  report.md          results table per executor (+ BC-only row), plots below
+  psd.png, trace.png the paper's spectrum and teaser figures on this run
+
+Seeds: demonstrations use keys folded from ``seed``; evaluation resets use
+``seed + EVAL_SEED_OFFSET``, disjoint from training, the same for every executor.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import sys
+import time
+from typing import Any, Sequence
+
+import cfjax  # noqa: F401  (XLA flags before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cfjax import awac as awac_lib
+from cfjax import bc as bc_lib
+from cfjax import chunking
+from cfjax import checkpoint as ckpt
+from cfjax import data as data_lib
+from cfjax import history as history_lib
+from cfjax import losses
+from cfjax import networks
+
+EVAL_SEED_OFFSET = 1_000_003
+PRESETS_ORDER = ("smoke", "cpu", "gpu")
+EVAL_EXECUTORS = ("chunkflow", "none", "latest", "temporal_ensemble", "ema", "blend_ema")
+
+
+def _help(text: str, **kw):
+  return dataclasses.field(metadata={"help": text}, **kw)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  """The whole run's configuration; every field is a CLI flag (``--field-name``)."""
+
+  env: str = _help("environment name (envs.make)", default="arm_insert")
+  seed: int = _help("seed of demonstrations, initialisation and training", default=0)
+  preset: str = _help("smoke | cpu | gpu: sets the sizes below unless given", default="cpu")
+  out: str = _help("run folder (default runs/<env>-<preset>-s<seed>)", default="")
+  resume: bool = _help("continue the run in --out from its last checkpoint", default=False)
+  # Chunk geometry and history.
+  chunk_len: int = _help("L, chunk length", default=10)
+  overlap: int = _help("O, overlap of consecutive chunks (0 <= O < L)", default=8)
+  delay: int = _help("d, inference delay in control steps (0 <= d <= min(L-O, O))", default=0)
+  history_len: int = _help("p, executed-action history length", default=4)
+  blend_against: str = _help("blend the new chunk against the previous 'raw' chunk or 'plan'",
+                             default="raw")
+  # Supervised objective.
+  bc_loss: str = _help("BC likelihood: nll (Gaussian) or mse (on the mean)", default="nll")
+  lambda_tv: float = _help("λ_TV, TV-L1 weight inside a chunk", default=losses.LAMBDA_TV)
+  lambda_d2: float = _help("λ_D2, curvature weight inside a chunk", default=losses.LAMBDA_D2)
+  lambda_b: float = _help("λ_B, seam (boundary) loss weight", default=losses.LAMBDA_B)
+  lambda_prior: float = _help("λ_prior, L1 parameter prior", default=losses.LAMBDA_PRIOR)
+  hist_drop: float = _help("q, history entry drop probability", default=0.1)
+  hist_noise: float = _help("σ, history Gaussian noise std", default=0.05)
+  alpha_max: float = _help("α_max, scheduled-sampling ratio after the ramp", default=0.25)
+  alpha_warmup: int = _help("BC steps with α = 0 (default: 20%% of bc_steps)", default=-1)
+  alpha_ramp: int = _help("BC steps of the linear α ramp (default: 40%% of bc_steps)",
+                          default=-1)
+  # Networks.
+  hidden: str = _help("hidden sizes of policy and critics, comma separated", default="256,256")
+  trunk: str = _help("policy trunk: mlp or transformer", default="mlp")
+  # Demonstrations.
+  demos: str = _help("load demonstrations from this file instead of running the expert",
+                     default="")
+  num_demos: int = _help("expert episodes to attempt (successes are kept)", default=512)
+  demo_batch: int = _help("expert episodes simulated in parallel", default=256)
+  # BC.
+  bc_steps: int = _help("BC updates", default=6000)
+  bc_batch: int = _help("chunk-window pairs per BC update", default=256)
+  bc_lr: float = _help("BC learning rate", default=1e-3)
+  ema_decay: float = _help("EMA actor decay (scheduled sampling)", default=0.995)
+  # AWAC.
+  awac_iters: int = _help("AWAC iterations (rollout + updates); 0 skips AWAC", default=4)
+  awac_updates: int = _help("AWAC updates per iteration", default=200)
+  awac_batch: int = _help("transitions / chunk windows per AWAC update", default=256)
+  actor_lr: float = _help("AWAC actor learning rate", default=1e-4)
+  critic_lr: float = _help("AWAC critic learning rate", default=3e-4)
+  gamma: float = _help("discount γ", default=0.99)
+  expectile: float = _help("τ_e of the expectile value loss", default=0.7)
+  temperature: float = _help("τ of the advantage weights", default=1.0 / 3.0)
+  w_max: float = _help("clip of the advantage weights", default=20.0)
+  beta_kl: float = _help("β, KL(π || π_old) weight", default=0.01)
+  lambda_h: float = _help("λ_H, entropy bonus", default=0.0)
+  demo_fraction: float = _help("share of each AWAC batch from the demonstrations", default=0.5)
+  replay_episodes: int = _help("online replay capacity in episodes", default=1024)
+  num_envs: int = _help("parallel envs of each AWAC rollout", default=64)
+  # Evaluation and bookkeeping.
+  eval_envs: int = _help("held-out episodes per executor", default=200)
+  eval_executors: str = _help("executors evaluated on the final policy, comma separated, from "
+                              + ", ".join(EVAL_EXECUTORS), default=",".join(EVAL_EXECUTORS))
+  ema_alpha: float = _help("α of the ema / blend_ema executors (weight on the new action)",
+                           default=0.3)
+  te_m: float = _help("m of temporal ensembling's weights exp(-m i)", default=0.01)
+  log_every: int = _help("BC updates per log line / jitted call", default=100)
+  ckpt_every: int = _help("BC updates between checkpoints", default=1000)
+  keep: int = _help("checkpoints kept per stage", default=3)
+
+  def __post_init__(self):
+    _validate(self)
+
+  @property
+  def spec(self) -> chunking.ChunkSpec:
+    return chunking.ChunkSpec(self.chunk_len, self.overlap, self.delay)
+
+  @property
+  def hidden_sizes(self) -> tuple[int, ...]:
+    return tuple(int(h) for h in self.hidden.split(","))
+
+  @property
+  def eval_executor_names(self) -> tuple[str, ...]:
+    return tuple(n.strip() for n in self.eval_executors.split(",") if n.strip())
+
+  def to_dict(self) -> dict:
+    return dataclasses.asdict(self)
+
+
+# Sizes per preset; flags given on the command line win. `cpu` fits this project's 2-core CPU in
+# 20 minutes; `smoke` is the test suite's end-to-end run; `gpu` is for one H100/H200.
+PRESETS: dict[str, dict[str, Any]] = {
+    "smoke": dict(num_demos=48, demo_batch=48, bc_steps=300, bc_batch=64, hidden="64,64",
+                  awac_iters=1, awac_updates=20, awac_batch=64, num_envs=16,
+                  replay_episodes=64, eval_envs=16, log_every=50, ckpt_every=150),
+    "cpu": dict(),
+    "gpu": dict(num_demos=4096, demo_batch=2048, bc_steps=20000, bc_batch=1024,
+                hidden="512,512,512", awac_iters=10, awac_updates=500, awac_batch=1024,
+                num_envs=2048, replay_episodes=8192, eval_envs=2000, log_every=250,
+                ckpt_every=5000),
+}
+
+
+def _validate(c: TrainConfig) -> None:
+  if c.preset not in PRESETS:
+    raise ValueError(f"--preset must be one of {PRESETS_ORDER}, got {c.preset!r}")
+  try:
+    c.spec  # pylint: disable=pointless-statement
+  except ValueError as e:
+    raise ValueError(f"bad chunk geometry (--chunk-len/--overlap/--delay): {e}") from None
+  if c.blend_against not in ("raw", "plan"):
+    raise ValueError(f"--blend-against must be 'raw' or 'plan', got {c.blend_against!r}")
+  try:
+    sizes = c.hidden_sizes
+  except ValueError:
+    sizes = ()
+  if not sizes or min(sizes) < 1:
+    raise ValueError(f"--hidden must be comma-separated positive ints, got {c.hidden!r}")
+  positive = ("num_demos", "demo_batch", "bc_steps", "bc_batch", "awac_updates", "awac_batch",
+              "replay_episodes", "num_envs", "eval_envs", "log_every", "ckpt_every", "keep")
+  for name in positive:
+    value = getattr(c, name)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+      raise ValueError(f"--{name.replace('_', '-')} must be an int >= 1, got {value!r}")
+  for name in ("awac_iters", "history_len"):
+    if getattr(c, name) < 0:
+      raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(c, name)!r}")
+  for name in ("bc_lr", "actor_lr", "critic_lr"):
+    if not getattr(c, name) > 0:
+      raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(c, name)!r}")
+  names = c.eval_executor_names
+  unknown = [n for n in names if n not in EVAL_EXECUTORS]
+  if not names or unknown or "chunkflow" not in names:
+    raise ValueError(f"--eval-executors must list names from {EVAL_EXECUTORS} including "
+                     f"chunkflow, got {c.eval_executors!r}")
+  # The component configs validate the rest (λs, rates, τs) with their own messages.
+  _bc_config(c)
+  _awac_config(c)
+
+
+def _history_config(c: TrainConfig) -> history_lib.HistoryConfig:
+  warmup = c.alpha_warmup if c.alpha_warmup >= 0 else c.bc_steps // 5
+  ramp = c.alpha_ramp if c.alpha_ramp >= 0 else (2 * c.bc_steps) // 5
+  return history_lib.HistoryConfig(q=c.hist_drop, sigma=c.hist_noise, alpha_max=c.alpha_max,
+                                   warmup_steps=warmup, ramp_steps=ramp)
+
+
+def _bc_config(c: TrainConfig) -> bc_lib.BCConfig:
+  loss = losses.SupervisedLossConfig(bc_kind=c.bc_loss, lambda_tv=c.lambda_tv,
+                                     lambda_d2=c.lambda_d2, lambda_b=c.lambda_b)
+  return bc_lib.BCConfig(batch_size=c.bc_batch, learning_rate=c.bc_lr, ema_decay=c.ema_decay,
+                         lambda_prior=c.lambda_prior, updates_per_call=c.log_every, loss=loss,
+                         history=_history_config(c))
+
+
+def _awac_config(c: TrainConfig) -> awac_lib.AWACConfig:
+  loss = losses.AWACLossConfig(temperature=c.temperature, w_max=c.w_max, lambda_tv=c.lambda_tv,
+                               lambda_d2=c.lambda_d2, lambda_b=c.lambda_b, beta_kl=c.beta_kl,
+                               lambda_h=c.lambda_h, expectile=c.expectile, discount=c.gamma)
+  return awac_lib.AWACConfig(batch_size=c.awac_batch, actor_lr=c.actor_lr,
+                             critic_lr=c.critic_lr, demo_fraction=c.demo_fraction,
+                             updates_per_call=c.awac_updates, lambda_prior=c.lambda_prior,
+                             loss=loss)
+
+
+def network_config(c: TrainConfig) -> networks.NetworkConfig:
+  return networks.NetworkConfig(L=c.chunk_len, p=c.history_len, hidden_sizes=c.hidden_sizes,
+                                trunk=c.trunk)
+
+
+def executors(c: TrainConfig, names: Sequence[str] | None = None) -> dict[str, chunking.Executor]:
+  """ChunkFlow's executor and the baselines on the run's policy (same L), by short name.
+
+  ``chunkflow`` is ``blend`` on the run's geometry; ``none`` runs the same policy with O = 0
+  (raw chunks back to back, one query every L steps); the others use the run's geometry.
+  """
+  spec = c.spec
+  no_overlap = chunking.ChunkSpec(c.chunk_len, 0, 0)
+  makers = {
+      "chunkflow": lambda: chunking.make_executor("blend", spec, blend_against=c.blend_against),
+      "none": lambda: chunking.make_executor("none", no_overlap),
+      "latest": lambda: chunking.make_executor("latest", spec),
+      "temporal_ensemble": lambda: chunking.make_executor("temporal_ensemble", spec, m=c.te_m),
+      "ema": lambda: chunking.make_executor("ema", spec, alpha=c.ema_alpha),
+      "blend_ema": lambda: chunking.make_executor("blend_ema", spec, alpha=c.ema_alpha,
+                                                  blend_against=c.blend_against),
+  }
+  names = c.eval_executor_names if names is None else tuple(names)
+  return {name: makers[name]() for name in names}
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line.
+
+
+def _flag(name: str) -> str:
+  return "--" + name.replace("_", "-")
+
+
+def _parse_bool(text: str) -> bool:
+  low = text.lower()
+  if low in ("1", "true", "yes", "on"):
+    return True
+  if low in ("0", "false", "no", "off"):
+    return False
+  raise argparse.ArgumentTypeError(f"expected a boolean (true/false), got {text!r}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+  parser = argparse.ArgumentParser(
+      prog="python -m cfjax.train",
+      description="Train a ChunkFlow policy: expert demonstrations -> BC with seam and "
+      "continuity losses -> AWAC fine-tuning -> evaluation of ChunkFlow and the baselines.",
+      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+  base = TrainConfig()
+  for field in dataclasses.fields(TrainConfig):
+    default = getattr(base, field.name)
+    preset_values = {p: PRESETS[p][field.name] for p in PRESETS_ORDER
+                     if field.name in PRESETS[p]}
+    text = field.metadata["help"]
+    if preset_values:
+      text += " [presets: " + ", ".join(f"{p}={v}" for p, v in preset_values.items()) + "]"
+    kwargs: dict[str, Any] = dict(help=text, default=default, dest=field.name)
+    if field.type in ("bool", bool):
+      kwargs.update(type=_parse_bool, nargs="?", const=True)
+    elif field.name == "preset":
+      kwargs.update(choices=PRESETS_ORDER)
+    else:
+      kwargs.update(type={"int": int, "float": float, "str": str}.get(field.type, str))
+    parser.add_argument(_flag(field.name), **kwargs)
+  return parser
+
+
+def config_from_args(argv: Sequence[str] | None = None) -> TrainConfig:
+  """Defaults <- preset <- the flags given on the command line."""
+  parser = build_parser()
+  args = parser.parse_args(argv)
+  given = {f.name for f in dataclasses.fields(TrainConfig)
+           if any(a == _flag(f.name) or a.startswith(_flag(f.name) + "=")
+                  for a in (argv if argv is not None else sys.argv[1:]))}
+  values = dict(PRESETS[args.preset])
+  values.update({k: v for k, v in vars(args).items() if k in given or k not in values})
+  try:
+    return TrainConfig(**values)
+  except ValueError as e:
+    parser.error(str(e))
+    raise  # unreachable
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  config = config_from_args(argv)
+  try:
+    result = train(config)
+  except (NonFiniteLossError, ckpt.CheckpointMismatchError, ckpt.CheckpointCorruptError,
+          data_lib.DemoFormatError, RunFolderError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  print(f"report: {result['report']}")
+  return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# The run.
+
+
+class NonFiniteLossError(RuntimeError):
+  """A loss went NaN/inf; the run stops and the last good checkpoint stays."""
+
+
+class RunFolderError(ValueError):
+  """The run folder does not fit the request (exists without --resume, missing for --resume)."""
+
+
+def train(config: TrainConfig) -> dict:
+  """Runs the whole pipeline; returns ``{"run_dir", "report", "results", ...}``."""
+  # Imported here so `--help` and config errors answer without building MJX models.
+  from cfjax import pipeline  # pylint: disable=import-outside-toplevel
+  return pipeline.run(config)
+
+
+if __name__ == "__main__":
+  sys.exit(main())
