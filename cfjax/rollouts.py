@@ -190,12 +190,15 @@ class RolloutFn:
 
   def _query(self, params, carry: _Carry, t, key):
     """Queries the policy at step t (batched) and hands the chunk to the executors."""
-    state = carry.env_state
-    obs = state.obs
-    instruction = state.info["instruction"]
-    mean, log_std = self.policy.apply(params, obs, carry.history, carry.history_mask,
-                                      instruction)
-    B, A = obs.shape[0], carry.prev_action.shape[-1]
+    exec_state, outs = self._query_arrays(
+        params, carry.exec_state, carry.env_state.obs, carry.env_state.info["instruction"],
+        carry.history, carry.history_mask, t, key)
+    return carry.replace(exec_state=exec_state), outs
+
+  def _query_arrays(self, params, exec_state, obs, instruction, history, history_mask, t, key):
+    """``-> (exec_state, (chunk [B, L, A], history [B, p, A], history_mask [B, p]))``."""
+    mean, log_std = self.policy.apply(params, obs, history, history_mask, instruction)
+    B, A = obs.shape[0], self.env.action_size
     if tuple(mean.shape) != (B, self.spec.L, A):
       raise ValueError(f"policy.apply returned a chunk mean of shape {tuple(mean.shape)}; the "
                        f"executor's spec needs [B={B}, L={self.spec.L}, A={A}]")
@@ -206,8 +209,8 @@ class RolloutFn:
       noise = jax.vmap(lambda k: jax.random.normal(k, mean.shape[1:], mean.dtype))(
           jax.random.split(key_chunk, B))
       chunk = mean + jnp.exp(log_std) * noise
-    exec_state = jax.vmap(self.executor.update)(carry.exec_state, chunk)
-    return carry.replace(exec_state=exec_state), (chunk, carry.history, carry.history_mask)
+    exec_state = jax.vmap(self.executor.update)(exec_state, chunk.astype(history.dtype))
+    return exec_state, (chunk.astype(history.dtype), history, history_mask)
 
   def _act_and_step(self, carry: _Carry, t, key):
     """Executes one control step (batched); returns the new carry and the step's outputs."""
@@ -258,19 +261,25 @@ class RolloutFn:
 
     def body(state, t):
       carry, buffers = state
-
-      def replan(operand):
-        carry, buffers = operand
-        carry, outs = self._query(params, carry, t, key)
-        k = t // P
-        buffers = tuple(jax.lax.dynamic_update_index_in_dim(buf, x, k, 0)
-                        for buf, x in zip(buffers, outs))
-        return carry, buffers
-
+      k = t // P
       if P == 1:  # every step queries (temporal_ensemble): no branch needed
-        carry, buffers = replan((carry, buffers))
+        carry, outs = self._query(params, carry, t, key)
       else:
-        carry, buffers = jax.lax.cond(t % P == 0, replan, lambda op: op, (carry, buffers))
+        # Only the executor state and this period's record pass through the cond; the
+        # [K, ...] buffers stay outside it and are written in place every step (with the
+        # slot's current value on non-query steps), so no branch copies them.
+        current = tuple(jax.lax.dynamic_index_in_dim(buf, k, 0, keepdims=False)
+                        for buf in buffers)
+        # The env state stays outside the cond too: only what the query reads or writes.
+        query = lambda ex, obs, ins, h, hm, _: self._query_arrays(  # noqa: E731
+            params, ex, obs, ins, h, hm, t, key)
+        exec_state, outs = jax.lax.cond(
+            t % P == 0, query, lambda ex, obs, ins, h, hm, cur: (ex, cur),
+            carry.exec_state, carry.env_state.obs, carry.env_state.info["instruction"],
+            carry.history, carry.history_mask, current)
+        carry = carry.replace(exec_state=exec_state)
+      buffers = tuple(jax.lax.dynamic_update_index_in_dim(buf, x, k, 0)
+                      for buf, x in zip(buffers, outs))
       carry, out = self._act_and_step(carry, t, key)
       return (carry, buffers), out
 

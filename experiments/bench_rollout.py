@@ -1,0 +1,263 @@
+"""Rollout throughput and ARL benchmark (the guard on the rollout's loop structure).
+
+For each batch size B it measures, in one run on one machine:
+
+* raw env stepping: ``vmap(env.step)`` with a fixed action sequence in one flat ``lax.scan``
+  (``cfjax.rollouts.raw_env_rollout``), env steps/s = B * T / wall;
+* the full rollout (policy + executor + env; ``cfjax.make_rollout``) for each loop structure
+  asked for, env steps/s and the ratio rollout / raw (1.0 = the policy and executor are free);
+* ARL (``cfjax.metrics.arl``): wall time of the jitted policy call per executed action, at
+  batch 1 (deployment latency) and at batch B (the latency every stream sees in the batched
+  rollout; divide by B for the amortised compute).
+
+Prints a Markdown table and writes JSON naming the machine. Usable unchanged on a GPU
+(``--batch-sizes 1,1024,4096,16384,65536``).
+
+  python experiments/bench_rollout.py                       # CPU defaults: B = 1, 1024, 4096
+  python experiments/bench_rollout.py --loops flat,unrolled --horizon 20 --batch-sizes 256
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import cfjax  # noqa: E402  (XLA flags before jax)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from flax import struct  # noqa: E402
+
+from cfjax import chunking, evaluation, metrics, networks, rollouts  # noqa: E402
+
+
+def _parse_ints(text):
+  return tuple(int(x) for x in text.split(",") if x.strip())
+
+
+def _timed(fn, *args, repeats):
+  """(compile+first-run seconds, best of ``repeats`` wall seconds)."""
+  start = time.perf_counter()
+  jax.block_until_ready(fn(*args))
+  first = time.perf_counter() - start
+  best = float("inf")
+  for _ in range(repeats):
+    start = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    best = min(best, time.perf_counter() - start)
+  return first, best
+
+
+def machine_info():
+  dev = jax.devices()[0]
+  return {"node": platform.node(), "platform": dev.platform,
+          "device_kind": getattr(dev, "device_kind", str(dev)),
+          "num_devices": jax.device_count(), "cpu_count": os.cpu_count(),
+          "processor": platform.processor() or platform.machine(),
+          "jax": jax.__version__, "python": platform.python_version(),
+          "xla_flags": os.environ.get("XLA_FLAGS", "")}
+
+
+class NestedRollout(rollouts.RolloutFn):
+  """Profiling only: a scan over query periods with a NESTED ``lax.scan`` over the period's
+  steps (the structure DESIGN.md §5 warns about; not offered by ``make_rollout``)."""
+
+  def _unrolled(self, params, carry, key):
+    P, T = self.query_period, self.horizon
+    if T % P:
+      raise ValueError(f"--loops nested needs horizon % query_period == 0, got T={T}, P={P}")
+
+    def period(carry, k):
+      t0 = k * P
+      carry, q = self._query(params, carry, t0, key)
+      carry, steps = jax.lax.scan(lambda c, i: self._act_and_step(c, t0 + i, key), carry,
+                                  jnp.arange(P, dtype=jnp.int32))
+      return carry, (q, steps)
+
+    carry, (q, s) = jax.lax.scan(period, carry, jnp.arange(T // P, dtype=jnp.int32))
+    return carry, q, jax.tree.map(lambda x: x.reshape((T,) + x.shape[2:]), s)
+
+
+@struct.dataclass
+class _PMState:
+  pipeline_state: jax.Array
+  obs: jax.Array
+  reward: jax.Array
+  done: jax.Array
+  metrics: dict
+  info: dict
+
+
+class PointMass:
+  """Cheap analytic env (A-dim double integrator to a random target) that exposes the
+  rollout's own overhead (policy, executor, loop) where MJX physics would hide it."""
+
+  action_size = 7
+  observation_size = 21
+  control_hz = 10.0
+  horizon = 50
+  instruction_length = 4
+  vocab = ("<pad>", "reach")
+
+  def reset(self, rng):
+    target = jax.random.uniform(rng, (self.action_size,), minval=-1.0, maxval=1.0)
+    x = jnp.zeros((2, self.action_size))
+    info = {"instruction": jnp.asarray([1, 0, 0, 0], jnp.int32), "success": jnp.zeros(()),
+            "step": jnp.zeros((), jnp.int32), "target": target}
+    return _PMState(pipeline_state=x, obs=self._obs(x, target), reward=jnp.zeros(()),
+                    done=jnp.zeros(()), metrics={"dist": jnp.linalg.norm(target)},
+                    info=info)
+
+  @staticmethod
+  def _obs(x, target):
+    return jnp.concatenate([x[0], x[1], target - x[0]])
+
+  def step(self, state, action):
+    pos, vel = state.pipeline_state
+    vel = 0.9 * vel + 0.1 * jnp.clip(action, -1.0, 1.0)
+    pos = pos + 0.1 * vel
+    target = state.info["target"]
+    dist = jnp.linalg.norm(target - pos)
+    success = jnp.maximum(state.info["success"], (dist < 0.05).astype(jnp.float32))
+    step = state.info["step"] + 1
+    info = dict(state.info, success=success, step=step)
+    x = jnp.stack([pos, vel])
+    return _PMState(pipeline_state=x, obs=self._obs(x, target), reward=-dist,
+                    done=(step >= self.horizon).astype(jnp.float32), metrics={"dist": dist},
+                    info=info)
+
+
+def make_env(name):
+  if name == "pointmass":
+    return PointMass()
+  import envs  # pylint: disable=import-outside-toplevel
+  return envs.make(name)
+
+
+def run(args):
+  env = make_env(args.env)
+  horizon = args.horizon or env.horizon
+  spec = chunking.ChunkSpec(L=args.L, O=args.O, d=args.d)
+  executor = chunking.make_executor(args.executor, spec)
+  config = networks.NetworkConfig(L=args.L, p=args.p, hidden_sizes=_parse_ints(args.hidden),
+                                  trunk=args.trunk)
+  policy = networks.make_policy(config, env.observation_size, env.action_size, env.vocab)
+  params = policy.init(jax.random.PRNGKey(0))
+  raw_fn = rollouts.raw_env_rollout(env, horizon)
+  loops = tuple(x for x in args.loops.split(",") if x)
+  rollout_fns = {}
+  for loop in loops:
+    if loop == "nested":
+      rollout_fns[loop] = NestedRollout(env, policy, executor, horizon=horizon,
+                                        history_len=args.p, loop="unrolled")
+    else:
+      rollout_fns[loop] = rollouts.make_rollout(env, policy, executor, horizon=horizon,
+                                                history_len=args.p, loop=loop)
+  arl_spec = evaluation.metrics_spec(executor)
+  policy_call = jax.jit(policy.apply)
+
+  def arl_at(batch):
+    obs = jnp.zeros((batch, env.observation_size))
+    hist = jnp.zeros((batch, args.p, env.action_size))
+    mask = jnp.ones((batch, args.p))
+    tokens = jnp.ones((batch, env.instruction_length), jnp.int32)
+    times = metrics.time_policy_calls(policy_call, (params, obs, hist, mask, tokens),
+                                      n=args.arl_calls, warmup=2)
+    return metrics.arl(times, arl_spec)
+
+  arl_batch1 = arl_at(1)
+  rows = []
+  for batch in _parse_ints(args.batch_sizes):
+    reset_keys = jax.random.split(jax.random.PRNGKey(1), batch)
+    t = jnp.arange(horizon, dtype=jnp.float32)[:, None, None]
+    actions = 0.3 * jnp.sin(0.2 * t + jnp.arange(env.action_size)[None, None, :]) \
+        * jnp.ones((horizon, batch, env.action_size))
+    raw_compile, raw_wall = _timed(raw_fn, reset_keys, actions, repeats=args.repeats)
+    raw_sps = batch * horizon / raw_wall
+    row = {"batch": batch, "horizon": horizon, "raw_steps_per_s": raw_sps,
+           "raw_compile_s": raw_compile, "raw_wall_s": raw_wall}
+    for loop, fn in rollout_fns.items():
+      key = jax.random.PRNGKey(2)
+      compile_s, wall = _timed(lambda p, k, r: fn(p, k, reset_keys=r), params, key,
+                               reset_keys, repeats=args.repeats)
+      sps = batch * horizon / wall
+      row[f"{loop}_steps_per_s"] = sps
+      row[f"{loop}_ratio"] = sps / raw_sps
+      row[f"{loop}_compile_s"] = compile_s
+      row[f"{loop}_wall_s"] = wall
+    row["arl_batch1_ms"] = 1e3 * arl_batch1
+    row["arl_batchB_ms"] = 1e3 * (arl_batch1 if batch == 1 else arl_at(batch))
+    rows.append(row)
+    print(f"B={batch}: " + ", ".join(f"{k}={v:.4g}" for k, v in row.items()
+                                     if isinstance(v, float)), flush=True)
+  return {"machine": machine_info(),
+          "setup": {"env": args.env, "executor": executor.config(), "horizon": horizon,
+                    "policy": config.to_dict(),
+                    "param_count": networks.param_count(params),
+                    "repeats": args.repeats, "arl_calls": args.arl_calls, "loops": loops},
+          "rows": rows}
+
+
+def to_markdown(result):
+  loops = result["setup"]["loops"]
+  head = ["B", "raw env steps/s"]
+  for loop in loops:
+    head += [f"{loop} steps/s", f"{loop} / raw", f"{loop} compile s"]
+  head += ["ARL B=1 (ms)", "ARL B (ms)"]
+  lines = ["| " + " | ".join(head) + " |", "|" + "---:|" * len(head)]
+  for r in result["rows"]:
+    cells = [str(r["batch"]), f"{r['raw_steps_per_s']:.4g}"]
+    for loop in loops:
+      cells += [f"{r[f'{loop}_steps_per_s']:.4g}", f"{r[f'{loop}_ratio']:.3f}",
+                f"{r[f'{loop}_compile_s']:.1f}"]
+    cells += [f"{r['arl_batch1_ms']:.4f}", f"{r['arl_batchB_ms']:.4f}"]
+    lines.append("| " + " | ".join(cells) + " |")
+  m = result["machine"]
+  s = result["setup"]
+  lines.append("")
+  lines.append(f"Machine: {m['device_kind']} ({m['platform']}, {m['cpu_count']} CPUs, "
+               f"node {m['node']}); env {s['env']}, executor {s['executor']}, T={s['horizon']}, "
+               f"policy {s['policy']['trunk']} {s['policy']['hidden_sizes']} "
+               f"({s['param_count']} params).")
+  return "\n".join(lines)
+
+
+def main(argv=None):
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument("--env", default="arm_reach",
+                      help="an envs.make name, or 'pointmass' (analytic, loop overhead only)")
+  parser.add_argument("--executor", default="blend", choices=chunking.EXECUTOR_NAMES)
+  parser.add_argument("--L", type=int, default=10)
+  parser.add_argument("--O", type=int, default=8)
+  parser.add_argument("--d", type=int, default=0)
+  parser.add_argument("--p", type=int, default=4)
+  parser.add_argument("--hidden", default="256,256")
+  parser.add_argument("--trunk", default="mlp", choices=("mlp", "transformer"))
+  parser.add_argument("--horizon", type=int, default=0, help="control steps (0: env.horizon)")
+  parser.add_argument("--batch-sizes", default="1,1024,4096")
+  parser.add_argument("--loops", default="flat", help="comma list of " + str(rollouts.LOOPS) + " and 'nested' (profiling only)")
+  parser.add_argument("--repeats", type=int, default=2)
+  parser.add_argument("--arl-calls", type=int, default=50)
+  parser.add_argument("--out", default="", help="JSON path (default: experiments/results/"
+                      "bench_rollout_<platform>.json)")
+  args = parser.parse_args(argv)
+  result = run(args)
+  md = to_markdown(result)
+  print(md)
+  out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
+                                 f"bench_rollout_{result['machine']['platform']}.json")
+  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+  result["markdown"] = md
+  with open(out, "w", encoding="utf-8") as f:
+    json.dump(result, f, indent=2)
+  print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+  main()
