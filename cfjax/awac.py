@@ -405,8 +405,8 @@ def make_awac_update(policy, critics, spec: ChunkSpec, config: AWACConfig):
         policy=policy, critics=critics, spec=spec, config=config)
     a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt, state.params)
     params = optax.apply_updates(state.params, a_updates)
-    metrics = {**c_metrics, **a_metrics, "awac/actor_grad_norm": optax.global_norm(a_grads),
-               "critic/grad_norm": optax.global_norm(c_grads)}
+    metrics = {**c_metrics, **a_metrics, "awac/actor_grad_norm": optax.tree.norm(a_grads),
+               "critic/grad_norm": optax.tree.norm(c_grads)}
     return state.replace(params=params, actor_opt=actor_opt_state, critic_params=critic_params,
                          target_q_params=target_q, critic_opt=critic_opt_state,
                          step=state.step + 1), metrics

@@ -200,7 +200,7 @@ def make_bc_update(policy, spec: ChunkSpec, config: BCConfig):
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     ema_params = optax.incremental_update(params, state.ema_params, 1.0 - config.ema_decay)
-    metrics["bc/grad_norm"] = optax.global_norm(grads)
+    metrics["bc/grad_norm"] = optax.tree.norm(grads)
     return BCState(params=params, ema_params=ema_params, opt_state=opt_state,
                    step=state.step + 1), metrics
 

@@ -1,0 +1,121 @@
+"""AWAC stage: episode layout, decision-state histories, replay ring, samplers, one update."""
+
+import cfjax  # noqa: F401
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cfjax import awac, data, networks
+from cfjax.chunking import ChunkSpec
+
+SPEC = ChunkSpec(4, 2)  # S = 2
+T, OBS, A = 8, 3, 2
+
+
+def _episodes(num=3, lengths=(8, 5, 3), success=(True, False, True)):
+  # a_t = (t, 10 n) and o_t = (t, n, 0) identify every entry's time and episode.
+  t = np.arange(T, dtype=np.float32)
+  n = np.arange(num, dtype=np.float32)
+  actions = np.stack(np.broadcast_arrays(t[None, :], 10 * n[:, None]), -1).astype(np.float32)
+  obs = np.stack(np.broadcast_arrays(t[None, :], n[:, None], 0 * t[None, :]), -1)
+  length = np.asarray(lengths, np.int32)
+  valid = (np.arange(T)[None] < length[:, None])[..., None]
+  final = np.stack([length.astype(np.float32), n, 0 * n], -1)
+  demos = data.make_demo_set((obs * valid).astype(np.float32), (actions * valid).astype(np.float32),
+                             np.ones((num, 1), np.int32), length, np.asarray(success),
+                             final_obs=final.astype(np.float32), env_name="toy")
+  return awac.episodes_from_demos(demos)
+
+
+def test_episodes_from_demos_rewards_and_final_obs():
+  ep = _episodes()
+  # Reward 1 and terminal on the last valid step of the successful episodes 0 and 2 only.
+  np.testing.assert_array_equal(ep.rewards[0], [0, 0, 0, 0, 0, 0, 0, 1])
+  np.testing.assert_array_equal(ep.rewards[1], np.zeros(T))
+  np.testing.assert_array_equal(ep.rewards[2], [0, 0, 1, 0, 0, 0, 0, 0])
+  np.testing.assert_array_equal(ep.terminal, ep.rewards)
+  # o_{length} is the final observation: (length, n, 0).
+  np.testing.assert_array_equal(ep.obs[1, 5], [5, 1, 0])
+  np.testing.assert_array_equal(ep.obs[0, 8], [8, 0, 0])
+
+
+def test_chunk_history_by_hand():
+  actions = jnp.arange(1.0, 9.0)[:, None]  # a_t = t + 1
+  hist, mask = awac.chunk_history(actions, jnp.asarray(2), 4)
+  # times -2, -1 (padding), 0, 1 -> values 0, 0, 1, 2
+  np.testing.assert_array_equal(hist[:, 0], [0, 0, 1, 2])
+  np.testing.assert_array_equal(mask, [0, 0, 1, 1])
+
+
+def test_transition_decision_states():
+  ep = _episodes()
+  tr = jax.jit(awac._transition, static_argnums=(3, 4))(ep, 0, 5, SPEC, 3)  # pylint: disable=protected-access
+  # t = 5 belongs to chunk t_k = 4 (position 1); its history is a_1..a_3.
+  assert int(tr.position) == 1
+  np.testing.assert_array_equal(tr.history[:, 0], [1, 2, 3])
+  np.testing.assert_array_equal(tr.obs, [5, 0, 0])
+  # s_{t+1} at t = 6 starts chunk t_k = 6: history a_3..a_5.
+  np.testing.assert_array_equal(tr.next_history[:, 0], [3, 4, 5])
+  np.testing.assert_array_equal(tr.next_obs, [6, 0, 0])
+  assert float(tr.mask) == 1.0
+
+
+def test_samplers_stay_inside_valid_steps():
+  ep = _episodes()
+  tr = jax.jit(awac.sample_transitions, static_argnums=(3, 4, 5))(
+      jax.random.PRNGKey(0), ep, 3, 256, SPEC, 2)
+  n = np.asarray(tr.obs[:, 1]).astype(int)
+  t = np.asarray(tr.obs[:, 0]).astype(int)
+  assert np.all(t < np.asarray(ep.length)[n])
+  assert np.all(np.asarray(tr.mask) == 1)
+  # Only the first `count` episodes are drawn.
+  tr2 = awac.sample_transitions(jax.random.PRNGKey(1), ep, 1, 64, SPEC, 2)
+  assert np.all(np.asarray(tr2.obs[:, 1]) == 0)
+  batch, step_obs = jax.jit(awac.sample_chunk_windows, static_argnums=(3, 4, 5))(
+      jax.random.PRNGKey(2), ep, 3, 256, SPEC, 2)
+  t_k = np.asarray(batch.obs[:, 1, 0]).astype(int)
+  n = np.asarray(batch.obs[:, 1, 1]).astype(int)
+  assert np.all(t_k % SPEC.S == 0) and np.all(t_k >= SPEC.S)
+  assert np.all(t_k < np.asarray(ep.length)[n])
+  # Window k-1 starts S earlier; the step observations run o_{t_k} .. o_{t_k+L-1}.
+  np.testing.assert_array_equal(batch.obs[:, 0, 0], t_k - SPEC.S)
+  np.testing.assert_array_equal(step_obs[:, 0, 0], t_k)
+
+
+def test_replay_ring_wraps():
+  ep = _episodes()
+  replay = awac.init_replay(4, ep)
+  replay = awac.add_episodes(replay, ep)  # slots 0, 1, 2
+  replay = awac.add_episodes(replay, ep)  # slots 3, 0, 1
+  assert int(replay.count) == 4 and int(replay.cursor) == 2
+  np.testing.assert_array_equal(replay.episodes.length, [5, 3, 3, 8])
+  with pytest.raises(ValueError, match="capacity"):
+    awac.init_replay(0, ep)
+
+
+def test_awac_update_runs_and_improves_critic():
+  ep = _episodes()
+  config_net = networks.NetworkConfig(L=SPEC.L, p=2, hidden_sizes=(32, 32))
+  policy = networks.make_policy(config_net, OBS, A, 2)
+  critics = networks.make_critics(config_net, OBS, A, 2)
+  config = awac.AWACConfig(batch_size=32, updates_per_call=30, critic_lr=3e-3)
+  state = awac.init_awac_state(critics, policy.init(jax.random.PRNGKey(0)),
+                               jax.random.PRNGKey(1), config)
+  replay = awac.add_episodes(awac.init_replay(8, ep), ep)
+  update = awac.make_awac_update(policy, critics, SPEC, config)
+  losses = []
+  for i in range(4):
+    state, metrics = update(state, ep, replay, jax.random.PRNGKey(i))
+    assert all(np.isfinite(float(v)) for v in metrics.values()), metrics
+    assert 1.0 <= float(metrics["awac/weight_mean"]) <= config.loss.w_max
+    losses.append(float(metrics["critic/q_loss"]))
+  assert int(state.step) == 120
+  assert losses[-1] < losses[0], losses
+
+
+@pytest.mark.parametrize("bad", [dict(batch_size=0), dict(polyak=0.0), dict(demo_fraction=1.5),
+                                 dict(actor_lr=-1.0)])
+def test_awac_config_rejects_bad_values(bad):
+  with pytest.raises(ValueError, match=next(iter(bad))):
+    awac.AWACConfig(**bad)
