@@ -1,0 +1,167 @@
+"""End to end: `python -m cfjax.train` smoke run, resume after a kill, refusals, CLI errors.
+
+The smoke run uses ``arm_reach`` (the cheapest env with an expert; its distance measure moves in
+a run this short) with the ``smoke`` preset and two executors, so the whole file stays within
+a few minutes on a 2-core CPU.
+"""
+
+import json
+import pathlib
+
+import cfjax  # noqa: F401
+import jax
+import numpy as np
+import pytest
+
+import envs
+from cfjax import bc as bc_lib
+from cfjax import checkpoint as ckpt
+from cfjax import evaluation, networks, pipeline, train
+
+SMOKE = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none"]
+
+
+def _config(out, *extra):
+  return train.config_from_args([*SMOKE, f"--out={out}", *extra])
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+  out = tmp_path_factory.mktemp("smoke") / "run"
+  return train.train(_config(out))
+
+
+def test_smoke_run_beats_untrained_policy(smoke_run):
+  config = smoke_run["config"]
+  env = envs.make(config.env)
+  policy = networks.make_policy(train.network_config(config), env.observation_size,
+                                env.action_size, env.vocab)
+  untrained = policy.init(jax.random.PRNGKey(123))
+  executors = train.executors(config, ["chunkflow"])
+  baseline = evaluation.evaluate(env, policy, untrained, executors=executors,
+                                 num_envs=config.eval_envs,
+                                 seed=config.seed + train.EVAL_SEED_OFFSET).table["chunkflow"]
+  trained = smoke_run["results"]["chunkflow"]
+  # Final fingertip-to-target distance on the same held-out resets: the trained policy ends
+  # closer (an untrained one wanders around the start pose).
+  assert trained["final/tcp_to_target"] < 0.8 * baseline["final/tcp_to_target"], (
+      trained, baseline)
+  for row in smoke_run["results"].values():
+    assert all(np.isfinite(v) for k, v in row.items() if k not in ("bjump", "bratio",
+                                                                     "bratio_step"))
+
+
+def test_smoke_run_folder(smoke_run):
+  run_dir = pathlib.Path(smoke_run["run_dir"])
+  for name in ("config.json", "demos.hdf5", "metrics.jsonl", "report.md", "results.json",
+               "psd.png", "trace.png"):
+    assert (run_dir / name).is_file(), name
+  assert any((run_dir / "tb").iterdir())
+  report = (run_dir / "report.md").read_text()
+  for header in ("Success", "MSD-Δa", "MSD-Δ²a", "MSD-Δ³a", "Bjump", "Bratio", "HF_ratio",
+                 "TV-L1", "ARL (ms)", "chunkflow", "none (O=0)", "BC only"):
+    assert header in report, header
+  with ckpt.open_run_checkpoints(run_dir, create=False) as manager:
+    assert ckpt.latest(manager, "bc_final")[0] == 300
+    assert ckpt.latest(manager, "awac_final")[0] == 1
+  records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+  assert [r["step"] for r in records if r["stage"] == "bc"] == list(range(50, 301, 50))
+  stored = json.loads((run_dir / "config.json").read_text())
+  assert stored["bc_steps"] == 300 and stored["env"] == "arm_reach"
+
+
+class _Killed(Exception):
+  pass
+
+
+def test_killed_run_resumes_from_its_last_checkpoint(smoke_run, tmp_path, monkeypatch):
+  out = tmp_path / "run"
+  # Reuse the smoke run's demonstrations (the expert is tested elsewhere).
+  extra = [f"--demos={pathlib.Path(smoke_run['run_dir']) / 'demos.hdf5'}", "--awac-iters=0",
+           "--eval-executors=chunkflow"]
+  real_save = ckpt.save
+
+  def save_then_die(manager, step, *, stage, **kw):
+    path = real_save(manager, step, stage=stage, **kw)
+    if stage == "bc" and step == 150:
+      raise _Killed(f"killed after saving {stage} {step}")
+    return path
+
+  monkeypatch.setattr(pipeline.ckpt, "save", save_then_die)
+  with pytest.raises(_Killed):
+    train.train(_config(out, *extra))
+  monkeypatch.setattr(pipeline.ckpt, "save", real_save)
+  # Restarting without --resume refuses to overwrite the run.
+  with pytest.raises(train.RunFolderError, match="--resume"):
+    train.train(_config(out, *extra))
+  result = train.train(_config(out, *extra, "--resume"))
+  records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+  bc_steps = [r["step"] for r in records if r["stage"] == "bc"]
+  assert bc_steps == [50, 100, 150, 200, 250, 300], bc_steps  # continued, not restarted
+  with ckpt.open_run_checkpoints(out, create=False) as manager:
+    assert ckpt.latest(manager, "bc_final")[0] == 300
+  assert np.isfinite(result["results"]["chunkflow"]["success"])
+
+  # A checkpoint written for another chunk geometry is refused with a message naming it.
+  config_path = out / "config.json"
+  stored = json.loads(config_path.read_text())
+  stored["overlap"] = 6
+  config_path.write_text(json.dumps(stored))
+  with pytest.raises(ckpt.CheckpointMismatchError, match="chunk.O"):
+    train.train(_config(out, "--resume"))
+
+
+def test_non_finite_loss_stops_and_keeps_last_checkpoint(smoke_run, tmp_path, monkeypatch):
+  out = tmp_path / "run"
+  real_make = bc_lib.make_bc_update
+
+  def poisoned_make(*args, **kwargs):
+    update = real_make(*args, **kwargs)
+
+    def poisoned(state, demos, key):
+      state, metrics = update(state, demos, key)
+      if int(state.step) >= 100:
+        metrics = dict(metrics, **{"bc/loss": float("nan")})
+      return state, metrics
+
+    return poisoned
+
+  monkeypatch.setattr(pipeline.bc_lib, "make_bc_update", poisoned_make)
+  demos = pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5"
+  with pytest.raises(train.NonFiniteLossError, match=r"stage bc at step 100.*bc step 50"):
+    train.train(_config(out, f"--demos={demos}", "--ckpt-every=50"))
+  with ckpt.open_run_checkpoints(out, create=False) as manager:
+    assert ckpt.latest(manager)[0] == 50
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--overlap=10"], "O must satisfy 0 <= O < L=10"),
+    (["--delay=3"], "d must satisfy"),
+    (["--preset=huge"], "invalid choice: 'huge'"),
+    (["--bc-steps=0"], "--bc-steps must be an int >= 1"),
+    (["--hidden=64,x"], "--hidden must be comma-separated"),
+    (["--eval-executors=chunkflow,magic"], "--eval-executors must list"),
+    (["--lambda-b=-1"], "lambda_b"),
+    (["--no-such-flag"], "unrecognized arguments"),
+])
+def test_cli_rejects_bad_flags(argv, message, capsys):
+  with pytest.raises(SystemExit) as exit_info:
+    train.main(argv)
+  assert exit_info.value.code == 2
+  assert message in capsys.readouterr().err
+
+
+def test_cli_resume_without_run_is_an_error(tmp_path, capsys):
+  assert train.main(["--env=arm_reach", f"--out={tmp_path / 'nothing'}", "--resume"]) == 2
+  assert "no run to resume" in capsys.readouterr().err
+
+
+def test_help_documents_every_flag(capsys):
+  with pytest.raises(SystemExit):
+    train.main(["--help"])
+  text = capsys.readouterr().out
+  for flag in ("--env", "--seed", "--num-envs", "--chunk-len", "--overlap", "--delay",
+               "--lambda-tv", "--lambda-d2", "--lambda-b", "--lambda-prior", "--history-len",
+               "--bc-steps", "--awac-iters", "--preset", "--resume", "--out"):
+    assert flag in text, flag
+  assert "default:" in text
