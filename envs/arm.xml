@@ -13,7 +13,8 @@
   Bodies carry gravcomp="1" (ideal gravity compensation, as a torque-controlled arm would
   have), so the joint position servos track their targets without static sag.
 -->
-<mujoco>
+<mujoco model="arm">
+  <compiler angle="radian" autolimits="true"/>
   <default>
     <geom contype="0" conaffinity="0" density="800"/>
     <default class="arm">

@@ -429,5 +429,5 @@ class ArmInsert(common.ArmEnv):
     grip = jnp.where(phase == 2, -1.0 + 2.0 * s, grip)
     grip = jnp.where(phase == 7, 1.0 - 2.0 * s, grip)
 
-    q = self._ik(d, d.ctrl[idx.arm_ctrl], pos, mat)
+    q = self._ik(d.ctrl[idx.arm_ctrl], pos, mat)
     return self._q_to_action(q, grip)

@@ -206,6 +206,6 @@ class ArmReach(common.ArmEnv):
     moving = (s > 0) & (s < 1)
     pos = pos + moving * cfg.expert_noise * jax.random.normal(key, (3,))
     mat = common.top_down(jnp.arctan2(pos[1], pos[0]))
-    q = self._ik(d, d.ctrl[idx.arm_ctrl], pos, mat)
+    q = self._ik(d.ctrl[idx.arm_ctrl], pos, mat)
     return self._q_to_action(q, -1.0)
 

@@ -284,38 +284,59 @@ def ik_numpy(m: mujoco.MjModel, idx: ArmIndex, pos, mat, q0, iters: int = 200,
 
 def make_ik(mx, idx: ArmIndex, iterations: int = 6, damping: float = 1e-2,
             rot_weight: float = 0.2):
-  """Returns ``ik(d, q_init [6], pos [3], mat [3, 3]) -> q [6]`` on MJX kinematics.
+  """Returns ``(ik, tcp_pose, tcp_jacobian)``: damped least-squares IK on MJX kinematics.
 
-  Gauss-Newton with Levenberg damping on the residual ``r(q) = [p(q) - pos;
-  w * vee(mat^T R(q) - R(q)^T mat) / 2]`` (w = ``rot_weight`` metres per radian), with the
-  6x6 Jacobian ``jax.jacfwd(r)`` through ``mjx.kinematics``; clipped to the joint limits after
-  every iteration. ``d`` is any mjx.Data of the model (only its qpos outside the arm is read).
+  ``ik(q_init [6], pos [3], mat [3, 3]) -> q [6]`` runs ``iterations`` steps of
+  ``dq = J^T (J J^T + damping^2 I)^-1 e`` on the weighted 6-D tcp pose error
+  ``e = [pos - p(q); rot_weight * 0.5 * sum_i R(q)_i x mat_i]`` (``rot_weight`` metres per
+  radian), clipped to the joint limits after every step.
+  ``tcp_pose(q) -> (p [3], R [3, 3])``; ``tcp_jacobian(q) -> (p, R, J [6, 6])`` with
+  ``J = [J_p; J_r]`` (unweighted) from ``mjx.kinematics``' joint axes and anchors,
+  ``J_p[:, j] = axis_j x (p - anchor_j)``, ``J_r[:, j] = axis_j``: what ``mj_jacSite``
+  computes for hinge joints in a serial chain (tested against it).
+
+  Why not ``jax.jacfwd`` through ``mjx.kinematics``: same Jacobian, but it compiles ~2.5x
+  slower on XLA:CPU (29 s vs 11 s for a batched Jacobian on the shared 2-core CPU), a cost
+  every expert-using test and demo script would pay; at run time both are ~0.5 ms / 8 envs.
+
+  ``mx`` is the MJX model of the arm alone (``arm.xml``; the tasks keep the arm's joints first
+  and its base at the origin, so these kinematics are theirs, and the IK never traces the
+  task's other bodies).
   """
   arm_qpos = jnp.asarray(idx.arm_qpos)
+  arm_jnt = np.arange(NUM_ARM_JOINTS)  # arm.xml: the six arm joints come first
   low, high = jnp.asarray(idx.joint_low), jnp.asarray(idx.joint_high)
+  d0 = mjx.make_data(mx)
+  weight = jnp.array([1.0, 1.0, 1.0, rot_weight, rot_weight, rot_weight])
 
-  def tcp_pose(d, q):
-    dq = mjx.kinematics(mx, d.replace(qpos=d.qpos.at[arm_qpos].set(q)))
-    return dq.site_xpos[idx.tcp_site], dq.site_xmat[idx.tcp_site]
+  def kin(q):
+    return mjx.kinematics(mx, d0.replace(qpos=d0.qpos.at[arm_qpos].set(q)))
 
-  def ik(d, q_init, pos, mat):
+  def tcp_pose(q):
+    d = kin(q)
+    return d.site_xpos[idx.tcp_site], d.site_xmat[idx.tcp_site]
+
+  def tcp_jacobian(q):
+    d = kin(q)
+    p, r = d.site_xpos[idx.tcp_site], d.site_xmat[idx.tcp_site]
+    axis, anchor = d.xaxis[arm_jnt], d.xanchor[arm_jnt]
+    return p, r, jnp.concatenate([jnp.cross(axis, p - anchor).T, axis.T])
+
+  def ik(q_init, pos, mat):
     chex.assert_shape([q_init, pos, mat], [(NUM_ARM_JOINTS,), (3,), (3, 3)])
 
-    def residual(q):
-      p, r = tcp_pose(d, q)
-      e = mat.T @ r
-      rot = 0.5 * jnp.array([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])
-      return jnp.concatenate([p - pos, rot_weight * rot])
-
     def body(_, q):
-      r = residual(q)
-      jac = jax.jacfwd(residual)(q)
-      h = jac.T @ jac + damping**2 * jnp.eye(NUM_ARM_JOINTS)
-      return jnp.clip(q - jnp.linalg.solve(h, jac.T @ r), low, high)
+      p, r, jac = tcp_jacobian(q)
+      rot = 0.5 * (jnp.cross(r[:, 0], mat[:, 0]) + jnp.cross(r[:, 1], mat[:, 1])
+                   + jnp.cross(r[:, 2], mat[:, 2]))
+      e = jnp.concatenate([pos - p, rot]) * weight
+      jac = jac * weight[:, None]
+      dq = jac.T @ jnp.linalg.solve(jac @ jac.T + damping**2 * jnp.eye(6), e)
+      return jnp.clip(q + dq, low, high)
 
     return jax.lax.fori_loop(0, iterations, body, q_init)
 
-  return ik, tcp_pose
+  return ik, tcp_pose, tcp_jacobian
 
 
 # ----------------------------------------------------------------------------- env base
@@ -339,7 +360,13 @@ class ArmEnv(brax_base.Env):
     self._n_substeps = substeps_for(timestep, control_hz)
     self._control_hz = float(control_hz)
     self._horizon = int(horizon)
-    self._ik, self._tcp_pose = make_ik(self._mjx_model, self._idx)
+    arm = mujoco.MjModel.from_xml_path(f"{ASSET_DIR}/arm.xml")
+    arm_idx = arm_index(arm)
+    if not (np.array_equal(arm_idx.arm_qpos, self._idx.arm_qpos)
+            and np.array_equal(arm_idx.arm_qpos, np.arange(NUM_ARM_JOINTS))):
+      raise ValueError("the task model must keep the arm's joints first (qpos[0:6])")
+    self._ik_model, self._ik_index = mjx.put_model(arm, impl="jax"), arm_idx
+    self._ik, self._tcp_pose, _ = make_ik(self._ik_model, arm_idx)
 
   # -- the interface of docs/interfaces.md
   @property
