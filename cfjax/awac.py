@@ -38,6 +38,7 @@ from flax import struct
 
 from cfjax import bc as bc_lib
 from cfjax import data as data_lib
+from cfjax import distributed
 from cfjax import losses
 from cfjax.chunking import ChunkSpec
 
@@ -351,16 +352,23 @@ def actor_loss(params, old_params, critic_params, target_q_params, batch, step_o
   return loss + prior, metrics
 
 
-def make_awac_update(policy, critics, spec: ChunkSpec, config: AWACConfig):
+def make_awac_update(policy, critics, spec: ChunkSpec, config: AWACConfig, mesh=None):
   """Returns jitted ``update(state, demos: Episodes, replay: Replay, key) -> (state, metrics)``.
 
   One call runs ``config.updates_per_call`` (critic, actor) update pairs and averages metrics.
   Batches mix ``demo_fraction`` demonstrations with online episodes (all demonstrations while
   the replay is empty).
+
+  With a ``mesh`` (:func:`cfjax.distributed.make_mesh`) the sampled transition and window
+  batches are constrained along the mesh's data axis and the state stays replicated (data
+  parallelism). Pass the state, demos, replay and key replicated on the mesh
+  (:func:`cfjax.distributed.replicate`). ``config.batch_size`` must divide by the device count.
   """
   actor_opt = bc_lib.make_optimizer(config.actor_lr, config.grad_clip)
   critic_opt = bc_lib.make_optimizer(config.critic_lr, config.grad_clip)
   p = policy.config.p
+  if mesh is not None:
+    distributed.check_batch_size(config.batch_size, mesh, "AWACConfig.batch_size")
   n_demo = int(round(config.batch_size * config.demo_fraction))
   n_online = config.batch_size - n_demo
 
@@ -381,6 +389,8 @@ def make_awac_update(policy, critics, spec: ChunkSpec, config: AWACConfig):
     out = parts[0]
     for part in parts[1:]:
       out = _concat(out, part)
+    if mesh is not None:
+      out = distributed.constrain_batch(out, mesh)
     return out
 
   def transitions(key, ep, count, num):
@@ -414,8 +424,12 @@ def make_awac_update(policy, critics, spec: ChunkSpec, config: AWACConfig):
   def update(state: AWACState, demos: Episodes, replay: Replay, key: jax.Array):
     # π_old: the policy at the start of this call (the KL anchor of one iteration).
     state = state.replace(old_params=jax.tree_util.tree_map(jnp.copy, state.params))
+    if mesh is not None:
+      state = distributed.constrain_replicated(state, mesh)
     keys = jax.random.split(key, config.updates_per_call)
     state, metrics = jax.lax.scan(lambda s, k: one_update(s, k, demos, replay), state, keys)
+    if mesh is not None:
+      state = distributed.constrain_replicated(state, mesh)
     return state, jax.tree_util.tree_map(jnp.mean, metrics)
 
   return jax.jit(update, donate_argnums=(0,))

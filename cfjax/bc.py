@@ -28,6 +28,7 @@ import optax
 from flax import struct
 
 from cfjax import data as data_lib
+from cfjax import distributed
 from cfjax import history as history_lib
 from cfjax import losses
 from cfjax.chunking import ChunkSpec
@@ -182,18 +183,28 @@ def bc_loss(params, ema_params, batch: data_lib.ChunkPairBatch, key: jax.Array, 
   return loss, metrics
 
 
-def make_bc_update(policy, spec: ChunkSpec, config: BCConfig):
+def make_bc_update(policy, spec: ChunkSpec, config: BCConfig, mesh=None):
   """Returns jitted ``update(state, demos, key) -> (state, metrics)``.
 
   ``demos`` is a :class:`cfjax.data.DemoSet` of jax arrays (passed, not baked in); one call
   runs ``config.updates_per_call`` updates and returns the metrics averaged over them.
+
+  With a ``mesh`` (:func:`cfjax.distributed.make_mesh`) each sampled batch is constrained
+  along the mesh's data axis and the state stays replicated, so XLA splits the batch over the
+  devices (data parallelism; gradients are all-reduced by the partitioner). Pass the state,
+  demos and key replicated on the mesh (:func:`cfjax.distributed.replicate`).
+  ``config.batch_size`` must divide by the device count.
   """
   optimizer = make_optimizer(config.learning_rate, config.grad_clip)
   p = policy.config.p
+  if mesh is not None:
+    distributed.check_batch_size(config.batch_size, mesh, "BCConfig.batch_size")
 
   def one_update(state: BCState, key, demos):
     key_batch, key_hist = jax.random.split(key)
     batch = data_lib.sample_chunk_pairs(key_batch, demos, spec, p, config.batch_size)
+    if mesh is not None:
+      batch = distributed.constrain_batch(batch, mesh)
     grad_fn = jax.value_and_grad(bc_loss, has_aux=True)
     (_, metrics), grads = grad_fn(state.params, state.ema_params, batch, key_hist, state.step,
                                   policy=policy, spec=spec, config=config)
@@ -205,8 +216,12 @@ def make_bc_update(policy, spec: ChunkSpec, config: BCConfig):
                    step=state.step + 1), metrics
 
   def update(state: BCState, demos: data_lib.DemoSet, key: jax.Array):
+    if mesh is not None:
+      state = distributed.constrain_replicated(state, mesh)
     keys = jax.random.split(key, config.updates_per_call)
     state, metrics = jax.lax.scan(lambda s, k: one_update(s, k, demos), state, keys)
+    if mesh is not None:
+      state = distributed.constrain_replicated(state, mesh)
     return state, jax.tree_util.tree_map(jnp.mean, metrics)
 
   return jax.jit(update, donate_argnums=(0,))
