@@ -58,11 +58,8 @@ class EvalResult:
 
 
 def metrics_spec(executor: chunking.Executor) -> chunking.ChunkSpec:
-  """The spec whose stride is the executor's query period (what the metrics expect)."""
-  spec = executor.spec
-  if executor.query_period == spec.S:
-    return spec
-  return chunking.ChunkSpec(L=spec.L, O=spec.L - executor.query_period, d=0)
+  """The spec whose stride is the executor's query period (``cfjax.metrics.metric_spec``)."""
+  return metrics_lib.metric_spec(executor.spec, executor.query_period)
 
 
 def eval_keys(seed: int, num_envs: int) -> tuple[jax.Array, jax.Array]:

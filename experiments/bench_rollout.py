@@ -3,7 +3,9 @@
 For each batch size B it measures, in one run on one machine:
 
 * raw env stepping: ``vmap(env.step)`` with a fixed action sequence in one flat ``lax.scan``
-  (``cfjax.rollouts.raw_env_rollout``), env steps/s = B * T / wall;
+  (``cfjax.rollouts.raw_env_rollout``), env steps/s = B * T / wall. The fixed sequence is the
+  one the (first) rollout applied, replayed from the same reset keys, so that both runs
+  integrate the same trajectory (MJX's solver cost depends on the state);
 * the full rollout (policy + executor + env; ``cfjax.make_rollout``) for each loop structure
   asked for, env steps/s and the ratio rollout / raw (1.0 = the policy and executor are free);
 * ARL (``cfjax.metrics.arl``): wall time of the jitted policy call per executed action, at
@@ -42,16 +44,16 @@ def _parse_ints(text):
 
 
 def _timed(fn, *args, repeats):
-  """(compile+first-run seconds, best of ``repeats`` wall seconds)."""
+  """(compile+first-run seconds, best of ``repeats`` wall seconds, first output)."""
   start = time.perf_counter()
-  jax.block_until_ready(fn(*args))
+  out = jax.block_until_ready(fn(*args))
   first = time.perf_counter() - start
   best = float("inf")
   for _ in range(repeats):
     start = time.perf_counter()
     jax.block_until_ready(fn(*args))
     best = min(best, time.perf_counter() - start)
-  return first, best
+  return first, best, out
 
 
 def machine_info():
@@ -175,22 +177,26 @@ def run(args):
   rows = []
   for batch in _parse_ints(args.batch_sizes):
     reset_keys = jax.random.split(jax.random.PRNGKey(1), batch)
-    t = jnp.arange(horizon, dtype=jnp.float32)[:, None, None]
-    actions = 0.3 * jnp.sin(0.2 * t + jnp.arange(env.action_size)[None, None, :]) \
-        * jnp.ones((horizon, batch, env.action_size))
-    raw_compile, raw_wall = _timed(raw_fn, reset_keys, actions, repeats=args.repeats)
-    raw_sps = batch * horizon / raw_wall
-    row = {"batch": batch, "horizon": horizon, "raw_steps_per_s": raw_sps,
-           "raw_compile_s": raw_compile, "raw_wall_s": raw_wall}
+    key = jax.random.PRNGKey(2)
+    row = {"batch": batch, "horizon": horizon}
+    applied = None
     for loop, fn in rollout_fns.items():
-      key = jax.random.PRNGKey(2)
-      compile_s, wall = _timed(lambda p, k, r: fn(p, k, reset_keys=r), params, key,
-                               reset_keys, repeats=args.repeats)
-      sps = batch * horizon / wall
-      row[f"{loop}_steps_per_s"] = sps
-      row[f"{loop}_ratio"] = sps / raw_sps
+      compile_s, wall, traj = _timed(lambda p, k, r: fn(p, k, reset_keys=r), params, key,
+                                     reset_keys, repeats=args.repeats)
+      row[f"{loop}_steps_per_s"] = batch * horizon / wall
       row[f"{loop}_compile_s"] = compile_s
       row[f"{loop}_wall_s"] = wall
+      if applied is None:
+        applied = traj.applied_actions
+      del traj
+    # Raw stepping replays the actions the rollout applied: MJX's solver cost depends on the
+    # state (contacts, iterations), so the baseline must see the same trajectory.
+    actions = jnp.swapaxes(applied, 0, 1)  # [T, B, A]
+    raw_compile, raw_wall, _ = _timed(raw_fn, reset_keys, actions, repeats=args.repeats)
+    raw_sps = batch * horizon / raw_wall
+    row.update(raw_steps_per_s=raw_sps, raw_compile_s=raw_compile, raw_wall_s=raw_wall)
+    for loop in rollout_fns:
+      row[f"{loop}_ratio"] = row[f"{loop}_steps_per_s"] / raw_sps
     row["arl_batch1_ms"] = 1e3 * arl_batch1
     row["arl_batchB_ms"] = 1e3 * (arl_batch1 if batch == 1 else arl_at(batch))
     rows.append(row)
