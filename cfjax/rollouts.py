@@ -18,14 +18,16 @@ Per stream the protocol is the one of docs/interfaces.md::
 The inference delay ``d`` lives in the executor (frozen zone); the rollout queries the policy
 at the query times with the observation and history of that time.
 
-Loop structure. ``loop="flat"`` (default): one ``lax.scan`` over control steps; the policy
-runs under ``lax.cond`` whose predicate is the *unbatched* step counter (``vmap`` is applied
-inside the scan body, so the cond stays a real branch and does not become a select that runs
-the policy every step). ``loop="unrolled"``: a ``lax.scan`` over query periods with the
-period's control steps unrolled in Python (no cond; the env step is traced ``query_period``
-times, so compile time grows with the stride). A scan over periods with a *nested* scan over
-the steps is deliberately not offered (14-99x slower than raw stepping on an H200;
-docs/rollout.md has the CPU profile).
+Loop structure (``loop=``; all give identical trajectories). ``"flat"``: one ``lax.scan``
+over control steps; the policy runs under ``lax.cond`` whose predicate is the *unbatched*
+step counter (``vmap`` is applied inside the scan body, so the cond stays a real branch and
+does not become a select that runs the policy every step). ``"unrolled"``: a ``lax.scan`` over
+query periods with the period's steps unrolled in Python (no cond; the env step is traced
+``query_period`` times, so compile time grows with the stride). ``"nested"``: a scan over
+periods with a nested ``lax.scan`` over the steps (14-99x slower than raw stepping on an
+H200; on CPU as fast as the others; kept for profiling). ``"auto"`` (default,
+:func:`resolve_loop`): ``"flat"`` on GPU/TPU, ``"unrolled"`` on CPU, where XLA:CPU was seen
+to stall on the flat and nested loops at large batch (docs/rollout.md has the profile).
 
 Control-delay jitter (``jitter`` = j ms, the paper's ±j ms). Each control step draws a delay
 ``δ_t ~ U(-j, j)`` ms for the command ``ã_t``; an early command (δ <= 0) is applied at its tick
@@ -58,7 +60,7 @@ import numpy as np
 
 from cfjax import chunking
 
-LOOPS = ("flat", "unrolled")
+LOOPS = ("auto", "flat", "unrolled", "nested")
 
 
 @struct.dataclass
@@ -129,6 +131,19 @@ def _check_int(name, value, minimum):
   return int(value)
 
 
+def resolve_loop(backend: str | None = None) -> str:
+  """What ``loop="auto"`` picks: ``"flat"`` on GPU/TPU, ``"unrolled"`` on CPU.
+
+  On a 2-core CPU, XLA:CPU was seen to stall (every thread parked on a futex, no progress
+  for minutes) running the arm_reach rollout with a 256x256 policy at B = 4096 in the flat
+  loop and in the nested loop, while the unrolled loop ran (and B = 1024 ran in the flat
+  loop); docs/rollout.md. On accelerators the flat loop runs at raw speed and traces the env
+  step once, so ``auto`` takes it there.
+  """
+  backend = backend or jax.default_backend()
+  return "unrolled" if backend == "cpu" else "flat"
+
+
 class RolloutFn:
   """Jitted batched rollout with static structure bound (build with :func:`make_rollout`).
 
@@ -139,12 +154,14 @@ class RolloutFn:
   """
 
   def __init__(self, env, policy, executor, *, horizon, history_len, deterministic=True,
-               record_obs=False, jitter=None, loop="flat"):
+               record_obs=False, jitter=None, loop="auto"):
     if not isinstance(executor, chunking.Executor):
       raise ValueError(f"executor must come from cfjax.chunking.make_executor, got "
                        f"{type(executor).__name__}")
     if loop not in LOOPS:
       raise ValueError(f"loop must be one of {LOOPS}, got {loop!r}")
+    if loop == "auto":
+      loop = resolve_loop()
     self.env = env
     self.policy = policy
     self.executor = executor
@@ -287,19 +304,27 @@ class RolloutFn:
         body, (carry, buffers), jnp.arange(self.horizon, dtype=jnp.int32))
     return carry, buffers, outs
 
-  def _unrolled(self, params, carry, key):
+  def _periods(self, params, carry, key, nested: bool):
+    """Scan over query periods; the period's steps unrolled in Python or a nested scan."""
     P = self.query_period
     T = self.horizon
     num_full, rest = divmod(T, P)
 
+    def steps(carry, t0, n):
+      if nested:
+        return jax.lax.scan(lambda c, i: self._act_and_step(c, t0 + i, key), carry,
+                            jnp.arange(n, dtype=jnp.int32))
+      outs = []
+      for i in range(n):
+        carry, out = self._act_and_step(carry, t0 + i, key)
+        outs.append(out)
+      return carry, jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
+
     def period(carry, k):
       t0 = k * P
       carry, q = self._query(params, carry, t0, key)
-      steps = []
-      for i in range(P):
-        carry, out = self._act_and_step(carry, t0 + i, key)
-        steps.append(out)
-      return carry, (q, jax.tree.map(lambda *xs: jnp.stack(xs), *steps))
+      carry, s = steps(carry, t0, P)
+      return carry, (q, s)
 
     queries, step_outs = [], []
     if num_full:
@@ -310,11 +335,8 @@ class RolloutFn:
       t0 = jnp.asarray(num_full * P, jnp.int32)
       carry, q = self._query(params, carry, t0, key)
       queries.append(jax.tree.map(lambda x: x[None], q))
-      steps = []
-      for i in range(rest):
-        carry, out = self._act_and_step(carry, t0 + i, key)
-        steps.append(out)
-      step_outs.append(jax.tree.map(lambda *xs: jnp.stack(xs), *steps))
+      carry, s = steps(carry, t0, rest)
+      step_outs.append(s)
     cat = lambda *xs: jnp.concatenate(xs, axis=0)  # noqa: E731
     return carry, jax.tree.map(cat, *queries), jax.tree.map(cat, *step_outs)
 
@@ -341,7 +363,8 @@ class RolloutFn:
     if self.loop == "flat":
       carry, (chunks, hist, hmask), outs = self._flat(params, carry, key)
     else:
-      carry, (chunks, hist, hmask), outs = self._unrolled(params, carry, key)
+      carry, (chunks, hist, hmask), outs = self._periods(params, carry, key,
+                                                         nested=self.loop == "nested")
     swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, B, ...] -> [B, T, ...]
     outs = jax.tree.map(swap, outs)
     valid = outs["valid"]
@@ -366,7 +389,7 @@ class RolloutFn:
 
 def make_rollout(env, policy, executor, *, horizon: int, history_len: int | None = None,
                  deterministic: bool = True, record_obs: bool = False,
-                 jitter: float | None = None, loop: str = "flat") -> RolloutFn:
+                 jitter: float | None = None, loop: str = "auto") -> RolloutFn:
   """Builds the jitted batched rollout.
 
   Args:
@@ -380,7 +403,8 @@ def make_rollout(env, policy, executor, *, horizon: int, history_len: int | None
     deterministic: execute the chunk mean (True) or a sample (one key per env and query).
     record_obs: also return the observations.
     jitter: control-delay jitter amplitude in ms (module docstring), or None.
-    loop: ``"flat"`` (default) or ``"unrolled"`` (module docstring).
+    loop: ``"auto"`` (default: :func:`resolve_loop`), ``"flat"``, ``"unrolled"`` or
+      ``"nested"`` (module docstring).
 
   Returns:
     A :class:`RolloutFn`: ``fn(params, key, num_envs)`` or ``fn(params, key,
@@ -411,7 +435,7 @@ def _cache_token(obj):
 def rollout(env, policy, params, key, *, executor, num_envs: int | None = None,
             horizon: int | None = None, history_len: int | None = None,
             deterministic: bool = True, record_obs: bool = False,
-            jitter: float | None = None, loop: str = "flat", reset_keys=None) -> Trajectory:
+            jitter: float | None = None, loop: str = "auto", reset_keys=None) -> Trajectory:
   """One-call rollout; caches the compiled :class:`RolloutFn` on its static arguments.
 
   ``horizon`` defaults to ``env.horizon``; other arguments as :func:`make_rollout` and

@@ -66,26 +66,6 @@ def machine_info():
           "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
 
-class NestedRollout(rollouts.RolloutFn):
-  """Profiling only: a scan over query periods with a NESTED ``lax.scan`` over the period's
-  steps (the structure DESIGN.md §5 warns about; not offered by ``make_rollout``)."""
-
-  def _unrolled(self, params, carry, key):
-    P, T = self.query_period, self.horizon
-    if T % P:
-      raise ValueError(f"--loops nested needs horizon % query_period == 0, got T={T}, P={P}")
-
-    def period(carry, k):
-      t0 = k * P
-      carry, q = self._query(params, carry, t0, key)
-      carry, steps = jax.lax.scan(lambda c, i: self._act_and_step(c, t0 + i, key), carry,
-                                  jnp.arange(P, dtype=jnp.int32))
-      return carry, (q, steps)
-
-    carry, (q, s) = jax.lax.scan(period, carry, jnp.arange(T // P, dtype=jnp.int32))
-    return carry, q, jax.tree.map(lambda x: x.reshape((T,) + x.shape[2:]), s)
-
-
 @struct.dataclass
 class _PMState:
   pipeline_state: jax.Array
@@ -153,14 +133,8 @@ def run(args):
   params = policy.init(jax.random.PRNGKey(0))
   raw_fn = rollouts.raw_env_rollout(env, horizon)
   loops = tuple(x for x in args.loops.split(",") if x)
-  rollout_fns = {}
-  for loop in loops:
-    if loop == "nested":
-      rollout_fns[loop] = NestedRollout(env, policy, executor, horizon=horizon,
-                                        history_len=args.p, loop="unrolled")
-    else:
-      rollout_fns[loop] = rollouts.make_rollout(env, policy, executor, horizon=horizon,
-                                                history_len=args.p, loop=loop)
+  rollout_fns = {loop: rollouts.make_rollout(env, policy, executor, horizon=horizon,
+                                             history_len=args.p, loop=loop) for loop in loops}
   arl_spec = evaluation.metrics_spec(executor)
   policy_call = jax.jit(policy.apply)
 
@@ -247,7 +221,9 @@ def main(argv=None):
   parser.add_argument("--trunk", default="mlp", choices=("mlp", "transformer"))
   parser.add_argument("--horizon", type=int, default=0, help="control steps (0: env.horizon)")
   parser.add_argument("--batch-sizes", default="1,1024,4096")
-  parser.add_argument("--loops", default="flat", help="comma list of " + str(rollouts.LOOPS) + " and 'nested' (profiling only)")
+  parser.add_argument("--loops", default=rollouts.resolve_loop(),
+                      help=f"comma list of {rollouts.LOOPS[1:]} (default: what loop='auto' "
+                      f"picks on this backend)")
   parser.add_argument("--repeats", type=int, default=2)
   parser.add_argument("--arl-calls", type=int, default=50)
   parser.add_argument("--out", default="", help="JSON path (default: experiments/results/"

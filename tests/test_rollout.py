@@ -159,6 +159,7 @@ def reset_keys():
 
 
 def _run(env, executor, reset_keys, *, seamy=True, loop="flat", **kw):
+  """Flat loop by default (the structure with the cond); the loop test covers the others."""
   fn = rollouts.make_rollout(env, ToyPolicy(executor.spec.L, seamy), executor, horizon=T,
                              history_len=P_HIST, loop=loop, **kw)
   return fn, fn(PARAMS, jax.random.PRNGKey(0), reset_keys=reset_keys)
@@ -189,13 +190,23 @@ def test_matches_python_loop(env, reset_keys, name, spec, opts):
 
 @pytest.mark.parametrize("name,spec", [("blend", SPEC_D1), ("temporal_ensemble", SPEC_D0),
                                        ("none", SPEC_O0)])
-def test_unrolled_loop_equals_flat_loop(env, reset_keys, name, spec):
+def test_loop_structures_agree(env, reset_keys, name, spec):
+  # T = 11 is not a multiple of S = 2 or 3: the period loops run their remainder path.
   executor = chunking.make_executor(name, spec)
   _, flat = _run(env, executor, reset_keys, deterministic=False, jitter=50.0,
                  record_obs=True)
-  _, unrolled = _run(env, executor, reset_keys, loop="unrolled", deterministic=False,
-                     jitter=50.0, record_obs=True)
-  chex.assert_trees_all_close(flat, unrolled, rtol=1e-6, atol=1e-6)
+  for loop in ("unrolled", "nested"):
+    _, other = _run(env, executor, reset_keys, loop=loop, deterministic=False, jitter=50.0,
+                    record_obs=True)
+    chex.assert_trees_all_close(flat, other, rtol=1e-6, atol=1e-6)
+
+
+def test_auto_loop():
+  assert rollouts.resolve_loop("cpu") == "unrolled"
+  assert rollouts.resolve_loop("gpu") == "flat"
+  executor = chunking.make_executor("blend", SPEC_D0)
+  fn = rollouts.make_rollout(ToyEnv(), ToyPolicy(5), executor, horizon=T, history_len=3)
+  assert fn.loop == rollouts.resolve_loop()
 
 
 def test_history_is_last_p_executed_actions(env, reset_keys):
@@ -319,7 +330,7 @@ def test_rejects_bad_arguments(env, reset_keys):
   executor = chunking.make_executor("blend", SPEC_D0)
   with pytest.raises(ValueError, match="loop"):
     rollouts.make_rollout(env, ToyPolicy(5), executor, horizon=T, history_len=3,
-                          loop="nested")
+                          loop="while")
   with pytest.raises(ValueError, match="history_len"):
     rollouts.make_rollout(env, ToyPolicy(5), executor, horizon=T)
 
@@ -340,7 +351,7 @@ def test_arm_reach_rollout_is_finite():
     pytest.skip("envs.make not available yet")
   from cfjax import networks  # pylint: disable=import-outside-toplevel
   env = envs.make("arm_reach")
-  spec = chunking.ChunkSpec(L=4, O=2, d=1)
+  spec = chunking.ChunkSpec(L=4, O=3, d=1)  # S = 1: every loop structure traces one env step
   config = networks.NetworkConfig(L=spec.L, p=2, hidden_sizes=(16,), embed_size=4)
   policy = networks.make_policy(config, env.observation_size, env.action_size, env.vocab)
   params = policy.init(jax.random.PRNGKey(0))
