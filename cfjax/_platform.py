@@ -4,7 +4,12 @@
   (measured on a 2-core CPU: a 6-joint chain ran 1.4k physics steps/s with them and 169k
   without, batch 256). :func:`configure_xla_flags` appends
   ``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` unless the user already names
-  that flag. The flag only touches XLA's CPU backend, so it is harmless on GPU hosts.
+  that flag.
+* XLA:CPU's multi-threaded Eigen pool deadlocked batched MJX rollouts of ``arm_insert`` at
+  batch 256 under jaxlib 0.10.2 (every thread asleep in ``block_until_ready``; the known
+  XLA:CPU issue); with ``--xla_cpu_multi_thread_eigen=false`` the same demo generation ran to
+  completion. cfjax appends that flag too (again unless named). Both flags only touch XLA's CPU
+  backend.
 * ``mujoco.mjx`` prints "Failed to import warp" on import when NVIDIA warp is absent.
   :func:`import_mjx` imports it with that chatter swallowed so cfjax's output stays clean.
 """
@@ -17,10 +22,14 @@ import os
 import sys
 
 CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
+CPU_EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
+# (flag name, flag) appended to XLA_FLAGS unless the user's XLA_FLAGS already name the flag.
+CPU_FLAGS = (("xla_cpu_use_fusion_emitters", CPU_FUSION_FLAG),
+             ("xla_cpu_multi_thread_eigen", CPU_EIGEN_FLAG))
 
 
 def configure_xla_flags(environ: dict | None = None) -> str:
-  """Appends the CPU fusion-emitter flag to ``XLA_FLAGS`` unless already named.
+  """Appends cfjax's CPU flags to ``XLA_FLAGS``, each unless the user already names it.
 
   Args:
     environ: the environment mapping to edit (``os.environ`` by default).
@@ -30,9 +39,10 @@ def configure_xla_flags(environ: dict | None = None) -> str:
   """
   environ = os.environ if environ is None else environ
   flags = environ.get("XLA_FLAGS", "")
-  if "xla_cpu_use_fusion_emitters" not in flags:
-    flags = f"{flags} {CPU_FUSION_FLAG}".strip()
-    environ["XLA_FLAGS"] = flags
+  for name, flag in CPU_FLAGS:
+    if name not in flags:
+      flags = f"{flags} {flag}".strip()
+  environ["XLA_FLAGS"] = flags
   return flags
 
 

@@ -1,0 +1,37 @@
+"""Process set-up: cfjax's CPU XLA flags and a silent import."""
+
+import os
+import subprocess
+import sys
+
+from cfjax import _platform
+
+
+def test_flags_appended_to_user_flags():
+  env = {"XLA_FLAGS": "--xla_dump_to=/tmp/x"}
+  flags = _platform.configure_xla_flags(env)
+  assert flags == ("--xla_dump_to=/tmp/x --xla_cpu_use_fusion_emitters=false "
+                   "--xla_cpu_multi_thread_eigen=false")
+  assert env["XLA_FLAGS"] == flags
+  # Idempotent.
+  assert _platform.configure_xla_flags(env) == flags
+
+
+def test_flags_the_user_names_are_left_alone():
+  env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true --xla_cpu_multi_thread_eigen=true"}
+  assert _platform.configure_xla_flags(env) == env["XLA_FLAGS"]
+  assert "=false" not in env["XLA_FLAGS"]
+  assert _platform.configure_xla_flags({}) == (
+      "--xla_cpu_use_fusion_emitters=false --xla_cpu_multi_thread_eigen=false")
+
+
+def test_import_is_silent_and_sets_flags_before_jax():
+  code = ("import os, cfjax, envs, jax; "
+          "assert 'xla_cpu_use_fusion_emitters=false' in os.environ['XLA_FLAGS']; "
+          "import mujoco.mjx")
+  env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                       check=True)
+  assert out.stdout == ""
+  assert "warp" not in out.stderr.lower()
