@@ -215,6 +215,8 @@ def to_host(tree):
   (``multihost_utils.process_allgather``; every process must make the same call)."""
   def get(x):
     if isinstance(x, jax.Array) and not x.is_fully_addressable:
+      if x.is_fully_replicated:  # every process already holds all of it
+        return np.asarray(x.addressable_data(0))
       from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
       return np.asarray(multihost_utils.process_allgather(x, tiled=True))
     return np.asarray(jax.device_get(x))

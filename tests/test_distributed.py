@@ -411,14 +411,16 @@ def _worker(process_id: int, port: int, out_path: str) -> None:
   fn = _rollout_fn()
   params = fn.policy.init(jax.random.PRNGKey(0))
   traj = distributed.sharded_rollout(fn, params, jax.random.PRNGKey(7), B, mesh)
-  host = distributed.to_host({"actions": traj.actions, "success": traj.success})
+  host = distributed.to_host({"actions": traj.actions, "success": traj.success,
+                              "mean_success": jnp.mean(traj.success)})  # replicated scalar
   if jax.process_index() == 0:
     with open(out_path, "w") as f:
       json.dump({"joined": joined, "process_count": jax.process_count(),
                  "device_count": jax.device_count(), "local_devices": jax.local_device_count(),
                  "fully_addressable": bool(traj.actions.is_fully_addressable),
                  "global_rows": global_rows.tolist(), "actions": host["actions"].tolist(),
-                 "success": host["success"].tolist()}, f)
+                 "success": host["success"].tolist(),
+                 "mean_success": float(host["mean_success"])}, f)
 
 
 @needs_4
@@ -450,6 +452,7 @@ def test_two_processes_match_one_process(rollouts_1_and_4, tmp_path):
   single = rollouts_1_and_4["single"]
   np.testing.assert_allclose(got["actions"], single.actions, rtol=1e-5, atol=1e-6)
   np.testing.assert_array_equal(got["success"], single.success)
+  np.testing.assert_allclose(got["mean_success"], np.mean(single.success), rtol=1e-6)
 
 
 if __name__ == "__main__" and len(sys.argv) == 5 and sys.argv[1] == "--worker":
