@@ -110,7 +110,7 @@ def evaluate(env, policy, params, *, executors, num_envs: int, seed: int,
              control_hz: float | None = None, hf_cutoff: float = 0.5,
              return_trajectories: bool = False, record_obs: bool = False,
              measure_arl: bool = False, arl_calls: int = 20,
-             loop: str = "auto") -> EvalResult:
+             loop: str = "flat") -> EvalResult:
   """Evaluates one or several executors side by side on the same params and episodes.
 
   Args:

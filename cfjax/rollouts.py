@@ -18,16 +18,15 @@ Per stream the protocol is the one of docs/interfaces.md::
 The inference delay ``d`` lives in the executor (frozen zone); the rollout queries the policy
 at the query times with the observation and history of that time.
 
-Loop structure (``loop=``; all give identical trajectories). ``"flat"``: one ``lax.scan``
-over control steps; the policy runs under ``lax.cond`` whose predicate is the *unbatched*
-step counter (``vmap`` is applied inside the scan body, so the cond stays a real branch and
-does not become a select that runs the policy every step). ``"unrolled"``: a ``lax.scan`` over
-query periods with the period's steps unrolled in Python (no cond; the env step is traced
-``query_period`` times, so compile time grows with the stride). ``"nested"``: a scan over
-periods with a nested ``lax.scan`` over the steps (14-99x slower than raw stepping on an
-H200; on CPU as fast as the others; kept for profiling). ``"auto"`` (default,
-:func:`resolve_loop`): ``"flat"`` on GPU/TPU, ``"unrolled"`` on CPU, where XLA:CPU was seen
-to stall on the flat and nested loops at large batch (docs/rollout.md has the profile).
+Loop structure (``loop=``; all give identical trajectories). ``"flat"`` (default): one
+``lax.scan`` over control steps; the policy runs under ``lax.cond`` whose predicate is the
+*unbatched* step counter (``vmap`` is applied inside the scan body, so the cond stays a real
+branch and does not become a select that runs the policy every step); the env step is traced
+once. ``"unrolled"``: a ``lax.scan`` over query periods with the period's steps unrolled in
+Python (no cond; the env step is traced ``query_period`` times, so compile time grows with the
+stride). ``"nested"``: a scan over periods with a nested ``lax.scan`` over the steps (14-99x
+slower than raw stepping on an H200; on CPU as fast as the others; kept for profiling).
+docs/rollout.md has the profile.
 
 Control-delay jitter (``jitter`` = j ms, the paper's ±j ms). Each control step draws a delay
 ``δ_t ~ U(-j, j)`` ms for the command ``ã_t``; an early command (δ <= 0) is applied at its tick
@@ -60,7 +59,7 @@ import numpy as np
 
 from cfjax import chunking
 
-LOOPS = ("auto", "flat", "unrolled", "nested")
+LOOPS = ("flat", "unrolled", "nested")
 
 
 @struct.dataclass
@@ -131,19 +130,6 @@ def _check_int(name, value, minimum):
   return int(value)
 
 
-def resolve_loop(backend: str | None = None) -> str:
-  """What ``loop="auto"`` picks: ``"flat"`` on GPU/TPU, ``"unrolled"`` on CPU.
-
-  On a 2-core CPU, XLA:CPU was seen to stall (every thread parked on a futex, no progress
-  for minutes) running the arm_reach rollout with a 256x256 policy at B = 4096 in the flat
-  loop and in the nested loop, while the unrolled loop ran (and B = 1024 ran in the flat
-  loop); docs/rollout.md. On accelerators the flat loop runs at raw speed and traces the env
-  step once, so ``auto`` takes it there.
-  """
-  backend = backend or jax.default_backend()
-  return "unrolled" if backend == "cpu" else "flat"
-
-
 class RolloutFn:
   """Jitted batched rollout with static structure bound (build with :func:`make_rollout`).
 
@@ -154,14 +140,12 @@ class RolloutFn:
   """
 
   def __init__(self, env, policy, executor, *, horizon, history_len, deterministic=True,
-               record_obs=False, jitter=None, loop="auto"):
+               record_obs=False, jitter=None, loop="flat"):
     if not isinstance(executor, chunking.Executor):
       raise ValueError(f"executor must come from cfjax.chunking.make_executor, got "
                        f"{type(executor).__name__}")
     if loop not in LOOPS:
       raise ValueError(f"loop must be one of {LOOPS}, got {loop!r}")
-    if loop == "auto":
-      loop = resolve_loop()
     self.env = env
     self.policy = policy
     self.executor = executor
@@ -389,7 +373,7 @@ class RolloutFn:
 
 def make_rollout(env, policy, executor, *, horizon: int, history_len: int | None = None,
                  deterministic: bool = True, record_obs: bool = False,
-                 jitter: float | None = None, loop: str = "auto") -> RolloutFn:
+                 jitter: float | None = None, loop: str = "flat") -> RolloutFn:
   """Builds the jitted batched rollout.
 
   Args:
@@ -403,8 +387,7 @@ def make_rollout(env, policy, executor, *, horizon: int, history_len: int | None
     deterministic: execute the chunk mean (True) or a sample (one key per env and query).
     record_obs: also return the observations.
     jitter: control-delay jitter amplitude in ms (module docstring), or None.
-    loop: ``"auto"`` (default: :func:`resolve_loop`), ``"flat"``, ``"unrolled"`` or
-      ``"nested"`` (module docstring).
+    loop: ``"flat"`` (default), ``"unrolled"`` or ``"nested"`` (module docstring).
 
   Returns:
     A :class:`RolloutFn`: ``fn(params, key, num_envs)`` or ``fn(params, key,
@@ -435,7 +418,7 @@ def _cache_token(obj):
 def rollout(env, policy, params, key, *, executor, num_envs: int | None = None,
             horizon: int | None = None, history_len: int | None = None,
             deterministic: bool = True, record_obs: bool = False,
-            jitter: float | None = None, loop: str = "auto", reset_keys=None) -> Trajectory:
+            jitter: float | None = None, loop: str = "flat", reset_keys=None) -> Trajectory:
   """One-call rollout; caches the compiled :class:`RolloutFn` on its static arguments.
 
   ``horizon`` defaults to ``env.horizon``; other arguments as :func:`make_rollout` and

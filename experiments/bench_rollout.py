@@ -221,9 +221,7 @@ def main(argv=None):
   parser.add_argument("--trunk", default="mlp", choices=("mlp", "transformer"))
   parser.add_argument("--horizon", type=int, default=0, help="control steps (0: env.horizon)")
   parser.add_argument("--batch-sizes", default="1,1024,4096")
-  parser.add_argument("--loops", default=rollouts.resolve_loop(),
-                      help=f"comma list of {rollouts.LOOPS[1:]} (default: what loop='auto' "
-                      f"picks on this backend)")
+  parser.add_argument("--loops", default="flat", help=f"comma list of {rollouts.LOOPS}")
   parser.add_argument("--repeats", type=int, default=2)
   parser.add_argument("--arl-calls", type=int, default=50)
   parser.add_argument("--out", default="", help="JSON path (default: experiments/results/"

@@ -159,7 +159,6 @@ def reset_keys():
 
 
 def _run(env, executor, reset_keys, *, seamy=True, loop="flat", **kw):
-  """Flat loop by default (the structure with the cond); the loop test covers the others."""
   fn = rollouts.make_rollout(env, ToyPolicy(executor.spec.L, seamy), executor, horizon=T,
                              history_len=P_HIST, loop=loop, **kw)
   return fn, fn(PARAMS, jax.random.PRNGKey(0), reset_keys=reset_keys)
@@ -199,14 +198,6 @@ def test_loop_structures_agree(env, reset_keys, name, spec):
     _, other = _run(env, executor, reset_keys, loop=loop, deterministic=False, jitter=50.0,
                     record_obs=True)
     chex.assert_trees_all_close(flat, other, rtol=1e-6, atol=1e-6)
-
-
-def test_auto_loop():
-  assert rollouts.resolve_loop("cpu") == "unrolled"
-  assert rollouts.resolve_loop("gpu") == "flat"
-  executor = chunking.make_executor("blend", SPEC_D0)
-  fn = rollouts.make_rollout(ToyEnv(), ToyPolicy(5), executor, horizon=T, history_len=3)
-  assert fn.loop == rollouts.resolve_loop()
 
 
 def test_history_is_last_p_executed_actions(env, reset_keys):
@@ -351,7 +342,7 @@ def test_arm_reach_rollout_is_finite():
     pytest.skip("envs.make not available yet")
   from cfjax import networks  # pylint: disable=import-outside-toplevel
   env = envs.make("arm_reach")
-  spec = chunking.ChunkSpec(L=4, O=3, d=1)  # S = 1: every loop structure traces one env step
+  spec = chunking.ChunkSpec(L=4, O=2, d=1)
   config = networks.NetworkConfig(L=spec.L, p=2, hidden_sizes=(16,), embed_size=4)
   policy = networks.make_policy(config, env.observation_size, env.action_size, env.vocab)
   params = policy.init(jax.random.PRNGKey(0))
