@@ -1,0 +1,203 @@
+"""Env throughput: batched MJX env steps/s beside single-thread C MuJoCo, with compile times.
+
+  python experiments/bench_env_throughput.py [--envs arm_reach,arm_insert]
+      [--batch-sizes 1,256,1024,4096] [--steps 20] [--repeats 2] [--mujoco-steps 300]
+      [--actions random|zero] [--out bench.json]
+
+For every env and batch size B: ``jit(vmap(reset))`` and one jitted ``lax.scan`` of ``--steps``
+control steps of ``vmap(step)`` (random actions drawn on the device inside the scan, state
+donated, nothing leaves the device until the end), compiled ahead of time (compile time
+reported), then timed ``--repeats`` times (best run reported). An env step is one 10 Hz
+control step = ``n_substeps`` physics steps. Beside it, C MuJoCo ``mj_step`` on the same
+compiled MjModel, single thread, the same substeps per control step and random controls.
+Runs unchanged on GPU (MJX ``impl='jax'``; nothing here assumes a CPU). Prints a Markdown
+table and writes JSON naming the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import cfjax  # noqa: E402,F401  (XLA flags before jax)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+import envs  # noqa: E402
+from envs import common  # noqa: E402
+
+
+def machine_info() -> dict:
+  dev = jax.devices()[0]
+  return {
+      "platform": platform.platform(),
+      "processor": platform.processor() or platform.machine(),
+      "cpu_count": os.cpu_count(),
+      "jax_backend": jax.default_backend(),
+      "device_kind": dev.device_kind,
+      "device_count": jax.device_count(),
+      "jax_version": jax.__version__,
+      "mujoco_version": mujoco.__version__,
+      "xla_flags": os.environ.get("XLA_FLAGS", ""),
+  }
+
+
+def make_rollout(env, batch: int, steps: int, actions: str):
+  """jitted ``(state [B], key) -> (state, reward_sum [B])`` over ``steps`` control steps."""
+  step = jax.vmap(env.step)
+
+  def rollout(state, key):
+    def body(carry, k):
+      s, total = carry
+      if actions == "random":
+        a = jax.random.uniform(k, (batch, env.action_size), minval=-1.0, maxval=1.0)
+      else:
+        a = jnp.zeros((batch, env.action_size))
+      s = step(s, a)
+      return (s, total + s.reward), None
+
+    (state, total), _ = jax.lax.scan(body, (state, jnp.zeros(batch)),
+                                     jax.random.split(key, steps))
+    return state, total
+
+  return jax.jit(rollout, donate_argnums=0)
+
+
+def bench_mjx(env, batch: int, steps: int, repeats: int, actions: str) -> dict:
+  keys = jax.random.split(jax.random.PRNGKey(0), batch)
+  t0 = time.perf_counter()
+  reset = jax.jit(jax.vmap(env.reset)).lower(keys).compile()
+  reset_compile = time.perf_counter() - t0
+  state = jax.block_until_ready(reset(keys))
+  rollout = make_rollout(env, batch, steps, actions)
+  t0 = time.perf_counter()
+  compiled = rollout.lower(state, jax.random.PRNGKey(1)).compile()
+  step_compile = time.perf_counter() - t0
+  state, total = jax.block_until_ready(compiled(state, jax.random.PRNGKey(1)))  # warm-up
+  times = []
+  for r in range(repeats):
+    t0 = time.perf_counter()
+    state, total = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2 + r)))
+    times.append(time.perf_counter() - t0)
+  finite = bool(jnp.all(jnp.isfinite(state.obs)))
+  best = min(times)
+  return {
+      "env": env.name, "engine": "mjx", "batch": batch, "steps": steps,
+      "env_steps_per_s": batch * steps / best,
+      "physics_steps_per_s": batch * steps * env.n_substeps / best,
+      "ms_per_batched_step": 1e3 * best / steps,
+      "reset_compile_s": reset_compile, "step_compile_s": step_compile,
+      "times_s": times, "obs_finite": finite,
+  }
+
+
+def bench_mujoco_c(env, control_steps: int, actions: str) -> dict:
+  """Single-thread C MuJoCo on the env's MjModel from the env's reset state."""
+  m = env.mj_model
+  d = mujoco.MjData(m)
+  s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+  ps = s.pipeline_state
+  d.qpos[:] = np.asarray(ps.qpos)
+  d.ctrl[:] = np.asarray(ps.ctrl)
+  if m.nmocap:
+    d.mocap_pos[:] = np.asarray(ps.mocap_pos)
+    d.mocap_quat[:] = np.asarray(ps.mocap_quat)
+  mujoco.mj_forward(m, d)
+  idx = env._idx  # pylint: disable=protected-access
+  rng = np.random.default_rng(0)
+  if actions == "random":
+    acts = rng.uniform(-1, 1, (control_steps, env.action_size))
+  else:
+    acts = np.zeros((control_steps, env.action_size))
+  low, high = idx.joint_low, idx.joint_high
+  ctrls = np.zeros((control_steps, m.nu))
+  ctrls[:, idx.arm_ctrl] = low + (acts[:, :6] + 1) * 0.5 * (high - low)
+  ctrls[:, idx.finger_ctrl] = (common.FINGER_OPEN * 0.5 * (1 - acts[:, 6]))[:, None]
+  ncon = 0
+  t0 = time.perf_counter()
+  for i in range(control_steps):
+    d.ctrl[:] = ctrls[i]
+    for _ in range(env.n_substeps):
+      mujoco.mj_step(m, d)
+    ncon += d.ncon
+  dt = time.perf_counter() - t0
+  return {
+      "env": env.name, "engine": "mujoco_c_1thread", "batch": 1, "steps": control_steps,
+      "env_steps_per_s": control_steps / dt,
+      "physics_steps_per_s": control_steps * env.n_substeps / dt,
+      "ms_per_batched_step": 1e3 * dt / control_steps,
+      "mean_ncon": ncon / control_steps, "obs_finite": bool(np.all(np.isfinite(d.qpos))),
+  }
+
+
+def markdown(rows: list[dict], info: dict) -> str:
+  lines = [
+      f"Machine: {info['processor']}, {info['cpu_count']} CPUs, JAX backend "
+      f"{info['jax_backend']} ({info['device_kind']}), {info['platform']}",
+      "",
+      "| env | engine | batch | env steps/s | physics steps/s | ms / batched step "
+      "| compile s (step) | compile s (reset) |",
+      "|---|---|---:|---:|---:|---:|---:|---:|",
+  ]
+  for r in rows:
+    comp = f"{r['step_compile_s']:.1f}" if "step_compile_s" in r else "-"
+    rcomp = f"{r['reset_compile_s']:.1f}" if "reset_compile_s" in r else "-"
+    lines.append(
+        f"| {r['env']} | {r['engine']} | {r['batch']} | {r['env_steps_per_s']:,.0f} | "
+        f"{r['physics_steps_per_s']:,.0f} | {r['ms_per_batched_step']:.2f} | {comp} | {rcomp} |")
+  return "\n".join(lines)
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  p.add_argument("--envs", default="arm_reach,arm_insert")
+  p.add_argument("--batch-sizes", default="1,256,1024,4096")
+  p.add_argument("--steps", type=int, default=20, help="control steps per timed run")
+  p.add_argument("--repeats", type=int, default=2)
+  p.add_argument("--mujoco-steps", type=int, default=300,
+                 help="control steps of the C MuJoCo baseline (0 to skip)")
+  p.add_argument("--actions", choices=("random", "zero"), default="random")
+  p.add_argument("--out", default=None, help="write results + machine info as JSON")
+  args = p.parse_args(argv)
+  names = [n for n in args.envs.split(",") if n]
+  batches = [int(b) for b in args.batch_sizes.split(",") if b]
+  if any(b < 1 for b in batches) or args.steps < 1 or args.repeats < 1:
+    raise ValueError("batch sizes, --steps and --repeats must be >= 1, got "
+                     f"{batches}, {args.steps}, {args.repeats}")
+  info = machine_info()
+  rows = []
+  for name in names:
+    env = envs.make(name)
+    meta = {"env": name, "timestep": float(env.mj_model.opt.timestep),
+            "n_substeps": env.n_substeps, "control_hz": env.control_hz}
+    print(f"# {name}: timestep {meta['timestep']} s x {meta['n_substeps']} substeps "
+          f"= {1 / env.control_hz} s control step", flush=True)
+    if args.mujoco_steps > 0:
+      r = bench_mujoco_c(env, args.mujoco_steps, args.actions)
+      rows.append({**meta, **r})
+      print(f"  C mj_step: {r['env_steps_per_s']:,.0f} env steps/s", flush=True)
+    for b in batches:
+      r = bench_mjx(env, b, args.steps, args.repeats, args.actions)
+      rows.append({**meta, **r})
+      print(f"  MJX B={b}: {r['env_steps_per_s']:,.0f} env steps/s (compile "
+            f"{r['step_compile_s']:.1f} s)", flush=True)
+  table = markdown(rows, info)
+  print(table)
+  if args.out:
+    with open(args.out, "w") as f:
+      json.dump({"machine": info, "args": vars(args), "results": rows, "markdown": table},
+                f, indent=2)
+  return rows
+
+
+if __name__ == "__main__":
+  main()
