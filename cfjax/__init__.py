@@ -2,6 +2,8 @@
 
 from cfjax import _platform  # noqa: F401  (sets XLA_FLAGS before jax is imported)
 
+_platform.use_hlo_cholesky_on_cpu()
+
 import importlib as _importlib
 
 __version__ = "0.1.0"

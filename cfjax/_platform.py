@@ -5,11 +5,18 @@
   without, batch 256). :func:`configure_xla_flags` appends
   ``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` unless the user already names
   that flag.
-* XLA:CPU's multi-threaded Eigen pool deadlocked batched MJX rollouts of ``arm_insert`` at
-  batch 256 under jaxlib 0.10.2 (every thread asleep in ``block_until_ready``; the known
-  XLA:CPU issue); with ``--xla_cpu_multi_thread_eigen=false`` the same demo generation ran to
-  completion. cfjax appends that flag too (again unless named). Both flags only touch XLA's CPU
-  backend.
+* Batched MJX deadlocked on XLA:CPU under jaxlib 0.10.x (arm_insert demo generation at batch
+  256, arm_reach stepping and rollouts at batch 4096, on a 2-core machine): every thread
+  asleep, the main one in ``block_until_ready``. gdb showed both intra-op pool workers inside
+  jaxlib's batched LAPACK Cholesky (``lapack_spotrf_ffi`` -> ``ParallelBatchMap`` ->
+  ``BlockingCounter::Wait``, called from MJX's mass-matrix factorisation and Newton solver),
+  each waiting for batch sub-tasks queued to the same, now exhausted, pool. jaxlib 0.10.2
+  schedules those sub-tasks on the pool and blocks; 0.11 compiles that parallel path out of
+  open-source builds. :func:`use_hlo_cholesky_on_cpu` therefore lowers ``lax.linalg.cholesky``
+  on CPU to XLA's own Cholesky op (expanded into plain loops, no LAPACK call) for jaxlib < 0.11;
+  ``import cfjax`` does this. ``--xla_cpu_multi_thread_eigen=false`` is appended too (unless
+  named): it got the batch-256 case through before the cause was known. Both only concern
+  XLA's CPU backend; GPU lowerings are untouched.
 * ``mujoco.mjx`` prints "Failed to import warp" on import when NVIDIA warp is absent.
   :func:`import_mjx` imports it with that chatter swallowed so cfjax's output stays clean.
 """
@@ -44,6 +51,26 @@ def configure_xla_flags(environ: dict | None = None) -> str:
       flags = f"{flags} {flag}".strip()
   environ["XLA_FLAGS"] = flags
   return flags
+
+
+def use_hlo_cholesky_on_cpu() -> bool:
+  """Lowers ``lax.linalg.cholesky`` on CPU to XLA's Cholesky op for jaxlib < 0.11.
+
+  Works around the jaxlib 0.10 batched-LAPACK deadlock (module docstring). Call before the
+  first compile that uses a Cholesky factorisation; a no-op returning False on jaxlib >= 0.11.
+
+  Returns:
+    True when the CPU lowering was replaced.
+  """
+  import jaxlib  # pylint: disable=import-outside-toplevel
+  version = tuple(int(p) for p in jaxlib.__version__.split(".")[:2] if p.isdigit())
+  if version >= (0, 11):
+    return False
+  # pylint: disable=import-outside-toplevel,protected-access
+  from jax._src.interpreters import mlir
+  from jax._src.lax import linalg
+  mlir.register_lowering(linalg.cholesky_p, linalg._cholesky_lowering, platform="cpu")
+  return True
 
 
 def jax_already_initialised() -> bool:

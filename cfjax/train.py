@@ -89,15 +89,15 @@ class TrainConfig:
   # Demonstrations.
   demos: str = _help("load demonstrations from this file instead of running the expert",
                      default="")
-  num_demos: int = _help("expert episodes to attempt (successes are kept)", default=512)
+  num_demos: int = _help("expert episodes to attempt (successes are kept)", default=256)
   demo_batch: int = _help("expert episodes simulated in parallel", default=256)
   # BC.
-  bc_steps: int = _help("BC updates", default=6000)
+  bc_steps: int = _help("BC updates", default=4000)
   bc_batch: int = _help("chunk-window pairs per BC update", default=256)
   bc_lr: float = _help("BC learning rate", default=1e-3)
   ema_decay: float = _help("EMA actor decay (scheduled sampling)", default=0.995)
   # AWAC.
-  awac_iters: int = _help("AWAC iterations (rollout + updates); 0 skips AWAC", default=4)
+  awac_iters: int = _help("AWAC iterations (rollout + updates); 0 skips AWAC", default=3)
   awac_updates: int = _help("AWAC updates per iteration", default=200)
   awac_batch: int = _help("transitions / chunk windows per AWAC update", default=256)
   actor_lr: float = _help("AWAC actor learning rate", default=1e-4)
@@ -112,7 +112,7 @@ class TrainConfig:
   replay_episodes: int = _help("online replay capacity in episodes", default=1024)
   num_envs: int = _help("parallel envs of each AWAC rollout", default=64)
   # Evaluation and bookkeeping.
-  eval_envs: int = _help("held-out episodes per executor", default=200)
+  eval_envs: int = _help("held-out episodes per executor", default=100)
   eval_executors: str = _help("executors evaluated on the final policy, comma separated, from "
                               + ", ".join(EVAL_EXECUTORS), default=",".join(EVAL_EXECUTORS))
   ema_alpha: float = _help("α of the ema / blend_ema executors (weight on the new action)",

@@ -25,6 +25,21 @@ def test_flags_the_user_names_are_left_alone():
       "--xla_cpu_use_fusion_emitters=false --xla_cpu_multi_thread_eigen=false")
 
 
+def test_cpu_cholesky_is_lapack_free_and_correct():
+  # jaxlib 0.10's batched LAPACK potrf can deadlock the CPU pool; cfjax lowers it to XLA's op.
+  import jax
+  import jax.numpy as jnp
+  import jaxlib
+  import numpy as np
+  a = jax.random.normal(jax.random.PRNGKey(0), (64, 5, 5))
+  spd = a @ jnp.swapaxes(a, -1, -2) + 5 * jnp.eye(5)
+  fn = jax.jit(jax.vmap(jnp.linalg.cholesky))
+  hlo = fn.lower(spd).as_text()
+  if tuple(int(p) for p in jaxlib.__version__.split(".")[:2]) < (0, 11):
+    assert "potrf" not in hlo
+  np.testing.assert_allclose(fn(spd), np.linalg.cholesky(np.asarray(spd)), rtol=1e-4, atol=1e-5)
+
+
 def test_import_is_silent_and_sets_flags_before_jax():
   code = ("import os, cfjax, envs, jax; "
           "assert 'xla_cpu_use_fusion_emitters=false' in os.environ['XLA_FLAGS']; "
