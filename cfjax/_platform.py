@@ -14,9 +14,9 @@
   schedules those sub-tasks on the pool and blocks; 0.11 compiles that parallel path out of
   open-source builds. :func:`use_hlo_cholesky_on_cpu` therefore lowers ``lax.linalg.cholesky``
   on CPU to XLA's own Cholesky op (expanded into plain loops, no LAPACK call) for jaxlib < 0.11;
-  ``import cfjax`` does this. ``--xla_cpu_multi_thread_eigen=false`` is appended too (unless
-  named): it got the batch-256 case through before the cause was known. Both only concern
-  XLA's CPU backend; GPU lowerings are untouched.
+  ``import cfjax`` does this; GPU lowerings are untouched. With it, the same demo generation
+  (512 episodes, batch 256) and batch-4096 stepping ran to completion every time. Turning off
+  XLA's multi-threaded Eigen did not help (batch-4096 stepping still hung), so cfjax leaves it.
 * ``mujoco.mjx`` prints "Failed to import warp" on import when NVIDIA warp is absent.
   :func:`import_mjx` imports it with that chatter swallowed so cfjax's output stays clean.
 """
@@ -29,10 +29,8 @@ import os
 import sys
 
 CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
-CPU_EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 # (flag name, flag) appended to XLA_FLAGS unless the user's XLA_FLAGS already name the flag.
-CPU_FLAGS = (("xla_cpu_use_fusion_emitters", CPU_FUSION_FLAG),
-             ("xla_cpu_multi_thread_eigen", CPU_EIGEN_FLAG))
+CPU_FLAGS = (("xla_cpu_use_fusion_emitters", CPU_FUSION_FLAG),)
 
 
 def configure_xla_flags(environ: dict | None = None) -> str:

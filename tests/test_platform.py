@@ -10,19 +10,17 @@ from cfjax import _platform
 def test_flags_appended_to_user_flags():
   env = {"XLA_FLAGS": "--xla_dump_to=/tmp/x"}
   flags = _platform.configure_xla_flags(env)
-  assert flags == ("--xla_dump_to=/tmp/x --xla_cpu_use_fusion_emitters=false "
-                   "--xla_cpu_multi_thread_eigen=false")
+  assert flags == "--xla_dump_to=/tmp/x --xla_cpu_use_fusion_emitters=false"
   assert env["XLA_FLAGS"] == flags
   # Idempotent.
   assert _platform.configure_xla_flags(env) == flags
 
 
 def test_flags_the_user_names_are_left_alone():
-  env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true --xla_cpu_multi_thread_eigen=true"}
+  env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
   assert _platform.configure_xla_flags(env) == env["XLA_FLAGS"]
   assert "=false" not in env["XLA_FLAGS"]
-  assert _platform.configure_xla_flags({}) == (
-      "--xla_cpu_use_fusion_emitters=false --xla_cpu_multi_thread_eigen=false")
+  assert _platform.configure_xla_flags({}) == "--xla_cpu_use_fusion_emitters=false"
 
 
 def test_cpu_cholesky_is_lapack_free_and_correct():
