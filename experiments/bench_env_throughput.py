@@ -5,9 +5,10 @@
       [--actions random|zero] [--out bench.json]
 
 For every env and batch size B: ``jit(vmap(reset))`` and one jitted ``lax.scan`` of ``--steps``
-control steps of ``vmap(step)`` (random actions drawn on the device inside the scan, state
-donated, nothing leaves the device until the end), compiled ahead of time (compile time
-reported), then timed ``--repeats`` times (best run reported). An env step is one 10 Hz
+control steps of ``vmap(step)`` (random actions drawn on the device inside the scan, nothing
+leaves the device until the end), compiled ahead of time (compile time
+reported), then timed ``--repeats`` times (best run reported); the state is donated except
+on CPU (``--donate``). An env step is one 10 Hz
 control step = ``n_substeps`` physics steps. Beside it, C MuJoCo ``mj_step`` on the same
 compiled MjModel, single thread, the same substeps per control step and random controls.
 Runs unchanged on GPU (MJX ``impl='jax'``; nothing here assumes a CPU). Prints a Markdown
@@ -51,7 +52,7 @@ def machine_info() -> dict:
   }
 
 
-def make_rollout(env, batch: int, steps: int, actions: str):
+def make_rollout(env, batch: int, steps: int, actions: str, donate: bool):
   """jitted ``(state [B], key) -> (state, reward_sum [B])`` over ``steps`` control steps."""
   step = jax.vmap(env.step)
 
@@ -69,16 +70,16 @@ def make_rollout(env, batch: int, steps: int, actions: str):
                                      jax.random.split(key, steps))
     return state, total
 
-  return jax.jit(rollout, donate_argnums=0)
+  return jax.jit(rollout, donate_argnums=(0,) if donate else ())
 
 
-def bench_mjx(env, batch: int, steps: int, repeats: int, actions: str) -> dict:
+def bench_mjx(env, batch: int, steps: int, repeats: int, actions: str, donate: bool) -> dict:
   keys = jax.random.split(jax.random.PRNGKey(0), batch)
   t0 = time.perf_counter()
   reset = jax.jit(jax.vmap(env.reset)).lower(keys).compile()
   reset_compile = time.perf_counter() - t0
   state = jax.block_until_ready(reset(keys))
-  rollout = make_rollout(env, batch, steps, actions)
+  rollout = make_rollout(env, batch, steps, actions, donate)
   t0 = time.perf_counter()
   compiled = rollout.lower(state, jax.random.PRNGKey(1)).compile()
   step_compile = time.perf_counter() - t0
@@ -96,7 +97,7 @@ def bench_mjx(env, batch: int, steps: int, repeats: int, actions: str) -> dict:
       "physics_steps_per_s": batch * steps * env.n_substeps / best,
       "ms_per_batched_step": 1e3 * best / steps,
       "reset_compile_s": reset_compile, "step_compile_s": step_compile,
-      "times_s": times, "obs_finite": finite,
+      "times_s": times, "obs_finite": finite, "donated": donate,
   }
 
 
@@ -166,6 +167,10 @@ def main(argv=None):
   p.add_argument("--mujoco-steps", type=int, default=300,
                  help="control steps of the C MuJoCo baseline (0 to skip)")
   p.add_argument("--actions", choices=("random", "zero"), default="random")
+  p.add_argument("--donate", choices=("auto", "yes", "no"), default="auto",
+                 help="donate the env state to the jitted rollout; auto = not on CPU (on the "
+                 "2-core CPU with jax 0.10.2 a donated B=4096 arm_reach rollout hung in a "
+                 "futex wait, 0%% CPU, while the undonated one ran)")
   p.add_argument("--out", default=None, help="write results + machine info as JSON")
   args = p.parse_args(argv)
   names = [n for n in args.envs.split(",") if n]
@@ -174,6 +179,7 @@ def main(argv=None):
     raise ValueError("batch sizes, --steps and --repeats must be >= 1, got "
                      f"{batches}, {args.steps}, {args.repeats}")
   info = machine_info()
+  donate = args.donate == "yes" or (args.donate == "auto" and jax.default_backend() != "cpu")
   rows = []
   for name in names:
     env = envs.make(name)
@@ -186,7 +192,7 @@ def main(argv=None):
       rows.append({**meta, **r})
       print(f"  C mj_step: {r['env_steps_per_s']:,.0f} env steps/s", flush=True)
     for b in batches:
-      r = bench_mjx(env, b, args.steps, args.repeats, args.actions)
+      r = bench_mjx(env, b, args.steps, args.repeats, args.actions, donate)
       rows.append({**meta, **r})
       print(f"  MJX B={b}: {r['env_steps_per_s']:,.0f} env steps/s (compile "
             f"{r['step_compile_s']:.1f} s)", flush=True)

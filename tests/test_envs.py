@@ -4,6 +4,10 @@ Compiles are the cost here (MJX on a 2-core CPU), so every env's batched reset/s
 compiled once per module (``compiled`` fixture) and reused; batches are tiny.
 """
 
+import os
+import subprocess
+import sys
+
 import cfjax  # noqa: F401  (XLA flags before jax)
 
 import chex
@@ -18,6 +22,7 @@ from envs import common
 from brax.envs import base as brax_base
 from brax.envs.wrappers import training as brax_training
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 B = 8  # same batch as tests/test_experts.py, so the compiled step is shared via the cache
 ENV_NAMES = ("arm_reach", "arm_insert")
 
@@ -59,6 +64,14 @@ def _finite(tree):
 
 
 # ----------------------------------------------------------------------------- registry
+
+
+def test_import_is_silent_and_sets_the_cpu_flag():
+  code = "import envs, os; assert 'xla_cpu_use_fusion_emitters' in os.environ['XLA_FLAGS']"
+  out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                       env={k: v for k, v in os.environ.items() if k != "XLA_FLAGS"},
+                       check=True)
+  assert out.stdout == "" and out.stderr == "", (out.stdout, out.stderr)
 
 
 def test_registry_lists_envs():
@@ -151,11 +164,13 @@ def test_interface(compiled):
   assert _finite(s.obs)
 
 
-def test_reset_jit_unbatched_matches_vmap(compiled):
-  s1 = jax.jit(compiled.env.reset)(compiled.keys[1])
-  chex.assert_shape(s1.obs, (compiled.env.observation_size,))
-  np.testing.assert_allclose(s1.obs, compiled.state0.obs[1], atol=1e-5)
-  np.testing.assert_array_equal(s1.info["instruction"], compiled.state0.info["instruction"][1])
+def test_reset_jit_unbatched_matches_vmap(reach):
+  # Unbatched jit on arm_reach only (arm_insert's reset is the same code path; its compile
+  # would cost another ~15 s on this CPU).
+  s1 = jax.jit(reach.env.reset)(reach.keys[1])
+  chex.assert_shape(s1.obs, (reach.env.observation_size,))
+  np.testing.assert_allclose(s1.obs, reach.state0.obs[1], atol=1e-5)
+  np.testing.assert_array_equal(s1.info["instruction"], reach.state0.info["instruction"][1])
 
 
 def test_random_steps_stay_finite(compiled):
@@ -266,3 +281,45 @@ def test_reach_options_noise_changes_obs_not_shapes():
   clean = jax.jit(_get("arm_reach").env.reset)(jax.random.PRNGKey(0))
   diff = np.asarray(s.obs - clean.obs)
   assert 0.001 < np.std(diff) < 0.02  # obs noise std 0.01 on every entry
+
+
+# ----------------------------------------------------------------------------- arm_insert
+
+
+def test_insert_observation_hides_target_and_lists_fixtures(compiled):
+  if compiled.name != "arm_insert":
+    pytest.skip("arm_insert only")
+  env, s = compiled.env, compiled.state0
+  # Fixture block of the observation: (x, y, cos yaw, sin yaw) for red, green, blue, the same
+  # for every episode whatever the instruction (defaults: no fixture jitter).
+  fixtures = np.asarray(s.obs[:, 34:46]).reshape(B, 3, 4)
+  cfg = env.config
+  expected = [[x, y, np.cos(yaw), np.sin(yaw)] for (x, y), yaw in zip(cfg.fixture_xy,
+                                                                       cfg.fixture_yaw)]
+  np.testing.assert_allclose(fixtures, np.broadcast_to(expected, (B, 3, 4)), atol=1e-5)
+  # The instruction names the target colour; different targets, same fixture observation.
+  words = [envs.detokenize(i) for i in np.asarray(s.info["instruction"])]
+  for w, t in zip(words, np.asarray(s.info["target_fixture"])):
+    assert w == f"insert the block into the {['red', 'green', 'blue'][t]} fixture"
+  assert len(set(words)) >= 2  # these seeds draw at least two different targets
+  # block_to_target at reset: block centre (resting on the floor) to the seated pose.
+  pb = s.pipeline_state.xpos[:, env._block_body]  # pylint: disable=protected-access
+  seat = np.asarray(cfg.fixture_xy)[np.asarray(s.info["target_fixture"])]
+  np.testing.assert_allclose(s.info["block_to_target"],
+                             np.linalg.norm(pb[:, :2] - seat, axis=-1), rtol=1e-4, atol=1e-5)
+
+
+def test_insert_domain_randomisation_reset_and_trace():
+  env = envs.make("arm_insert", block_size_jitter=0.001, friction_jitter=0.2,
+                  fixture_pos_jitter=0.01, fixture_yaw_jitter=0.1)
+  keys = jax.random.split(jax.random.PRNGKey(2), 4)
+  s = jax.jit(jax.vmap(env.reset))(keys)
+  half = np.asarray(s.info["block_half_size"])
+  assert np.all(np.abs(half - np.array([0.02, 0.02, 0.03])) <= 0.001 + 1e-7)
+  assert np.unique(half[:, 0]).size == 4 and np.all(half[:, 0] == half[:, 1])
+  assert np.all(np.abs(np.asarray(s.info["friction_scale"]) - 1.0) <= 0.2)
+  fx = np.asarray(s.obs[:, 34:46]).reshape(4, 3, 4)[..., :2]
+  assert 0 < np.max(np.abs(fx - np.asarray(env.config.fixture_xy))) <= 0.01 + 1e-6
+  # The per-episode model (geom size, pair friction) traces through the batched step.
+  out = jax.eval_shape(jax.vmap(env.step), s, jnp.zeros((4, env.action_size)))
+  chex.assert_shape(out.obs, (4, env.observation_size))
