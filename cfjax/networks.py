@@ -79,6 +79,7 @@ class NetworkConfig:
   transformer_layers: int = 2
   transformer_heads: int = 4
   num_q: int = 2
+  residual_obs_index: tuple[int, ...] = ()
 
   def __post_init__(self):
     for name in ("L", "embed_size", "transformer_dim", "transformer_layers",
@@ -90,6 +91,12 @@ class NetworkConfig:
       raise ValueError(f"NetworkConfig.p must be an int >= 0, got {self.p!r}")
     if isinstance(self.hidden_sizes, list):
       object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
+    if isinstance(self.residual_obs_index, list):
+      object.__setattr__(self, "residual_obs_index", tuple(self.residual_obs_index))
+    if any(isinstance(i, bool) or not isinstance(i, int) or i < -1
+           for i in self.residual_obs_index):
+      raise ValueError(f"NetworkConfig.residual_obs_index must hold ints >= -1 (-1: no offset), "
+                       f"got {self.residual_obs_index!r}")
     if (not isinstance(self.hidden_sizes, tuple) or not self.hidden_sizes or
         any(isinstance(h, bool) or not isinstance(h, int) or h < 1
             for h in self.hidden_sizes)):
@@ -114,13 +121,15 @@ class NetworkConfig:
     """JSON-friendly dict that rebuilds the config via ``NetworkConfig(**d)``."""
     d = dataclasses.asdict(self)
     d["hidden_sizes"] = list(self.hidden_sizes)
+    d["residual_obs_index"] = list(self.residual_obs_index)
     return d
 
   @classmethod
   def from_dict(cls, d: dict[str, Any]) -> "NetworkConfig":
     d = dict(d)
-    if "hidden_sizes" in d:
-      d["hidden_sizes"] = tuple(d["hidden_sizes"])
+    for name in ("hidden_sizes", "residual_obs_index"):
+      if name in d:
+        d[name] = tuple(d[name])
     return cls(**d)
 
 
@@ -220,6 +229,12 @@ class _PolicyModule(nn.Module):
       mean, raw_log_std = self._transformer(obs, history, history_mask, instruction)
     if cfg.squash_mean:
       mean = jnp.tanh(mean)
+    if cfg.residual_obs_index:
+      # Chunk means relative to observed quantities (e.g. the current joint positions, in the
+      # action's normalisation): mean[:, :, a] += obs[:, index[a]] where index[a] >= 0.
+      index = jnp.asarray(cfg.residual_obs_index)
+      offset = jnp.where(index >= 0, obs[:, jnp.maximum(index, 0)], 0.0)
+      mean = mean + offset[:, None, :]
     log_std = _bounded_log_std(raw_log_std, cfg.log_std_min, cfg.log_std_max)
     return mean, log_std
 
@@ -442,6 +457,11 @@ def make_policy(config: NetworkConfig, obs_size: int, action_size: int,
     raise ValueError(f"config must be a NetworkConfig, got {type(config).__name__}")
   _check_size("obs_size", obs_size)
   _check_size("action_size", action_size)
+  index = config.residual_obs_index
+  if index and (len(index) != action_size or max(index) >= obs_size):
+    raise ValueError(f"NetworkConfig.residual_obs_index must have one entry per action dim "
+                     f"({action_size}), each -1 or an observation index < {obs_size}; "
+                     f"got {index}")
   return Policy(config, obs_size, action_size, _vocab_size(instruction_vocab))
 
 

@@ -113,6 +113,26 @@ def _check_finite(stage: str, step: int, metrics: dict, manager) -> None:
         f"{last} in {manager.directory}")
 
 
+def _resume_stage(manager, stage: str, state, expect: dict, log: RunLogger):
+  """Restores ``stage``'s ``*_final`` checkpoint, else its newest good one, into ``state``.
+
+  Returns:
+    ``(state, step, finished)``: ``step`` 0 and ``state`` unchanged when nothing was saved;
+    ``finished`` when the stage's final checkpoint exists (the stage is skipped).
+  """
+  final = ckpt.latest(manager, f"{stage}_final")
+  if final is not None:
+    state, _ = ckpt.restore(manager, final[0], state, expect=expect, stage=f"{stage}_final")
+    log.info(f"{stage}: finished earlier (step {final[0]}); using {stage}_final")
+    return state, final[0], True
+  found = ckpt.restore_latest(manager, state, expect=expect, stage=stage)
+  if found is None:
+    return state, 0, False
+  step, state, _ = found
+  log.info(f"{stage}: resumed from step {step}")
+  return state, step, False
+
+
 def run_bc(config, env, policy, demos, manager, log: RunLogger):
   """The BC stage; returns the trained policy params (resuming from checkpoints)."""
   bc_config = train_lib._bc_config(config)  # pylint: disable=protected-access
@@ -121,15 +141,9 @@ def run_bc(config, env, policy, demos, manager, log: RunLogger):
   expect = ckpt.expect_from(meta)
   init_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 2)
   state = bc_lib.init_bc_state(policy, init_key, bc_config)
-  final = ckpt.latest(manager, "bc_final")
-  if final is not None:
-    state, _ = ckpt.restore(manager, final[0], state, expect=expect, stage="bc_final")
-    log.info(f"bc: finished earlier (step {final[0]}); using bc_final")
+  state, _, finished = _resume_stage(manager, "bc", state, expect, log)
+  if finished:
     return state.params
-  found = ckpt.restore_latest(manager, state, expect=expect, stage="bc")
-  if found is not None:
-    step0, state, _ = found
-    log.info(f"bc: resumed from step {step0}")
   update = bc_lib.make_bc_update(policy, spec, bc_config)
   demos_jax = demos.as_jax()
   step = int(state.step)
@@ -158,16 +172,9 @@ def run_awac(config, env, policy, critics, params, demos, manager, log: RunLogge
   expect = ckpt.expect_from(meta)
   key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 4)
   state = awac_lib.init_awac_state(critics, params, jax.random.fold_in(key, 0), awac_config)
-  final = ckpt.latest(manager, "awac_final")
-  if final is not None:
-    state, _ = ckpt.restore(manager, final[0], state, expect=expect, stage="awac_final")
-    log.info(f"awac: finished earlier (iteration {final[0]}); using awac_final")
+  state, iteration, finished = _resume_stage(manager, "awac", state, expect, log)
+  if finished:
     return state.params
-  found = ckpt.restore_latest(manager, state, expect=expect, stage="awac")
-  iteration = 0
-  if found is not None:
-    iteration, state, _ = found
-    log.info(f"awac: resumed after iteration {iteration}")
   executor = train_lib.executors(config)["chunkflow"]
   collect = rollouts.make_rollout(env, policy, executor, horizon=env.horizon,
                                   history_len=config.history_len, deterministic=False,

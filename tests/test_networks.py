@@ -152,3 +152,25 @@ class RunningStatsTest(chex.TestCase):
     fresh = networks.init_running_stats(2)
     np.testing.assert_allclose(networks.normalize(fresh, jnp.asarray([2.0, -3.0])),
                                [2.0, -3.0])
+
+
+def test_residual_obs_index_offsets_the_chunk_mean():
+  # With residual_obs_index = (2, -1), action dim 0 is predicted relative to obs[2] and dim 1
+  # absolutely; the parameters are the same shapes, so one params tree serves both policies.
+  base = networks.NetworkConfig(L=3, p=2, hidden_sizes=(8,))
+  resid = networks.NetworkConfig(L=3, p=2, hidden_sizes=(8,), residual_obs_index=(2, -1))
+  pol_base = networks.make_policy(base, 4, 2, 5)
+  pol_resid = networks.make_policy(resid, 4, 2, 5)
+  params = pol_base.init(jax.random.PRNGKey(0))
+  obs = jnp.array([[0.1, 0.2, 0.7, 0.4]])
+  inputs = (obs, jnp.zeros((1, 2, 2)), jnp.ones((1, 2)), jnp.ones((1, 3), jnp.int32))
+  mean_b, log_std_b = pol_base.apply(params, *inputs)
+  mean_r, log_std_r = pol_resid.apply(params, *inputs)
+  np.testing.assert_allclose(mean_r[..., 0] - mean_b[..., 0], 0.7, rtol=1e-5)
+  np.testing.assert_allclose(mean_r[..., 1], mean_b[..., 1])
+  np.testing.assert_allclose(log_std_r, log_std_b)
+  assert networks.NetworkConfig.from_dict(resid.to_dict()) == resid
+  with pytest.raises(ValueError, match="one entry per action dim"):
+    networks.make_policy(resid, 4, 3, 5)
+  with pytest.raises(ValueError, match="residual_obs_index"):
+    networks.NetworkConfig(residual_obs_index=(-2,))
