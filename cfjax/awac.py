@@ -29,7 +29,6 @@ import dataclasses
 from typing import Any
 
 import cfjax  # noqa: F401  (XLA flags before jax)
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np

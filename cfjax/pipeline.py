@@ -22,7 +22,6 @@ import numpy as np
 
 from cfjax import awac as awac_lib
 from cfjax import bc as bc_lib
-from cfjax import chunking
 from cfjax import checkpoint as ckpt
 from cfjax import data as data_lib
 from cfjax import evaluation

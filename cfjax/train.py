@@ -24,18 +24,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import math
-import os
-import pathlib
 import sys
-import time
 from typing import Any, Sequence
 
 import cfjax  # noqa: F401  (XLA flags before jax)
-import jax
-import jax.numpy as jnp
-import numpy as np
 
 from cfjax import awac as awac_lib
 from cfjax import bc as bc_lib
