@@ -573,20 +573,69 @@ def _episode_keys(key, num: int):
           jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
 
 
-def make_demo_rollout(env, batch_size: int):
-  """Returns a jitted ``rollout(reset_keys [B], expert_keys [B]) -> dict`` for ``env``.
+def _select(alive, new, old):
+  alive = jnp.reshape(alive, alive.shape + (1,) * (new.ndim - alive.ndim))
+  return jnp.where(alive, new, old)
 
-  One ``lax.scan`` over ``env.horizon`` control steps of ``B = batch_size`` envs batched by
-  ``vmap``. An episode is recorded until ``state.done`` is set (that step included), after which
-  its state is frozen. The result holds ``obs [B, T, obs]`` and ``actions [B, T, A]`` (zero
-  after the episode), ``length [B] int32``, ``success [B] bool`` and ``instruction [B, W]``
-  from the final / reset states, and ``final_obs [B, obs]``.
+
+def _demo_record(state, nstate, action, alive):
+  """One step's bookkeeping: the record of step t and the state frozen after done."""
+  rec_obs = _select(alive, state.obs, jnp.zeros_like(state.obs))
+  rec_act = _select(alive, action, jnp.zeros_like(action))
+  state = jax.tree.map(functools.partial(_select, alive), nstate, state)
+  alive_next = alive & ~(nstate.done > 0.5)
+  return state, alive_next, (rec_obs, rec_act, alive)
+
+
+def _demo_result(state0, final, obs, act, alive):
+  """Time-major records ``[T, B, ...]`` -> the rollout's result dict (batch-major)."""
+  return dict(
+      obs=jnp.swapaxes(obs, 0, 1), actions=jnp.swapaxes(act, 0, 1),
+      length=jnp.sum(alive, axis=0).astype(jnp.int32),
+      success=final.info["success"] > 0.5,
+      instruction=state0.info["instruction"].astype(jnp.int32),
+      final_obs=final.obs)
+
+
+def make_demo_rollout(env, batch_size: int, loop: str = "scan"):
+  """Returns ``rollout(reset_keys [B], expert_keys [B]) -> dict`` for ``env``.
+
+  ``loop="scan"``: one jitted ``lax.scan`` over ``env.horizon`` control steps of
+  ``B = batch_size`` envs batched by ``vmap``. ``loop="host"``: the steps run from Python
+  over the env's shared jitted batched step (``cfjax.rollouts.batched_env``) and a jitted
+  expert, so on CPU the env is compiled once for demos, training rollouts and evaluation
+  alike. Both give the same result. An episode is recorded until ``state.done`` is set (that
+  step included), after which its state is frozen. The result holds ``obs [B, T, obs]`` and
+  ``actions [B, T, A]`` (zero after the episode), ``length [B] int32``, ``success [B] bool``
+  and ``instruction [B, W]`` from the final / reset states, and ``final_obs [B, obs]``.
   """
+  if loop not in DEMO_LOOPS:
+    raise ValueError(f"loop must be one of {DEMO_LOOPS}, got {loop!r}")
   horizon = int(env.horizon)
+  expert_step = jax.vmap(env.expert)
 
-  def select(alive, new, old):
-    alive = jnp.reshape(alive, alive.shape + (1,) * (new.ndim - alive.ndim))
-    return jnp.where(alive, new, old)
+  def expert_keys_at(expert_keys, t):
+    return jax.vmap(jax.random.fold_in, (0, None))(expert_keys, t)
+
+  if loop == "host":
+    from cfjax import rollouts  # pylint: disable=import-outside-toplevel
+    env_fns = rollouts.batched_env(env)
+    expert = jax.jit(lambda state, keys, t: expert_step(state, expert_keys_at(keys, t)))
+    record, result = jax.jit(_demo_record), jax.jit(_demo_result)
+
+    def host_rollout(reset_keys, expert_keys):
+      chex.assert_shape([reset_keys, expert_keys], (batch_size,) + reset_keys.shape[1:])
+      state0 = state = env_fns.reset(reset_keys)
+      alive = jnp.ones((batch_size,), bool)
+      records = []
+      for t in range(horizon):
+        action = expert(state, expert_keys, jnp.asarray(t, jnp.int32))
+        state, alive, rec = record(state, env_fns.step(state, action), action, alive)
+        records.append(rec)
+      obs, act, alive_t = (jnp.stack(x) for x in zip(*records))
+      return result(state0, state, obs, act, alive_t)
+
+    return host_rollout
 
   def rollout(reset_keys, expert_keys):
     chex.assert_shape([reset_keys, expert_keys], (batch_size,) + reset_keys.shape[1:])
@@ -594,34 +643,26 @@ def make_demo_rollout(env, batch_size: int):
 
     def body(carry, t):
       state, alive = carry  # alive [B]: the episode has not finished before step t
-      keys_t = jax.vmap(jax.random.fold_in, (0, None))(expert_keys, t)
-      action = jax.vmap(env.expert)(state, keys_t)
-      nstate = jax.vmap(env.step)(state, action)
-      rec_obs = select(alive, state.obs, jnp.zeros_like(state.obs))
-      rec_act = select(alive, action, jnp.zeros_like(action))
-      state = jax.tree.map(functools.partial(select, alive), nstate, state)
-      alive_next = alive & ~(nstate.done > 0.5)
-      return (state, alive_next), (rec_obs, rec_act, alive)
+      action = expert_step(state, expert_keys_at(expert_keys, t))
+      state, alive_next, rec = _demo_record(state, jax.vmap(env.step)(state, action), action,
+                                            alive)
+      return (state, alive_next), rec
 
     alive0 = jnp.ones((batch_size,), bool)
     (final, _), (obs, act, alive) = jax.lax.scan(
         body, (state0, alive0), jnp.arange(horizon, dtype=jnp.int32))
-    return dict(
-        obs=jnp.swapaxes(obs, 0, 1), actions=jnp.swapaxes(act, 0, 1),
-        length=jnp.sum(alive, axis=0).astype(jnp.int32),
-        success=final.info["success"] > 0.5,
-        instruction=state0.info["instruction"].astype(jnp.int32),
-        final_obs=final.obs)
+    return _demo_result(state0, final, obs, act, alive)
 
   return jax.jit(rollout)
 
 
+DEMO_LOOPS = ("scan", "host")
 _cached_demo_rollout = functools.lru_cache(maxsize=4)(make_demo_rollout)
 
 
 def generate_demos(env, key, num_episodes: int, *, batch_size: int, keep: str = "success",
                    env_name: Optional[str] = None,
-                   attrs: Optional[Mapping[str, Any]] = None) -> DemoSet:
+                   attrs: Optional[Mapping[str, Any]] = None, loop: str = "scan") -> DemoSet:
   """Rolls out ``env.expert`` for ``num_episodes`` episodes, batched, and keeps the demos.
 
   Episodes run in batches of ``batch_size`` through one compiled rollout (a jitted ``lax.scan``
@@ -638,6 +679,7 @@ def generate_demos(env, key, num_episodes: int, *, batch_size: int, keep: str = 
     keep: ``"success"`` keeps only successful episodes, ``"all"`` keeps every episode.
     env_name: name recorded in the set (default: ``env.name`` if present, else the class name).
     attrs: extra free-form attributes to record.
+    loop: ``"scan"`` (one compiled program) or ``"host"`` (:func:`make_demo_rollout`).
 
   Returns:
     A numpy DemoSet of the kept episodes, ``T = env.horizon``. Its attrs record
@@ -660,9 +702,9 @@ def generate_demos(env, key, num_episodes: int, *, batch_size: int, keep: str = 
   try:
     hash(env)
   except TypeError:
-    rollout = make_demo_rollout(env, batch_size)
+    rollout = make_demo_rollout(env, batch_size, loop)
   else:  # reuse the compiled rollout across calls with the same env and batch size
-    rollout = _cached_demo_rollout(env, batch_size)
+    rollout = _cached_demo_rollout(env, batch_size, loop)
   num_batches = math.ceil(num_episodes / batch_size)
   reset_keys, expert_keys = _episode_keys(key, num_episodes)
   # Padding episodes of the last batch reuse earlier keys; they are discarded below.

@@ -34,6 +34,7 @@ import flax.linen as nn
 from flax import struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 _ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "relu": nn.relu,
@@ -44,6 +45,10 @@ _ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "elu": nn.elu,
 }
 _TRUNKS = ("mlp", "transformer")
+
+
+_TUPLE_FIELDS = ("hidden_sizes", "residual_obs_index", "obs_shift", "obs_scale",
+                 "action_shift", "action_scale")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +68,16 @@ class NetworkConfig:
     transformer_dim, transformer_layers, transformer_heads: size of the optional
       transformer trunk (``transformer_dim`` divisible by ``transformer_heads``).
     num_q: number of Q heads (2 = twin Q).
+    residual_obs_index: per action dim, the observation entry the chunk mean is relative to
+      (``mean[..., a] += obs[index[a]]``, the raw observation), or -1; empty = absolute.
+    obs_shift, obs_scale: fixed observation normalisation ``(obs - shift) / scale`` applied
+      before every network reads the observation (per entry; empty = identity). Computed once
+      from the training data (:func:`obs_normalizer`), stored with the config so a checkpoint
+      rebuilds the same networks.
+    action_shift, action_scale: the policy's output normalisation, per action dim: the chunk
+      mean is ``shift + scale * net`` (before the residual offset) and the log-std
+      ``bounded + log(scale)``, so ``log_std_min/max`` bound it in normalised units. Computed
+      from the training actions (:func:`action_normalizer`); empty = identity.
   """
 
   L: int = 10
@@ -80,6 +95,10 @@ class NetworkConfig:
   transformer_heads: int = 4
   num_q: int = 2
   residual_obs_index: tuple[int, ...] = ()
+  obs_shift: tuple[float, ...] = ()
+  obs_scale: tuple[float, ...] = ()
+  action_shift: tuple[float, ...] = ()
+  action_scale: tuple[float, ...] = ()
 
   def __post_init__(self):
     for name in ("L", "embed_size", "transformer_dim", "transformer_layers",
@@ -91,8 +110,18 @@ class NetworkConfig:
       raise ValueError(f"NetworkConfig.p must be an int >= 0, got {self.p!r}")
     if isinstance(self.hidden_sizes, list):
       object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
-    if isinstance(self.residual_obs_index, list):
-      object.__setattr__(self, "residual_obs_index", tuple(self.residual_obs_index))
+    for name in _TUPLE_FIELDS[1:]:
+      if isinstance(getattr(self, name), (list, np.ndarray)):
+        object.__setattr__(self, name, tuple(np.asarray(getattr(self, name)).tolist()))
+    for kind in ("obs", "action"):
+      shift, scale = getattr(self, f"{kind}_shift"), getattr(self, f"{kind}_scale")
+      if len(shift) != len(scale):
+        raise ValueError(f"NetworkConfig.{kind}_shift and {kind}_scale must have the same "
+                         f"length, got {len(shift)} and {len(scale)}")
+      if any(not math.isfinite(float(v)) for v in shift) or any(
+          not (math.isfinite(float(v)) and float(v) > 0) for v in scale):
+        raise ValueError(f"NetworkConfig.{kind}_shift must be finite and {kind}_scale finite "
+                         f"and > 0")
     if any(isinstance(i, bool) or not isinstance(i, int) or i < -1
            for i in self.residual_obs_index):
       raise ValueError(f"NetworkConfig.residual_obs_index must hold ints >= -1 (-1: no offset), "
@@ -121,13 +150,14 @@ class NetworkConfig:
     """JSON-friendly dict that rebuilds the config via ``NetworkConfig(**d)``."""
     d = dataclasses.asdict(self)
     d["hidden_sizes"] = list(self.hidden_sizes)
-    d["residual_obs_index"] = list(self.residual_obs_index)
+    for name in _TUPLE_FIELDS:
+      d[name] = list(getattr(self, name))
     return d
 
   @classmethod
   def from_dict(cls, d: dict[str, Any]) -> "NetworkConfig":
     d = dict(d)
-    for name in ("hidden_sizes", "residual_obs_index"):
+    for name in _TUPLE_FIELDS:
       if name in d:
         d[name] = tuple(d[name])
     return cls(**d)
@@ -169,18 +199,28 @@ class _MLP(nn.Module):
     return x
 
 
-class _StateEncoder(nn.Module):
-  """Flattens the decision state (o, h (masked), mask, pooled instruction) to ``[B, F]``."""
+def _normalise_obs(cfg: NetworkConfig, obs: jax.Array) -> jax.Array:
+  """``(obs - obs_shift) / obs_scale`` (identity when the config has no normaliser)."""
+  if not cfg.obs_shift:
+    return obs
+  return (obs - jnp.asarray(cfg.obs_shift, obs.dtype)) / jnp.asarray(cfg.obs_scale, obs.dtype)
 
+
+class _StateEncoder(nn.Module):
+  """Flattens the decision state (normalised o, h (masked), mask, pooled instruction) to
+  ``[B, F]``."""
+
+  config: NetworkConfig
   vocab_size: int
-  embed_size: int
 
   @nn.compact
   def __call__(self, obs, history, history_mask, instruction):
+    embed_size = self.config.embed_size
+    obs = _normalise_obs(self.config, obs)
     hm = history_mask.astype(obs.dtype)
     # Padded history entries are zeroed, so their values cannot reach the output.
     hist = (history * hm[..., None]).reshape(history.shape[0], -1)
-    emb = nn.Embed(self.vocab_size, self.embed_size, name="instruction_embed")(instruction)
+    emb = nn.Embed(self.vocab_size, embed_size, name="instruction_embed")(instruction)
     lang = pool_instruction(emb, instruction)
     return jnp.concatenate([obs, hist, hm, lang], axis=-1)
 
@@ -220,7 +260,7 @@ class _PolicyModule(nn.Module):
     cfg = self.config
     L, A = cfg.L, self.action_size
     if cfg.trunk == "mlp":
-      x = _StateEncoder(self.vocab_size, cfg.embed_size, name="encoder")(
+      x = _StateEncoder(cfg, self.vocab_size, name="encoder")(
           obs, history, history_mask, instruction)
       x = _MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="trunk")(x)
       mean = nn.Dense(L * A, name="mean")(x).reshape(-1, L, A)
@@ -229,13 +269,17 @@ class _PolicyModule(nn.Module):
       mean, raw_log_std = self._transformer(obs, history, history_mask, instruction)
     if cfg.squash_mean:
       mean = jnp.tanh(mean)
+    log_std = _bounded_log_std(raw_log_std, cfg.log_std_min, cfg.log_std_max)
+    if cfg.action_shift:
+      scale = jnp.asarray(cfg.action_scale, mean.dtype)
+      mean = jnp.asarray(cfg.action_shift, mean.dtype) + scale * mean
+      log_std = log_std + jnp.log(scale)
     if cfg.residual_obs_index:
       # Chunk means relative to observed quantities (e.g. the current joint positions, in the
       # action's normalisation): mean[:, :, a] += obs[:, index[a]] where index[a] >= 0.
       index = jnp.asarray(cfg.residual_obs_index)
       offset = jnp.where(index >= 0, obs[:, jnp.maximum(index, 0)], 0.0)
       mean = mean + offset[:, None, :]
-    log_std = _bounded_log_std(raw_log_std, cfg.log_std_min, cfg.log_std_max)
     return mean, log_std
 
   def _transformer(self, obs, history, history_mask, instruction):
@@ -247,7 +291,7 @@ class _PolicyModule(nn.Module):
     emb = nn.Embed(self.vocab_size, cfg.embed_size, name="instruction_embed")(instruction)
     lang = pool_instruction(emb, instruction)
     context = _MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="context_mlp")(
-        jnp.concatenate([obs, lang], axis=-1))
+        jnp.concatenate([_normalise_obs(cfg, obs), lang], axis=-1))
     context = nn.Dense(D, name="context_proj")(context)[:, None, :]            # [B,1,D]
     hist_pos = self.param("history_pos", nn.initializers.normal(0.02), (max(p, 1), D))[:p]
     hist_tok = nn.Dense(D, name="history_proj")(history * hm[..., None]) + hist_pos
@@ -273,7 +317,7 @@ class _QModule(nn.Module):
   @nn.compact
   def __call__(self, obs, history, history_mask, instruction, action, position):
     cfg = self.config
-    s = _StateEncoder(self.vocab_size, cfg.embed_size, name="encoder")(
+    s = _StateEncoder(cfg, self.vocab_size, name="encoder")(
         obs, history, history_mask, instruction)
     pos = jax.nn.one_hot(position, cfg.L, dtype=obs.dtype)
     x = jnp.concatenate([s, action, pos], axis=-1)
@@ -291,7 +335,7 @@ class _VModule(nn.Module):
   @nn.compact
   def __call__(self, obs, history, history_mask, instruction):
     cfg = self.config
-    s = _StateEncoder(self.vocab_size, cfg.embed_size, name="encoder")(
+    s = _StateEncoder(cfg, self.vocab_size, name="encoder")(
         obs, history, history_mask, instruction)
     h = _MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="trunk")(s)
     return nn.Dense(1, name="out")(h)[:, 0]
@@ -442,6 +486,50 @@ class Critics:
     return {"q": self.q.init(key_q), "v": self.v.init(key_v)}
 
 
+def _check_normaliser(config: NetworkConfig, obs_size: int, action_size: int) -> None:
+  for kind, size in (("obs", obs_size), ("action", action_size)):
+    shift = getattr(config, f"{kind}_shift")
+    if shift and len(shift) != size:
+      raise ValueError(f"NetworkConfig.{kind}_shift / {kind}_scale have {len(shift)} entries "
+                       f"but the {'observation' if kind == 'obs' else 'action'} has {size}")
+
+
+def obs_normalizer(obs, mask=None, *, min_scale: float = 1e-2) -> dict[str, tuple[float, ...]]:
+  """Per-entry normalisation of observations ``obs [..., obs]`` (``mask [...]`` selects the
+  valid ones): ``{"obs_shift": mean, "obs_scale": max(std, min_scale)}``, as tuples for
+  ``NetworkConfig(**...)``. ``min_scale`` keeps constant entries (fixed fixture poses, say)
+  from being blown up."""
+  return _normalizer("obs", obs, mask, min_scale)
+
+
+def action_normalizer(actions, mask=None, *, min_scale: float = 1e-2
+                      ) -> dict[str, tuple[float, ...]]:
+  """As :func:`obs_normalizer` for the policy's targets ``actions [..., A]``:
+  ``{"action_shift", "action_scale"}``. With ``residual_obs_index``, pass the targets
+  relative to their observed offsets."""
+  return _normalizer("action", actions, mask, min_scale)
+
+
+def _normalizer(kind: str, x, mask, min_scale: float) -> dict[str, tuple[float, ...]]:
+  obs = np.asarray(x, np.float64)
+  if obs.ndim < 1 or obs.shape[-1] < 1:
+    raise ValueError(f"{kind} must be [..., size] with size >= 1, got shape {obs.shape}")
+  flat = obs.reshape(-1, obs.shape[-1])
+  if mask is not None:
+    mask = np.asarray(mask, bool)
+    if mask.shape != obs.shape[:-1]:
+      raise ValueError(f"mask must have shape {obs.shape[:-1]} ({kind} without its last axis),"
+                       f" got {mask.shape}")
+    flat = flat[mask.reshape(-1)]
+  if flat.shape[0] == 0 or not np.all(np.isfinite(flat)):
+    raise ValueError(f"{kind}_normalizer needs at least one valid, finite entry")
+  if not min_scale > 0:
+    raise ValueError(f"min_scale must be > 0, got {min_scale!r}")
+  scale = np.maximum(flat.std(0), min_scale)
+  return {f"{kind}_shift": tuple(flat.mean(0).tolist()),
+          f"{kind}_scale": tuple(scale.tolist())}
+
+
 def make_policy(config: NetworkConfig, obs_size: int, action_size: int,
                 instruction_vocab) -> Policy:
   """Builds the chunked policy.
@@ -462,6 +550,7 @@ def make_policy(config: NetworkConfig, obs_size: int, action_size: int,
     raise ValueError(f"NetworkConfig.residual_obs_index must have one entry per action dim "
                      f"({action_size}), each -1 or an observation index < {obs_size}; "
                      f"got {index}")
+  _check_normaliser(config, obs_size, action_size)
   return Policy(config, obs_size, action_size, _vocab_size(instruction_vocab))
 
 
@@ -472,6 +561,7 @@ def make_critics(config: NetworkConfig, obs_size: int, action_size: int,
     raise ValueError(f"config must be a NetworkConfig, got {type(config).__name__}")
   _check_size("obs_size", obs_size)
   _check_size("action_size", action_size)
+  _check_normaliser(config, obs_size, action_size)
   vocab = _vocab_size(instruction_vocab)
   return Critics(q=QNetwork(config, obs_size, action_size, vocab),
                  v=VNetwork(config, obs_size, action_size, vocab))

@@ -26,7 +26,12 @@ once. ``"unrolled"``: a ``lax.scan`` over query periods with the period's steps 
 Python (no cond; the env step is traced ``query_period`` times, so compile time grows with the
 stride). ``"nested"``: a scan over periods with a nested ``lax.scan`` over the steps (14-99x
 slower than raw stepping on an H200; on CPU as fast as the others; kept for profiling).
-docs/rollout.md has the profile.
+``"host"``: the control steps run from Python, the env's batched ``reset``/``step`` are
+jitted once per env and batch size and shared by every rollout over that env
+(:func:`batched_env`), the policy query, executor and bookkeeping are small jits of their own.
+On CPU, where an MJX step takes milliseconds and compiling the env takes tens of seconds, this
+compiles the env once for all executors, the expert and the training rollouts; it is not
+itself traceable (no ``jax.jit`` around it). docs/rollout.md has the profile.
 
 Control-delay jitter (``jitter`` = j ms, the paper's ±j ms). Each control step draws a delay
 ``δ_t ~ U(-j, j)`` ms for the command ``ã_t``; an early command (δ <= 0) is applied at its tick
@@ -47,7 +52,8 @@ those steps are marked invalid (``valid = 0``), rewards there are zeroed, and su
 from __future__ import annotations
 
 import collections
-from typing import Any
+import functools
+from typing import Any, Callable, NamedTuple
 
 import cfjax  # noqa: F401  (sets XLA_FLAGS before jax is imported)
 
@@ -59,7 +65,7 @@ import numpy as np
 
 from cfjax import chunking
 
-LOOPS = ("flat", "unrolled", "nested")
+LOOPS = ("flat", "unrolled", "nested", "host")
 
 
 @struct.dataclass
@@ -181,10 +187,14 @@ class RolloutFn:
     elif num_envs is not None and num_envs != reset_keys.shape[0]:
       raise ValueError(f"num_envs={num_envs} disagrees with reset_keys of shape "
                        f"{tuple(reset_keys.shape)}")
+    if self.loop == "host":
+      return self._host(params, jnp.asarray(reset_keys), key)
     return self._jitted(params, reset_keys, key)
 
   def lower(self, params, reset_keys, key):
     """``jax.jit(...).lower`` of the rollout (for cost analysis / HLO dumps)."""
+    if self.loop == "host":
+      raise ValueError("loop='host' has no single program to lower; use 'flat'")
     return self._jitted.lower(params, reset_keys, key)
 
   # ------------------------------------------------------------------ pieces
@@ -213,8 +223,8 @@ class RolloutFn:
     exec_state = jax.vmap(self.executor.update)(exec_state, chunk.astype(history.dtype))
     return exec_state, (chunk.astype(history.dtype), history, history_mask)
 
-  def _act_and_step(self, carry: _Carry, t, key):
-    """Executes one control step (batched); returns the new carry and the step's outputs."""
+  def _act(self, carry: _Carry, t, key):
+    """The executors' action for step t (batched) -> ``(exec_state, action, applied)``."""
     exec_state, action = jax.vmap(self.executor.act)(carry.exec_state)
     applied = action
     if self.jitter is not None and self.jitter > 0:
@@ -225,29 +235,44 @@ class RolloutFn:
       p_hold = jnp.clip(delay, 0.0, self.control_period_ms) / self.control_period_ms
       hold = (jax.random.uniform(key_hold, (B,)) < p_hold) & (t > 0)
       applied = jnp.where(hold[:, None], carry.prev_action, action)
-    obs = carry.env_state.obs
-    env_state = jax.vmap(self.env.step)(carry.env_state, applied)
+    return exec_state, action, applied
+
+  def _record(self, carry: _Carry, stepped, exec_state, action, applied, obs):
+    """Bookkeeping after the env step: latches, history, the step's outputs.
+
+    ``stepped``: ``(reward [B], done [B], success [B], metrics)`` of the stepped env state;
+    ``obs [B, obs]`` the observation the action was chosen at. The returned carry keeps
+    ``carry.env_state`` (the caller puts the new one in).
+    """
+    reward, env_done, env_success, metrics = stepped
     valid = 1.0 - carry.done
-    done = jnp.maximum(carry.done, env_state.done.astype(carry.done.dtype))
-    success = jnp.maximum(carry.success,
-                          valid * env_state.info["success"].astype(carry.success.dtype))
+    done = jnp.maximum(carry.done, env_done.astype(carry.done.dtype))
+    success = jnp.maximum(carry.success, valid * env_success.astype(carry.success.dtype))
     final_metrics = jax.tree.map(
         lambda new, old: jnp.where(valid.astype(bool).reshape((-1,) + (1,) * (new.ndim - 1)),
-                                   new, old), env_state.metrics, carry.final_metrics)
+                                   new, old), metrics, carry.final_metrics)
     if self.history_len > 0:
       history = jnp.concatenate([carry.history[:, 1:], action[:, None]], axis=1)
       history_mask = jnp.concatenate(
           [carry.history_mask[:, 1:], jnp.ones_like(carry.history_mask[:, :1])], axis=1)
     else:
       history, history_mask = carry.history, carry.history_mask
-    new_carry = _Carry(env_state=env_state, exec_state=exec_state, history=history,
-                       history_mask=history_mask, prev_action=action, done=done,
-                       success=success, final_metrics=final_metrics)
-    out = {"actions": action, "applied_actions": applied,
-           "rewards": env_state.reward * valid, "done": done, "valid": valid}
+    new_carry = carry.replace(exec_state=exec_state, history=history,
+                              history_mask=history_mask, prev_action=action, done=done,
+                              success=success, final_metrics=final_metrics)
+    out = {"actions": action, "applied_actions": applied, "rewards": reward * valid,
+           "done": done, "valid": valid}
     if self.record_obs:
       out["observations"] = obs
     return new_carry, out
+
+  def _act_and_step(self, carry: _Carry, t, key):
+    """Executes one control step (batched); returns the new carry and the step's outputs."""
+    exec_state, action, applied = self._act(carry, t, key)
+    env_state = jax.vmap(self.env.step)(carry.env_state, applied)
+    new_carry, out = self._record(carry, _stepped(env_state), exec_state, action, applied,
+                                  carry.env_state.obs)
+    return new_carry.replace(env_state=env_state), out
 
   # ------------------------------------------------------------------ loops
 
@@ -326,16 +351,11 @@ class RolloutFn:
 
   # ------------------------------------------------------------------ whole rollout
 
-  def _run(self, params, reset_keys, key) -> Trajectory:
-    self.trace_count += 1
-    chex.assert_rank(reset_keys, 2)
-    env_state = jax.vmap(self.env.reset)(reset_keys)
-    B = reset_keys.shape[0]
+  def _init_carry(self, env_state, B: int) -> _Carry:
     A = self.env.action_size
     p = self.history_len
     dtype = env_state.obs.dtype
-    metrics0 = jax.tree.map(jnp.asarray, env_state.metrics)
-    carry = _Carry(
+    return _Carry(
         env_state=env_state,
         exec_state=jax.vmap(lambda _: self.executor.init(A, dtype))(jnp.arange(B)),
         history=jnp.zeros((B, p, A), dtype),
@@ -343,16 +363,14 @@ class RolloutFn:
         prev_action=jnp.zeros((B, A), dtype),
         done=jnp.zeros((B,), dtype),
         success=jnp.asarray(env_state.info["success"], dtype),
-        final_metrics=metrics0)
-    if self.loop == "flat":
-      carry, (chunks, hist, hmask), outs = self._flat(params, carry, key)
-    else:
-      carry, (chunks, hist, hmask), outs = self._periods(params, carry, key,
-                                                         nested=self.loop == "nested")
+        final_metrics=jax.tree.map(jnp.asarray, env_state.metrics))
+
+  def _trajectory(self, carry, queries, outs, instruction, final_obs) -> Trajectory:
+    """Assembles the Trajectory from time-major ``[K, B, ...]`` / ``[T, B, ...]`` records."""
+    chunks, hist, hmask = queries
     swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, B, ...] -> [B, T, ...]
     outs = jax.tree.map(swap, outs)
     valid = outs["valid"]
-    chunk_valid = valid[:, ::self.query_period]
     return Trajectory(
         actions=outs["actions"],
         applied_actions=outs["applied_actions"],
@@ -362,13 +380,108 @@ class RolloutFn:
         rewards=outs["rewards"],
         done=outs["done"],
         valid=valid,
-        chunk_valid=chunk_valid,
+        chunk_valid=valid[:, ::self.query_period],
         success=carry.success,
-        instruction=env_state.info["instruction"],
+        instruction=instruction,
         final_metrics=carry.final_metrics,
         observations=outs.get("observations"),
-        final_observation=carry.env_state.obs if self.record_obs else None,
+        final_observation=final_obs if self.record_obs else None,
         query_period=self.query_period)
+
+  def _run(self, params, reset_keys, key) -> Trajectory:
+    self.trace_count += 1
+    chex.assert_rank(reset_keys, 2)
+    env_state = jax.vmap(self.env.reset)(reset_keys)
+    carry = self._init_carry(env_state, reset_keys.shape[0])
+    if self.loop == "flat":
+      carry, queries, outs = self._flat(params, carry, key)
+    else:
+      carry, queries, outs = self._periods(params, carry, key, nested=self.loop == "nested")
+    return self._trajectory(carry, queries, outs, env_state.info["instruction"],
+                            carry.env_state.obs)
+
+  # ------------------------------------------------------------------ host loop
+
+  @functools.cached_property
+  def _host_pieces(self):
+    """Jitted agent-side pieces of the host loop (the env's own are shared, per env)."""
+
+    def init(env_state):
+      self.trace_count += 1
+      return self._init_carry(env_state, env_state.obs.shape[0]).replace(env_state=None)
+
+    def query(params, carry, obs, instruction, t, key):
+      exec_state, outs = self._query_arrays(params, carry.exec_state, obs, instruction,
+                                            carry.history, carry.history_mask, t, key)
+      return carry.replace(exec_state=exec_state), outs
+
+    def record(carry, stepped, exec_state, action, applied, obs):
+      return self._record(carry, stepped, exec_state, action, applied, obs)
+
+    def act(carry, t, key):
+      return self._act(carry, t, key)
+
+    return jax.jit(init), jax.jit(query), jax.jit(act), jax.jit(record)
+
+  def _host(self, params, reset_keys, key) -> Trajectory:
+    """``loop="host"``: the control steps run from Python; each piece is its own jit.
+
+    The batched env ``reset``/``step`` are compiled once per env and batch size and shared
+    by every rollout, executor and policy over that env (:func:`batched_env`), so evaluating
+    several executors compiles the env once; the per-step dispatch costs microseconds against
+    an MJX step's milliseconds on CPU. Same trajectories as the jitted loops.
+    """
+    chex.assert_rank(reset_keys, 2)
+    env_fns = batched_env(self.env)
+    init, query, act, record = self._host_pieces
+    env_state = env_fns.reset(reset_keys)
+    carry = init(env_state)
+    queries, outs = [], []
+    for t in range(self.horizon):
+      t_arr = jnp.asarray(t, jnp.int32)
+      if t % self.query_period == 0:
+        carry, q = query(params, carry, env_state.obs, env_state.info["instruction"], t_arr,
+                         key)
+        queries.append(q)
+      exec_state, action, applied = act(carry, t_arr, key)
+      obs = env_state.obs
+      env_state = env_fns.step(env_state, applied)
+      carry, out = record(carry, _stepped(env_state), exec_state, action, applied, obs)
+      outs.append(out)
+    stack = lambda *xs: jnp.stack(xs)  # noqa: E731
+    return self._trajectory(carry, jax.tree.map(stack, *queries), jax.tree.map(stack, *outs),
+                            env_state.info["instruction"], env_state.obs)
+
+
+def _stepped(env_state):
+  """What the bookkeeping reads of a stepped (batched) env state."""
+  return (env_state.reward, env_state.done, env_state.info["success"], env_state.metrics)
+
+
+class BatchedEnv(NamedTuple):
+  """Jitted batched ``reset(keys [B, 2])`` and ``step(state, action [B, A])`` of one env."""
+
+  reset: Callable
+  step: Callable
+
+
+_ENV_CACHE: "collections.OrderedDict[tuple, BatchedEnv]" = collections.OrderedDict()
+
+
+def batched_env(env) -> BatchedEnv:
+  """The env's jitted, vmapped ``reset`` and ``step``, cached per env (hashable envs by value).
+
+  Everything that steps an env from Python (``loop="host"`` rollouts, host-loop demo
+  generation) goes through these, so an env is compiled once per batch size per process.
+  """
+  token = _cache_token(env)
+  fns = _ENV_CACHE.get(token)
+  if fns is None:
+    fns = BatchedEnv(reset=jax.jit(jax.vmap(env.reset)), step=jax.jit(jax.vmap(env.step)))
+    _ENV_CACHE[token] = fns
+    while len(_ENV_CACHE) > _CACHE_SIZE:
+      _ENV_CACHE.popitem(last=False)
+  return fns
 
 
 def make_rollout(env, policy, executor, *, horizon: int, history_len: int | None = None,
@@ -444,8 +557,9 @@ def rollout(env, policy, params, key, *, executor, num_envs: int | None = None,
 
 
 def clear_cache() -> None:
-  """Drops the compiled functions cached by :func:`rollout`."""
+  """Drops the compiled functions cached by :func:`rollout` and :func:`batched_env`."""
   _CACHE.clear()
+  _ENV_CACHE.clear()
 
 
 def raw_env_rollout(env, horizon: int):
@@ -473,4 +587,4 @@ def raw_env_rollout(env, horizon: int):
 
 
 __all__ = ["Trajectory", "RolloutFn", "make_rollout", "rollout", "clear_cache",
-           "raw_env_rollout", "LOOPS"]
+           "raw_env_rollout", "LOOPS", "BatchedEnv", "batched_env"]

@@ -503,7 +503,17 @@ def test_generate_compiles_once_and_ignores_batch_size(all_demos):
   assert env.reset_traces == 1  # same env and batch size: the compiled rollout is reused
 
 
+def test_host_loop_generates_the_same_demos(all_demos):
+  # loop="host" steps the env from Python through its shared jitted batched step.
+  host = data.generate_demos(PointLineEnv(), jax.random.key(11), 10, batch_size=4,
+                             keep="all", loop="host")
+  for field in ("obs", "actions", "instruction", "length", "success", "final_obs"):
+    np.testing.assert_array_equal(getattr(host, field), getattr(all_demos, field))
+
+
 @pytest.mark.parametrize("kwargs, match", [
+    (dict(num_episodes=4, batch_size=4, loop="while"),
+     r"loop must be one of \('scan', 'host'\), got 'while'"),
     (dict(num_episodes=0, batch_size=4), r"num_episodes must be an int >= 1, got 0"),
     (dict(num_episodes=4, batch_size=0), r"batch_size must be an int >= 1, got 0"),
     (dict(num_episodes=4, batch_size=4, keep="best"),

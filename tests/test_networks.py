@@ -174,3 +174,54 @@ def test_residual_obs_index_offsets_the_chunk_mean():
     networks.make_policy(resid, 4, 3, 5)
   with pytest.raises(ValueError, match="residual_obs_index"):
     networks.NetworkConfig(residual_obs_index=(-2,))
+
+
+def test_normalizers_by_hand():
+  # obs entries over the valid rows: column 0 = (1, 3) -> mean 2, std 1; column 1 constant 5
+  # -> std 0, floored at min_scale; the masked row (100, 100) is ignored.
+  obs = np.array([[[1.0, 5.0], [3.0, 5.0], [100.0, 100.0]]])
+  mask = np.array([[True, True, False]])
+  norm = networks.obs_normalizer(obs, mask, min_scale=0.5)
+  np.testing.assert_allclose(norm["obs_shift"], [2.0, 5.0])
+  np.testing.assert_allclose(norm["obs_scale"], [1.0, 0.5])
+  act = networks.action_normalizer(obs[0, :2], min_scale=0.5)
+  assert set(act) == {"action_shift", "action_scale"}
+  with pytest.raises(ValueError, match="mask must have shape"):
+    networks.obs_normalizer(obs, mask[0])
+  with pytest.raises(ValueError, match="finite"):
+    networks.obs_normalizer(obs, np.zeros_like(mask))
+
+
+def test_obs_and_action_normalisation_in_the_policy():
+  # The normalised policy on obs equals the plain one on (obs - shift) / scale, with its mean
+  # mapped through shift_a + scale_a * mean and log-std shifted by log(scale_a).
+  plain = networks.NetworkConfig(L=3, p=2, hidden_sizes=(8,))
+  shift, scale = (0.5, -1.0, 2.0, 0.0), (2.0, 0.5, 1.0, 4.0)
+  a_shift, a_scale = (1.0, -2.0), (0.1, 3.0)
+  normed = networks.NetworkConfig(L=3, p=2, hidden_sizes=(8,), obs_shift=shift,
+                                  obs_scale=scale, action_shift=a_shift, action_scale=a_scale)
+  pol_p, pol_n = networks.make_policy(plain, 4, 2, 5), networks.make_policy(normed, 4, 2, 5)
+  params = pol_p.init(jax.random.PRNGKey(0))
+  obs = jnp.array([[0.1, 0.2, 0.7, 0.4]])
+  rest = (jnp.zeros((1, 2, 2)), jnp.ones((1, 2)), jnp.ones((1, 3), jnp.int32))
+  mean_p, log_std_p = pol_p.apply(params, (obs - jnp.array(shift)) / jnp.array(scale), *rest)
+  mean_n, log_std_n = jax.jit(pol_n.apply)(params, obs, *rest)
+  np.testing.assert_allclose(mean_n, jnp.array(a_shift) + jnp.array(a_scale) * mean_p,
+                             rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(log_std_n, log_std_p + jnp.log(jnp.array(a_scale)), rtol=1e-5)
+  # The critics read the same normalised observation.
+  crit_p, crit_n = networks.make_critics(plain, 4, 2, 5), networks.make_critics(normed, 4, 2, 5)
+  cparams = crit_p.init(jax.random.PRNGKey(1))
+  np.testing.assert_allclose(
+      crit_n.v.apply(cparams["v"], obs, *rest),
+      crit_p.v.apply(cparams["v"], (obs - jnp.array(shift)) / jnp.array(scale), *rest),
+      rtol=1e-5)
+  assert networks.NetworkConfig.from_dict(normed.to_dict()) == normed
+  with pytest.raises(ValueError, match="observation has 5"):
+    networks.make_policy(normed, 5, 2, 5)
+  with pytest.raises(ValueError, match="action has 3"):
+    networks.make_policy(normed, 4, 3, 5)
+  with pytest.raises(ValueError, match="obs_scale finite and > 0"):
+    networks.NetworkConfig(obs_shift=(0.0,), obs_scale=(0.0,))
+  with pytest.raises(ValueError, match="same length"):
+    networks.NetworkConfig(action_shift=(0.0,), action_scale=())

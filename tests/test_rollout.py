@@ -194,10 +194,24 @@ def test_loop_structures_agree(env, reset_keys, name, spec):
   executor = chunking.make_executor(name, spec)
   _, flat = _run(env, executor, reset_keys, deterministic=False, jitter=50.0,
                  record_obs=True)
-  for loop in ("unrolled", "nested"):
+  for loop in ("unrolled", "nested", "host"):
     _, other = _run(env, executor, reset_keys, loop=loop, deterministic=False, jitter=50.0,
                     record_obs=True)
     chex.assert_trees_all_close(flat, other, rtol=1e-6, atol=1e-6)
+
+
+def test_host_loop_shares_the_env_step_across_executors(env, reset_keys):
+  # Two executors (different query periods) over the same env step through one cached pair
+  # of jitted batched env functions, each compiled once for this batch size.
+  rollouts.clear_cache()
+  for name, spec in (("blend", SPEC_D0), ("none", SPEC_O0)):
+    _run(env, chunking.make_executor(name, spec), reset_keys, loop="host")
+  fns = rollouts.batched_env(env)
+  assert fns is rollouts.batched_env(env)
+  assert fns.step._cache_size() == 1 and fns.reset._cache_size() == 1
+  with pytest.raises(ValueError, match="host"):
+    fn, _ = _run(env, chunking.make_executor("blend", SPEC_D0), reset_keys, loop="host")
+    fn.lower(PARAMS, reset_keys, jax.random.PRNGKey(0))
 
 
 def test_history_is_last_p_executed_actions(env, reset_keys):
