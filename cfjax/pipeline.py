@@ -79,8 +79,9 @@ def demonstrations(config, env, run_dir: pathlib.Path, log: RunLogger) -> data_l
   else:
     start = time.time()
     key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 1)
+    loop = "host" if config.rollout_loop == "host" else "scan"
     demos = data_lib.generate_demos(env, key, config.num_demos, batch_size=config.demo_batch,
-                                    env_name=config.env)
+                                    env_name=config.env, loop=loop)
     attrs = demos.attrs
     log.info(f"demos: expert kept {demos.num_episodes}/{config.num_demos} episodes "
              f"(success {attrs.get('success_rate', float('nan')):.1%}) in "
@@ -93,11 +94,10 @@ def demonstrations(config, env, run_dir: pathlib.Path, log: RunLogger) -> data_l
   return demos
 
 
-def _meta(config, env, stage_extra: dict | None = None) -> dict:
+def _meta(config, env, net_config, stage_extra: dict | None = None) -> dict:
   return ckpt.make_meta(env=config.env, observation_size=env.observation_size,
                         action_size=env.action_size, spec=config.spec,
-                        history_length=config.history_len,
-                        network=train_lib.network_config(config).to_dict(),
+                        history_length=config.history_len, network=net_config.to_dict(),
                         run_config=config.to_dict(), **(stage_extra or {}))
 
 
@@ -136,7 +136,7 @@ def run_bc(config, env, policy, demos, manager, log: RunLogger):
   """The BC stage; returns the trained policy params (resuming from checkpoints)."""
   bc_config = train_lib._bc_config(config)  # pylint: disable=protected-access
   spec = config.spec
-  meta = _meta(config, env)
+  meta = _meta(config, env, policy.config)
   expect = ckpt.expect_from(meta)
   init_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 2)
   state = bc_lib.init_bc_state(policy, init_key, bc_config)
@@ -167,7 +167,7 @@ def run_awac(config, env, policy, critics, params, demos, manager, log: RunLogge
   if config.awac_iters == 0:
     return params
   awac_config = train_lib._awac_config(config)  # pylint: disable=protected-access
-  meta = _meta(config, env)
+  meta = _meta(config, env, policy.config)
   expect = ckpt.expect_from(meta)
   key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 4)
   state = awac_lib.init_awac_state(critics, params, jax.random.fold_in(key, 0), awac_config)
@@ -177,7 +177,7 @@ def run_awac(config, env, policy, critics, params, demos, manager, log: RunLogge
   executor = train_lib.executors(config)["chunkflow"]
   collect = rollouts.make_rollout(env, policy, executor, horizon=env.horizon,
                                   history_len=config.history_len, deterministic=False,
-                                  record_obs=True)
+                                  record_obs=True, loop=config.rollout_loop)
   demo_eps = awac_lib.episodes_from_demos(demos)
   replay = None
   update = awac_lib.make_awac_update(policy, critics, config.spec, awac_config)
@@ -212,15 +212,15 @@ def run(config) -> dict:
     log.info(f"run folder {run_dir} ({'resumed' if config.resume else 'new'}); "
              f"devices {jax.devices()}")
     env = envs.make(config.env)
-    net_config = train_lib.network_config(config)
+    demos = demonstrations(config, env, run_dir, log)
+    net_config = train_lib.network_config(config, demos)
     policy = networks.make_policy(net_config, env.observation_size, env.action_size, env.vocab)
     critics = networks.make_critics(net_config, env.observation_size, env.action_size,
                                     env.vocab)
-    demos = demonstrations(config, env, run_dir, log)
     with ckpt.open_run_checkpoints(run_dir, max_to_keep=config.keep) as manager:
       bc_params = run_bc(config, env, policy, demos, manager, log)
       eval_kw = dict(num_envs=config.eval_envs, seed=config.seed + train_lib.EVAL_SEED_OFFSET,
-                     horizon=env.horizon)
+                     horizon=env.horizon, loop=config.rollout_loop)
       executors = train_lib.executors(config)
       log.info("evaluating the BC policy")
       bc_eval = evaluation.evaluate(env, policy, bc_params,

@@ -27,6 +27,8 @@ import dataclasses
 import sys
 from typing import Any, Sequence
 
+import numpy as np
+
 import cfjax  # noqa: F401  (XLA flags before jax)
 
 from cfjax import awac as awac_lib
@@ -40,6 +42,7 @@ from cfjax import networks
 
 EVAL_SEED_OFFSET = 1_000_003
 PRESETS_ORDER = ("smoke", "cpu", "gpu")
+ROLLOUT_LOOPS = ("flat", "unrolled", "nested", "host")
 EVAL_EXECUTORS = ("chunkflow", "none", "latest", "temporal_ensemble", "ema", "blend_ema")
 
 
@@ -78,6 +81,13 @@ class TrainConfig:
   # Networks.
   hidden: str = _help("hidden sizes of policy and critics, comma separated", default="256,256")
   trunk: str = _help("policy trunk: mlp or transformer", default="mlp")
+  log_std_min: float = _help(
+      "lower bound of the policy's log-std, in normalised action units with --normalize: a "
+      "floor keeps AWAC's log-likelihood of executed (blended, sampled) actions bounded",
+      default=-2.0)
+  normalize: bool = _help("normalise observations and chunk targets with the demonstrations' "
+                          "per-entry mean and std (fixed, stored with the network config)",
+                          default=True)
   # Demonstrations.
   demos: str = _help("load demonstrations from this file instead of running the expert",
                      default="")
@@ -103,6 +113,10 @@ class TrainConfig:
   demo_fraction: float = _help("share of each AWAC batch from the demonstrations", default=0.5)
   replay_episodes: int = _help("online replay capacity in episodes", default=1024)
   num_envs: int = _help("parallel envs of each AWAC rollout", default=64)
+  rollout_loop: str = _help(
+      "rollout loop of demos, AWAC and evaluation (cfjax.rollouts): host compiles the env step "
+      "once for all of them (the expert, the AWAC rollouts and every executor), flat compiles "
+      "one program each", default="host")
   # Evaluation and bookkeeping.
   eval_envs: int = _help("held-out episodes per executor", default=100)
   eval_executors: str = _help("executors evaluated on the final policy, comma separated, from "
@@ -174,14 +188,18 @@ def _validate(c: TrainConfig) -> None:
   for name in ("bc_lr", "actor_lr", "critic_lr"):
     if not getattr(c, name) > 0:
       raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(c, name)!r}")
+  if c.rollout_loop not in ROLLOUT_LOOPS:
+    raise ValueError(
+        f"--rollout-loop must be one of {ROLLOUT_LOOPS}, got {c.rollout_loop!r}")
   names = c.eval_executor_names
   unknown = [n for n in names if n not in EVAL_EXECUTORS]
   if not names or unknown or "chunkflow" not in names:
     raise ValueError(f"--eval-executors must list names from {EVAL_EXECUTORS} including "
                      f"chunkflow, got {c.eval_executors!r}")
-  # The component configs validate the rest (λs, rates, τs) with their own messages.
+  # The component configs validate the rest (λs, rates, τs, log-std) with their own messages.
   _bc_config(c)
   _awac_config(c)
+  network_config(c)
 
 
 def _history_config(c: TrainConfig) -> history_lib.HistoryConfig:
@@ -209,9 +227,17 @@ def _awac_config(c: TrainConfig) -> awac_lib.AWACConfig:
                              loss=loss)
 
 
-def network_config(c: TrainConfig) -> networks.NetworkConfig:
+def network_config(c: TrainConfig, demos: data_lib.DemoSet | None = None
+                   ) -> networks.NetworkConfig:
+  """The networks of the run; with ``--normalize`` (and ``demos``) the observation and action
+  normalisers come from the demonstrations' valid steps."""
+  norm = {}
+  if c.normalize and demos is not None:
+    valid = np.arange(demos.max_steps)[None, :] < np.asarray(demos.length)[:, None]
+    norm.update(networks.obs_normalizer(np.asarray(demos.obs), valid))
+    norm.update(networks.action_normalizer(np.asarray(demos.actions), valid))
   return networks.NetworkConfig(L=c.chunk_len, p=c.history_len, hidden_sizes=c.hidden_sizes,
-                                trunk=c.trunk)
+                                trunk=c.trunk, log_std_min=c.log_std_min, **norm)
 
 
 def executors(c: TrainConfig, names: Sequence[str] | None = None) -> dict[str, chunking.Executor]:
