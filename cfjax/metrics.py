@@ -30,6 +30,13 @@ the episodes where they are defined.
   energy after mean removal (constant up to float rounding: ``Σ (ã - mean)² <= (16 eps)² Σ ã²``)
   has ``hf_ratio = 0`` by definition. Undefined for fewer than 2 valid steps.
 * ``hf_ratio_delta``: the same on ``Δã`` (n - 1 valid samples).
+* ``seam_step``: the executed step across each seam, ``mean_k ||ã_{kS} - ã_{kS-1}||_2`` over
+  seams k >= 1 whose two steps are valid. Unlike Bjump it reads only the executed stream, so it
+  is defined for every executor, O = 0 included (there the seams are every L steps: the jump
+  from one raw chunk's last action to the next one's first); with S = 1 every step is a seam.
+* ``seam_step_ratio``: ``seam_step / max(mean_t ||Δã_t||_2, EPS)``: 1 when seams are no larger
+  than the other steps. (``seam_step`` and its ratio were added to version 1 without changing
+  any other definition.)
 
 Masks. ``mask [B, T]`` marks valid steps; episodes are valid prefixes (checked when the mask is
 concrete; under ``jit`` a non-prefix mask is not detected and HF ratios then use the first
@@ -73,7 +80,7 @@ from cfjax.chunking import ChunkSpec
 METRICS_VERSION = 1
 EPS = 1e-8
 METRIC_KEYS = ("msd1", "msd2", "msd3", "tv_l1", "bjump", "bratio", "bratio_step", "hf_ratio",
-               "hf_ratio_delta")
+               "hf_ratio_delta", "seam_step", "seam_step_ratio")
 
 
 # --------------------------------------------------------------------------- validation
@@ -314,6 +321,19 @@ def _episode(executed, chunks, valid, chunk_valid, use_prefix: bool, spec: Chunk
   else:
     values["bratio_step"], defined["bratio_step"] = (jnp.zeros((), executed.dtype),
                                                      jnp.asarray(False))
+
+  seam_t = np.arange(1, chunks.shape[0]) * spec.S
+  seam_t = seam_t[seam_t < num_steps]
+  if seam_t.size:
+    step_norm = _norm(d)                                                   # [T-1]: t -> t+1
+    values["seam_step"], defined["seam_step"] = _masked_mean(step_norm[seam_t - 1],
+                                                             v[seam_t - 1])
+    mean_step, any_step = _masked_mean(step_norm, v)
+    values["seam_step_ratio"] = values["seam_step"] / jnp.maximum(mean_step, EPS)
+    defined["seam_step_ratio"] = defined["seam_step"] & any_step
+  else:
+    for key in ("seam_step", "seam_step_ratio"):
+      values[key], defined[key] = jnp.zeros((), executed.dtype), jnp.asarray(False)
 
   first_high = _first_high_bins(num_steps, hf_cutoff)
   n = jnp.sum(valid).astype(jnp.int32) if use_prefix else None
@@ -830,6 +850,8 @@ _COLUMNS = (
     ("hf_ratio", "HF_ratio", -1),
     ("hf_ratio_delta", "HF_ratio_Δ", -1),
     ("tv_l1", "TV-L1", -1),
+    ("seam_step", "Seam step", -1),
+    ("seam_step_ratio", "Seam step ratio", -1),
     ("arl", "ARL (ms)", -1),
 )
 _ALIASES = {alias.lower(): key for key, header, _ in _COLUMNS for alias in (key, header)}

@@ -79,6 +79,9 @@ def test_straight_line():
     np.testing.assert_allclose(out["tv_l1"], 3.5, rtol=1e-6)
     for key in ("msd2", "msd3", "bjump", "bratio", "bratio_step", "hf_ratio_delta"):
       np.testing.assert_allclose(out[key], 0.0, atol=1e-5, err_msg=key)
+    # Every step, the seams' included, is the slope: ||(0.5, 1, 2)|| = sqrt(5.25); ratio 1.
+    np.testing.assert_allclose(out["seam_step"], np.sqrt(5.25), rtol=1e-6)
+    np.testing.assert_allclose(out["seam_step_ratio"], 1.0, rtol=1e-6)
 
 
 def test_bjump_constant_offset():
@@ -125,6 +128,24 @@ def test_bratio_and_bratio_step_by_hand():
   np.testing.assert_allclose(out["msd2"], 64.0, rtol=1e-6)
   np.testing.assert_allclose(out["hf_ratio_delta"], 1.0, rtol=1e-6)
   assert np.isnan(out["msd3"])
+
+
+def test_seam_step_by_hand_with_no_overlap():
+  # O = 0, L = S = 2: seams at t = 2, 4. ã = [0, 0, 1, 1, 3, 3]: seam steps |1-0| = 1 and
+  # |3-1| = 2 -> 1.5; all steps (0, 1, 0, 2, 0) -> mean 0.6 -> ratio 2.5. With the last step
+  # masked, both seams stay valid and the mean step is (0 + 1 + 0 + 2) / 4 = 0.75 -> ratio 2.
+  spec = ChunkSpec(L=2, O=0)
+  executed = np.array([0., 0., 1., 1., 3., 3.], np.float32)[None, :, None]
+  chunks = executed.reshape(1, 3, 2, 1)
+  out = COMPUTE(executed, chunks, spec)
+  np.testing.assert_allclose(out["seam_step"], 1.5, rtol=1e-6)
+  np.testing.assert_allclose(out["seam_step_ratio"], 2.5, rtol=1e-6)
+  masked = COMPUTE(executed, chunks, spec, mask=np.arange(6)[None] < 5)
+  np.testing.assert_allclose(masked["seam_step"], 1.5, rtol=1e-6)
+  np.testing.assert_allclose(masked["seam_step_ratio"], 2.0, rtol=1e-6)
+  # A mask ending before the second seam leaves only the first one.
+  short = COMPUTE(executed, chunks, spec, mask=np.arange(6)[None] < 4)
+  np.testing.assert_allclose(short["seam_step"], 1.0, rtol=1e-6)
 
 
 def test_no_overlap_seam_metrics_undefined():
