@@ -4,7 +4,8 @@
   (measured on a 2-core CPU: a 6-joint chain ran 1.4k physics steps/s with them and 169k
   without, batch 256). :func:`configure_xla_flags` appends
   ``--xla_cpu_use_fusion_emitters=false`` to ``XLA_FLAGS`` unless the user already names
-  that flag.
+  that flag, for jaxlib < 0.11 only: XLA in jaxlib 0.11 no longer knows the flag and aborts
+  the process on it ("Unknown flag in XLA_FLAGS", seen with jax 0.11.2 on an H200).
 * Batched MJX deadlocked on XLA:CPU under jaxlib 0.10.x (arm_insert demo generation at batch
   256, arm_reach stepping and rollouts at batch 4096, on a 2-core machine): every thread
   asleep, the main one in ``block_until_ready``. gdb showed both intra-op pool workers inside
@@ -24,6 +25,7 @@
 from __future__ import annotations
 
 import contextlib
+from importlib import metadata
 import io
 import os
 import sys
@@ -33,17 +35,36 @@ CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
 CPU_FLAGS = (("xla_cpu_use_fusion_emitters", CPU_FUSION_FLAG),)
 
 
-def configure_xla_flags(environ: dict | None = None) -> str:
+# The CPU flags exist in XLA up to jaxlib 0.10; later versions abort on them.
+CPU_FLAGS_BEFORE = (0, 11)
+
+
+def installed_jaxlib_version() -> tuple[int, ...]:
+  """``(major, minor)`` of the installed jaxlib, read without importing it; () if unknown."""
+  try:
+    text = metadata.version("jaxlib")
+  except metadata.PackageNotFoundError:
+    return ()
+  return tuple(int(p) for p in text.split(".")[:2] if p.isdigit())
+
+
+def configure_xla_flags(environ: dict | None = None,
+                        jaxlib_version: tuple[int, ...] | None = None) -> str:
   """Appends cfjax's CPU flags to ``XLA_FLAGS``, each unless the user already names it.
 
   Args:
     environ: the environment mapping to edit (``os.environ`` by default).
+    jaxlib_version: ``(major, minor)``; default the installed one. From
+      :data:`CPU_FLAGS_BEFORE` on, nothing is added (that XLA rejects the flags).
 
   Returns:
     The resulting ``XLA_FLAGS`` value.
   """
   environ = os.environ if environ is None else environ
   flags = environ.get("XLA_FLAGS", "")
+  version = installed_jaxlib_version() if jaxlib_version is None else tuple(jaxlib_version)
+  if version and version >= CPU_FLAGS_BEFORE:
+    return flags
   for name, flag in CPU_FLAGS:
     if name not in flags:
       flags = f"{flags} {flag}".strip()

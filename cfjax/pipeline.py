@@ -213,7 +213,7 @@ def run(config) -> dict:
              f"devices {jax.devices()}")
     env = envs.make(config.env)
     demos = demonstrations(config, env, run_dir, log)
-    net_config = train_lib.network_config(config, demos)
+    net_config = train_lib.network_config(config, demos, env)
     policy = networks.make_policy(net_config, env.observation_size, env.action_size, env.vocab)
     critics = networks.make_critics(net_config, env.observation_size, env.action_size,
                                     env.vocab)

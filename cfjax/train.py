@@ -85,6 +85,9 @@ class TrainConfig:
       "lower bound of the policy's log-std, in normalised action units with --normalize: a "
       "floor keeps AWAC's log-likelihood of executed (blended, sampled) actions bounded",
       default=-2.0)
+  residual_actions: bool = _help(
+      "predict joint targets relative to the current joint positions (the env's "
+      "residual_obs_index) instead of absolutely", default=False)
   normalize: bool = _help("normalise observations and chunk targets with the demonstrations' "
                           "per-entry mean and std (fixed, stored with the network config)",
                           default=True)
@@ -227,17 +230,31 @@ def _awac_config(c: TrainConfig) -> awac_lib.AWACConfig:
                              loss=loss)
 
 
-def network_config(c: TrainConfig, demos: data_lib.DemoSet | None = None
-                   ) -> networks.NetworkConfig:
-  """The networks of the run; with ``--normalize`` (and ``demos``) the observation and action
-  normalisers come from the demonstrations' valid steps."""
-  norm = {}
+def network_config(c: TrainConfig, demos: data_lib.DemoSet | None = None,
+                   env: Any = None) -> networks.NetworkConfig:
+  """The networks of the run.
+
+  With ``--residual-actions`` (needs ``env``) the chunk means are relative to the observed
+  joint positions (``env.residual_obs_index``). With ``--normalize`` (and ``demos``) the
+  observation and action normalisers come from the demonstrations' valid steps; the action's
+  from the policy's targets (relative ones with ``--residual-actions``).
+  """
+  extra: dict[str, Any] = {}
+  if c.residual_actions and env is not None:
+    index = getattr(env, "residual_obs_index", None)
+    if index is None:
+      raise ValueError(f"--residual-actions: env {c.env!r} has no residual_obs_index")
+    extra["residual_obs_index"] = tuple(index)
   if c.normalize and demos is not None:
     valid = np.arange(demos.max_steps)[None, :] < np.asarray(demos.length)[:, None]
-    norm.update(networks.obs_normalizer(np.asarray(demos.obs), valid))
-    norm.update(networks.action_normalizer(np.asarray(demos.actions), valid))
+    obs, targets = np.asarray(demos.obs), np.array(demos.actions)
+    for a, i in enumerate(extra.get("residual_obs_index", ())):
+      if i >= 0:
+        targets[..., a] -= obs[..., i]
+    extra.update(networks.obs_normalizer(obs, valid))
+    extra.update(networks.action_normalizer(targets, valid))
   return networks.NetworkConfig(L=c.chunk_len, p=c.history_len, hidden_sizes=c.hidden_sizes,
-                                trunk=c.trunk, log_std_min=c.log_std_min, **norm)
+                                trunk=c.trunk, log_std_min=c.log_std_min, **extra)
 
 
 def executors(c: TrainConfig, names: Sequence[str] | None = None) -> dict[str, chunking.Executor]:

@@ -383,6 +383,14 @@ class ArmEnv(brax_base.Env):
     return self._horizon
 
   @property
+  def residual_obs_index(self) -> tuple[int, ...]:
+    """Per action dim, the observation entry holding the same quantity in the same units
+    (the normalised joint positions ``obs[0:6]`` for the six joint targets; -1 for the
+    gripper command): what ``cfjax.networks.NetworkConfig.residual_obs_index`` needs to
+    predict joint targets relative to the current joint positions."""
+    return tuple(range(NUM_ARM_JOINTS)) + (-1,)
+
+  @property
   def control_hz(self) -> float:
     return self._control_hz
 

@@ -9,18 +9,22 @@ from cfjax import _platform
 
 def test_flags_appended_to_user_flags():
   env = {"XLA_FLAGS": "--xla_dump_to=/tmp/x"}
-  flags = _platform.configure_xla_flags(env)
+  flags = _platform.configure_xla_flags(env, (0, 10))
   assert flags == "--xla_dump_to=/tmp/x --xla_cpu_use_fusion_emitters=false"
   assert env["XLA_FLAGS"] == flags
   # Idempotent.
-  assert _platform.configure_xla_flags(env) == flags
+  assert _platform.configure_xla_flags(env, (0, 10)) == flags
 
 
 def test_flags_the_user_names_are_left_alone():
   env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
-  assert _platform.configure_xla_flags(env) == env["XLA_FLAGS"]
+  assert _platform.configure_xla_flags(env, (0, 10)) == env["XLA_FLAGS"]
   assert "=false" not in env["XLA_FLAGS"]
-  assert _platform.configure_xla_flags({}) == "--xla_cpu_use_fusion_emitters=false"
+  assert _platform.configure_xla_flags({}, (0, 10)) == "--xla_cpu_use_fusion_emitters=false"
+  # jaxlib 0.11's XLA aborts on the flag: nothing is added there.
+  env = {"XLA_FLAGS": "--xla_dump_to=/tmp/x"}
+  assert _platform.configure_xla_flags(env, (0, 11)) == "--xla_dump_to=/tmp/x"
+  assert _platform.configure_xla_flags({}, (0, 12)) == ""
 
 
 def test_cpu_cholesky_is_lapack_free_and_correct():
