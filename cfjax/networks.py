@@ -74,6 +74,9 @@ class NetworkConfig:
       before every network reads the observation (per entry; empty = identity). Computed once
       from the training data (:func:`obs_normalizer`), stored with the config so a checkpoint
       rebuilds the same networks.
+    obs_clip: with a normaliser, normalised observations are clipped to ``±obs_clip`` (an
+      off-distribution state, e.g. a velocity spike, then cannot drive the networks arbitrarily
+      far out of what they were trained on).
     action_shift, action_scale: the policy's output normalisation, per action dim: the chunk
       mean is ``shift + scale * net`` (before the residual offset) and the log-std
       ``bounded + log(scale)``, so ``log_std_min/max`` bound it in normalised units. Computed
@@ -97,6 +100,7 @@ class NetworkConfig:
   residual_obs_index: tuple[int, ...] = ()
   obs_shift: tuple[float, ...] = ()
   obs_scale: tuple[float, ...] = ()
+  obs_clip: float = 5.0
   action_shift: tuple[float, ...] = ()
   action_scale: tuple[float, ...] = ()
 
@@ -141,6 +145,8 @@ class NetworkConfig:
       raise ValueError(
           f"NetworkConfig.log_std_min must be < log_std_max, got "
           f"log_std_min={self.log_std_min!r}, log_std_max={self.log_std_max!r}")
+    if not float(self.obs_clip) > 0:
+      raise ValueError(f"NetworkConfig.obs_clip must be > 0, got {self.obs_clip!r}")
     if self.transformer_dim % self.transformer_heads:
       raise ValueError(
           f"NetworkConfig.transformer_dim={self.transformer_dim} must be divisible by "
@@ -200,10 +206,11 @@ class _MLP(nn.Module):
 
 
 def _normalise_obs(cfg: NetworkConfig, obs: jax.Array) -> jax.Array:
-  """``(obs - obs_shift) / obs_scale`` (identity when the config has no normaliser)."""
+  """``clip((obs - obs_shift) / obs_scale, ±obs_clip)`` (identity without a normaliser)."""
   if not cfg.obs_shift:
     return obs
-  return (obs - jnp.asarray(cfg.obs_shift, obs.dtype)) / jnp.asarray(cfg.obs_scale, obs.dtype)
+  z = (obs - jnp.asarray(cfg.obs_shift, obs.dtype)) / jnp.asarray(cfg.obs_scale, obs.dtype)
+  return jnp.clip(z, -cfg.obs_clip, cfg.obs_clip)
 
 
 class _StateEncoder(nn.Module):

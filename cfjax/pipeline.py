@@ -79,9 +79,7 @@ def demonstrations(config, env, run_dir: pathlib.Path, log: RunLogger) -> data_l
   else:
     start = time.time()
     key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 1)
-    loop = "host" if config.rollout_loop == "host" else "scan"
-    demos = data_lib.generate_demos(env, key, config.num_demos, batch_size=config.demo_batch,
-                                    env_name=config.env, loop=loop)
+    demos = generate(config, env, key)
     attrs = demos.attrs
     log.info(f"demos: expert kept {demos.num_episodes}/{config.num_demos} episodes "
              f"(success {attrs.get('success_rate', float('nan')):.1%}) in "
@@ -92,6 +90,18 @@ def demonstrations(config, env, run_dir: pathlib.Path, log: RunLogger) -> data_l
     raise ValueError("no successful demonstrations to train on")
   data_lib.save_demos(path, demos)
   return demos
+
+
+def generate(config, env, key) -> data_lib.DemoSet:
+  """The expert's demonstrations for ``config`` (with ``--demo-action-noise`` the expert acts
+  in a copy of the env that perturbs its actions; the clean expert actions are recorded)."""
+  import envs  # pylint: disable=import-outside-toplevel
+  if config.demo_action_noise > 0:
+    env = envs.make(config.env, action_noise=config.demo_action_noise)
+  loop = "host" if config.rollout_loop == "host" else "scan"
+  return data_lib.generate_demos(env, key, config.num_demos, batch_size=config.demo_batch,
+                                 env_name=config.env, loop=loop,
+                                 attrs={"action_noise": config.demo_action_noise})
 
 
 def _meta(config, env, net_config, stage_extra: dict | None = None) -> dict:

@@ -79,7 +79,8 @@ class TrainConfig:
   alpha_ramp: int = _help("BC steps of the linear α ramp (default: 40%% of bc_steps)",
                           default=-1)
   # Networks.
-  hidden: str = _help("hidden sizes of policy and critics, comma separated", default="256,256")
+  hidden: str = _help("hidden sizes of policy and critics, comma separated",
+                      default="512,512,512")
   trunk: str = _help("policy trunk: mlp or transformer", default="mlp")
   log_std_min: float = _help(
       "lower bound of the policy's log-std, in normalised action units with --normalize: a "
@@ -96,8 +97,12 @@ class TrainConfig:
                      default="")
   num_demos: int = _help("expert episodes to attempt (successes are kept)", default=256)
   demo_batch: int = _help("expert episodes simulated in parallel", default=256)
+  demo_action_noise: float = _help(
+      "std of noise added to the expert's actions while recording (the recorded labels stay "
+      "the expert's clean actions: DART-style corrective demonstrations); 0 = off",
+      default=0.0)
   # BC.
-  bc_steps: int = _help("BC updates", default=4000)
+  bc_steps: int = _help("BC updates", default=8000)
   bc_batch: int = _help("chunk-window pairs per BC update", default=256)
   bc_lr: float = _help("BC learning rate", default=1e-3)
   ema_decay: float = _help("EMA actor decay (scheduled sampling)", default=0.995)
@@ -188,6 +193,8 @@ def _validate(c: TrainConfig) -> None:
   for name in ("awac_iters", "history_len"):
     if getattr(c, name) < 0:
       raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(c, name)!r}")
+  if not c.demo_action_noise >= 0:
+    raise ValueError(f"--demo-action-noise must be >= 0, got {c.demo_action_noise!r}")
   for name in ("bc_lr", "actor_lr", "critic_lr"):
     if not getattr(c, name) > 0:
       raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(c, name)!r}")

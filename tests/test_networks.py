@@ -202,9 +202,11 @@ def test_obs_and_action_normalisation_in_the_policy():
                                   obs_scale=scale, action_shift=a_shift, action_scale=a_scale)
   pol_p, pol_n = networks.make_policy(plain, 4, 2, 5), networks.make_policy(normed, 4, 2, 5)
   params = pol_p.init(jax.random.PRNGKey(0))
-  obs = jnp.array([[0.1, 0.2, 0.7, 0.4]])
+  # obs[3] = 40 normalises to 10, beyond obs_clip = 5: the network sees 5.
+  obs = jnp.array([[0.1, 0.2, 0.7, 40.0]])
+  z = jnp.array([[(0.1 - 0.5) / 2.0, (0.2 + 1.0) / 0.5, (0.7 - 2.0) / 1.0, 5.0]])
   rest = (jnp.zeros((1, 2, 2)), jnp.ones((1, 2)), jnp.ones((1, 3), jnp.int32))
-  mean_p, log_std_p = pol_p.apply(params, (obs - jnp.array(shift)) / jnp.array(scale), *rest)
+  mean_p, log_std_p = pol_p.apply(params, z, *rest)
   mean_n, log_std_n = jax.jit(pol_n.apply)(params, obs, *rest)
   np.testing.assert_allclose(mean_n, jnp.array(a_shift) + jnp.array(a_scale) * mean_p,
                              rtol=1e-5, atol=1e-6)
@@ -214,7 +216,7 @@ def test_obs_and_action_normalisation_in_the_policy():
   cparams = crit_p.init(jax.random.PRNGKey(1))
   np.testing.assert_allclose(
       crit_n.v.apply(cparams["v"], obs, *rest),
-      crit_p.v.apply(cparams["v"], (obs - jnp.array(shift)) / jnp.array(scale), *rest),
+      crit_p.v.apply(cparams["v"], z, *rest),
       rtol=1e-5)
   assert networks.NetworkConfig.from_dict(normed.to_dict()) == normed
   with pytest.raises(ValueError, match="observation has 5"):
@@ -225,3 +227,5 @@ def test_obs_and_action_normalisation_in_the_policy():
     networks.NetworkConfig(obs_shift=(0.0,), obs_scale=(0.0,))
   with pytest.raises(ValueError, match="same length"):
     networks.NetworkConfig(action_shift=(0.0,), action_scale=())
+  with pytest.raises(ValueError, match="obs_clip must be > 0"):
+    networks.NetworkConfig(obs_clip=0.0)

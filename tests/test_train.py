@@ -16,7 +16,7 @@ import pytest
 import envs
 from cfjax import bc as bc_lib
 from cfjax import checkpoint as ckpt
-from cfjax import evaluation, networks, pipeline, train
+from cfjax import data, evaluation, networks, pipeline, train
 
 SMOKE = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none"]
 
@@ -34,8 +34,9 @@ def smoke_run(tmp_path_factory):
 def test_smoke_run_beats_untrained_policy(smoke_run):
   config = smoke_run["config"]
   env = envs.make(config.env)
-  policy = networks.make_policy(train.network_config(config), env.observation_size,
-                                env.action_size, env.vocab)
+  demos = data.load_demos(pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5")
+  policy = networks.make_policy(train.network_config(config, demos, env),
+                                env.observation_size, env.action_size, env.vocab)
   untrained = policy.init(jax.random.PRNGKey(123))
   executors = train.executors(config, ["chunkflow"])
   baseline = evaluation.evaluate(env, policy, untrained, executors=executors,
@@ -49,6 +50,7 @@ def test_smoke_run_beats_untrained_policy(smoke_run):
   for row in smoke_run["results"].values():
     assert all(np.isfinite(v) for k, v in row.items() if k not in ("bjump", "bratio",
                                                                      "bratio_step"))
+    assert np.isfinite(row["seam_step"])  # defined for O = 0 too, unlike Bjump
 
 
 def test_smoke_run_folder(smoke_run):
@@ -59,7 +61,7 @@ def test_smoke_run_folder(smoke_run):
   assert any((run_dir / "tb").iterdir())
   report = (run_dir / "report.md").read_text()
   for header in ("Success", "MSD-Δa", "MSD-Δ²a", "MSD-Δ³a", "Bjump", "Bratio", "HF_ratio",
-                 "TV-L1", "ARL (ms)", "chunkflow", "none (O=0)", "BC only"):
+                 "TV-L1", "Seam step", "ARL (ms)", "chunkflow", "none (O=0)", "BC only"):
     assert header in report, header
   with ckpt.open_run_checkpoints(run_dir, create=False) as manager:
     assert ckpt.latest(manager, "bc_final")[0] == 300
@@ -68,6 +70,27 @@ def test_smoke_run_folder(smoke_run):
   assert [r["step"] for r in records if r["stage"] == "bc"] == list(range(50, 301, 50))
   stored = json.loads((run_dir / "config.json").read_text())
   assert stored["bc_steps"] == 300 and stored["env"] == "arm_reach"
+
+
+def test_network_config_normalisers_come_from_the_demos(smoke_run):
+  config = smoke_run["config"]
+  env = envs.make(config.env)
+  demos = data.load_demos(pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5")
+  valid = np.arange(demos.max_steps)[None] < demos.length[:, None]
+  obs, actions = demos.obs[valid].astype(np.float64), demos.actions[valid].astype(np.float64)
+  plain = train.network_config(config, demos, env)
+  np.testing.assert_allclose(plain.obs_shift, obs.mean(0), rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(plain.action_shift, actions.mean(0), rtol=1e-5, atol=1e-6)
+  # --residual-actions: joint targets relative to obs[0:6]; the gripper stays absolute.
+  resid_config = train.TrainConfig(**{**config.to_dict(), "residual_actions": True})
+  resid = train.network_config(resid_config, demos, env)
+  assert resid.residual_obs_index == (0, 1, 2, 3, 4, 5, -1)
+  relative = actions.copy()
+  relative[:, :6] -= obs[:, :6]
+  np.testing.assert_allclose(resid.action_shift, relative.mean(0), rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(resid.action_scale, np.maximum(relative.std(0), 1e-2), rtol=1e-5)
+  no_norm = train.TrainConfig(**{**config.to_dict(), "normalize": False})
+  assert train.network_config(no_norm, demos, env).obs_shift == ()
 
 
 class _Killed(Exception):
@@ -143,6 +166,9 @@ def test_non_finite_loss_stops_and_keeps_last_checkpoint(smoke_run, tmp_path, mo
     (["--eval-executors=chunkflow,magic"], "--eval-executors must list"),
     (["--lambda-b=-1"], "lambda_b"),
     (["--no-such-flag"], "unrecognized arguments"),
+    (["--rollout-loop=while"], "--rollout-loop must be one of"),
+    (["--log-std-min=1.0"], "log_std_min must be < log_std_max"),
+    (["--normalize=maybe"], "expected a boolean"),
 ])
 def test_cli_rejects_bad_flags(argv, message, capsys):
   with pytest.raises(SystemExit) as exit_info:
