@@ -54,6 +54,12 @@ class AWACConfig:
     demo_fraction: share of each batch drawn from the demonstrations.
     updates_per_call: updates fused in one jitted call.
     lambda_prior: L1 parameter prior on the actor.
+    log_std_floor: if set, the actor loss reads the policy's log-std (current and old) as
+      ``max(log_std, log_std_floor)``, in the policy's normalised action units (``+
+      log(action_scale)`` per dim when it has an action normaliser). BC's NLL drives the
+      log-std to its lower bound where the demos are precise; AWAC's ``log π`` of executed
+      (blended, sampled) actions and the KL to the old policy would then scale as
+      ``1 / σ²`` and swamp every other term. None: the policy's own log-std.
     loss: the AWAC coefficients (τ, w_max, λs, β, λ_H, τ_e, γ).
   """
 
@@ -65,6 +71,7 @@ class AWACConfig:
   demo_fraction: float = 0.5
   updates_per_call: int = 50
   lambda_prior: float = losses.LAMBDA_PRIOR
+  log_std_floor: float | None = None
   loss: losses.AWACLossConfig = losses.AWACLossConfig()
 
   def __post_init__(self):
@@ -75,6 +82,9 @@ class AWACConfig:
     for name in ("actor_lr", "critic_lr", "grad_clip"):
       if not getattr(self, name) > 0:
         raise ValueError(f"AWACConfig.{name} must be > 0, got {getattr(self, name)!r}")
+    if self.log_std_floor is not None and not np.isfinite(self.log_std_floor):
+      raise ValueError(f"AWACConfig.log_std_floor must be None or finite, got "
+                       f"{self.log_std_floor!r}")
     if not 0 < self.polyak <= 1:
       raise ValueError(f"AWACConfig.polyak must be in (0, 1], got {self.polyak!r}")
     if not 0 <= self.demo_fraction <= 1:
@@ -327,6 +337,12 @@ def actor_loss(params, old_params, critic_params, target_q_params, batch, step_o
                               batch.history_mask[:, 0], batch.instruction)
   prev_mean = jax.lax.stop_gradient(prev_mean)
   mean_old, log_std_old = policy.apply(old_params, obs_k, hist_k, hmask_k, batch.instruction)
+  if config.log_std_floor is not None:
+    floor = jnp.full((mean.shape[-1],), config.log_std_floor, mean.dtype)
+    scale = getattr(getattr(policy, "config", None), "action_scale", ())
+    if scale:
+      floor = floor + jnp.log(jnp.asarray(scale, mean.dtype))
+    log_std, log_std_old = jnp.maximum(log_std, floor), jnp.maximum(log_std_old, floor)
   # Advantages of the executed actions at every position of window k (target critics).
   flat = lambda x: x.reshape((num * L,) + x.shape[2:])  # noqa: E731
   rep = lambda x: jnp.repeat(x, L, axis=0)  # noqa: E731

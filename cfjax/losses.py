@@ -40,9 +40,13 @@ LAMBDA_B = 0.03
 LAMBDA_PRIOR = 2e-4
 
 # Leaf names that count as weights for the L1 prior when ``kernels_only`` is on: Dense/Conv/
-# Einsum kernels and embedding tables. Biases, LayerNorm scales/offsets and any free log-std
-# parameter are left out (pulling a log-std towards 0 would pull the std towards 1).
-WEIGHT_LEAF_NAMES = ("kernel", "embedding")
+# Einsum kernels. Biases, LayerNorm scales/offsets and any free log-std parameter are left out
+# (pulling a log-std towards 0 would pull the std towards 1), and so are embedding tables: a
+# token embedding only gets gradient when its token matters, so under Adam the prior's constant
+# sign gradient dominates it and drives it to 0 at the learning rate. On arm_insert that erased
+# the instruction (the colour word): with embeddings in the prior, 15-31% of BC episodes
+# carried the block to the wrong fixture.
+WEIGHT_LEAF_NAMES = ("kernel",)
 
 BC_KINDS = ("nll", "mse")
 
@@ -785,7 +789,7 @@ def l1_prior(params: Any, coef: float = LAMBDA_PRIOR, *,
     params: a pytree of arrays (e.g. flax ``params``).
     coef: λ >= 0 (paper default 2e-4).
     kernels_only: True (default): only leaves named in :data:`WEIGHT_LEAF_NAMES`
-      (``kernel``, ``embedding``) count; biases, norm scales and free log-std parameters are
+      (``kernel``) count; biases, embeddings, norm scales and free log-std parameters are
       left out. False: every leaf counts.
 
   Returns:

@@ -83,9 +83,8 @@ class TrainConfig:
                       default="512,512,512")
   trunk: str = _help("policy trunk: mlp or transformer", default="mlp")
   log_std_min: float = _help(
-      "lower bound of the policy's log-std, in normalised action units with --normalize: a "
-      "floor keeps AWAC's log-likelihood of executed (blended, sampled) actions bounded",
-      default=-2.0)
+      "lower bound of the policy's log-std (normalised action units with --normalize)",
+      default=-5.0)
   residual_actions: bool = _help(
       "predict joint targets relative to the current joint positions (the env's "
       "residual_obs_index) instead of absolutely", default=False)
@@ -119,6 +118,10 @@ class TrainConfig:
   beta_kl: float = _help("β, KL(π || π_old) weight", default=0.01)
   lambda_h: float = _help("λ_H, entropy bonus", default=0.0)
   demo_fraction: float = _help("share of each AWAC batch from the demonstrations", default=0.5)
+  awac_log_std_floor: float = _help(
+      "AWAC's likelihood and KL read the log-std as max(log_std, this) (normalised action "
+      "units), so a BC policy with a tight std does not make log π of blended actions explode",
+      default=-2.0)
   replay_episodes: int = _help("online replay capacity in episodes", default=1024)
   num_envs: int = _help("parallel envs of each AWAC rollout", default=64)
   rollout_loop: str = _help(
@@ -234,7 +237,7 @@ def _awac_config(c: TrainConfig) -> awac_lib.AWACConfig:
   return awac_lib.AWACConfig(batch_size=c.awac_batch, actor_lr=c.actor_lr,
                              critic_lr=c.critic_lr, demo_fraction=c.demo_fraction,
                              updates_per_call=c.awac_updates, lambda_prior=c.lambda_prior,
-                             loss=loss)
+                             log_std_floor=c.awac_log_std_floor, loss=loss)
 
 
 def network_config(c: TrainConfig, demos: data_lib.DemoSet | None = None,

@@ -119,3 +119,38 @@ def test_awac_update_runs_and_improves_critic():
 def test_awac_config_rejects_bad_values(bad):
   with pytest.raises(ValueError, match=next(iter(bad))):
     awac.AWACConfig(**bad)
+
+
+def test_log_std_floor_is_the_clamped_policy():
+  # With log_std_floor = f and an action normaliser of scale s, the actor loss equals the
+  # plain loss of a policy whose log-std is max(log_std, f + log s) per action dim.
+  ep = _episodes()
+  net = networks.NetworkConfig(L=SPEC.L, p=2, hidden_sizes=(16,), action_shift=(0.0, 1.0),
+                               action_scale=(0.5, 2.0))
+  policy = networks.make_policy(net, OBS, A, 2)
+  critics = networks.make_critics(net, OBS, A, 2)
+  params = policy.init(jax.random.PRNGKey(0))
+  cparams = critics.init(jax.random.PRNGKey(1))
+  batch, step_obs = awac.sample_chunk_windows(jax.random.PRNGKey(2), ep, ep.capacity, 8, SPEC, 2)
+  floor = -1.0 + np.log(np.array([0.5, 2.0], np.float32))
+
+  class Clamped:
+    config = policy.config
+
+    @staticmethod
+    def apply(*args):
+      mean, log_std = policy.apply(*args)
+      return mean, jnp.maximum(log_std, floor)
+
+  kw = dict(critics=critics, spec=SPEC)
+  floored, m_floored = awac.actor_loss(params, params, cparams, cparams["q"], batch, step_obs,
+                                       policy=policy,
+                                       config=awac.AWACConfig(log_std_floor=-1.0), **kw)
+  clamped, _ = awac.actor_loss(params, params, cparams, cparams["q"], batch, step_obs,
+                               policy=Clamped(), config=awac.AWACConfig(), **kw)
+  np.testing.assert_allclose(floored, clamped, rtol=1e-5)
+  # The raw policy's log-std sits below the floor somewhere, so the floor changes the loss.
+  raw, _ = awac.actor_loss(params, params, cparams, cparams["q"], batch, step_obs,
+                           policy=policy, config=awac.AWACConfig(), **kw)
+  assert np.isfinite(float(m_floored["awac/loss"]))
+  assert not np.isclose(float(raw), float(floored))

@@ -424,10 +424,10 @@ class CombinedTest(chex.TestCase):
               "log_std": {"kernel": jnp.array([-0.5])},
               "embed": {"embedding": jnp.array([[0.25]])},
               "chunk_pos": jnp.array([4.])}
-    # kernels/embeddings only: 1 + 2 + 0.5 + 0.25 = 3.75 ; everything: 3.75 + 3 + 4 = 10.75
+    # kernels only: 1 + 2 + 0.5 = 3.5 ; everything: 3.5 + 0.25 + 3 + 4 = 10.75
     loss, metrics = jax.jit(lambda p: losses.l1_prior(p, 0.1))(params)
-    np.testing.assert_allclose(loss, 0.375, rtol=1e-6)
-    np.testing.assert_allclose(metrics["prior/num_params"], 4)  # 2 + 1 + 1 entries
+    np.testing.assert_allclose(loss, 0.35, rtol=1e-6)
+    np.testing.assert_allclose(metrics["prior/num_params"], 3)  # 2 + 1 entries
     loss_all, _ = losses.l1_prior(params, 0.1, kernels_only=False)
     np.testing.assert_allclose(loss_all, 1.075, rtol=1e-6)
     g = jax.grad(lambda p: losses.l1_prior(p, 1.0)[0])(params)
