@@ -44,6 +44,7 @@ EVAL_SEED_OFFSET = 1_000_003
 PRESETS_ORDER = ("smoke", "cpu", "gpu")
 ROLLOUT_LOOPS = ("flat", "unrolled", "nested", "host")
 EVAL_EXECUTORS = ("chunkflow", "none", "latest", "temporal_ensemble", "ema", "blend_ema")
+DEFAULT_EVAL_EXECUTORS = EVAL_EXECUTORS[:5]  # blend_ema on request (one more evaluation)
 
 
 def _help(text: str, **kw):
@@ -94,7 +95,7 @@ class TrainConfig:
   # Demonstrations.
   demos: str = _help("load demonstrations from this file instead of running the expert",
                      default="")
-  num_demos: int = _help("expert episodes to attempt (successes are kept)", default=256)
+  num_demos: int = _help("expert episodes to attempt (successes are kept)", default=512)
   demo_batch: int = _help("expert episodes simulated in parallel", default=256)
   demo_action_noise: float = _help(
       "std of noise added to the expert's actions while recording (the recorded labels stay "
@@ -107,7 +108,7 @@ class TrainConfig:
   ema_decay: float = _help("EMA actor decay (scheduled sampling)", default=0.995)
   # AWAC.
   awac_iters: int = _help("AWAC iterations (rollout + updates); 0 skips AWAC", default=3)
-  awac_updates: int = _help("AWAC updates per iteration", default=200)
+  awac_updates: int = _help("AWAC updates per iteration", default=100)
   awac_batch: int = _help("transitions / chunk windows per AWAC update", default=256)
   actor_lr: float = _help("AWAC actor learning rate", default=1e-4)
   critic_lr: float = _help("AWAC critic learning rate", default=3e-4)
@@ -131,7 +132,8 @@ class TrainConfig:
   # Evaluation and bookkeeping.
   eval_envs: int = _help("held-out episodes per executor", default=100)
   eval_executors: str = _help("executors evaluated on the final policy, comma separated, from "
-                              + ", ".join(EVAL_EXECUTORS), default=",".join(EVAL_EXECUTORS))
+                              + ", ".join(EVAL_EXECUTORS),
+                              default=",".join(DEFAULT_EVAL_EXECUTORS))
   ema_alpha: float = _help("α of the ema / blend_ema executors (weight on the new action)",
                            default=0.3)
   te_m: float = _help("m of temporal ensembling's weights exp(-m i)", default=0.01)
@@ -165,10 +167,9 @@ PRESETS: dict[str, dict[str, Any]] = {
                   awac_iters=1, awac_updates=20, awac_batch=64, num_envs=16,
                   replay_episodes=64, eval_envs=16, log_every=50, ckpt_every=150),
     "cpu": dict(),
-    "gpu": dict(num_demos=4096, demo_batch=2048, bc_steps=20000, bc_batch=1024,
-                hidden="512,512,512", awac_iters=10, awac_updates=500, awac_batch=1024,
-                num_envs=2048, replay_episodes=8192, eval_envs=2000, log_every=250,
-                ckpt_every=5000),
+    "gpu": dict(num_demos=2048, demo_batch=1024, bc_steps=10000, bc_batch=1024,
+                awac_iters=3, awac_updates=300, awac_batch=1024, num_envs=1024,
+                replay_episodes=4096, eval_envs=500, log_every=250, ckpt_every=5000),
 }
 
 
