@@ -28,6 +28,7 @@ import jax
 import numpy as np
 
 from cfjax import chunking
+from cfjax import distributed
 from cfjax import metrics as metrics_lib
 from cfjax import rollouts
 
@@ -110,7 +111,7 @@ def evaluate(env, policy, params, *, executors, num_envs: int, seed: int,
              control_hz: float | None = None, hf_cutoff: float = 0.5,
              return_trajectories: bool = False, record_obs: bool = False,
              measure_arl: bool = False, arl_calls: int = 20,
-             loop: str = "flat") -> EvalResult:
+             loop: str = "flat", mesh=None) -> EvalResult:
   """Evaluates one or several executors side by side on the same params and episodes.
 
   Args:
@@ -133,6 +134,8 @@ def evaluate(env, policy, params, *, executors, num_envs: int, seed: int,
       ``arl`` (seconds per executed action, :func:`cfjax.metrics.arl`) to each row.
     arl_calls: timed policy calls for the ARL.
     loop: rollout loop structure (``cfjax.rollouts.LOOPS``).
+    mesh: a ``cfjax.distributed`` data mesh: the episodes are split over its devices
+      (``num_envs`` must divide by its size) and the params replicated; same results.
 
   Returns:
     :class:`EvalResult`.
@@ -150,9 +153,13 @@ def evaluate(env, policy, params, *, executors, num_envs: int, seed: int,
     control_hz = float(getattr(env, "control_hz", None) or 10.0)
   reset_keys, key = eval_keys(int(seed), int(num_envs))
   call_times = None
-  if measure_arl:
+  if measure_arl:  # batch-1 latency: one device, as deployed
     p = history_len if history_len is not None else policy.config.p
-    call_times = _policy_call_times(policy, params, env, p, 1, arl_calls)
+    local = params if mesh is None else jax.device_get(params)
+    call_times = _policy_call_times(policy, local, env, p, 1, arl_calls)
+  if mesh is not None:
+    reset_keys = distributed.shard_batch(reset_keys, mesh)
+    params, key = distributed.replicate((params, key), mesh)
 
   table, spread, trajectories = {}, {}, {}
   for name, ex in named.items():

@@ -24,6 +24,7 @@ from cfjax import awac as awac_lib
 from cfjax import bc as bc_lib
 from cfjax import checkpoint as ckpt
 from cfjax import data as data_lib
+from cfjax import distributed
 from cfjax import evaluation
 from cfjax import networks
 from cfjax import report as report_lib
@@ -142,24 +143,38 @@ def _resume_stage(manager, stage: str, state, expect: dict, log: RunLogger):
   return state, step, False
 
 
-def run_bc(config, env, policy, demos, manager, log: RunLogger):
+def make_run_mesh(config):
+  """The run's data mesh (``--devices``), or None for one device."""
+  if config.devices == 1:
+    return None
+  mesh = distributed.make_mesh(config.devices)
+  for name in train_lib.MESH_BATCHES:
+    distributed.check_batch_size(getattr(config, name), mesh, f"--{name.replace('_', '-')}")
+  return mesh
+
+
+def _on_mesh(tree, mesh):
+  return tree if mesh is None else distributed.replicate(tree, mesh)
+
+
+def run_bc(config, env, policy, demos, manager, log: RunLogger, mesh=None):
   """The BC stage; returns the trained policy params (resuming from checkpoints)."""
   bc_config = train_lib._bc_config(config)  # pylint: disable=protected-access
   spec = config.spec
   meta = _meta(config, env, policy.config)
   expect = ckpt.expect_from(meta)
   init_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 2)
-  state = bc_lib.init_bc_state(policy, init_key, bc_config)
+  state = _on_mesh(bc_lib.init_bc_state(policy, init_key, bc_config), mesh)
   state, _, finished = _resume_stage(manager, "bc", state, expect, log)
   if finished:
     return state.params
-  update = bc_lib.make_bc_update(policy, spec, bc_config)
-  demos_jax = demos.as_jax()
+  update = bc_lib.make_bc_update(policy, spec, bc_config, mesh=mesh)
+  demos_jax = _on_mesh(demos.as_jax(), mesh)
   step = int(state.step)
   key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 3)
   with log.progress("bc", total=config.bc_steps, initial=step) as bar:
     while step < config.bc_steps:
-      state, metrics = update(state, demos_jax, jax.random.fold_in(key, step))
+      state, metrics = update(state, demos_jax, _on_mesh(jax.random.fold_in(key, step), mesh))
       step = int(state.step)
       metrics = {k: float(v) for k, v in metrics.items()}
       _check_finite("bc", step, metrics, manager)
@@ -172,7 +187,8 @@ def run_bc(config, env, policy, demos, manager, log: RunLogger):
   return state.params
 
 
-def run_awac(config, env, policy, critics, params, demos, manager, log: RunLogger):
+def run_awac(config, env, policy, critics, params, demos, manager, log: RunLogger,
+             mesh=None):
   """The AWAC stage from BC params; returns the fine-tuned params."""
   if config.awac_iters == 0:
     return params
@@ -180,26 +196,34 @@ def run_awac(config, env, policy, critics, params, demos, manager, log: RunLogge
   meta = _meta(config, env, policy.config)
   expect = ckpt.expect_from(meta)
   key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 4)
-  state = awac_lib.init_awac_state(critics, params, jax.random.fold_in(key, 0), awac_config)
+  state = _on_mesh(awac_lib.init_awac_state(critics, params, jax.random.fold_in(key, 0),
+                                            awac_config), mesh)
   state, iteration, finished = _resume_stage(manager, "awac", state, expect, log)
   if finished:
     return state.params
   executor = train_lib.executors(config)["chunkflow"]
   collect = rollouts.make_rollout(env, policy, executor, horizon=env.horizon,
                                   history_len=config.history_len, deterministic=False,
-                                  record_obs=True, loop=config.rollout_loop)
-  demo_eps = awac_lib.episodes_from_demos(demos)
+                                  record_obs=True, loop=config.rollout_loop,
+                                  noise_scale=config.awac_noise_scale)
+  demo_eps = _on_mesh(awac_lib.episodes_from_demos(demos), mesh)
   replay = None
-  update = awac_lib.make_awac_update(policy, critics, config.spec, awac_config)
+  update = awac_lib.make_awac_update(policy, critics, config.spec, awac_config, mesh=mesh)
   with log.progress("awac", total=config.awac_iters, initial=iteration) as bar:
     while iteration < config.awac_iters:
       iteration += 1
-      traj = collect(state.params, jax.random.fold_in(key, iteration), config.num_envs)
+      collect_key = jax.random.fold_in(key, iteration)
+      if mesh is None:
+        traj = collect(state.params, collect_key, config.num_envs)
+      else:  # the env batch split over the mesh; the replay is kept replicated
+        traj = distributed.sharded_rollout(collect, state.params, collect_key, config.num_envs,
+                                           mesh)
       episodes = awac_lib.episodes_from_trajectory(traj)
       if replay is None:
         replay = awac_lib.init_replay(config.replay_episodes, episodes)
-      replay = awac_lib.add_episodes(replay, episodes)
-      state, metrics = update(state, demo_eps, replay, jax.random.fold_in(key, 10_000 + iteration))
+      replay = _on_mesh(awac_lib.add_episodes(replay, episodes), mesh)
+      state, metrics = update(state, demo_eps, replay,
+                              _on_mesh(jax.random.fold_in(key, 10_000 + iteration), mesh))
       metrics = {k: float(v) for k, v in metrics.items()}
       metrics["rollout/success"] = float(jnp.mean(traj.success))
       _check_finite("awac", iteration, metrics, manager)
@@ -216,11 +240,14 @@ def run(config) -> dict:
   """The whole pipeline (see :mod:`cfjax.train`)."""
   import envs  # pylint: disable=import-outside-toplevel
 
+  if config.distributed:
+    distributed.initialize_distributed()
   run_dir, config = prepare_run_dir(config)
+  mesh = make_run_mesh(config)
   started = time.time()
   with RunLogger(run_dir) as log:
     log.info(f"run folder {run_dir} ({'resumed' if config.resume else 'new'}); "
-             f"devices {jax.devices()}")
+             f"devices {jax.devices()}; mesh {'none' if mesh is None else mesh.shape}")
     env = envs.make(config.env)
     demos = demonstrations(config, env, run_dir, log)
     net_config = train_lib.network_config(config, demos, env)
@@ -228,15 +255,15 @@ def run(config) -> dict:
     critics = networks.make_critics(net_config, env.observation_size, env.action_size,
                                     env.vocab)
     with ckpt.open_run_checkpoints(run_dir, max_to_keep=config.keep) as manager:
-      bc_params = run_bc(config, env, policy, demos, manager, log)
+      bc_params = run_bc(config, env, policy, demos, manager, log, mesh)
       eval_kw = dict(num_envs=config.eval_envs, seed=config.seed + train_lib.EVAL_SEED_OFFSET,
-                     horizon=env.horizon, loop=config.rollout_loop)
+                     horizon=env.horizon, loop=config.rollout_loop, mesh=mesh)
       executors = train_lib.executors(config)
       log.info("evaluating the BC policy")
       bc_eval = evaluation.evaluate(env, policy, bc_params,
                                     executors={"chunkflow": executors["chunkflow"]}, **eval_kw)
       log.scalars("eval_bc", 0, _flat_table(bc_eval.table))
-      params = run_awac(config, env, policy, critics, bc_params, demos, manager, log)
+      params = run_awac(config, env, policy, critics, bc_params, demos, manager, log, mesh)
       log.info("evaluating the final policy with every executor")
       final_eval = evaluation.evaluate(env, policy, params, executors=executors,
                                        return_trajectories=True, measure_arl=True, **eval_kw)

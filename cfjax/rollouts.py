@@ -146,7 +146,7 @@ class RolloutFn:
   """
 
   def __init__(self, env, policy, executor, *, horizon, history_len, deterministic=True,
-               record_obs=False, jitter=None, loop="flat"):
+               record_obs=False, jitter=None, loop="flat", noise_scale=1.0):
     if not isinstance(executor, chunking.Executor):
       raise ValueError(f"executor must come from cfjax.chunking.make_executor, got "
                        f"{type(executor).__name__}")
@@ -158,6 +158,10 @@ class RolloutFn:
     self.horizon = _check_int("horizon", horizon, 1)
     self.history_len = _check_int("history_len", history_len, 0)
     self.deterministic = bool(deterministic)
+    noise_scale = float(noise_scale)
+    if not noise_scale >= 0:
+      raise ValueError(f"noise_scale must be >= 0, got {noise_scale!r}")
+    self.noise_scale = noise_scale
     self.record_obs = bool(record_obs)
     self.loop = loop
     if jitter is not None:
@@ -219,7 +223,7 @@ class RolloutFn:
       key_chunk = jax.random.fold_in(jax.random.fold_in(key, t), 0)
       noise = jax.vmap(lambda k: jax.random.normal(k, mean.shape[1:], mean.dtype))(
           jax.random.split(key_chunk, B))
-      chunk = mean + jnp.exp(log_std) * noise
+      chunk = mean + self.noise_scale * jnp.exp(log_std) * noise
     exec_state = jax.vmap(self.executor.update)(exec_state, chunk.astype(history.dtype))
     return exec_state, (chunk.astype(history.dtype), history, history_mask)
 
@@ -486,7 +490,8 @@ def batched_env(env) -> BatchedEnv:
 
 def make_rollout(env, policy, executor, *, horizon: int, history_len: int | None = None,
                  deterministic: bool = True, record_obs: bool = False,
-                 jitter: float | None = None, loop: str = "flat") -> RolloutFn:
+                 jitter: float | None = None, loop: str = "flat",
+                 noise_scale: float = 1.0) -> RolloutFn:
   """Builds the jitted batched rollout.
 
   Args:
@@ -498,6 +503,8 @@ def make_rollout(env, policy, executor, *, horizon: int, history_len: int | None
     horizon: control steps T.
     history_len: p; defaults to ``policy.config.p``.
     deterministic: execute the chunk mean (True) or a sample (one key per env and query).
+    noise_scale: samples are ``mean + noise_scale * std * ε`` (1 = the policy's own
+      distribution; smaller explores less), when not deterministic.
     record_obs: also return the observations.
     jitter: control-delay jitter amplitude in ms (module docstring), or None.
     loop: ``"flat"`` (default), ``"unrolled"`` or ``"nested"`` (module docstring).
@@ -513,7 +520,7 @@ def make_rollout(env, policy, executor, *, horizon: int, history_len: int | None
     history_len = config.p
   return RolloutFn(env, policy, executor, horizon=horizon, history_len=history_len,
                    deterministic=deterministic, record_obs=record_obs, jitter=jitter,
-                   loop=loop)
+                   loop=loop, noise_scale=noise_scale)
 
 
 _CACHE: "collections.OrderedDict[tuple, RolloutFn]" = collections.OrderedDict()
@@ -531,7 +538,8 @@ def _cache_token(obj):
 def rollout(env, policy, params, key, *, executor, num_envs: int | None = None,
             horizon: int | None = None, history_len: int | None = None,
             deterministic: bool = True, record_obs: bool = False,
-            jitter: float | None = None, loop: str = "flat", reset_keys=None) -> Trajectory:
+            jitter: float | None = None, loop: str = "flat", reset_keys=None,
+            noise_scale: float = 1.0) -> Trajectory:
   """One-call rollout; caches the compiled :class:`RolloutFn` on its static arguments.
 
   ``horizon`` defaults to ``env.horizon``; other arguments as :func:`make_rollout` and
@@ -542,12 +550,12 @@ def rollout(env, policy, params, key, *, executor, num_envs: int | None = None,
     if horizon is None:
       raise ValueError("horizon is required when the env has no .horizon")
   token = (_cache_token(env), _cache_token(policy), executor, horizon, history_len,
-           bool(deterministic), bool(record_obs), jitter, loop)
+           bool(deterministic), bool(record_obs), jitter, loop, float(noise_scale))
   fn = _CACHE.get(token)
   if fn is None:
     fn = make_rollout(env, policy, executor, horizon=horizon, history_len=history_len,
                       deterministic=deterministic, record_obs=record_obs, jitter=jitter,
-                      loop=loop)
+                      loop=loop, noise_scale=noise_scale)
     _CACHE[token] = fn
     while len(_CACHE) > _CACHE_SIZE:
       _CACHE.popitem(last=False)

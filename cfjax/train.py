@@ -42,6 +42,8 @@ from cfjax import networks
 
 EVAL_SEED_OFFSET = 1_000_003
 PRESETS_ORDER = ("smoke", "cpu", "gpu")
+# Batches split over the data mesh (--devices).
+MESH_BATCHES = ("bc_batch", "awac_batch", "num_envs", "eval_envs")
 ROLLOUT_LOOPS = ("flat", "unrolled", "nested", "host")
 EVAL_EXECUTORS = ("chunkflow", "none", "latest", "temporal_ensemble", "ema", "blend_ema")
 DEFAULT_EVAL_EXECUTORS = EVAL_EXECUTORS[:5]  # blend_ema on request (one more evaluation)
@@ -125,10 +127,22 @@ class TrainConfig:
       default=-2.0)
   replay_episodes: int = _help("online replay capacity in episodes", default=1024)
   num_envs: int = _help("parallel envs of each AWAC rollout", default=64)
+  awac_noise_scale: float = _help(
+      "AWAC rollouts execute mean + scale * std * noise (1 = the policy's own Gaussian; the BC "
+      "policy's std is wide where the demos vary, e.g. the gripper's timing, and sampling it "
+      "at full width wrecks most episodes)", default=0.3)
   rollout_loop: str = _help(
       "rollout loop of demos, AWAC and evaluation (cfjax.rollouts): host compiles the env step "
       "once for all of them (the expert, the AWAC rollouts and every executor), flat compiles "
       "one program each", default="host")
+  devices: int = _help(
+      "devices of the data mesh (cfjax.distributed): 1 = one device, no mesh; 0 = every "
+      "device JAX sees; N = the first N. Env batches, BC and AWAC batches are split over them "
+      "(each must divide by N), parameters are replicated", default=1)
+  distributed: bool = _help(
+      "join a multi-process run first (jax.distributed.initialize; coordinator, process "
+      "count and id from JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID or "
+      "Slurm / Open MPI)", default=False)
   # Evaluation and bookkeeping.
   eval_envs: int = _help("held-out episodes per executor", default=100)
   eval_executors: str = _help("executors evaluated on the final policy, comma separated, from "
@@ -197,11 +211,21 @@ def _validate(c: TrainConfig) -> None:
   for name in ("awac_iters", "history_len"):
     if getattr(c, name) < 0:
       raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(c, name)!r}")
+  if not c.awac_noise_scale >= 0:
+    raise ValueError(f"--awac-noise-scale must be >= 0, got {c.awac_noise_scale!r}")
   if not c.demo_action_noise >= 0:
     raise ValueError(f"--demo-action-noise must be >= 0, got {c.demo_action_noise!r}")
   for name in ("bc_lr", "actor_lr", "critic_lr"):
     if not getattr(c, name) > 0:
       raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(c, name)!r}")
+  if isinstance(c.devices, bool) or not isinstance(c.devices, int) or c.devices < 0:
+    raise ValueError(f"--devices must be an int >= 0 (0 = all), got {c.devices!r}")
+  if c.devices > 1:
+    for name in MESH_BATCHES:
+      if getattr(c, name) % c.devices:
+        raise ValueError(
+            f"--{name.replace('_', '-')}={getattr(c, name)} does not divide by --devices="
+            f"{c.devices}; every batch split over the mesh must be a multiple of it")
   if c.rollout_loop not in ROLLOUT_LOOPS:
     raise ValueError(
         f"--rollout-loop must be one of {ROLLOUT_LOOPS}, got {c.rollout_loop!r}")

@@ -200,6 +200,21 @@ def test_loop_structures_agree(env, reset_keys, name, spec):
     chex.assert_trees_all_close(flat, other, rtol=1e-6, atol=1e-6)
 
 
+def test_noise_scale_scales_the_sampled_deviation(env, reset_keys):
+  # Sampled chunks are mean + scale * std * ε with the same ε: the deviation from the mean
+  # chunk (deterministic rollout, same episodes) halves with the scale, on the first query.
+  executor = chunking.make_executor("blend", SPEC_D0)
+  _, mean = _run(env, executor, reset_keys)
+  _, full = _run(env, executor, reset_keys, deterministic=False)
+  _, half = _run(env, executor, reset_keys, deterministic=False, noise_scale=0.5)
+  dev_full = np.asarray(full.chunks[:, 0] - mean.chunks[:, 0])
+  dev_half = np.asarray(half.chunks[:, 0] - mean.chunks[:, 0])
+  assert np.abs(dev_full).max() > 1e-3
+  np.testing.assert_allclose(dev_half, 0.5 * dev_full, rtol=1e-4, atol=1e-6)
+  with pytest.raises(ValueError, match="noise_scale"):
+    _run(env, executor, reset_keys, noise_scale=-1.0)
+
+
 def test_host_loop_shares_the_env_step_across_executors(env, reset_keys):
   # Two executors (different query periods) over the same env step through one cached pair
   # of jitted batched env functions, each compiled once for this batch size.

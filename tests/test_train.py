@@ -93,6 +93,24 @@ def test_network_config_normalisers_come_from_the_demos(smoke_run):
   assert train.network_config(no_norm, demos, env).obs_shift == ()
 
 
+def test_run_on_4_devices_equals_1_device(smoke_run, tmp_path):
+  # --devices=4 splits the env batches and the BC / AWAC batches over the 4 host devices
+  # tests/conftest.py forces; the same seeds then give the 1-device numbers (float rounding).
+  if jax.device_count() < 4:
+    pytest.skip("needs 4 devices (tests/conftest.py forces 4 host devices)")
+  demos = pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5"
+  extra = [f"--demos={demos}", "--bc-steps=50", "--log-every=25", "--ckpt-every=50",
+           "--awac-iters=1", "--awac-updates=5", "--eval-executors=chunkflow"]
+  one = train.train(_config(tmp_path / "one", *extra, "--devices=1"))
+  four = train.train(_config(tmp_path / "four", *extra, "--devices=4"))
+  for stage in ("bc_results", "results"):
+    a, b = one[stage]["chunkflow"], four[stage]["chunkflow"]
+    for key in ("success", "final/tcp_to_target", "msd2", "bjump", "hf_ratio"):
+      np.testing.assert_allclose(b[key], a[key], rtol=1e-3, atol=1e-5, err_msg=f"{stage} {key}")
+  with pytest.raises(SystemExit):  # 16 eval envs do not split over 3 devices
+    _config(tmp_path / "bad", "--devices=3")
+
+
 class _Killed(Exception):
   pass
 
