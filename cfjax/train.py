@@ -177,7 +177,7 @@ class TrainConfig:
 # Sizes per preset; flags given on the command line win. `cpu` fits this project's 2-core CPU in
 # 20 minutes; `smoke` is the test suite's end-to-end run; `gpu` is for one H100/H200.
 PRESETS: dict[str, dict[str, Any]] = {
-    "smoke": dict(num_demos=48, demo_batch=48, bc_steps=300, bc_batch=64, hidden="64,64",
+    "smoke": dict(num_demos=48, demo_batch=48, bc_steps=1000, bc_batch=64, hidden="128,128",
                   awac_iters=1, awac_updates=20, awac_batch=64, num_envs=16,
                   replay_episodes=64, eval_envs=16, log_every=50, ckpt_every=150),
     "cpu": dict(),

@@ -64,12 +64,12 @@ def test_smoke_run_folder(smoke_run):
                  "TV-L1", "Seam step", "ARL (ms)", "chunkflow", "none (O=0)", "BC only"):
     assert header in report, header
   with ckpt.open_run_checkpoints(run_dir, create=False) as manager:
-    assert ckpt.latest(manager, "bc_final")[0] == 300
+    assert ckpt.latest(manager, "bc_final")[0] == 1000
     assert ckpt.latest(manager, "awac_final")[0] == 1
   records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-  assert [r["step"] for r in records if r["stage"] == "bc"] == list(range(50, 301, 50))
+  assert [r["step"] for r in records if r["stage"] == "bc"] == list(range(50, 1001, 50))
   stored = json.loads((run_dir / "config.json").read_text())
-  assert stored["bc_steps"] == 300 and stored["env"] == "arm_reach"
+  assert stored["bc_steps"] == 1000 and stored["env"] == "arm_reach"
 
 
 def test_network_config_normalisers_come_from_the_demos(smoke_run):
@@ -119,7 +119,7 @@ def test_killed_run_resumes_from_its_last_checkpoint(smoke_run, tmp_path, monkey
   out = tmp_path / "run"
   # Reuse the smoke run's demonstrations (the expert is tested elsewhere).
   extra = [f"--demos={pathlib.Path(smoke_run['run_dir']) / 'demos.hdf5'}", "--awac-iters=0",
-           "--eval-executors=chunkflow"]
+           "--eval-executors=chunkflow", "--bc-steps=300"]
   real_save = ckpt.save
 
   def save_then_die(manager, step, *, stage, **kw):
