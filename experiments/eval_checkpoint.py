@@ -1,0 +1,99 @@
+"""Evaluate a finished run's checkpoint with other executors (no retraining).
+
+Restores ``bc_final`` or ``awac_final`` of a ``python -m cfjax.train`` run folder (its
+``config.json`` and ``demos.hdf5`` rebuild the network and its normalisers) and evaluates the
+named executors on the run's held-out resets, side by side:
+
+  python experiments/eval_checkpoint.py --run runs/arm_insert-cpu-s0 --stage bc_final \\
+      --executors "blend_raw:blend against=raw" "blend_plan:blend against=plan" \\
+      "latest:latest" "blend_O4:blend O=4"
+
+Executor syntax: ``name:kind key=value ...`` with ``kind`` a ``cfjax.chunking`` executor and
+optional ``O=``, ``L=``, ``d=`` (chunk geometry; default the run's), ``against=`` (blend
+source), ``alpha=``, ``m=``. Prints a Markdown table and writes JSON (``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import cfjax  # noqa: E402,F401  (XLA flags before jax)
+import jax  # noqa: E402
+
+import envs  # noqa: E402
+from cfjax import bc as bc_lib  # noqa: E402
+from cfjax import checkpoint as ckpt  # noqa: E402
+from cfjax import chunking, data, evaluation, networks, train  # noqa: E402
+
+
+def parse_executor(text: str, base: chunking.ChunkSpec) -> tuple[str, chunking.Executor]:
+  """``"name:kind key=value ..."`` -> (name, Executor)."""
+  if ":" not in text:
+    raise ValueError(f"executor must look like 'name:kind key=value ...', got {text!r}")
+  name, rest = text.split(":", 1)
+  words = rest.split()
+  if not name or not words:
+    raise ValueError(f"executor needs a name and a kind, got {text!r}")
+  kind, options = words[0], dict(w.split("=", 1) for w in words[1:])
+  geometry = {k: int(options.pop(k, getattr(base, k))) for k in ("L", "O", "d")}
+  kwargs = {}
+  if "against" in options:
+    kwargs["blend_against"] = options.pop("against")
+  for key in ("alpha", "m"):
+    if key in options:
+      kwargs[key] = float(options.pop(key))
+  if options:
+    raise ValueError(f"unknown executor options {sorted(options)} in {text!r}")
+  return name, chunking.make_executor(kind, chunking.ChunkSpec(**geometry), **kwargs)
+
+
+def main(argv=None) -> int:
+  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  parser.add_argument("--run", required=True, help="run folder of python -m cfjax.train")
+  parser.add_argument("--stage", default="bc_final", choices=("bc_final", "awac_final"))
+  parser.add_argument("--executors", nargs="+", required=True)
+  parser.add_argument("--eval-envs", type=int, default=0, help="default: the run's")
+  parser.add_argument("--out", default="eval_checkpoint.json")
+  args = parser.parse_args(argv)
+
+  stored = ckpt.read_json(os.path.join(args.run, "config.json"))
+  config = train.TrainConfig(**{**stored, "resume": True})
+  env = envs.make(config.env)
+  demos = data.load_demos(os.path.join(args.run, "demos.hdf5"), env_name=config.env)
+  policy = networks.make_policy(train.network_config(config, demos, env), env.observation_size,
+                                env.action_size, env.vocab)
+  if args.stage == "bc_final":
+    target = bc_lib.init_bc_state(policy, jax.random.PRNGKey(0),
+                                  train._bc_config(config))  # pylint: disable=protected-access
+  else:
+    from cfjax import awac as awac_lib  # pylint: disable=import-outside-toplevel
+    critics = networks.make_critics(policy.config, env.observation_size, env.action_size,
+                                    env.vocab)
+    target = awac_lib.init_awac_state(critics, policy.init(jax.random.PRNGKey(0)),
+                                      jax.random.PRNGKey(1),
+                                      train._awac_config(config))  # pylint: disable=protected-access
+  with ckpt.open_run_checkpoints(args.run, create=False) as manager:
+    found = ckpt.latest(manager, args.stage)
+    if found is None:
+      raise SystemExit(f"{args.run} has no {args.stage} checkpoint")
+    state, _ = ckpt.restore(manager, found[0], target, stage=args.stage)
+  executors = dict(parse_executor(text, config.spec) for text in args.executors)
+  result = evaluation.evaluate(env, policy, state.params, executors=executors,
+                               num_envs=args.eval_envs or config.eval_envs,
+                               seed=config.seed + train.EVAL_SEED_OFFSET,
+                               loop=config.rollout_loop)
+  print(result.markdown)
+  with open(args.out, "w") as f:
+    json.dump({"run": args.run, "stage": args.stage, "table": result.table,
+               "config": result.config, "machine": jax.default_backend()}, f, indent=2,
+              default=str)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
