@@ -114,7 +114,7 @@ class NetworkConfig:
       raise ValueError(f"NetworkConfig.p must be an int >= 0, got {self.p!r}")
     if isinstance(self.hidden_sizes, list):
       object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
-    for name in _TUPLE_FIELDS[1:]:
+    for name in _TUPLE_FIELDS[1:]:  # float/int vectors, also from numpy
       if isinstance(getattr(self, name), (list, np.ndarray)):
         object.__setattr__(self, name, tuple(np.asarray(getattr(self, name)).tolist()))
     for kind in ("obs", "action"):
@@ -155,7 +155,6 @@ class NetworkConfig:
   def to_dict(self) -> dict[str, Any]:
     """JSON-friendly dict that rebuilds the config via ``NetworkConfig(**d)``."""
     d = dataclasses.asdict(self)
-    d["hidden_sizes"] = list(self.hidden_sizes)
     for name in _TUPLE_FIELDS:
       d[name] = list(getattr(self, name))
     return d
@@ -222,12 +221,12 @@ class _StateEncoder(nn.Module):
 
   @nn.compact
   def __call__(self, obs, history, history_mask, instruction):
-    embed_size = self.config.embed_size
     obs = _normalise_obs(self.config, obs)
     hm = history_mask.astype(obs.dtype)
     # Padded history entries are zeroed, so their values cannot reach the output.
     hist = (history * hm[..., None]).reshape(history.shape[0], -1)
-    emb = nn.Embed(self.vocab_size, embed_size, name="instruction_embed")(instruction)
+    emb = nn.Embed(self.vocab_size, self.config.embed_size,
+                   name="instruction_embed")(instruction)
     lang = pool_instruction(emb, instruction)
     return jnp.concatenate([obs, hist, hm, lang], axis=-1)
 

@@ -143,6 +143,13 @@ def _resume_stage(manager, stage: str, state, expect: dict, log: RunLogger):
   return state, step, False
 
 
+def build_networks(config, env, demos: data_lib.DemoSet):
+  """``(policy, critics)`` of the run (``train.network_config``: normalisers from ``demos``)."""
+  net_config = train_lib.network_config(config, demos, env)
+  sizes = (env.observation_size, env.action_size, env.vocab)
+  return networks.make_policy(net_config, *sizes), networks.make_critics(net_config, *sizes)
+
+
 def make_run_mesh(config):
   """The run's data mesh (``--devices``), or None for one device."""
   if config.devices == 1:
@@ -250,10 +257,7 @@ def run(config) -> dict:
              f"devices {jax.devices()}; mesh {'none' if mesh is None else mesh.shape}")
     env = envs.make(config.env)
     demos = demonstrations(config, env, run_dir, log)
-    net_config = train_lib.network_config(config, demos, env)
-    policy = networks.make_policy(net_config, env.observation_size, env.action_size, env.vocab)
-    critics = networks.make_critics(net_config, env.observation_size, env.action_size,
-                                    env.vocab)
+    policy, critics = build_networks(config, env, demos)
     with ckpt.open_run_checkpoints(run_dir, max_to_keep=config.keep) as manager:
       bc_params = run_bc(config, env, policy, demos, manager, log, mesh)
       eval_kw = dict(num_envs=config.eval_envs, seed=config.seed + train_lib.EVAL_SEED_OFFSET,

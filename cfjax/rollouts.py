@@ -419,13 +419,7 @@ class RolloutFn:
                                             carry.history, carry.history_mask, t, key)
       return carry.replace(exec_state=exec_state), outs
 
-    def record(carry, stepped, exec_state, action, applied, obs):
-      return self._record(carry, stepped, exec_state, action, applied, obs)
-
-    def act(carry, t, key):
-      return self._act(carry, t, key)
-
-    return jax.jit(init), jax.jit(query), jax.jit(act), jax.jit(record)
+    return jax.jit(init), jax.jit(query), jax.jit(self._act), jax.jit(self._record)
 
   def _host(self, params, reset_keys, key) -> Trajectory:
     """``loop="host"``: the control steps run from Python; each piece is its own jit.
@@ -478,14 +472,8 @@ def batched_env(env) -> BatchedEnv:
   Everything that steps an env from Python (``loop="host"`` rollouts, host-loop demo
   generation) goes through these, so an env is compiled once per batch size per process.
   """
-  token = _cache_token(env)
-  fns = _ENV_CACHE.get(token)
-  if fns is None:
-    fns = BatchedEnv(reset=jax.jit(jax.vmap(env.reset)), step=jax.jit(jax.vmap(env.step)))
-    _ENV_CACHE[token] = fns
-    while len(_ENV_CACHE) > _CACHE_SIZE:
-      _ENV_CACHE.popitem(last=False)
-  return fns
+  return _cached(_ENV_CACHE, _cache_token(env), lambda: BatchedEnv(
+      reset=jax.jit(jax.vmap(env.reset)), step=jax.jit(jax.vmap(env.step))))
 
 
 def make_rollout(env, policy, executor, *, horizon: int, history_len: int | None = None,
@@ -507,7 +495,7 @@ def make_rollout(env, policy, executor, *, horizon: int, history_len: int | None
       distribution; smaller explores less), when not deterministic.
     record_obs: also return the observations.
     jitter: control-delay jitter amplitude in ms (module docstring), or None.
-    loop: ``"flat"`` (default), ``"unrolled"`` or ``"nested"`` (module docstring).
+    loop: ``"flat"`` (default), ``"unrolled"``, ``"nested"`` or ``"host"`` (module docstring).
 
   Returns:
     A :class:`RolloutFn`: ``fn(params, key, num_envs)`` or ``fn(params, key,
@@ -535,6 +523,18 @@ def _cache_token(obj):
     return ("id", id(obj))  # the cached RolloutFn keeps obj alive, so the id stays unique
 
 
+def _cached(cache: collections.OrderedDict, token, make):
+  """LRU lookup: ``cache[token]``, built by ``make()`` when missing; at most _CACHE_SIZE."""
+  value = cache.get(token)
+  if value is None:
+    value = cache[token] = make()
+    while len(cache) > _CACHE_SIZE:
+      cache.popitem(last=False)
+  else:
+    cache.move_to_end(token)
+  return value
+
+
 def rollout(env, policy, params, key, *, executor, num_envs: int | None = None,
             horizon: int | None = None, history_len: int | None = None,
             deterministic: bool = True, record_obs: bool = False,
@@ -551,16 +551,10 @@ def rollout(env, policy, params, key, *, executor, num_envs: int | None = None,
       raise ValueError("horizon is required when the env has no .horizon")
   token = (_cache_token(env), _cache_token(policy), executor, horizon, history_len,
            bool(deterministic), bool(record_obs), jitter, loop, float(noise_scale))
-  fn = _CACHE.get(token)
-  if fn is None:
-    fn = make_rollout(env, policy, executor, horizon=horizon, history_len=history_len,
-                      deterministic=deterministic, record_obs=record_obs, jitter=jitter,
-                      loop=loop, noise_scale=noise_scale)
-    _CACHE[token] = fn
-    while len(_CACHE) > _CACHE_SIZE:
-      _CACHE.popitem(last=False)
-  else:
-    _CACHE.move_to_end(token)
+  fn = _cached(_CACHE, token, lambda: make_rollout(
+      env, policy, executor, horizon=horizon, history_len=history_len,
+      deterministic=deterministic, record_obs=record_obs, jitter=jitter, loop=loop,
+      noise_scale=noise_scale))
   return fn(params, key, num_envs, reset_keys=reset_keys)
 
 

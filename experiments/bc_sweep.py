@@ -2,7 +2,7 @@
 
 Every variant is a set of ``cfjax.train`` flags applied on top of a base configuration (a
 preset plus ``--base`` flags); each is trained by the pipeline's own pieces
-(``train.network_config``, ``train._bc_config``, ``bc.make_bc_update``) on one set of expert
+(``pipeline.build_networks``, ``train._bc_config``, ``bc.make_bc_update``) on one set of expert
 demonstrations and evaluated with ChunkFlow's executor on the same held-out resets. This is
 how the training recipe's choices (normalisation, network size, history, log-std floor, ...)
 were measured; the same script runs the ablations over O, L, p and the λs.
@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 import envs  # noqa: E402
 from cfjax import bc as bc_lib  # noqa: E402
 from cfjax import data as data_lib  # noqa: E402
-from cfjax import evaluation, networks, pipeline, train  # noqa: E402
+from cfjax import evaluation, pipeline, train  # noqa: E402
 
 
 def parse_variant(text: str) -> tuple[str, list[str]]:
@@ -50,8 +50,7 @@ def parse_variant(text: str) -> tuple[str, list[str]]:
 def train_and_eval(config: train.TrainConfig, env, demos, seed: int, eval_envs: int,
                    eval_seed: int) -> dict:
   """BC on ``demos`` with ``config`` and ``seed``; ChunkFlow evaluation on held-out resets."""
-  net_config = train.network_config(config, demos, env)
-  policy = networks.make_policy(net_config, env.observation_size, env.action_size, env.vocab)
+  policy, _ = pipeline.build_networks(config, env, demos)
   bc_config = train._bc_config(config)  # pylint: disable=protected-access
   state = bc_lib.init_bc_state(policy, jax.random.fold_in(jax.random.PRNGKey(seed), 2),
                                bc_config)

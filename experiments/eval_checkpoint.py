@@ -26,9 +26,10 @@ import cfjax  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402
 
 import envs  # noqa: E402
+from cfjax import awac as awac_lib  # noqa: E402
 from cfjax import bc as bc_lib  # noqa: E402
 from cfjax import checkpoint as ckpt  # noqa: E402
-from cfjax import chunking, data, evaluation, networks, train  # noqa: E402
+from cfjax import chunking, data, evaluation, pipeline, train  # noqa: E402
 
 
 def parse_executor(text: str, base: chunking.ChunkSpec) -> tuple[str, chunking.Executor]:
@@ -61,19 +62,14 @@ def main(argv=None) -> int:
   parser.add_argument("--out", default="eval_checkpoint.json")
   args = parser.parse_args(argv)
 
-  stored = ckpt.read_json(os.path.join(args.run, "config.json"))
-  config = train.TrainConfig(**{**stored, "resume": True})
+  _, config = pipeline.prepare_run_dir(train.TrainConfig(out=args.run, resume=True))
   env = envs.make(config.env)
   demos = data.load_demos(os.path.join(args.run, "demos.hdf5"), env_name=config.env)
-  policy = networks.make_policy(train.network_config(config, demos, env), env.observation_size,
-                                env.action_size, env.vocab)
+  policy, critics = pipeline.build_networks(config, env, demos)
   if args.stage == "bc_final":
     target = bc_lib.init_bc_state(policy, jax.random.PRNGKey(0),
                                   train._bc_config(config))  # pylint: disable=protected-access
   else:
-    from cfjax import awac as awac_lib  # pylint: disable=import-outside-toplevel
-    critics = networks.make_critics(policy.config, env.observation_size, env.action_size,
-                                    env.vocab)
     target = awac_lib.init_awac_state(critics, policy.init(jax.random.PRNGKey(0)),
                                       jax.random.PRNGKey(1),
                                       train._awac_config(config))  # pylint: disable=protected-access

@@ -16,7 +16,7 @@ import pytest
 import envs
 from cfjax import bc as bc_lib
 from cfjax import checkpoint as ckpt
-from cfjax import data, evaluation, networks, pipeline, train
+from cfjax import data, evaluation, pipeline, train
 
 SMOKE = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none"]
 
@@ -35,8 +35,7 @@ def test_smoke_run_beats_untrained_policy(smoke_run):
   config = smoke_run["config"]
   env = envs.make(config.env)
   demos = data.load_demos(pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5")
-  policy = networks.make_policy(train.network_config(config, demos, env),
-                                env.observation_size, env.action_size, env.vocab)
+  policy, _ = pipeline.build_networks(config, env, demos)
   untrained = policy.init(jax.random.PRNGKey(123))
   executors = train.executors(config, ["chunkflow"])
   baseline = evaluation.evaluate(env, policy, untrained, executors=executors,
