@@ -66,9 +66,14 @@ class TrainConfig:
   chunk_len: int = _help("L, chunk length", default=10)
   overlap: int = _help("O, overlap of consecutive chunks (0 <= O < L)", default=8)
   delay: int = _help("d, inference delay in control steps (0 <= d <= min(L-O, O))", default=0)
-  history_len: int = _help("p, executed-action history length", default=4)
-  blend_against: str = _help("blend the new chunk against the previous 'raw' chunk or 'plan'",
-                             default="raw")
+  history_len: int = _help(
+      "p, executed-action history length (the paper's is 4; on arm_insert BC conditioned on "
+      "it copies its own past actions: 59%% success at p=4 against 76%% at p=0, same demos "
+      "and seed; docs/design.md §8)", default=0)
+  blend_against: str = _help(
+      "blend the new chunk against the previous 'raw' chunk (the paper's equation) or the "
+      "previous 'plan' (which averages every chunk's prediction of a step: 76%% success "
+      "against 49%% raw on arm_insert at p=0; docs/design.md §8)", default="plan")
   # Supervised objective.
   bc_loss: str = _help("BC likelihood: nll (Gaussian) or mse (on the mean)", default="nll")
   lambda_tv: float = _help("λ_TV, TV-L1 weight inside a chunk", default=losses.LAMBDA_TV)
@@ -181,9 +186,9 @@ PRESETS: dict[str, dict[str, Any]] = {
                   awac_iters=1, awac_updates=20, awac_batch=64, num_envs=16,
                   replay_episodes=64, eval_envs=16, log_every=50, ckpt_every=150),
     "cpu": dict(),
-    "gpu": dict(num_demos=2048, demo_batch=1024, bc_steps=10000, bc_batch=1024,
+    "gpu": dict(num_demos=4096, demo_batch=1024, bc_steps=20000, bc_batch=1024,
                 awac_iters=3, awac_updates=300, awac_batch=1024, num_envs=1024,
-                replay_episodes=4096, eval_envs=500, log_every=250, ckpt_every=5000),
+                replay_episodes=4096, eval_envs=1024, log_every=500, ckpt_every=5000),
 }
 
 
