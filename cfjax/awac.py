@@ -42,6 +42,9 @@ from cfjax import losses
 from cfjax.chunking import ChunkSpec
 
 
+LIKELIHOOD_POSITIONS = ("chunk", "committed")
+
+
 @dataclasses.dataclass(frozen=True)
 class AWACConfig:
   """Settings of the AWAC stage; frozen and hashable.
@@ -60,6 +63,13 @@ class AWACConfig:
       log-std to its lower bound where the demos are precise; AWAC's ``log π`` of executed
       (blended, sampled) actions and the KL to the old policy would then scale as
       ``1 / σ²`` and swamp every other term. None: the policy's own log-std.
+    likelihood_positions: where the advantage-weighted ``log π(ã_t | s_{t_k})`` of window k is
+      taken. ``"chunk"`` (default): every valid position j < L, ``ã`` the action executed at
+      ``t_k + j`` (whichever plan committed it); ``"committed"``: only the S steps chunk k
+      committed itself. With O > 0 most executed actions come from the positions j >= S of
+      earlier chunks (at O = 8, S = 2 the blend weights the new chunk 0 and 1/7), so
+      ``"committed"`` leaves the positions that drive execution with no likelihood term (only
+      the KL holds them) and AWAC drifted arm_insert from 76% to 28% (docs/design.md §8).
     loss: the AWAC coefficients (τ, w_max, λs, β, λ_H, τ_e, γ).
   """
 
@@ -72,6 +82,7 @@ class AWACConfig:
   updates_per_call: int = 50
   lambda_prior: float = losses.LAMBDA_PRIOR
   log_std_floor: float | None = None
+  likelihood_positions: str = "chunk"
   loss: losses.AWACLossConfig = losses.AWACLossConfig()
 
   def __post_init__(self):
@@ -89,6 +100,9 @@ class AWACConfig:
       raise ValueError(f"AWACConfig.polyak must be in (0, 1], got {self.polyak!r}")
     if not 0 <= self.demo_fraction <= 1:
       raise ValueError(f"AWACConfig.demo_fraction must be in [0, 1], got {self.demo_fraction!r}")
+    if self.likelihood_positions not in LIKELIHOOD_POSITIONS:
+      raise ValueError(f"AWACConfig.likelihood_positions must be one of "
+                       f"{LIKELIHOOD_POSITIONS}, got {self.likelihood_positions!r}")
 
 
 @struct.dataclass
@@ -293,11 +307,12 @@ class AWACState:
 
 
 def init_awac_state(critics, policy_params, key: jax.Array, config: AWACConfig) -> AWACState:
-  """AWAC state from BC parameters and fresh critics."""
+  """AWAC state from BC parameters and fresh critics (copies: the update donates its state, and
+  the caller's ``policy_params`` stay usable)."""
   critic_params = critics.init(key)
   copy = lambda t: jax.tree_util.tree_map(jnp.copy, t)  # noqa: E731  (own buffers: donated)
   return AWACState(
-      params=policy_params, old_params=copy(policy_params),
+      params=copy(policy_params), old_params=copy(policy_params),
       actor_opt=bc_lib.make_optimizer(config.actor_lr, config.grad_clip).init(policy_params),
       critic_params=critic_params, target_q_params=copy(critic_params["q"]),
       critic_opt=bc_lib.make_optimizer(config.critic_lr, config.grad_clip).init(critic_params),
@@ -354,7 +369,9 @@ def actor_loss(params, old_params, critic_params, target_q_params, batch, step_o
   q_min = jnp.min(q, axis=-1)  # q: [B * L, H]
   adv = jax.lax.stop_gradient((q_min - v).reshape(num, L))
   chunk_mask = batch.target_mask[:, 1]
-  exec_mask = chunk_mask * (jnp.arange(L) < spec.S)[None]
+  exec_mask = chunk_mask
+  if config.likelihood_positions == "committed":
+    exec_mask = chunk_mask * (jnp.arange(L) < spec.S)[None]
   prev_valid = batch.target_mask[:, 0]
   seam_mask = chunk_mask * jnp.concatenate(
       [prev_valid[:, spec.S:], jnp.zeros((num, spec.S), prev_valid.dtype)], axis=1)

@@ -22,11 +22,14 @@ from tensorboardX import SummaryWriter
 class RunLogger:
   """Console + JSONL + TensorBoard logger of one run (a context manager)."""
 
-  def __init__(self, run_dir: pathlib.Path | str, *, stream=None):
+  def __init__(self, run_dir: pathlib.Path | str, *, stream=None, write_files: bool = True):
+    """``write_files=False`` (the non-zero processes of a multi-process run) prints only."""
     self.run_dir = pathlib.Path(run_dir)
-    self.run_dir.mkdir(parents=True, exist_ok=True)
-    self._jsonl = open(self.run_dir / "metrics.jsonl", "a", encoding="utf-8")
-    self._tb = SummaryWriter(str(self.run_dir / "tb"))
+    self._jsonl = self._tb = None
+    if write_files:
+      self.run_dir.mkdir(parents=True, exist_ok=True)
+      self._jsonl = open(self.run_dir / "metrics.jsonl", "a", encoding="utf-8")
+      self._tb = SummaryWriter(str(self.run_dir / "tb"))
     self._stream = stream if stream is not None else sys.stdout
     self._start = time.time()
 
@@ -37,8 +40,9 @@ class RunLogger:
     self.close()
 
   def close(self) -> None:
-    self._jsonl.close()
-    self._tb.close()
+    if self._jsonl is not None:
+      self._jsonl.close()
+      self._tb.close()
 
   def info(self, text: str) -> None:
     tqdm.tqdm.write(f"[{time.time() - self._start:7.1f}s] {text}", file=self._stream)
@@ -48,11 +52,12 @@ class RunLogger:
     """Logs ``metrics`` of ``stage`` at ``step``; prints ``line_keys`` (all if None) on one line."""
     record = {"stage": stage, "step": int(step), "time": round(time.time() - self._start, 3)}
     record.update({k: float(v) for k, v in metrics.items()})
-    self._jsonl.write(json.dumps(record) + "\n")
-    self._jsonl.flush()
-    for k, v in metrics.items():
-      if math.isfinite(float(v)):
-        self._tb.add_scalar(f"{stage}/{k}", float(v), int(step))
+    if self._jsonl is not None:
+      self._jsonl.write(json.dumps(record) + "\n")
+      self._jsonl.flush()
+      for k, v in metrics.items():
+        if math.isfinite(float(v)):
+          self._tb.add_scalar(f"{stage}/{k}", float(v), int(step))
     keys = list(metrics) if line_keys is None else [k for k in line_keys if k in metrics]
     shown = "  ".join(f"{k}={_fmt(metrics[k])}" for k in keys)
     self.info(f"{stage} step {step}: {shown}")

@@ -549,7 +549,8 @@ def awac_actor_loss(mean: jax.Array, log_std: jax.Array, actions: jax.Array,
     mean, log_std: the chunk's Gaussian ``[L, A]`` (position j is time ``t_k + j``).
     actions: executed (post-blend) actions ``ã`` at the same positions ``[L, A]``.
     weights: advantage weights ``[L]`` (:func:`advantage_weights`); stop-gradiented here too.
-    mask: ``[L]``, 1 on the positions that were executed (the first S, before the episode end).
+    mask: ``[L]``, 1 on the positions whose executed action is imitated (every valid position,
+      or only the S the chunk committed: ``cfjax.awac.AWACConfig.likelihood_positions``).
 
   Returns:
     ``(loss, metrics)``: ``awac/actor_loss``, ``awac/log_prob`` and ``awac/weight_mean``

@@ -35,6 +35,12 @@ from cfjax.logging_utils import RunLogger
 LOG = logging.getLogger("cfjax.train")
 
 
+def is_main_process() -> bool:
+  """Process 0 writes the run folder's files (config, demos, logs, report); with
+  ``--distributed`` every process runs the same program and Orbax coordinates checkpoints."""
+  return jax.process_index() == 0
+
+
 def _run_dir(config) -> pathlib.Path:
   if config.out:
     return pathlib.Path(config.out)
@@ -56,11 +62,13 @@ def prepare_run_dir(config) -> tuple[pathlib.Path, Any]:
     except (TypeError, ValueError) as e:
       raise train_lib.RunFolderError(f"--resume: {config_path} is not a valid run config: {e}")
     return run_dir, resumed
+  config = train_lib.TrainConfig(**{**config.to_dict(), "out": str(run_dir)})
+  if not is_main_process():  # process 0 checks and writes the folder
+    return run_dir, config
   if config_path.exists():
     raise train_lib.RunFolderError(
         f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
   run_dir.mkdir(parents=True, exist_ok=True)
-  config = train_lib.TrainConfig(**{**config.to_dict(), "out": str(run_dir)})
   ckpt.write_json_atomic(config_path, config.to_dict())
   return run_dir, config
 
@@ -89,7 +97,8 @@ def demonstrations(config, env, run_dir: pathlib.Path, log: RunLogger) -> data_l
                              "kept": float(demos.num_episodes)})
   if demos.num_episodes == 0:
     raise ValueError("no successful demonstrations to train on")
-  data_lib.save_demos(path, demos)
+  if is_main_process():
+    data_lib.save_demos(path, demos)
   return demos
 
 
@@ -252,7 +261,7 @@ def run(config) -> dict:
   run_dir, config = prepare_run_dir(config)
   mesh = make_run_mesh(config)
   started = time.time()
-  with RunLogger(run_dir) as log:
+  with RunLogger(run_dir, write_files=is_main_process()) as log:
     log.info(f"run folder {run_dir} ({'resumed' if config.resume else 'new'}); "
              f"devices {jax.devices()}; mesh {'none' if mesh is None else mesh.shape}")
     env = envs.make(config.env)
@@ -273,7 +282,9 @@ def run(config) -> dict:
                                        return_trajectories=True, measure_arl=True, **eval_kw)
       log.scalars("eval", 0, _flat_table(final_eval.table))
     elapsed = time.time() - started
-    report = report_lib.write_report(run_dir, config, env, final_eval, bc_eval, elapsed)
+    report = run_dir / "report.md"
+    if is_main_process():
+      report = report_lib.write_report(run_dir, config, env, final_eval, bc_eval, elapsed)
     log.info(f"done in {elapsed / 60:.1f} min; report {report}")
   return {"run_dir": str(run_dir), "report": str(report), "results": final_eval.table,
           "bc_results": bc_eval.table, "elapsed_s": elapsed, "config": config}

@@ -77,6 +77,9 @@ def plot_trace(trajectories: dict, path: pathlib.Path, control_hz: float, joint:
   plt.close(fig)
 
 
+_BLEND_SOURCE = {"raw": "raw chunk (the paper's equation)", "plan": "plan"}
+
+
 def write_report(run_dir: pathlib.Path, config, env, final_eval, bc_eval, elapsed_s: float):
   """Writes ``report.md`` (+ plots) and returns its path."""
   run_dir = pathlib.Path(run_dir)
@@ -92,7 +95,8 @@ def write_report(run_dir: pathlib.Path, config, env, final_eval, bc_eval, elapse
       "",
       f"Machine: {machine_description()}. Wall time {elapsed_s / 60:.1f} min.",
       f"Chunk geometry L={config.chunk_len}, O={config.overlap}, d={config.delay}, "
-      f"p={config.history_len}; blending against the previous {config.blend_against} chunk.",
+      f"p={config.history_len}; blending against the previous "
+      f"{_BLEND_SOURCE.get(config.blend_against, config.blend_against)}.",
       f"Evaluation: {config.eval_envs} held-out episodes per executor (reset seed "
       f"{config.seed} + offset), the same resets for every row; metrics per cfjax.metrics v1 "
       "(Bratio = Bjump / mean ||ã||; Bratio_step = the released code's normalisation).",

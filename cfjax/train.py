@@ -130,6 +130,11 @@ class TrainConfig:
       "AWAC's likelihood and KL read the log-std as max(log_std, this) (normalised action "
       "units), so a BC policy with a tight std does not make log π of blended actions explode",
       default=-2.0)
+  awac_likelihood_positions: str = _help(
+      "chunk positions of AWAC's weighted log π(ã | s): 'chunk' = all L, each against the "
+      "action executed at that time; 'committed' = the S the chunk committed itself (with "
+      "O = 8 nothing then holds the positions execution mostly uses, and AWAC took arm_insert "
+      "from 76%% to 28%%)", default="chunk")
   replay_episodes: int = _help("online replay capacity in episodes", default=1024)
   num_envs: int = _help("parallel envs of each AWAC rollout", default=64)
   awac_noise_scale: float = _help(
@@ -216,6 +221,9 @@ def _validate(c: TrainConfig) -> None:
   for name in ("awac_iters", "history_len"):
     if getattr(c, name) < 0:
       raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(c, name)!r}")
+  if c.awac_likelihood_positions not in awac_lib.LIKELIHOOD_POSITIONS:
+    raise ValueError(f"--awac-likelihood-positions must be one of "
+                     f"{awac_lib.LIKELIHOOD_POSITIONS}, got {c.awac_likelihood_positions!r}")
   if not c.awac_noise_scale >= 0:
     raise ValueError(f"--awac-noise-scale must be >= 0, got {c.awac_noise_scale!r}")
   if not c.demo_action_noise >= 0:
@@ -267,7 +275,8 @@ def _awac_config(c: TrainConfig) -> awac_lib.AWACConfig:
   return awac_lib.AWACConfig(batch_size=c.awac_batch, actor_lr=c.actor_lr,
                              critic_lr=c.critic_lr, demo_fraction=c.demo_fraction,
                              updates_per_call=c.awac_updates, lambda_prior=c.lambda_prior,
-                             log_std_floor=c.awac_log_std_floor, loss=loss)
+                             log_std_floor=c.awac_log_std_floor,
+                             likelihood_positions=c.awac_likelihood_positions, loss=loss)
 
 
 def network_config(c: TrainConfig, demos: data_lib.DemoSet | None = None,

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cfjax import awac, data, networks
+from cfjax import awac, data, losses, networks
 from cfjax.chunking import ChunkSpec
 
 SPEC = ChunkSpec(4, 2)  # S = 2
@@ -104,14 +104,14 @@ def test_awac_update_runs_and_improves_critic():
                                jax.random.PRNGKey(1), config)
   replay = awac.add_episodes(awac.init_replay(8, ep), ep)
   update = awac.make_awac_update(policy, critics, SPEC, config)
-  losses = []
+  q_losses = []
   for i in range(4):
     state, metrics = update(state, ep, replay, jax.random.PRNGKey(i))
     assert all(np.isfinite(float(v)) for v in metrics.values()), metrics
     assert 1.0 <= float(metrics["awac/weight_mean"]) <= config.loss.w_max
-    losses.append(float(metrics["critic/q_loss"]))
+    q_losses.append(float(metrics["critic/q_loss"]))
   assert int(state.step) == 120
-  assert losses[-1] < losses[0], losses
+  assert q_losses[-1] < q_losses[0], q_losses
 
 
 @pytest.mark.parametrize("bad", [dict(batch_size=0), dict(polyak=0.0), dict(demo_fraction=1.5),
@@ -154,3 +154,33 @@ def test_log_std_floor_is_the_clamped_policy():
                            policy=policy, config=awac.AWACConfig(), **kw)
   assert np.isfinite(float(m_floored["awac/loss"]))
   assert not np.isclose(float(raw), float(floored))
+
+
+def test_likelihood_positions_chunk_adds_the_later_positions():
+  # With unit weights (huge τ) and no other terms, "chunk" minus "committed" is the Gaussian
+  # NLL, written out here, of the executed actions at positions S..L-1 of window k.
+  ep = _episodes()
+  net = networks.NetworkConfig(L=SPEC.L, p=2, hidden_sizes=(16,))
+  policy = networks.make_policy(net, OBS, A, 2)
+  critics = networks.make_critics(net, OBS, A, 2)
+  params = policy.init(jax.random.PRNGKey(0))
+  cparams = critics.init(jax.random.PRNGKey(1))
+  batch, step_obs = awac.sample_chunk_windows(jax.random.PRNGKey(2), ep, ep.capacity, 8, SPEC, 2)
+  loss_cfg = losses.AWACLossConfig(temperature=1e9, lambda_tv=0.0, lambda_d2=0.0,
+                                   lambda_b=0.0, beta_kl=0.0, lambda_h=0.0)
+
+  def loss(positions):
+    config = awac.AWACConfig(likelihood_positions=positions, lambda_prior=0.0, loss=loss_cfg)
+    return float(awac.actor_loss(params, params, cparams, cparams["q"], batch, step_obs,
+                                 policy=policy, critics=critics, spec=SPEC, config=config)[0])
+
+  mean, log_std = policy.apply(params, batch.obs[:, 1], batch.history[:, 1],
+                               batch.history_mask[:, 1], batch.instruction)
+  z = (np.asarray(batch.target[:, 1]) - np.asarray(mean)) / np.exp(np.asarray(log_std))
+  nll = np.sum(0.5 * z ** 2 + np.asarray(log_std) + 0.5 * np.log(2 * np.pi), axis=-1)  # [B, L]
+  later = np.asarray(batch.target_mask[:, 1]) * (np.arange(SPEC.L) >= SPEC.S)[None]
+  assert later.sum() > 0
+  np.testing.assert_allclose(loss("chunk") - loss("committed"), np.mean(np.sum(nll * later, 1)),
+                             rtol=1e-4)
+  with pytest.raises(ValueError, match="likelihood_positions"):
+    awac.AWACConfig(likelihood_positions="first")

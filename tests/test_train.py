@@ -5,6 +5,7 @@ a run this short) with the ``smoke`` preset and two executors, so the whole file
 a few minutes on a 2-core CPU.
 """
 
+import io
 import json
 import pathlib
 
@@ -95,11 +96,14 @@ def test_network_config_normalisers_come_from_the_demos(smoke_run):
 def test_run_on_4_devices_equals_1_device(smoke_run, tmp_path):
   # --devices=4 splits the env batches and the BC / AWAC batches over the 4 host devices
   # tests/conftest.py forces; the same seeds then give the 1-device numbers (float rounding).
+  # The paper's history and blend (p = 4 against the raw chunk; the CLI defaults are p = 0
+  # and the plan), so that history corruption and scheduled sampling run end to end too.
   if jax.device_count() < 4:
     pytest.skip("needs 4 devices (tests/conftest.py forces 4 host devices)")
   demos = pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5"
   extra = [f"--demos={demos}", "--bc-steps=50", "--log-every=25", "--ckpt-every=50",
-           "--awac-iters=1", "--awac-updates=5", "--eval-executors=chunkflow"]
+           "--awac-iters=1", "--awac-updates=5", "--eval-executors=chunkflow",
+           "--history-len=4", "--blend-against=raw"]
   one = train.train(_config(tmp_path / "one", *extra, "--devices=1"))
   four = train.train(_config(tmp_path / "four", *extra, "--devices=4"))
   for stage in ("bc_results", "results"):
@@ -108,6 +112,23 @@ def test_run_on_4_devices_equals_1_device(smoke_run, tmp_path):
       np.testing.assert_allclose(b[key], a[key], rtol=1e-3, atol=1e-5, err_msg=f"{stage} {key}")
   with pytest.raises(SystemExit):  # 16 eval envs do not split over 3 devices
     _config(tmp_path / "bad", "--devices=3")
+
+
+def test_only_process_0_writes_the_run_folder(tmp_path, monkeypatch):
+  # In a multi-process run (--distributed) the other processes neither check nor write the
+  # folder, and their logger prints without files.
+  monkeypatch.setattr(pipeline.jax, "process_index", lambda: 1)
+  run_dir, config = pipeline.prepare_run_dir(_config(tmp_path / "run"))
+  assert config.out == str(run_dir) and not run_dir.exists()
+  console = io.StringIO()
+  with pipeline.RunLogger(run_dir, write_files=pipeline.is_main_process(),
+                          stream=console) as log:
+    log.scalars("bc", 1, {"bc/loss": 0.5})
+  assert not run_dir.exists()
+  assert "bc/loss=0.5000" in console.getvalue()
+  monkeypatch.setattr(pipeline.jax, "process_index", lambda: 0)
+  run_dir, _ = pipeline.prepare_run_dir(_config(tmp_path / "run"))
+  assert (run_dir / "config.json").is_file()
 
 
 class _Killed(Exception):
