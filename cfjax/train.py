@@ -134,7 +134,7 @@ class TrainConfig:
       "chunk positions of AWAC's weighted log π(ã | s): 'chunk' = all L, each against the "
       "action executed at that time; 'committed' = the S the chunk committed itself (with "
       "O = 8 nothing then holds the positions execution mostly uses, and AWAC took arm_insert "
-      "from 76%% to 28%%)", default="chunk")
+      "from 76%% to 27%%)", default="chunk")
   replay_episodes: int = _help("online replay capacity in episodes", default=1024)
   num_envs: int = _help("parallel envs of each AWAC rollout", default=64)
   awac_noise_scale: float = _help(
