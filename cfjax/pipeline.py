@@ -159,6 +159,32 @@ def build_networks(config, env, demos: data_lib.DemoSet):
   return networks.make_policy(net_config, *sizes), networks.make_critics(net_config, *sizes)
 
 
+def restore_finished(run_dir, stage: str):
+  """Reopens a run folder and restores its ``bc_final`` or ``awac_final`` checkpoint.
+
+  Returns ``(config, env, demos, policy, critics, params)``: the run's stored config, its
+  env, ``demos.hdf5``, the networks they rebuild and the stage's policy params.
+  """
+  import envs  # pylint: disable=import-outside-toplevel
+  if stage not in ("bc_final", "awac_final"):
+    raise ValueError(f"stage must be 'bc_final' or 'awac_final', got {stage!r}")
+  run_dir, config = prepare_run_dir(train_lib.TrainConfig(out=str(run_dir), resume=True))
+  env = envs.make(config.env)
+  demos = data_lib.load_demos(run_dir / "demos.hdf5", env_name=config.env)
+  policy, critics = build_networks(config, env, demos)
+  if stage == "bc_final":
+    target = bc_lib.init_bc_state(policy, jax.random.PRNGKey(0), train_lib._bc_config(config))  # pylint: disable=protected-access
+  else:
+    target = awac_lib.init_awac_state(critics, policy.init(jax.random.PRNGKey(0)),
+                                      jax.random.PRNGKey(1), train_lib._awac_config(config))  # pylint: disable=protected-access
+  with ckpt.open_run_checkpoints(run_dir, create=False) as manager:
+    found = ckpt.latest(manager, stage)
+    if found is None:
+      raise train_lib.RunFolderError(f"{run_dir} has no {stage} checkpoint")
+    state, _ = ckpt.restore(manager, found[0], target, stage=stage)
+  return config, env, demos, policy, critics, state.params
+
+
 def make_run_mesh(config):
   """The run's data mesh (``--devices``), or None for one device."""
   if config.devices == 1:

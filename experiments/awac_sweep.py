@@ -33,11 +33,9 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import cfjax  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402
 
-import envs  # noqa: E402
 from bc_sweep import parse_variant  # noqa: E402
-from cfjax import bc as bc_lib  # noqa: E402
 from cfjax import checkpoint as ckpt  # noqa: E402
-from cfjax import data, evaluation, pipeline, train  # noqa: E402
+from cfjax import evaluation, pipeline, train  # noqa: E402
 from cfjax.logging_utils import RunLogger  # noqa: E402
 
 COLUMNS = ("success", "final/block_to_target", "bjump", "msd2", "hf_ratio_delta", "seam_step_ratio")
@@ -66,19 +64,9 @@ def main(argv=None) -> int:
   parser.add_argument("--out", default="awac_sweep.json")
   args = parser.parse_args(argv)
 
-  _, base = pipeline.prepare_run_dir(train.TrainConfig(out=args.run, resume=True))
+  base, env, demos, policy, critics, bc_params = pipeline.restore_finished(args.run, "bc_final")
   variants = [parse_variant(v) for v in (args.variant or ["run:"])]
   configs = {name: apply_flags(base, flags) for name, flags in variants}
-  env = envs.make(base.env)
-  demos = data.load_demos(os.path.join(args.run, "demos.hdf5"), env_name=base.env)
-  policy, critics = pipeline.build_networks(base, env, demos)
-  target = bc_lib.init_bc_state(policy, jax.random.PRNGKey(0),
-                                train._bc_config(base))  # pylint: disable=protected-access
-  with ckpt.open_run_checkpoints(args.run, create=False) as manager:
-    found = ckpt.latest(manager, "bc_final")
-    if found is None:
-      raise SystemExit(f"{args.run} has no bc_final checkpoint")
-    bc_params = ckpt.restore(manager, found[0], target, stage="bc_final")[0].params
 
   def evaluate(config, params):
     executor = train.executors(config)["chunkflow"]
@@ -94,8 +82,9 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="awac_sweep_") as tmp:
       with RunLogger(tmp) as log, ckpt.open_run_checkpoints(tmp, max_to_keep=1) as manager:
         params = pipeline.run_awac(config, env, policy, critics, bc_params, demos, manager, log)
-      rollout = [json.loads(line)["rollout/success"] for line in
-                 open(os.path.join(tmp, "metrics.jsonl")) if '"awac"' in line]
+      with open(os.path.join(tmp, "metrics.jsonl"), encoding="utf-8") as f:
+        records = [json.loads(line) for line in f]
+      rollout = [r["rollout/success"] for r in records if r["stage"] == "awac"]
     rows[name] = {"flags": dict(variants)[name], "awac_s": time.time() - start,
                   "rollout_success": rollout, **evaluate(config, params)}
     print(f"{name}: " + ", ".join(f"{k}={rows[name].get(k, float('nan')):.4g}" for k in COLUMNS),

@@ -25,11 +25,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import cfjax  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402
 
-import envs  # noqa: E402
-from cfjax import awac as awac_lib  # noqa: E402
-from cfjax import bc as bc_lib  # noqa: E402
-from cfjax import checkpoint as ckpt  # noqa: E402
-from cfjax import chunking, data, evaluation, pipeline, train  # noqa: E402
+from cfjax import chunking, evaluation, pipeline, train  # noqa: E402
 
 
 def parse_executor(text: str, base: chunking.ChunkSpec) -> tuple[str, chunking.Executor]:
@@ -62,24 +58,9 @@ def main(argv=None) -> int:
   parser.add_argument("--out", default="eval_checkpoint.json")
   args = parser.parse_args(argv)
 
-  _, config = pipeline.prepare_run_dir(train.TrainConfig(out=args.run, resume=True))
-  env = envs.make(config.env)
-  demos = data.load_demos(os.path.join(args.run, "demos.hdf5"), env_name=config.env)
-  policy, critics = pipeline.build_networks(config, env, demos)
-  if args.stage == "bc_final":
-    target = bc_lib.init_bc_state(policy, jax.random.PRNGKey(0),
-                                  train._bc_config(config))  # pylint: disable=protected-access
-  else:
-    target = awac_lib.init_awac_state(critics, policy.init(jax.random.PRNGKey(0)),
-                                      jax.random.PRNGKey(1),
-                                      train._awac_config(config))  # pylint: disable=protected-access
-  with ckpt.open_run_checkpoints(args.run, create=False) as manager:
-    found = ckpt.latest(manager, args.stage)
-    if found is None:
-      raise SystemExit(f"{args.run} has no {args.stage} checkpoint")
-    state, _ = ckpt.restore(manager, found[0], target, stage=args.stage)
+  config, env, _, policy, _, params = pipeline.restore_finished(args.run, args.stage)
   executors = dict(parse_executor(text, config.spec) for text in args.executors)
-  result = evaluation.evaluate(env, policy, state.params, executors=executors,
+  result = evaluation.evaluate(env, policy, params, executors=executors,
                                num_envs=args.eval_envs or config.eval_envs,
                                seed=config.seed + train.EVAL_SEED_OFFSET,
                                loop=config.rollout_loop)

@@ -93,6 +93,20 @@ def test_network_config_normalisers_come_from_the_demos(smoke_run):
   assert train.network_config(no_norm, demos, env).obs_shift == ()
 
 
+def test_restore_finished_reopens_the_run(smoke_run):
+  run_dir = smoke_run["run_dir"]
+  for stage in ("bc_final", "awac_final"):
+    config, env, demos, policy, _, params = pipeline.restore_finished(run_dir, stage)
+    assert config.to_dict() == {**smoke_run["config"].to_dict(), "resume": True}
+    assert env.name == config.env and demos.num_episodes > 0
+    fresh = policy.init(jax.random.PRNGKey(0))
+    assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(fresh)
+    assert not all(np.allclose(a, b) for a, b in zip(jax.tree_util.tree_leaves(params),
+                                                     jax.tree_util.tree_leaves(fresh)))
+  with pytest.raises(ValueError, match="stage"):
+    pipeline.restore_finished(run_dir, "bc")
+
+
 def test_run_on_4_devices_equals_1_device(smoke_run, tmp_path):
   # --devices=4 splits the env batches and the BC / AWAC batches over the 4 host devices
   # tests/conftest.py forces; the same seeds then give the 1-device numbers (float rounding).
