@@ -264,14 +264,18 @@ def sample_transitions(key, ep: Episodes, count, batch_size: int, spec: ChunkSpe
 
 
 def sample_chunk_windows(key, ep: Episodes, count, batch_size: int, spec: ChunkSpec,
-                         p: int) -> tuple[data_lib.ChunkPairBatch, jax.Array]:
+                         p: int) -> tuple[data_lib.ChunkPairBatch, Transitions]:
   """Window pairs ``(t_k - S, t_k)`` at query times ``t_k = k S``, ``k >= 1``.
 
   Targets are the executed actions ``ã_{t_k..t_k+L-1}``; histories the executed ``h̃``.
 
   Returns:
-    ``(batch, step_obs)``: the :class:`cfjax.data.ChunkPairBatch` and ``[B, L, obs]``, the
-    observation at each position of window k (for the critics).
+    ``(batch, steps)``: the :class:`cfjax.data.ChunkPairBatch` and the :class:`Transitions`
+    ``[B, L]`` of the steps ``t_k + j`` of window k, each at its *own* decision state: the
+    observation ``o_{t_k+j}``, the history of the chunk that committed it (``t_{k'} =
+    S floor((t_k + j) / S)``) and its position ``(t_k + j) - t_{k'} < S`` there. Those are the
+    inputs :func:`critic_loss` trains Q and V on, so the actor's advantages are read where the
+    critics were fitted (DESIGN.md §3), never at positions ``>= S`` the critics never see.
   """
   n, t, valid = _sample_steps(key, ep.length, count, batch_size, spec.S, spec.S)
   as_demos = data_lib.DemoSet(obs=ep.obs[:, :-1], actions=ep.actions,
@@ -279,14 +283,15 @@ def sample_chunk_windows(key, ep: Episodes, count, batch_size: int, spec: ChunkS
   batch = jax.vmap(data_lib.slice_chunk_pair, (None, 0, 0, None, None))(as_demos, n, t, spec, p)
   batch = batch.replace(history_mask=batch.history_mask * valid,
                         target_mask=batch.target_mask * valid)
-  step_obs = jax.vmap(_step_obs, (None, 0, 0, None))(ep, n, t, spec.L)
-  return batch, step_obs
+  steps = jax.vmap(window_transitions, (None, 0, 0, None, None))(ep, n, t, spec, p)
+  return batch, steps.replace(mask=steps.mask * valid)
 
 
-def _step_obs(ep: Episodes, n, t, L: int):
-  """``[L, obs]`` observations ``o_t .. o_{t+L-1}`` of episode n (clipped at the end)."""
-  times = jnp.clip(t + jnp.arange(L), 0, ep.obs.shape[1] - 1)
-  return ep.obs[n, times]
+def window_transitions(ep: Episodes, n, t_k, spec: ChunkSpec, p: int) -> Transitions:
+  """The :class:`Transitions` ``[L]`` of steps ``t_k .. t_k + L - 1`` of episode ``n`` (each
+  with its own decision state and in-chunk position; ``mask`` 0 past the episode end)."""
+  times = t_k + jnp.arange(spec.L, dtype=jnp.int32)
+  return jax.vmap(_transition, (None, None, 0, None, None))(ep, n, times, spec, p)
 
 
 def _concat(a, b):
@@ -337,13 +342,16 @@ def critic_loss(critic_params, target_q_params, tr: Transitions, *, critics, con
   return lq + lv, metrics
 
 
-def actor_loss(params, old_params, critic_params, target_q_params, batch, step_obs, *,
-               policy, critics, spec: ChunkSpec, config: AWACConfig):
+def actor_loss(params, old_params, critic_params, target_q_params, batch,
+               steps: Transitions, *, policy, critics, spec: ChunkSpec, config: AWACConfig):
   """``L_total`` + L1 prior on window pairs; returns ``(loss, metrics)``.
 
   Args:
     batch: :class:`cfjax.data.ChunkPairBatch` of executed windows (axis 1: k-1, k).
-    step_obs: ``[B, L, obs]`` the observation at each position of window k.
+    steps: :class:`Transitions` ``[B, L]`` of the steps of window k at their own decision
+      states (:func:`window_transitions`): the advantage of ``ã_{t_k+j}`` is
+      ``min_h Q_target(s_{t_k+j}, ã_{t_k+j}, pos) - V(s_{t_k+j})`` with the inputs of
+      :func:`critic_loss` for that transition.
   """
   num, L = batch.target.shape[0], spec.L
   obs_k, hist_k, hmask_k = batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1]
@@ -358,16 +366,8 @@ def actor_loss(params, old_params, critic_params, target_q_params, batch, step_o
     if scale:
       floor = floor + jnp.log(jnp.asarray(scale, mean.dtype))
     log_std, log_std_old = jnp.maximum(log_std, floor), jnp.maximum(log_std_old, floor)
-  # Advantages of the executed actions at every position of window k (target critics).
-  flat = lambda x: x.reshape((num * L,) + x.shape[2:])  # noqa: E731
-  rep = lambda x: jnp.repeat(x, L, axis=0)  # noqa: E731
-  positions = jnp.tile(jnp.arange(L, dtype=jnp.int32), num)
-  q = critics.q.apply(target_q_params, flat(step_obs), rep(hist_k), rep(hmask_k),
-                      rep(batch.instruction), flat(batch.target[:, 1]), positions)
-  v = critics.v.apply(critic_params["v"], flat(step_obs), rep(hist_k), rep(hmask_k),
-                      rep(batch.instruction))
-  q_min = jnp.min(q, axis=-1)  # q: [B * L, H]
-  adv = jax.lax.stop_gradient((q_min - v).reshape(num, L))
+  adv = jax.lax.stop_gradient(
+      advantages(critic_params, target_q_params, steps, critics=critics))  # [B, L]
   chunk_mask = batch.target_mask[:, 1]
   exec_mask = chunk_mask
   if config.likelihood_positions == "committed":
@@ -382,6 +382,18 @@ def actor_loss(params, old_params, critic_params, target_q_params, batch, step_o
   metrics.update(prior_metrics)
   metrics["awac/adv_mean"] = losses.masked_mean(adv, exec_mask)
   return loss + prior, metrics
+
+
+def advantages(critic_params, target_q_params, steps: Transitions, *, critics) -> jax.Array:
+  """``A = min_h Q_target(s, ã, pos) - V(s)`` of transitions with any leading shape ``[...]``
+  (the same inputs as :func:`critic_loss`); returns ``[...]``."""
+  lead = steps.action.shape[:-1]
+  flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[len(lead):]), steps)
+  q = critics.q.apply(target_q_params, flat.obs, flat.history, flat.history_mask,
+                      flat.instruction, flat.action, flat.position)  # [N, H]
+  v = critics.v.apply(critic_params["v"], flat.obs, flat.history, flat.history_mask,
+                      flat.instruction)
+  return (jnp.min(q, axis=-1) - v).reshape(lead)
 
 
 def make_awac_update(policy, critics, spec: ChunkSpec, config: AWACConfig, mesh=None):
@@ -441,9 +453,9 @@ def make_awac_update(policy, critics, spec: ChunkSpec, config: AWACConfig, mesh=
     critic_params = optax.apply_updates(state.critic_params, c_updates)
     target_q = optax.incremental_update(critic_params["q"], state.target_q_params,
                                         config.polyak)
-    batch, step_obs = sample(key_win, demos, replay, windows)
+    batch, steps = sample(key_win, demos, replay, windows)
     (_, a_metrics), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-        state.params, state.old_params, critic_params, target_q, batch, step_obs,
+        state.params, state.old_params, critic_params, target_q, batch, steps,
         policy=policy, critics=critics, spec=spec, config=config)
     a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt, state.params)
     params = optax.apply_updates(state.params, a_updates)

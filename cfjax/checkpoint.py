@@ -247,11 +247,21 @@ def write_json_atomic(path: os.PathLike | str, obj: Any, *, indent: int | None =
   """
   path = pathlib.Path(path)
   data = json.dumps(_jsonable(obj, path.name), indent=indent, sort_keys=False) + "\n"
+  return write_text_atomic(path, data)
+
+
+def write_text_atomic(path: os.PathLike | str, text: str) -> pathlib.Path:
+  """Writes ``text`` (UTF-8) to ``path`` atomically: temp file, fsync, ``os.replace``.
+
+  Readers see either the old file or the complete new one, never a partial write. The parent
+  folder is created if needed and fsynced after the rename. Returns the destination path.
+  """
+  path = pathlib.Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
   fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
   try:
     with os.fdopen(fd, "w", encoding="utf-8") as f:
-      f.write(data)
+      f.write(text)
       f.flush()
       os.fsync(f.fileno())
     os.replace(tmp, path)
@@ -552,7 +562,7 @@ def open_run_checkpoints(run_dir: os.PathLike | str, *, max_to_keep: int = 3,
           f"stage names must match [a-z][a-z0-9_]* (e.g. 'bc', 'bc_final'), got {stage!r}")
   if len(set(stages)) != len(stages):
     raise ValueError(f"stages must be unique, got {stages}")
-  run_dir = pathlib.Path(run_dir)
+  run_dir = pathlib.Path(run_dir).absolute()  # orbax refuses relative paths
   manager = RunCheckpoints(run_dir, max_to_keep, stages)
   if create:
     manager.directory.mkdir(parents=True, exist_ok=True)

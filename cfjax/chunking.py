@@ -69,6 +69,7 @@ class ChunkSpec:
 SCHEDULES = ("linear", "cosine")
 BLEND_AGAINST = ("raw", "plan")
 EXECUTOR_NAMES = ("none", "latest", "blend", "temporal_ensemble", "ema", "blend_ema")
+ENSEMBLE_QUERIES = ("step", "stride")
 
 # Paper Table A2's best combination uses EMA alpha = 0.3; ACT's temporal-ensemble default m.
 DEFAULT_EMA_ALPHA = 0.3
@@ -286,8 +287,9 @@ class Executor:
   L times without an update). ``none`` is ``latest`` restricted to O = 0 (raw chunks back to
   back).
 
-  ``temporal_ensemble`` (ACT; query_period = 1): the action at step t averages, over the
-  stored chunks queried at ``t' > t - L``, their entry ``t - t'``. A chunk queried at ``t'``
+  ``temporal_ensemble`` (ACT; query_period = 1, or S with ``query_every="stride"``): the
+  action at step t averages, over the stored chunks queried at ``t' > t - L``, their entry
+  ``t - t'``. A chunk queried at ``t'``
   is usable from ``t' + d`` (the first, synchronous query from ``t' = 0``). Weights
   ``exp(-m i')`` with ``i' = 0`` for the OLDEST usable prediction (1 for the next, ...),
   normalised. With no usable prediction it holds the previous action.
@@ -299,7 +301,8 @@ class Executor:
   Attributes:
     name: one of ``EXECUTOR_NAMES``.
     spec: chunk geometry.
-    query_period: control steps between updates: ``spec.S`` (1 for ``temporal_ensemble``).
+    query_period: control steps between updates: ``spec.S`` (1 for ``temporal_ensemble``
+      unless it queries every stride).
     weights: per-position weight on the new chunk, ``L`` floats (plan executors; frozen
       zone 0, future zone 1). Empty for ``temporal_ensemble``.
     blend_against: ``"raw"`` or ``"plan"`` (blend executors), else None (irrelevant: the
@@ -429,7 +432,7 @@ _EXECUTOR_OPTIONS: dict[str, dict[str, Any]] = {
     "none": {},
     "latest": {},
     "blend": {"schedule": "linear", "blend_against": "raw"},
-    "temporal_ensemble": {"m": DEFAULT_ENSEMBLE_M},
+    "temporal_ensemble": {"m": DEFAULT_ENSEMBLE_M, "query_every": "step"},
     "ema": {"alpha": DEFAULT_EMA_ALPHA},
     "blend_ema": {"schedule": "linear", "blend_against": "raw", "alpha": DEFAULT_EMA_ALPHA},
 }
@@ -456,7 +459,10 @@ def make_executor(name: str, spec: ChunkSpec, **options) -> Executor:
     **options: ``schedule`` in ``SCHEDULES`` (blend, blend_ema; default ``"linear"``),
       ``blend_against`` in ``BLEND_AGAINST`` (blend, blend_ema; default ``"raw"``, the
       paper's equation), ``alpha`` in (0, 1], the EMA weight on the NEW action (ema,
-      blend_ema; default 0.3), ``m >= 0`` (temporal_ensemble; default 0.01, ACT's).
+      blend_ema; default 0.3), ``m >= 0`` (temporal_ensemble; default 0.01, ACT's),
+      ``query_every`` in ``ENSEMBLE_QUERIES`` (temporal_ensemble): ``"step"`` (default, ACT:
+      a new chunk every control step) or ``"stride"`` (a new chunk every S steps, the plan
+      executors' query rate: the like-for-like ensemble at equal policy calls).
 
   Returns:
     A frozen, hashable :class:`Executor`.
@@ -495,7 +501,11 @@ def make_executor(name: str, spec: ChunkSpec, **options) -> Executor:
     fields["m"] = m
 
   if name == "temporal_ensemble":
-    return Executor(name=name, spec=spec, query_period=1, **fields)
+    if opts["query_every"] not in ENSEMBLE_QUERIES:
+      raise ValueError(f"query_every must be one of {ENSEMBLE_QUERIES}, got "
+                       f"{opts['query_every']!r}")
+    period = 1 if opts["query_every"] == "step" else spec.S
+    return Executor(name=name, spec=spec, query_period=period, **fields)
   if name in ("blend", "blend_ema"):
     weights = chunk_weights(spec, fields["schedule"])
   else:  # none, latest, ema: the new chunk wins outside the frozen zone.

@@ -45,14 +45,19 @@ class EvalResult:
       ``final/<key>`` is the episode mean of the env's ``State.metrics[key]`` at the last
       valid step.
     spread: ``{executor name: {key: standard error over episodes}}`` for the same keys.
+    ci95: ``{executor name: {key: half-width of the 95% CI of the mean}}`` (Student t over
+      the episodes where the value is defined; :func:`cfjax.metrics.ci95_halfwidth`).
+    counts: ``{executor name: {key: episodes where the value is defined}}`` (n of each mean).
     markdown: the table via :func:`cfjax.metrics.to_markdown` (``final/*`` and
-      ``mean_return`` left out; mean ± standard error).
+      ``mean_return`` left out; mean ± 95% CI).
     trajectories: ``{executor name: Trajectory}`` when asked, else None.
     config: JSON-friendly description of the run (seed, num_envs, horizon, executors, ...).
   """
 
   table: dict[str, dict[str, float]]
   spread: dict[str, dict[str, float]]
+  ci95: dict[str, dict[str, float]]
+  counts: dict[str, dict[str, int]]
   markdown: str
   trajectories: dict[str, rollouts.Trajectory] | None
   config: dict[str, Any]
@@ -161,7 +166,7 @@ def evaluate(env, policy, params, *, executors, num_envs: int, seed: int,
     reset_keys = distributed.shard_batch(reset_keys, mesh)
     params, key = distributed.replicate((params, key), mesh)
 
-  table, spread, trajectories = {}, {}, {}
+  table, spread, ci95, counts, trajectories = {}, {}, {}, {}, {}
   for name, ex in named.items():
     traj = rollouts.rollout(env, policy, params, key, executor=ex, horizon=horizon,
                             history_len=history_len, deterministic=deterministic,
@@ -186,6 +191,8 @@ def evaluate(env, policy, params, *, executors, num_envs: int, seed: int,
     row["mean_return"] = summary["mean_return"]["mean"]
     row.update({k: summary[k]["mean"] for k in per_episode if k.startswith("final/")})
     spread[name] = {k: summary[k]["sem"] for k in per_episode}
+    ci95[name] = {k: summary[k]["ci95"] for k in per_episode}
+    counts[name] = {k: summary[k]["n"] for k in per_episode}
     if call_times is not None:
       row["arl"] = metrics_lib.arl(call_times, spec)
     table[name] = row
@@ -195,13 +202,13 @@ def evaluate(env, policy, params, *, executors, num_envs: int, seed: int,
   shown = {name: {k: v for k, v in row.items()
                   if not k.startswith("final/") and k not in ("mean_return", "num_episodes")}
            for name, row in table.items()}
-  markdown = metrics_lib.to_markdown(shown, spread=spread)
+  markdown = metrics_lib.to_markdown(shown, spread=ci95)
   config = {"seed": int(seed), "num_envs": int(num_envs), "horizon": int(horizon),
             "deterministic": bool(deterministic), "jitter_ms": jitter,
             "control_hz": control_hz, "hf_cutoff": hf_cutoff, "eval_stream": EVAL_STREAM,
             "metrics_version": metrics_lib.METRICS_VERSION,
             "executors": {name: ex.config() for name, ex in named.items()}}
-  return EvalResult(table=table, spread=spread, markdown=markdown,
+  return EvalResult(table=table, spread=spread, ci95=ci95, counts=counts, markdown=markdown,
                     trajectories=trajectories if return_trajectories else None, config=config)
 
 

@@ -73,6 +73,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import interpolate as sp_interpolate
 from scipy import signal as sp_signal
+import scipy.stats
 
 from cfjax import chunking
 from cfjax.chunking import ChunkSpec
@@ -520,14 +521,23 @@ def hf_ratio(signal: jax.Array, hf_cutoff: float = 0.5, mask: jax.Array | None =
   return jnp.where(defined, ratio, jnp.nan)
 
 
+def ci95_halfwidth(std: float, n: int) -> float:
+  """Half-width of the two-sided 95% confidence interval of a mean of ``n`` samples with
+  sample std ``std`` (Student t with ``n - 1`` degrees of freedom); NaN for ``n < 2``."""
+  if n < 2:
+    return float("nan")
+  return float(scipy.stats.t.ppf(0.975, n - 1) * std / math.sqrt(n))
+
+
 def summarize(per_episode: Mapping[str, Any]) -> dict[str, dict[str, float]]:
-  """Host-side mean / std / standard error / count of per-episode values, NaNs left out.
+  """Host-side mean / std / standard error / 95% CI / count of per-sample values, NaNs out.
 
   Args:
-    per_episode: ``{key: [B]}``, e.g. from :func:`compute_per_episode`.
+    per_episode: ``{key: [B]}``, e.g. from :func:`compute_per_episode` (or one value per seed).
 
   Returns:
-    ``{key: {"mean", "std", "sem", "n"}}`` (std with ddof=1 where n >= 2, else 0).
+    ``{key: {"mean", "std", "sem", "ci95", "n"}}``: std with ddof=1 where n >= 2, else 0;
+    ``ci95`` the half-width of :func:`ci95_halfwidth` (NaN where n < 2).
   """
   out = {}
   for key, value in per_episode.items():
@@ -537,7 +547,7 @@ def summarize(per_episode: Mapping[str, Any]) -> dict[str, dict[str, float]]:
     mean = float(v.mean()) if n else float("nan")
     std = float(v.std(ddof=1)) if n >= 2 else 0.0
     out[key] = {"mean": mean, "std": std, "sem": std / math.sqrt(n) if n else float("nan"),
-                "n": n}
+                "ci95": ci95_halfwidth(std, n), "n": n}
   return out
 
 

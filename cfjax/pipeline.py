@@ -25,8 +25,10 @@ from cfjax import bc as bc_lib
 from cfjax import checkpoint as ckpt
 from cfjax import data as data_lib
 from cfjax import distributed
+from cfjax import errors
 from cfjax import evaluation
 from cfjax import networks
+from cfjax import provenance
 from cfjax import report as report_lib
 from cfjax import rollouts
 from cfjax import train as train_lib
@@ -41,10 +43,20 @@ def is_main_process() -> bool:
   return jax.process_index() == 0
 
 
+def default_out(config) -> str:
+  """The run folder when ``--out`` is not given: ``runs/<env>-<preset>-s<seed>`` (relative to
+  the working directory)."""
+  return str(pathlib.Path("runs") / f"{config.env}-{config.preset}-s{config.seed}")
+
+
 def _run_dir(config) -> pathlib.Path:
-  if config.out:
-    return pathlib.Path(config.out)
-  return pathlib.Path("runs") / f"{config.env}-{config.preset}-s{config.seed}"
+  """``--out`` (or :func:`default_out`) resolved once to an absolute path: Orbax refuses
+  relative checkpoint paths, and a later ``chdir`` must not move the run."""
+  return pathlib.Path(config.out or default_out(config)).expanduser().absolute()
+
+
+# Keys of config.json that describe the folder rather than configure the run.
+_FOLDER_KEYS = ("out_given",)
 
 
 def prepare_run_dir(config) -> tuple[pathlib.Path, Any]:
@@ -53,24 +65,44 @@ def prepare_run_dir(config) -> tuple[pathlib.Path, Any]:
   config_path = run_dir / "config.json"
   if config.resume:
     if not config_path.is_file():
-      raise train_lib.RunFolderError(
+      raise errors.RunFolderError(
           f"--resume: no run to resume in {run_dir} (no config.json); start it without --resume")
     stored = ckpt.read_json(config_path)
+    for key in _FOLDER_KEYS:
+      stored.pop(key, None)
     stored.update(resume=True, out=str(run_dir))
     try:
       resumed = train_lib.TrainConfig(**stored)
     except (TypeError, ValueError) as e:
-      raise train_lib.RunFolderError(f"--resume: {config_path} is not a valid run config: {e}")
+      raise errors.RunFolderError(f"--resume: {config_path} is not a valid run config: {e}")
     return run_dir, resumed
+  given_out = config.out
   config = train_lib.TrainConfig(**{**config.to_dict(), "out": str(run_dir)})
   if not is_main_process():  # process 0 checks and writes the folder
     return run_dir, config
   if config_path.exists():
-    raise train_lib.RunFolderError(
+    raise errors.RunFolderError(
         f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
   run_dir.mkdir(parents=True, exist_ok=True)
-  ckpt.write_json_atomic(config_path, config.to_dict())
+  ckpt.write_json_atomic(config_path, {**config.to_dict(), "out_given": given_out})
   return run_dir, config
+
+
+def record_provenance(run_dir: pathlib.Path, resumed: bool) -> dict:
+  """Appends this start's :func:`cfjax.provenance.describe` to ``provenance.json`` (a list,
+  one entry per start or resume) and returns it."""
+  record = {"resumed": bool(resumed), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            **provenance.describe()}
+  path = run_dir / "provenance.json"
+  history = []
+  if path.is_file():
+    try:
+      history = list(ckpt.read_json(path))
+    except (ValueError, TypeError):
+      history = []  # a garbled record is replaced, never a reason to stop the run
+  if is_main_process():
+    ckpt.write_json_atomic(path, history + [record])
+  return record
 
 
 def demonstrations(config, env, run_dir: pathlib.Path, log: RunLogger) -> data_lib.DemoSet:
@@ -127,7 +159,7 @@ def _check_finite(stage: str, step: int, metrics: dict, manager) -> None:
     found = ckpt.latest(manager)
     last = (f"the last good checkpoint is {found[1]['stage']} step {found[0]}" if found
             else "no checkpoint was written yet")
-    raise train_lib.NonFiniteLossError(
+    raise errors.NonFiniteLossError(
         f"non-finite loss in stage {stage} at step {step} ({bad}); the run stopped and "
         f"{last} in {manager.directory}")
 
@@ -180,7 +212,7 @@ def restore_finished(run_dir, stage: str):
   with ckpt.open_run_checkpoints(run_dir, create=False) as manager:
     found = ckpt.latest(manager, stage)
     if found is None:
-      raise train_lib.RunFolderError(f"{run_dir} has no {stage} checkpoint")
+      raise errors.RunFolderError(f"{run_dir} has no {stage} checkpoint")
     state, _ = ckpt.restore(manager, found[0], target, stage=stage)
   return config, env, demos, policy, critics, state.params
 
@@ -287,9 +319,11 @@ def run(config) -> dict:
   run_dir, config = prepare_run_dir(config)
   mesh = make_run_mesh(config)
   started = time.time()
+  origin = record_provenance(run_dir, config.resume)
   with RunLogger(run_dir, write_files=is_main_process()) as log:
     log.info(f"run folder {run_dir} ({'resumed' if config.resume else 'new'}); "
-             f"devices {jax.devices()}; mesh {'none' if mesh is None else mesh.shape}")
+             f"devices {jax.devices()}; mesh {'none' if mesh is None else mesh.shape}; "
+             f"git {origin['git']['commit']}{' (dirty)' if origin['git']['dirty'] else ''}")
     env = envs.make(config.env)
     demos = demonstrations(config, env, run_dir, log)
     policy, critics = build_networks(config, env, demos)
@@ -301,21 +335,35 @@ def run(config) -> dict:
       log.info("evaluating the BC policy")
       bc_eval = evaluation.evaluate(env, policy, bc_params,
                                     executors={"chunkflow": executors["chunkflow"]}, **eval_kw)
-      log.scalars("eval_bc", 0, _flat_table(bc_eval.table))
+      log.scalars("eval_bc", 0, flat_eval_record(bc_eval), line_keys=("chunkflow/success",))
       params = run_awac(config, env, policy, critics, bc_params, demos, manager, log, mesh)
       log.info("evaluating the final policy with every executor")
       final_eval = evaluation.evaluate(env, policy, params, executors=executors,
                                        return_trajectories=True, measure_arl=True, **eval_kw)
-      log.scalars("eval", 0, _flat_table(final_eval.table))
+      log.scalars("eval", 0, flat_eval_record(final_eval),
+                  line_keys=[f"{name}/success" for name in final_eval.table])
     elapsed = time.time() - started
     report = run_dir / "report.md"
     if is_main_process():
-      report = report_lib.write_report(run_dir, config, env, final_eval, bc_eval, elapsed)
+      report = report_lib.write_report(run_dir, config, env, final_eval, bc_eval, elapsed,
+                                       provenance=origin)
     log.info(f"done in {elapsed / 60:.1f} min; report {report}")
   return {"run_dir": str(run_dir), "report": str(report), "results": final_eval.table,
           "bc_results": bc_eval.table, "elapsed_s": elapsed, "config": config}
 
 
-def _flat_table(table: dict) -> dict:
-  return {f"{name}/{metric}": float(value) for name, row in table.items()
-          for metric, value in row.items() if np.isscalar(value)}
+def flat_eval_record(result: evaluation.EvalResult) -> dict:
+  """One flat metrics.jsonl record of an evaluation: ``<executor>/<metric>`` (the mean),
+  ``<executor>/<metric>/sem``, ``<executor>/<metric>/ci95`` (half-width) and
+  ``<executor>/<metric>/n`` (episodes where the value is defined)."""
+  out = {}
+  for name, row in result.table.items():
+    for metric, value in row.items():
+      if not np.isscalar(value):
+        continue
+      out[f"{name}/{metric}"] = float(value)
+      for part, source in (("sem", result.spread), ("ci95", result.ci95),
+                           ("n", result.counts)):
+        if metric in source.get(name, {}):
+          out[f"{name}/{metric}/{part}"] = float(source[name][metric])
+  return out

@@ -9,7 +9,6 @@
 from __future__ import annotations
 
 import pathlib
-import platform
 
 import matplotlib
 
@@ -17,18 +16,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-import jax  # noqa: E402
 
 from cfjax import checkpoint as ckpt  # noqa: E402
 from cfjax import metrics as metrics_lib  # noqa: E402
+from cfjax import provenance as provenance_lib  # noqa: E402
 
 
 def machine_description() -> str:
-  """``"<device kind> (<platform>), <n> CPU cores"`` of this process."""
-  import os  # pylint: disable=import-outside-toplevel
-  dev = jax.devices()[0]
-  return (f"{getattr(dev, 'device_kind', dev.platform)} ({dev.platform}, "
-          f"{jax.device_count()} device(s)), {os.cpu_count()} CPU cores, {platform.machine()}")
+  """The device and host of this process (:func:`cfjax.provenance.device_description`)."""
+  return provenance_lib.device_description()
 
 
 def plot_psd(trajectories: dict, path: pathlib.Path, control_hz: float) -> None:
@@ -80,38 +76,59 @@ def plot_trace(trajectories: dict, path: pathlib.Path, control_hz: float, joint:
 _BLEND_SOURCE = {"raw": "raw chunk (the paper's equation)", "plan": "plan"}
 
 
-def write_report(run_dir: pathlib.Path, config, env, final_eval, bc_eval, elapsed_s: float):
-  """Writes ``report.md`` (+ plots) and returns its path."""
+def _rows(final_eval, bc_eval, field: str) -> dict:
+  """``{report row: {metric: value}}`` of one EvalResult field (table, ci95, ...)."""
+  rows = {("none (O=0)" if k == "none" else k): v for k, v in getattr(final_eval, field).items()}
+  rows.update({f"BC only, {k}": v for k, v in getattr(bc_eval, field).items()})
+  return rows
+
+
+def write_report(run_dir: pathlib.Path, config, env, final_eval, bc_eval, elapsed_s: float,
+                 provenance: dict | None = None):
+  """Writes ``report.md`` (+ plots) and ``results.json``; returns the report's path.
+
+  Every cell is the mean over the held-out episodes ± the half-width of its 95% confidence
+  interval (Student t); ``n`` is the episodes per row. ``provenance`` (a
+  :func:`cfjax.provenance.describe` record) names the code, device and versions.
+  """
   run_dir = pathlib.Path(run_dir)
   control_hz = float(getattr(env, "control_hz", 10.0))
   trajectories = getattr(final_eval, "trajectories", None) or {}
   if trajectories:
     plot_psd(trajectories, run_dir / "psd.png", control_hz)
     plot_trace(trajectories, run_dir / "trace.png", control_hz)
-  rows = {("none (O=0)" if k == "none" else k): v for k, v in final_eval.table.items()}
-  rows.update({f"BC only, {k}": v for k, v in bc_eval.table.items()})
+  rows, ci95 = _rows(final_eval, bc_eval, "table"), _rows(final_eval, bc_eval, "ci95")
+  episodes = sorted({int(row.get("num_episodes", 0)) for row in rows.values()})
+  record = provenance or {"device": machine_description()}
   lines = [
       f"# cfjax run: {config.env}, preset {config.preset}, seed {config.seed}",
       "",
-      f"Machine: {machine_description()}. Wall time {elapsed_s / 60:.1f} min.",
+      f"Machine: {record.get('device')}. Wall time {elapsed_s / 60:.1f} min.",
       f"Chunk geometry L={config.chunk_len}, O={config.overlap}, d={config.delay}, "
       f"p={config.history_len}; blending against the previous "
       f"{_BLEND_SOURCE.get(config.blend_against, config.blend_against)}.",
-      f"Evaluation: {config.eval_envs} held-out episodes per executor (reset seed "
-      f"{config.seed} + offset), the same resets for every row; metrics per cfjax.metrics v1 "
-      "(Bratio = Bjump / mean ||ã||; Bratio_step = the released code's normalisation).",
+      f"Evaluation: n = {', '.join(map(str, episodes))} held-out episodes per executor (reset "
+      f"seed {config.seed} + offset), the same resets for every row; each cell is the mean "
+      "over the episodes ± the half-width of its 95% confidence interval (Student t; for "
+      "Success on the 0/1 outcomes). This is one training seed: across seeds see "
+      "experiments/seeds.py. Metrics per cfjax.metrics v1 (Bratio = Bjump / mean ||ã||; "
+      "Bratio_step = the released code's normalisation).",
       "",
-      metrics_lib.to_markdown(rows),
+      metrics_lib.to_markdown(rows, spread=ci95),
       "",
   ]
   if trajectories:
     lines += ["![PSD of action differences](psd.png)", "", "![joint trace](trace.png)", ""]
   lines += ["Command: `python -m cfjax.train " + " ".join(
       f"--{k.replace('_', '-')}={v}" for k, v in config.to_dict().items()
-      if k in ("env", "preset", "seed")) + "`", ""]
+      if k in ("env", "preset", "seed")) + "` (the whole config: config.json)", ""]
+  if provenance is not None:
+    lines += [provenance_lib.markdown(provenance), ""]
   path = run_dir / "report.md"
-  path.write_text("\n".join(lines), encoding="utf-8")
-  ckpt.write_json_atomic(run_dir / "results.json",
-                         {"final": final_eval.table, "bc": bc_eval.table,
-                          "elapsed_s": elapsed_s, "machine": machine_description()})
+  ckpt.write_text_atomic(path, "\n".join(lines))
+  ckpt.write_json_atomic(run_dir / "results.json", {
+      "final": final_eval.table, "bc": bc_eval.table,
+      "final_ci95": final_eval.ci95, "bc_ci95": bc_eval.ci95,
+      "final_sem": final_eval.spread, "bc_sem": bc_eval.spread,
+      "elapsed_s": elapsed_s, "machine": record.get("device"), "provenance": provenance})
   return path

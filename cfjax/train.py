@@ -36,6 +36,7 @@ from cfjax import bc as bc_lib
 from cfjax import chunking
 from cfjax import checkpoint as ckpt
 from cfjax import data as data_lib
+from cfjax.errors import NonFiniteLossError, RunFolderError  # noqa: F401  (re-exported)
 from cfjax import history as history_lib
 from cfjax import losses
 from cfjax import networks
@@ -45,8 +46,9 @@ PRESETS_ORDER = ("smoke", "cpu", "gpu")
 # Batches split over the data mesh (--devices).
 MESH_BATCHES = ("bc_batch", "awac_batch", "num_envs", "eval_envs")
 ROLLOUT_LOOPS = ("flat", "unrolled", "nested", "host")
-EVAL_EXECUTORS = ("chunkflow", "none", "latest", "temporal_ensemble", "ema", "blend_ema")
-DEFAULT_EVAL_EXECUTORS = EVAL_EXECUTORS[:5]  # blend_ema on request (one more evaluation)
+EVAL_EXECUTORS = ("chunkflow", "none", "latest", "temporal_ensemble", "temporal_ensemble_stride",
+                  "ema", "blend_ema")
+DEFAULT_EVAL_EXECUTORS = EVAL_EXECUTORS[:6]  # blend_ema on request (one more evaluation)
 
 
 def _help(text: str, **kw):
@@ -310,7 +312,9 @@ def executors(c: TrainConfig, names: Sequence[str] | None = None) -> dict[str, c
   """ChunkFlow's executor and the baselines on the run's policy (same L), by short name.
 
   ``chunkflow`` is ``blend`` on the run's geometry; ``none`` runs the same policy with O = 0
-  (raw chunks back to back, one query every L steps); the others use the run's geometry.
+  (raw chunks back to back, one query every L steps); ``temporal_ensemble`` queries every
+  control step (ACT), ``temporal_ensemble_stride`` every S steps (chunkflow's query rate);
+  the others use the run's geometry.
   """
   spec = c.spec
   no_overlap = chunking.ChunkSpec(c.chunk_len, 0, 0)
@@ -319,6 +323,8 @@ def executors(c: TrainConfig, names: Sequence[str] | None = None) -> dict[str, c
       "none": lambda: chunking.make_executor("none", no_overlap),
       "latest": lambda: chunking.make_executor("latest", spec),
       "temporal_ensemble": lambda: chunking.make_executor("temporal_ensemble", spec, m=c.te_m),
+      "temporal_ensemble_stride": lambda: chunking.make_executor(
+          "temporal_ensemble", spec, m=c.te_m, query_every="stride"),
       "ema": lambda: chunking.make_executor("ema", spec, alpha=c.ema_alpha),
       "blend_ema": lambda: chunking.make_executor("blend_ema", spec, alpha=c.ema_alpha,
                                                   blend_against=c.blend_against),
@@ -399,14 +405,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 # ----------------------------------------------------------------------------------------------
 # The run.
-
-
-class NonFiniteLossError(RuntimeError):
-  """A loss went NaN/inf; the run stops and the last good checkpoint stays."""
-
-
-class RunFolderError(ValueError):
-  """The run folder does not fit the request (exists without --resume, missing for --resume)."""
 
 
 def train(config: TrainConfig) -> dict:

@@ -59,6 +59,9 @@ class ArmInsertConfig:
     horizon: control steps per episode.
     control_hz: control rate; ``1 / (control_hz * timestep)`` physics substeps per step.
     timestep: physics timestep (s).
+    max_joint_speed: rate limit (rad/s) of the arm's joint setpoints (the servo targets
+      move toward the commanded joint targets no faster than this; 0 = off). pi rad/s is
+      a typical industrial arm's joint speed and above every speed the scripted expert asks.
     home_tcp: tcp position of the home pose (pointing down, facing +x).
     init_qpos_noise: uniform +- noise on the home joint angles at reset.
     block_half_size: block half extents (x, y, z).
@@ -89,6 +92,7 @@ class ArmInsertConfig:
   horizon: int = 80
   control_hz: float = 10.0
   timestep: float = 0.005
+  max_joint_speed: float = math.pi
   home_tcp: tuple = (0.30, 0.0, 0.25)
   init_qpos_noise: float = 0.02
   block_half_size: tuple = (0.02, 0.02, 0.03)
@@ -117,6 +121,7 @@ class ArmInsertConfig:
     common.check_int("horizon", self.horizon, 1)
     common.check_positive("control_hz", self.control_hz)
     common.check_positive("timestep", self.timestep)
+    common.check_positive("max_joint_speed", self.max_joint_speed, allow_zero=True)
     common.substeps_for(self.timestep, self.control_hz)
     common.check_vec("home_tcp", self.home_tcp, 3)
     common.check_vec("block_half_size", self.block_half_size, 3)
@@ -192,7 +197,8 @@ class ArmInsert(common.ArmEnv):
     config = common.replace_config(config or default_config(), overrides)
     self.config = config
     mj_model = _build_model(config)
-    self._init_model(mj_model, config.timestep, config.control_hz, config.horizon)
+    self._init_model(mj_model, config.timestep, config.control_hz, config.horizon,
+                     config.max_joint_speed)
     heading = math.atan2(config.home_tcp[1], config.home_tcp[0])
     self._home_q = common.ik_numpy(
         mj_model, self._idx, np.asarray(config.home_tcp), np.asarray(common.top_down(heading)),

@@ -45,6 +45,9 @@ class ArmReachConfig:
     horizon: control steps per episode.
     control_hz: control rate; ``1 / (control_hz * timestep)`` physics substeps per step.
     timestep: physics timestep (s).
+    max_joint_speed: rate limit (rad/s) of the arm's joint setpoints (the servo targets
+      move toward the commanded joint targets no faster than this; 0 = off). pi rad/s is
+      a typical industrial arm's joint speed and above every speed the scripted expert asks.
     home_tcp: tcp position of the home pose (pointing down, facing +x).
     init_qpos_noise: uniform +- noise (rad) on the home joint angles at reset.
     target_low, target_high: box the target is drawn from (m).
@@ -61,6 +64,7 @@ class ArmReachConfig:
   horizon: int = 50
   control_hz: float = 10.0
   timestep: float = 0.01
+  max_joint_speed: float = math.pi
   home_tcp: tuple = (0.30, 0.0, 0.25)
   init_qpos_noise: float = 0.02
   target_low: tuple = (0.25, -0.25, 0.08)
@@ -78,6 +82,7 @@ class ArmReachConfig:
     common.check_int("horizon", self.horizon, 1)
     common.check_positive("control_hz", self.control_hz)
     common.check_positive("timestep", self.timestep)
+    common.check_positive("max_joint_speed", self.max_joint_speed, allow_zero=True)
     common.substeps_for(self.timestep, self.control_hz)
     common.check_vec("home_tcp", self.home_tcp, 3)
     common.check_vec("target_low", self.target_low, 3)
@@ -107,7 +112,8 @@ class ArmReach(common.ArmEnv):
     config = common.replace_config(config or default_config(), overrides)
     self.config = config
     mj_model = mujoco.MjModel.from_xml_path(f"{common.ASSET_DIR}/{XML}")
-    self._init_model(mj_model, config.timestep, config.control_hz, config.horizon)
+    self._init_model(mj_model, config.timestep, config.control_hz, config.horizon,
+                     config.max_joint_speed)
     idx = self._idx
     heading = math.atan2(config.home_tcp[1], config.home_tcp[0])
     self._home_q = common.ik_numpy(

@@ -352,8 +352,9 @@ class ArmEnv(brax_base.Env):
   name: str = "arm"
 
   def _init_model(self, mj_model: mujoco.MjModel, timestep: float, control_hz: float,
-                  horizon: int):
+                  horizon: int, max_joint_speed: float = math.pi):
     mj_model.opt.timestep = timestep
+    self._max_joint_speed = float(max_joint_speed)
     self._mj_model = mj_model
     self._mjx_model = mjx.put_model(mj_model, impl="jax")
     self._idx = arm_index(mj_model)
@@ -421,10 +422,34 @@ class ArmEnv(brax_base.Env):
   def mjx_model(self):
     return self._mjx_model
 
+  @property
+  def max_joint_speed(self) -> float:
+    """Rate limit (rad/s) of the arm's joint setpoints; 0 = none (see :meth:`_physics`)."""
+    return self._max_joint_speed
+
   # -- shared helpers
-  def _physics(self, mx, d, ctrl: jax.Array):
-    d = d.replace(ctrl=ctrl)
-    return jax.lax.fori_loop(0, self._n_substeps, lambda _, x: mjx.step(mx, x), d)
+  def _physics(self, mx, d, target: jax.Array):
+    """``n_substeps`` physics steps toward the actuator targets ``[nu]``.
+
+    The arm's joint setpoints move toward their targets by at most ``max_joint_speed *
+    timestep`` per physics step (a velocity-limited position controller, as a real arm's
+    trajectory interpolator; the fingers take their targets at once). ``d.ctrl`` holds the
+    current setpoints between control steps. Without the limit a target across the joint
+    range (a random or badly trained action) swung the links at up to 51 rad/s, which flung
+    the block and spun it up until MJX's integration of the free body diverged
+    (docs/envs.md, "Stability under any action").
+    """
+    if self._max_joint_speed <= 0:
+      d = d.replace(ctrl=target)
+      return jax.lax.fori_loop(0, self._n_substeps, lambda _, x: mjx.step(mx, x), d)
+    arm = jnp.asarray(self._idx.arm_ctrl)
+    max_step = self._max_joint_speed * float(self._mj_model.opt.timestep)
+
+    def substep(_, x):
+      setpoint = x.ctrl[arm] + jnp.clip(target[arm] - x.ctrl[arm], -max_step, max_step)
+      return mjx.step(mx, x.replace(ctrl=target.at[arm].set(setpoint)))
+
+    return jax.lax.fori_loop(0, self._n_substeps, substep, d)
 
   def _guarded_step(self, mx, d, action: jax.Array, key_noise: jax.Array,
                     action_noise: float):

@@ -72,7 +72,7 @@ def test_samplers_stay_inside_valid_steps():
   # Only the first `count` episodes are drawn.
   tr2 = awac.sample_transitions(jax.random.PRNGKey(1), ep, 1, 64, SPEC, 2)
   assert np.all(np.asarray(tr2.obs[:, 1]) == 0)
-  batch, step_obs = jax.jit(awac.sample_chunk_windows, static_argnums=(3, 4, 5))(
+  batch, steps = jax.jit(awac.sample_chunk_windows, static_argnums=(3, 4, 5))(
       jax.random.PRNGKey(2), ep, 3, 256, SPEC, 2)
   t_k = np.asarray(batch.obs[:, 1, 0]).astype(int)
   n = np.asarray(batch.obs[:, 1, 1]).astype(int)
@@ -80,7 +80,66 @@ def test_samplers_stay_inside_valid_steps():
   assert np.all(t_k < np.asarray(ep.length)[n])
   # Window k-1 starts S earlier; the step observations run o_{t_k} .. o_{t_k+L-1}.
   np.testing.assert_array_equal(batch.obs[:, 0, 0], t_k - SPEC.S)
-  np.testing.assert_array_equal(step_obs[:, 0, 0], t_k)
+  t_step = t_k[:, None] + np.arange(SPEC.L)[None]
+  inside = t_step < np.asarray(ep.length)[n][:, None]
+  np.testing.assert_array_equal(steps.mask, inside)
+  np.testing.assert_array_equal(np.asarray(steps.obs[:, :, 0])[inside], t_step[inside])
+  # Each step sits at its own position inside the chunk that committed it: j mod S.
+  np.testing.assert_array_equal(steps.position, np.tile(np.arange(SPEC.L) % SPEC.S, (256, 1)))
+
+
+def test_window_transitions_are_the_critics_transitions():
+  # Every step of window k is the transition critic_loss trains on: same decision state
+  # (o_t, the history of the chunk that committed t, its position there), same action.
+  ep = _episodes()
+  steps = awac.window_transitions(ep, 0, 2, SPEC, 3)
+  for j in range(SPEC.L):
+    one = awac._transition(ep, 0, jnp.asarray(2 + j), SPEC, 3)  # pylint: disable=protected-access
+    for name in ("obs", "history", "history_mask", "position", "action", "next_obs", "mask"):
+      np.testing.assert_array_equal(getattr(steps, name)[j], getattr(one, name), err_msg=name)
+
+
+class _ProbeCritics:
+  """Q = position + 100 * (the newest history entry's action[0]), V = 0: the advantage then
+  shows which position and history the actor loss asks the critic about."""
+
+  class q:  # noqa: N801
+    @staticmethod
+    def apply(params, obs, history, history_mask, instruction, action, position):
+      value = position.astype(jnp.float32) + 100.0 * history[:, -1, 0]
+      return jnp.stack([value, value + 1.0], -1)  # twin heads; the min is the first
+
+  class v:  # noqa: N801
+    @staticmethod
+    def apply(params, obs, history, history_mask, instruction):
+      return jnp.zeros(obs.shape[0])
+
+
+def test_actor_advantages_are_read_at_the_critics_inputs():
+  # Toy data: a_t = (t, 10 n), so the newest history entry of the chunk that committed step t
+  # (t_k' = S floor(t / S)) is a_{t_k' - 1}[0] = t_k' - 1 (0 when t_k' = 0, masked padding).
+  # The critic is trained at (o_t, h_{k'}, t - t_k'), so A(t) = (t - t_k') + 100 (t_k' - 1).
+  # (Reading it at window position j with window k's history would give j + 100 (t_k - 1).)
+  ep = _episodes()
+  net = networks.NetworkConfig(L=SPEC.L, p=2, hidden_sizes=(16,))
+  policy = networks.make_policy(net, OBS, A, 2)
+  params = policy.init(jax.random.PRNGKey(0))
+  batch, steps = awac.sample_chunk_windows(jax.random.PRNGKey(3), ep, ep.capacity, 64, SPEC, 2)
+  adv = awac.advantages({"v": None}, None, steps, critics=_ProbeCritics)
+  t_k = np.asarray(batch.obs[:, 1, 0]).astype(int)
+  t = t_k[:, None] + np.arange(SPEC.L)[None]
+  t_commit = SPEC.S * (t // SPEC.S)
+  expected = (t - t_commit) + 100.0 * (t_commit - 1)
+  mask = np.asarray(steps.mask) > 0
+  np.testing.assert_allclose(np.asarray(adv)[mask], expected[mask])
+  # Through the actor loss: its adv_mean is the masked mean of those values.
+  config = awac.AWACConfig(lambda_prior=0.0)
+  _, metrics = jax.jit(lambda b, st: awac.actor_loss(
+      params, params, {"v": None}, None, b, st, policy=policy, critics=_ProbeCritics, spec=SPEC,
+      config=config))(batch, steps)
+  exec_mask = np.asarray(batch.target_mask[:, 1]) > 0
+  np.testing.assert_allclose(float(metrics["awac/adv_mean"]), expected[exec_mask].mean(),
+                             rtol=1e-5)
 
 
 def test_replay_ring_wraps():
@@ -131,7 +190,7 @@ def test_log_std_floor_is_the_clamped_policy():
   critics = networks.make_critics(net, OBS, A, 2)
   params = policy.init(jax.random.PRNGKey(0))
   cparams = critics.init(jax.random.PRNGKey(1))
-  batch, step_obs = awac.sample_chunk_windows(jax.random.PRNGKey(2), ep, ep.capacity, 8, SPEC, 2)
+  batch, steps = awac.sample_chunk_windows(jax.random.PRNGKey(2), ep, ep.capacity, 8, SPEC, 2)
   floor = -1.0 + np.log(np.array([0.5, 2.0], np.float32))
 
   class Clamped:
@@ -143,14 +202,14 @@ def test_log_std_floor_is_the_clamped_policy():
       return mean, jnp.maximum(log_std, floor)
 
   kw = dict(critics=critics, spec=SPEC)
-  floored, m_floored = awac.actor_loss(params, params, cparams, cparams["q"], batch, step_obs,
+  floored, m_floored = awac.actor_loss(params, params, cparams, cparams["q"], batch, steps,
                                        policy=policy,
                                        config=awac.AWACConfig(log_std_floor=-1.0), **kw)
-  clamped, _ = awac.actor_loss(params, params, cparams, cparams["q"], batch, step_obs,
+  clamped, _ = awac.actor_loss(params, params, cparams, cparams["q"], batch, steps,
                                policy=Clamped(), config=awac.AWACConfig(), **kw)
   np.testing.assert_allclose(floored, clamped, rtol=1e-5)
   # The raw policy's log-std sits below the floor somewhere, so the floor changes the loss.
-  raw, _ = awac.actor_loss(params, params, cparams, cparams["q"], batch, step_obs,
+  raw, _ = awac.actor_loss(params, params, cparams, cparams["q"], batch, steps,
                            policy=policy, config=awac.AWACConfig(), **kw)
   assert np.isfinite(float(m_floored["awac/loss"]))
   assert not np.isclose(float(raw), float(floored))
@@ -165,13 +224,13 @@ def test_likelihood_positions_chunk_adds_the_later_positions():
   critics = networks.make_critics(net, OBS, A, 2)
   params = policy.init(jax.random.PRNGKey(0))
   cparams = critics.init(jax.random.PRNGKey(1))
-  batch, step_obs = awac.sample_chunk_windows(jax.random.PRNGKey(2), ep, ep.capacity, 8, SPEC, 2)
+  batch, steps = awac.sample_chunk_windows(jax.random.PRNGKey(2), ep, ep.capacity, 8, SPEC, 2)
   loss_cfg = losses.AWACLossConfig(temperature=1e9, lambda_tv=0.0, lambda_d2=0.0,
                                    lambda_b=0.0, beta_kl=0.0, lambda_h=0.0)
 
   def loss(positions):
     config = awac.AWACConfig(likelihood_positions=positions, lambda_prior=0.0, loss=loss_cfg)
-    return float(awac.actor_loss(params, params, cparams, cparams["q"], batch, step_obs,
+    return float(awac.actor_loss(params, params, cparams, cparams["q"], batch, steps,
                                  policy=policy, critics=critics, spec=SPEC, config=config)[0])
 
   mean, log_std = policy.apply(params, batch.obs[:, 1], batch.history[:, 1],

@@ -372,6 +372,21 @@ class ExecutorTest(chex.TestCase):
     np.testing.assert_allclose(self._run(ex_0, chunks, 3)[2, 0], 49 / 3, rtol=1e-6)
 
   @chex.variants(with_jit=True, without_jit=True)
+  def test_temporal_ensemble_every_stride_by_hand(self):
+    # query_every="stride": a chunk every S = 2 steps (the plan executors' query rate).
+    spec = ChunkSpec(4, 2)
+    chunks = np.array([[1, 2, 3, 4], [10, 20, 30, 40], [100, 200, 300, 400]],
+                      np.float32)[..., None]
+    ex = chunking.make_executor("temporal_ensemble", spec, m=0.0, query_every="stride")
+    assert ex.query_period == 2
+    # m = 0: plain averages. t=0,1: c_0[0], c_0[1] = 1, 2. t=2: (c_0[2] + c_1[0]) / 2 = 6.5;
+    # t=3: (4 + 20) / 2 = 12. t=4: c_0 expired (age 4 = L): (30 + 100) / 2 = 65;
+    # t=5: (40 + 200) / 2 = 120.
+    np.testing.assert_allclose(self._run(ex, chunks, 6)[:, 0], [1, 2, 6.5, 12, 65, 120])
+    with self.assertRaisesRegex(ValueError, "query_every"):
+      chunking.make_executor("temporal_ensemble", spec, query_every="sometimes")
+
+  @chex.variants(with_jit=True, without_jit=True)
   def test_ema_by_hand(self):
     # O = 0: latest = raw stream x = (0, 1, 1, 1); alpha = 0.5 (weight on the new action):
     # y = 0, .5*0 + .5*1 = .5, .5*.5 + .5 = .75, .5*.75 + .5 = .875.

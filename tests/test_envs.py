@@ -189,6 +189,48 @@ def test_random_steps_stay_finite(compiled):
   assert _finite(s.metrics)
 
 
+# Physical bounds under any action sequence: the joint setpoints are rate limited to
+# max_joint_speed (pi rad/s), so the links move at about that speed at most (servo overshoot
+# measured at < 1%), and nothing the arm hits is flung or spun up. Before the limit, uniform
+# random targets swung the links at up to 51 rad/s, spun the block past 100 rad/s in 13 of 64
+# episodes and diverged MJX in 4 of 64 within 1,000 steps (docs/envs.md).
+MAX_LINK_SPEED_FACTOR = 1.25
+MAX_BLOCK_SPIN = 50.0  # rad/s
+RANDOM_STEPS = 1000
+
+
+def test_random_actions_stay_physical_for_1000_steps(compiled):
+  env = compiled.env
+  # Fresh seeds (not the other tests' resets); stepping on past done, as a rollout does.
+  s = compiled.reset(jax.random.split(jax.random.PRNGKey(2024), B))
+  key = jax.random.PRNGKey(7)
+  arm_dof = np.asarray(env._idx.arm_dof)  # pylint: disable=protected-access
+  block_dof = getattr(env, "_block_dof", None)
+  link_speed = np.zeros(B)
+  block_spin = np.zeros(B)
+  for _ in range(RANDOM_STEPS):
+    key, k_act = jax.random.split(key)
+    # A new uniform target every step, beyond the clip range (the worst case for the arm).
+    action = jax.random.uniform(k_act, (B, env.action_size), minval=-1.5, maxval=1.5)
+    s = compiled.step(s, action)
+    qvel = np.asarray(s.pipeline_state.qvel)
+    link_speed = np.maximum(link_speed, np.abs(qvel[:, arm_dof]).max(1))
+    if block_dof is not None:
+      block_spin = np.maximum(block_spin,
+                              np.linalg.norm(qvel[:, block_dof + 3:block_dof + 6], axis=1))
+  diverged = np.asarray(s.info["failed"]) > 0
+  assert not diverged.any(), f"{int(diverged.sum())} of {B} episodes diverged"
+  assert _finite(s.obs) and _finite(s.pipeline_state.qvel)
+  np.testing.assert_array_less(link_speed, MAX_LINK_SPEED_FACTOR * env.max_joint_speed)
+  np.testing.assert_array_less(block_spin, MAX_BLOCK_SPIN)
+
+
+def test_max_joint_speed_is_validated_and_can_be_turned_off():
+  with pytest.raises(ValueError, match="max_joint_speed"):
+    envs.make("arm_reach", max_joint_speed=-1.0)
+  assert envs.make("arm_reach", max_joint_speed=0.0).max_joint_speed == 0.0
+
+
 def test_determinism(compiled):
   env = compiled.env
 

@@ -1,0 +1,14 @@
+"""The errors a training run reports as one ``error:`` line (``python -m cfjax.train``).
+
+They live apart from :mod:`cfjax.train` so that the CLI, run as ``__main__``, catches the same
+classes the pipeline raises (a class defined in the ``__main__`` module is a different class
+from the one ``import cfjax.train`` makes).
+"""
+
+
+class NonFiniteLossError(RuntimeError):
+  """A loss went NaN/inf; the run stops and the last good checkpoint stays."""
+
+
+class RunFolderError(ValueError):
+  """The run folder does not fit the request (exists without --resume, missing for --resume)."""
