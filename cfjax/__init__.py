@@ -4,7 +4,7 @@ from cfjax import _platform  # noqa: F401  (sets XLA_FLAGS before jax is importe
 
 _platform.use_hlo_cholesky_on_cpu()
 
-import importlib as _importlib
+import importlib as _importlib  # noqa: E402  (after the XLA set-up above)
 
 __version__ = "0.1.0"
 

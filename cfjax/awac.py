@@ -388,7 +388,8 @@ def advantages(critic_params, target_q_params, steps: Transitions, *, critics) -
   """``A = min_h Q_target(s, ã, pos) - V(s)`` of transitions with any leading shape ``[...]``
   (the same inputs as :func:`critic_loss`); returns ``[...]``."""
   lead = steps.action.shape[:-1]
-  flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[len(lead):]), steps)
+  size = int(np.prod(lead))  # explicit: with p = 0 the history has no entries to infer -1 from
+  flat = jax.tree_util.tree_map(lambda x: x.reshape((size,) + x.shape[len(lead):]), steps)
   q = critics.q.apply(target_q_params, flat.obs, flat.history, flat.history_mask,
                       flat.instruction, flat.action, flat.position)  # [N, H]
   v = critics.v.apply(critic_params["v"], flat.obs, flat.history, flat.history_mask,

@@ -74,7 +74,8 @@ def prepare_run_dir(config) -> tuple[pathlib.Path, Any]:
     try:
       resumed = train_lib.TrainConfig(**stored)
     except (TypeError, ValueError) as e:
-      raise errors.RunFolderError(f"--resume: {config_path} is not a valid run config: {e}")
+      raise errors.RunFolderError(
+          f"--resume: {config_path} is not a valid run config: {e}") from None
     return run_dir, resumed
   given_out = config.out
   config = train_lib.TrainConfig(**{**config.to_dict(), "out": str(run_dir)})

@@ -203,7 +203,7 @@ def _validate(c: TrainConfig) -> None:
   if c.preset not in PRESETS:
     raise ValueError(f"--preset must be one of {PRESETS_ORDER}, got {c.preset!r}")
   try:
-    c.spec  # pylint: disable=pointless-statement
+    _ = c.spec
   except ValueError as e:
     raise ValueError(f"bad chunk geometry (--chunk-len/--overlap/--delay): {e}") from None
   if c.blend_against not in ("raw", "plan"):

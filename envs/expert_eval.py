@@ -111,8 +111,8 @@ def main(argv=None):
         f"{res['success_stderr']:.3f} over {res['episodes']} episodes (seed {res['seed']}); "
         f"failed {res['failed_rate']:.3f}; mean final distance "
         f"{res['mean_final_distance']:.4f} m; mean steps to success "
-        f"{res['mean_steps_to_success']}; compile+first batch {res['compile_plus_first_batch_s']:.1f}"
-        f" s, run {res['run_s']:.1f} s on {res['device']}")
+        f"{res['mean_steps_to_success']}; compile+first batch "
+        f"{res['compile_plus_first_batch_s']:.1f} s, run {res['run_s']:.1f} s on {res['device']}")
   if args.out:
     with open(args.out, "w") as f:
       json.dump(res, f, indent=2)

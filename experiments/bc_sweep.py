@@ -143,8 +143,8 @@ def main(argv=None) -> int:
   machine = {"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
              "cpu_count": os.cpu_count(), "platform": platform.platform()}
   with open(args.out, "w") as f:
-    json.dump({"machine": machine, "env": args.env, "seeds": seeds, "eval_envs": args.eval_envs, "base": base_flags, "rows": rows,
-               "table": table}, f, indent=2)
+    json.dump({"machine": machine, "env": args.env, "seeds": seeds, "eval_envs": args.eval_envs,
+               "base": base_flags, "rows": rows, "table": table}, f, indent=2)
   return 0
 
 

@@ -30,8 +30,7 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import cfjax  # noqa: E402  (XLA flags before jax)
-
+import cfjax  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from flax import struct  # noqa: E402
@@ -155,7 +154,7 @@ def run(args):
     row = {"batch": batch, "horizon": horizon}
     applied = None
     for loop, fn in rollout_fns.items():
-      compile_s, wall, traj = _timed(lambda p, k, r: fn(p, k, reset_keys=r), params, key,
+      compile_s, wall, traj = _timed(lambda p, k, r, fn=fn: fn(p, k, reset_keys=r), params, key,
                                      reset_keys, repeats=args.repeats)
       row[f"{loop}_steps_per_s"] = batch * horizon / wall
       row[f"{loop}_compile_s"] = compile_s

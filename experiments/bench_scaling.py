@@ -230,7 +230,7 @@ def bench_bc(args, counts, policy, env, spec):
     demos_m = distributed.replicate(demos, mesh)
     key = distributed.replicate(jax.random.PRNGKey(args.seed + 1), mesh)
 
-    def call():
+    def call(holder=holder, update=update, demos_m=demos_m, key=key):
       holder["state"], metrics = update(holder["state"], demos_m, key)  # the state is donated
       return metrics["bc/loss"]
 

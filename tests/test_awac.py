@@ -243,3 +243,14 @@ def test_likelihood_positions_chunk_adds_the_later_positions():
                              rtol=1e-4)
   with pytest.raises(ValueError, match="likelihood_positions"):
     awac.AWACConfig(likelihood_positions="first")
+
+
+def test_advantages_without_history():
+  # p = 0: the transitions carry [B, L, 0, A] histories; the flattening must not infer sizes.
+  ep = _episodes()
+  net = networks.NetworkConfig(L=SPEC.L, p=0, hidden_sizes=(8,))
+  critics = networks.make_critics(net, OBS, A, 2)
+  _, steps = awac.sample_chunk_windows(jax.random.PRNGKey(0), ep, ep.capacity, 5, SPEC, 0)
+  cparams = critics.init(jax.random.PRNGKey(1))
+  adv = awac.advantages(cparams, cparams["q"], steps, critics=critics)
+  assert adv.shape == (5, SPEC.L) and np.all(np.isfinite(np.asarray(adv)))

@@ -54,7 +54,8 @@ def _state(action_size=2, seed=0):
   }
 
 
-def _meta(env="arm_reach", action_size=2, spec=ChunkSpec(10, 8), hidden=(8, 8)):
+def _meta(env="arm_reach", action_size=2, spec=None, hidden=(8, 8)):
+  spec = ChunkSpec(10, 8) if spec is None else spec
   return ck.make_meta(
       env=env, observation_size=5, action_size=action_size, spec=spec, history_length=4,
       network={"hidden": hidden, "head": "gaussian"},

@@ -2,7 +2,6 @@
 
 import math
 
-from absl.testing import parameterized
 import chex
 import jax
 import jax.numpy as jnp
@@ -416,7 +415,7 @@ class ExecutorTest(chex.TestCase):
           size=(num_streams, num_chunks, spec.L, 2)).astype(np.float32)
       update = self.variant(jax.vmap(ex.update))
       act = self.variant(jax.vmap(ex.act))
-      state = jax.vmap(lambda _: ex.init(2))(jnp.arange(num_streams))  # pylint: disable=cell-var-from-loop
+      state = jax.vmap(lambda _, ex=ex: ex.init(2))(jnp.arange(num_streams))
       actions = []
       for t in range(num_steps):
         if t % ex.query_period == 0:

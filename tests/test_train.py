@@ -7,7 +7,10 @@ a few minutes on a 2-core CPU.
 
 import io
 import json
+import os
 import pathlib
+import subprocess
+import sys
 
 import cfjax  # noqa: F401
 import jax
@@ -20,16 +23,90 @@ from cfjax import checkpoint as ckpt
 from cfjax import data, evaluation, pipeline, train
 
 SMOKE = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none"]
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def _config(out, *extra):
   return train.config_from_args([*SMOKE, f"--out={out}", *extra])
 
 
+def _cli(cwd, *argv, timeout=900):
+  """``python -m cfjax.train ARGV`` in a fresh process with working directory ``cwd``, as a
+  user runs it (the test's JAX compilation cache shared through the environment)."""
+  env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
+             PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+  return subprocess.run([sys.executable, "-m", "cfjax.train", *argv], cwd=cwd, env=env,
+                        capture_output=True, text=True, timeout=timeout, check=False)
+
+
 @pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory):
-  out = tmp_path_factory.mktemp("smoke") / "run"
-  return train.train(_config(out))
+def smoke_cwd(tmp_path_factory):
+  """The smoke run made by the real CLI from an unrelated working directory with the default
+  run folder (no --out): ``runs/arm_reach-smoke-s0`` relative to it."""
+  cwd = tmp_path_factory.mktemp("user_cwd")
+  done = _cli(cwd, *SMOKE)
+  assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+  return cwd, done
+
+
+@pytest.fixture(scope="module")
+def smoke_run(smoke_cwd):
+  """The smoke run's results, read back from its folder as ``train.train`` returns them."""
+  run_dir = smoke_cwd[0] / "runs" / "arm_reach-smoke-s0"
+  stored = ckpt.read_json(run_dir / "config.json")
+  stored.pop("out_given")
+  results = ckpt.read_json(run_dir / "results.json")
+  return {"run_dir": str(run_dir), "report": str(run_dir / "report.md"),
+          "config": train.TrainConfig(**stored), "results": results["final"],
+          "bc_results": results["bc"]}
+
+
+def test_default_relative_run_folder_from_the_cli(smoke_cwd):
+  # The README's command with no --out, from a working directory unrelated to the repository:
+  # the run folder is created there, stored absolute, with what was given beside it.
+  cwd, done = smoke_cwd
+  run_dir = cwd / "runs" / "arm_reach-smoke-s0"
+  assert f"report: {run_dir / 'report.md'}" in done.stdout
+  stored = json.loads((run_dir / "config.json").read_text())
+  assert stored["out"] == str(run_dir) and stored["out_given"] == ""
+  # --resume there (still no --out) reopens the finished run: both stages are skipped, the
+  # evaluation and report are made again, and the provenance gains a second entry.
+  again = _cli(cwd, *SMOKE, "--resume")
+  assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+  assert "bc: finished earlier" in again.stdout and "awac: finished earlier" in again.stdout
+  origin = json.loads((run_dir / "provenance.json").read_text())
+  assert [entry["resumed"] for entry in origin] == [False, True]
+  assert set(origin[0]["versions"]) >= {"jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax",
+                                        "optax", "orbax-checkpoint", "chex", "numpy"}
+  report = (run_dir / "report.md").read_text()
+  assert "git commit" in report and "jax " + origin[0]["versions"]["jax"] in report
+
+
+def test_relative_out_is_resolved_once(tmp_path, monkeypatch):
+  # A relative --out is made absolute against the working directory at the start; a later
+  # chdir does not move the run (Orbax refuses relative checkpoint paths).
+  monkeypatch.chdir(tmp_path)
+  run_dir, config = pipeline.prepare_run_dir(_config("rel/run"))
+  assert run_dir == tmp_path / "rel" / "run" and config.out == str(run_dir)
+  stored = json.loads((run_dir / "config.json").read_text())
+  assert stored["out_given"] == "rel/run" and stored["out"] == str(run_dir)
+  with ckpt.open_run_checkpoints("rel/run") as manager:
+    assert manager.directory.is_absolute()
+
+
+def test_same_seed_gives_identical_metrics(smoke_run, tmp_path):
+  # Same seed, machine and versions: a second smoke run, in this process and another folder,
+  # reproduces every metric of the CLI's run exactly (ARL is a wall-clock time).
+  again = train.train(_config(tmp_path / "again"))
+  for stage in ("bc_results", "results"):
+    for name, row in smoke_run[stage].items():
+      assert set(again[stage][name]) == set(row)
+      for key, value in row.items():
+        if key == "arl":
+          continue
+        assert again[stage][name][key] == pytest.approx(value, rel=0, abs=0, nan_ok=True), (
+            stage, name, key)
 
 
 def test_smoke_run_beats_untrained_policy(smoke_run):
