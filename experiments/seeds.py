@@ -71,7 +71,8 @@ def run_command(folder: pathlib.Path, seed: int, flags: list[str]) -> list[str]:
 def run_all(out: pathlib.Path, configs: dict[str, list[str]], seeds: list[int],
             base: list[str], jobs: int, cores_per_job: int) -> dict[tuple[str, int], int]:
   """Runs every unfinished (config, seed); returns ``{(config, seed): exit code}``."""
-  todo = [(name, seed) for name in configs for seed in seeds
+  # Seed-major order: a sweep cut short still has every configuration on its first seeds.
+  todo = [(name, seed) for seed in seeds for name in configs
           if not (out / name / f"s{seed}" / "results.json").is_file()]
   codes: dict[tuple[str, int], int] = {}
   running: list[tuple[tuple[str, int], subprocess.Popen, object, int]] = []
