@@ -561,3 +561,26 @@ def execute_chunks(executor: Executor, chunks: jax.Array, num_steps: int) -> jax
   state = executor.init(shape[2], chunks.dtype)
   _, actions = jax.lax.scan(step, state, jnp.arange(int(num_steps), dtype=jnp.int32))
   return actions
+
+
+def prediction_ages(executor: Executor, num_steps: int) -> np.ndarray:
+  """Age of the predictions each executed action is made of, per control step ``[T]``.
+
+  Every executor's action is a weighted average of raw chunk entries with weights summing to
+  one (blend, ensemble, EMA alike), so feeding chunks whose every entry is their own query time
+  ``t_k`` makes the executed action the weighted mean query time; ``t`` minus it is the mean
+  number of control steps between the observation a prediction was made from and the step
+  that executes it (0 = a prediction from this step's observation). With the inference delay
+  ``d`` a chunk still counts from its query time ``t_k``, when its observation was taken.
+
+  Example (hand-derived in the tests): ``none`` at L = 10 gives ``t mod 10``; ``blend``
+  against the raw chunk at L = 10, O = 8 (S = 2) weights the new chunk 0 and 1/7 on its two
+  steps, so ages alternate 2 and 3 - 1/7 after the first chunk.
+  """
+  period = executor.query_period
+  num_chunks = num_queries(executor, int(num_steps))
+  times = (np.arange(num_chunks, dtype=np.float64) * period).astype(np.float32)
+  chunks = np.broadcast_to(times[:, None, None], (num_chunks, executor.spec.L, 1))
+  executed = np.asarray(jax.jit(execute_chunks, static_argnums=(0, 2))(
+      executor, jnp.asarray(chunks), int(num_steps)))[:, 0]
+  return np.arange(int(num_steps), dtype=np.float64) - executed.astype(np.float64)

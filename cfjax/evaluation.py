@@ -43,7 +43,9 @@ class EvalResult:
     table: ``{executor name: {"success": float, <metrics.METRIC_KEYS>: float,
       "num_episodes": int, "mean_return": float, "final/<key>": float, ["arl": seconds]}}``;
       ``final/<key>`` is the episode mean of the env's ``State.metrics[key]`` at the last
-      valid step.
+      valid step; ``prediction_age`` the executor's :func:`mean_prediction_age` (control
+      steps between a prediction's observation and its execution, a property of the
+      executor alone).
     spread: ``{executor name: {key: standard error over episodes}}`` for the same keys.
     ci95: ``{executor name: {key: half-width of the 95% CI of the mean}}`` (Student t over
       the episodes where the value is defined; :func:`cfjax.metrics.ci95_halfwidth`).
@@ -73,6 +75,15 @@ def eval_keys(seed: int, num_envs: int) -> tuple[jax.Array, jax.Array]:
   base = jax.random.PRNGKey(seed)
   reset_keys = jax.random.split(jax.random.fold_in(base, EVAL_STREAM), num_envs)
   return reset_keys, jax.random.fold_in(base, EVAL_STREAM + 1)
+
+
+def mean_prediction_age(executor: chunking.Executor, horizon: int) -> float:
+  """Mean age (control steps) of the predictions the executed actions are made of, over the
+  steady state ``t >= L`` of a ``horizon``-step episode (:func:`cfjax.chunking.prediction_ages`;
+  all steps when ``horizon <= L``)."""
+  ages = chunking.prediction_ages(executor, horizon)
+  start = executor.spec.L if horizon > executor.spec.L else 0
+  return float(ages[start:].mean())
 
 
 def _named_executors(executors) -> dict[str, chunking.Executor]:
@@ -193,6 +204,7 @@ def evaluate(env, policy, params, *, executors, num_envs: int, seed: int,
     spread[name] = {k: summary[k]["sem"] for k in per_episode}
     ci95[name] = {k: summary[k]["ci95"] for k in per_episode}
     counts[name] = {k: summary[k]["n"] for k in per_episode}
+    row["prediction_age"] = mean_prediction_age(ex, int(horizon))
     if call_times is not None:
       row["arl"] = metrics_lib.arl(call_times, spec)
     table[name] = row

@@ -862,6 +862,7 @@ _COLUMNS = (
     ("tv_l1", "TV-L1", -1),
     ("seam_step", "Seam step", -1),
     ("seam_step_ratio", "Seam step ratio", -1),
+    ("prediction_age", "Pred. age (steps)", -1),
     ("arl", "ARL (ms)", -1),
 )
 _ALIASES = {alias.lower(): key for key, header, _ in _COLUMNS for alias in (key, header)}

@@ -87,6 +87,12 @@ class ArmInsertConfig:
     terminate_on_success: done = 1 once success latches.
     expert_noise: std of the expert's per-step tcp waypoint noise in free motion.
     expert_path_scale: scale of the expert's random path bulges (0 = straight lines).
+    push_step: perturbation test: at this control step the block is displaced on the floor
+      by ``push_distance`` in a direction drawn at reset (-1 = never). Pushed at a step
+      before the grasp (the expert grasps from step ~16 on), a policy must re-aim from the
+      observation; how fast it does measures its reaction (experiments/perturbation.py).
+      The scripted expert plans from the reset pose and does not re-aim.
+    push_distance: the displacement (m) of ``push_step``.
   """
 
   horizon: int = 80
@@ -116,9 +122,13 @@ class ArmInsertConfig:
   terminate_on_success: bool = True
   expert_noise: float = 0.001
   expert_path_scale: float = 1.0
+  push_step: int = -1
+  push_distance: float = 0.03
 
   def __post_init__(self):
     common.check_int("horizon", self.horizon, 1)
+    common.check_int("push_step", self.push_step, -1)
+    common.check_positive("push_distance", self.push_distance, allow_zero=True)
     common.check_positive("control_hz", self.control_hz)
     common.check_positive("timestep", self.timestep)
     common.check_positive("max_joint_speed", self.max_joint_speed, allow_zero=True)
@@ -315,6 +325,10 @@ class ArmInsert(common.ArmEnv):
     _, dist = self._task(d, info)
     info["block_to_target"] = dist
     info["expert"] = self._expert_plan(k_exp, d, block_xy, block_yaw, half)
+    # Drawn from a key of its own (fold_in), so the other reset draws stay as they were.
+    push_angle = jax.random.uniform(jax.random.fold_in(rng, 0x9054), (), maxval=2 * math.pi)
+    info["push_offset"] = cfg.push_distance * jnp.stack([jnp.cos(push_angle),
+                                                         jnp.sin(push_angle)])
     metrics = {"success": jnp.zeros(()), "block_to_target": dist}
     return State(pipeline_state=d, obs=self._obs(d, k_obs), reward=jnp.zeros(()),
                  done=jnp.zeros(()), metrics=metrics, info=info)
@@ -325,8 +339,10 @@ class ArmInsert(common.ArmEnv):
     cfg = self.config
     info = dict(state.info)
     k_next, k_act, k_obs = jax.random.split(info["rng"], 3)
-    d, _, ok = self._guarded_step(self._model(info), state.pipeline_state, action, k_act,
-                                  cfg.action_noise)
+    d = state.pipeline_state
+    if cfg.push_step >= 0:
+      d = self._push(d, info)
+    d, _, ok = self._guarded_step(self._model(info), d, action, k_act, cfg.action_noise)
     failed = jnp.maximum(info["failed"], 1.0 - ok.astype(jnp.float32))
     seated, dist = self._task(d, info)
     success = jnp.maximum(info["success"], (seated & (failed == 0)).astype(jnp.float32))
@@ -339,6 +355,14 @@ class ArmInsert(common.ArmEnv):
     metrics = {"success": success, "block_to_target": dist}
     return state.replace(pipeline_state=d, obs=self._obs(d, k_obs), reward=reward, done=done,
                          metrics=metrics, info=info)
+
+  def _push(self, d, info):
+    """Displaces the block by ``info["push_offset"]`` (and stops it) at ``push_step``."""
+    at = (info["step"] == self.config.push_step).astype(d.qpos.dtype)
+    i, v = self._block_qpos, self._block_dof
+    qpos = d.qpos.at[i:i + 2].add(at * info["push_offset"])
+    qvel = d.qvel.at[v:v + 6].multiply(1.0 - at)
+    return d.replace(qpos=qpos, qvel=qvel)
 
   # --------------------------------------------------------------------------- expert
 

@@ -497,3 +497,22 @@ def test_execute_chunks_needs_enough_chunks():
     chunking.execute_chunks(ex, np.zeros((4, 9, 1)), 7)
   with pytest.raises(ValueError, match="num_steps"):
     chunking.execute_chunks(ex, np.zeros((4, 10, 1)), -1)
+
+
+def test_prediction_ages_by_hand():
+  # none (L = 4, O = 0): chunk k covers t = 4k..4k+3, so age = t mod 4.
+  none = chunking.make_executor("none", ChunkSpec(4, 0))
+  np.testing.assert_allclose(chunking.prediction_ages(none, 8), [0, 1, 2, 3, 0, 1, 2, 3])
+  # blend against raw, L = 10, O = 8 (S = 2): w = j / 7 for j < 8. Step t_k + j (j < 2) mixes
+  # c_k (age j, weight w_j) with c_{k-1} (age j + 2): j = 0: 2; j = 1: 1/7 + 6/7 * 3 = 19/7.
+  blend = chunking.make_executor("blend", ChunkSpec(10, 8))
+  ages = chunking.prediction_ages(blend, 8)
+  np.testing.assert_allclose(ages[:2], [0, 1])  # the first chunk alone
+  np.testing.assert_allclose(ages[2:], [2, 19 / 7] * 3, rtol=1e-6)
+  # latest: always the newest chunk, age = t mod S.
+  latest = chunking.make_executor("latest", ChunkSpec(10, 8))
+  np.testing.assert_allclose(chunking.prediction_ages(latest, 6), [0, 1] * 3)
+  # Temporal ensemble, every step, m = 0, L = 3: from t = 2 on, an equal average of the
+  # predictions made 0, 1 and 2 steps ago: age 1. t = 0: 0; t = 1: (1 + 0) / 2 = 0.5.
+  te = chunking.make_executor("temporal_ensemble", ChunkSpec(3, 1), m=0.0)
+  np.testing.assert_allclose(chunking.prediction_ages(te, 5), [0, 0.5, 1, 1, 1], rtol=1e-6)

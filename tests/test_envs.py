@@ -365,3 +365,24 @@ def test_insert_domain_randomisation_reset_and_trace():
   # The per-episode model (geom size, pair friction) traces through the batched step.
   out = jax.eval_shape(jax.vmap(env.step), s, jnp.zeros((4, env.action_size)))
   chex.assert_shape(out.obs, (4, env.observation_size))
+
+
+def test_push_displaces_the_block_once():
+  # push_step = 1: during step 1 (the second step) the block moves by push_offset on the
+  # floor, whose length is push_distance; the other reset draws are those of the plain env.
+  env = envs.make("arm_insert", push_step=1, push_distance=0.05)
+  plain = envs.make("arm_insert")
+  key = jax.random.PRNGKey(3)
+  s = jax.jit(env.reset)(key)
+  np.testing.assert_allclose(np.linalg.norm(s.info["push_offset"]), 0.05, rtol=1e-5)
+  np.testing.assert_array_equal(s.obs, jax.jit(plain.reset)(key).obs)
+  hold = env._q_to_action(s.pipeline_state.qpos[:6], -1.0)  # pylint: disable=protected-access
+  step = jax.jit(env.step)
+  block = []
+  for _ in range(3):
+    s = step(s, hold)
+    block.append(np.asarray(s.obs[22:24]))  # block (x, y)
+  np.testing.assert_allclose(block[1] - block[0], s.info["push_offset"], atol=2e-3)
+  np.testing.assert_allclose(block[2], block[1], atol=2e-3)  # moved once, then at rest
+  with pytest.raises(ValueError, match="push_step"):
+    envs.make("arm_insert", push_step=-2)
