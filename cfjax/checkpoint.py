@@ -723,7 +723,9 @@ def restore_latest(manager: RunCheckpoints, target_pytree: Any, *,
   """Restores the newest checkpoint of a stage that reads back, falling back past corrupt ones.
 
   Mismatches (wrong env, sizes, geometry, shapes) are not skipped: they raise, since an older
-  step of the same run would not match either.
+  step of the same run would not match either. A step whose arrays do not read back is moved
+  to ``checkpoints/_quarantine`` (kept for inspection), so a later :func:`save` of that step
+  is not refused.
 
   Args:
     manager, target_pytree, expect: as :func:`restore`.
@@ -741,7 +743,11 @@ def restore_latest(manager: RunCheckpoints, target_pytree: Any, *,
     try:
       state, meta = restore(manager, step, target_pytree, expect=expect, stage=stage)
     except CheckpointCorruptError as e:
+      # Its meta reads but its arrays do not: out of the stage's tree with it, so that the
+      # resumed run can save this step again (a readable-looking folder would block it).
       logging.getLogger(__name__).warning("skipping %s", e)
+      _quarantine(manager, stage, step)
+      manager.orbax_manager(stage).reload()
       continue
     return step, state, meta
   return None

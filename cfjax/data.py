@@ -49,6 +49,7 @@ consecutive chunk windows (starts ``t - S`` and ``t``) for the supervised object
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import logging
 import math
@@ -289,6 +290,22 @@ def _json_default(value):
   raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
+# Largest magnitude a stored observation or action may have (HDF5 has no checksum of its own:
+# a file without the per-episode digest is at least bounded, so that a flipped exponent bit
+# is named here rather than ending as a NaN loss).
+MAX_ABS_VALUE = 1e4
+
+
+def _episode_digest(arrays: dict) -> str:
+  """SHA-256 over an episode's arrays (names, dtypes, shapes and bytes), in a fixed order."""
+  digest = hashlib.sha256()
+  for name in sorted(arrays):
+    value = np.ascontiguousarray(arrays[name])
+    digest.update(f"{name}:{value.dtype.str}:{value.shape};".encode())
+    digest.update(value.tobytes())
+  return digest.hexdigest()
+
+
 def save_demos(path, demos: DemoSet) -> None:
   """Writes ``demos`` to an HDF5 file at ``path`` (layout in the module docstring), atomically.
 
@@ -326,11 +343,13 @@ def save_demos(path, demos: DemoSet) -> None:
         g = data.create_group(f"demo_{i}")
         g.attrs["num_samples"] = n
         g.attrs["success"] = bool(demos.success[i])
-        g.create_dataset("obs", data=demos.obs[i, :n])
-        g.create_dataset("actions", data=demos.actions[i, :n])
-        g.create_dataset("instruction", data=demos.instruction[i])
+        arrays = {"obs": demos.obs[i, :n], "actions": demos.actions[i, :n],
+                  "instruction": demos.instruction[i]}
         if demos.final_obs is not None:
-          g.create_dataset("final_obs", data=demos.final_obs[i])
+          arrays["final_obs"] = demos.final_obs[i]
+        for name, value in arrays.items():
+          g.create_dataset(name, data=value)
+        g.attrs["sha256"] = _episode_digest(arrays)
     fd = os.open(tmp, os.O_RDONLY)
     try:
       os.fsync(fd)
@@ -462,6 +481,26 @@ def load_demos(path, *, env_name: Optional[str] = None, obs_size: Optional[int] 
         f"{type(e).__name__}: {e}") from e
 
 
+def _check_episode_values(path, g, obs, actions, instruction, final_obs) -> None:
+  """The episode's digest (files written since it was added) and value bounds (all files)."""
+  arrays = {"obs": obs, "actions": actions, "instruction": instruction}
+  if final_obs is not None:
+    arrays["final_obs"] = final_obs
+  if "sha256" in g.attrs:
+    stored = g.attrs["sha256"]
+    stored = stored.decode() if isinstance(stored, bytes) else str(stored)
+    if stored != _episode_digest(arrays):
+      raise DemoFormatError(
+          f"{path}: {g.name} does not match its sha256 digest: its data changed after it was "
+          "written (a damaged or edited file); regenerate or restore it")
+  for name in ("obs", "actions", "final_obs"):
+    value = arrays.get(name)
+    if value is not None and value.size and not np.max(np.abs(value)) <= MAX_ABS_VALUE:
+      raise DemoFormatError(
+          f"{path}: {g.name}/{name} holds {float(np.max(np.abs(value))):.3g}, beyond the "
+          f"±{MAX_ABS_VALUE:g} any cfjax env observes or takes (a damaged file?)")
+
+
 def _read_demos(path, f, *, env_name, obs_size, action_size) -> DemoSet:
   if "data" not in f or not isinstance(f["data"], h5py.Group):
     raise DemoFormatError(f"{path}: has no /data group; not a cfjax/robomimic demonstration file")
@@ -548,6 +587,7 @@ def _read_demos(path, f, *, env_name, obs_size, action_size) -> DemoSet:
           f"episodes {'lack' if this_final else 'have'} it (all episodes or none)")
     if has_final:
       final_obs[i] = _dataset(path, g, "final_obs", (d_obs,), "f")
+    _check_episode_values(path, g, o, a, ins, final_obs[i] if has_final else None)
     obs[i, :num] = o
     actions[i, :num] = a
     instruction[i] = ins

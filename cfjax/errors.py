@@ -12,3 +12,12 @@ class NonFiniteLossError(RuntimeError):
 
 class RunFolderError(ValueError):
   """The run folder does not fit the request (exists without --resume, missing for --resume)."""
+
+
+class RunConfigError(ValueError):
+  """A value of the run's configuration cannot be used (an unknown env, a missing demos file, a
+  flag that conflicts with the run being resumed)."""
+
+
+class RunLockedError(RuntimeError):
+  """Another live process holds the run folder."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import pathlib
 import sys
 import time
@@ -43,6 +44,33 @@ class RunLogger:
     if self._jsonl is not None:
       self._jsonl.close()
       self._tb.close()
+
+  def drop(self, stage: str, after_step: int = -1) -> int:
+    """Removes the metrics.jsonl records of ``stage`` with ``step > after_step`` (all of the
+    stage's records by default) and returns how many. A resumed stage calls it for the steps
+    it will log again, so a reader never sees two values for one (stage, step); TensorBoard
+    keeps its own event files (it shows the newest value of a step)."""
+    if self._jsonl is None:
+      return 0
+    self._jsonl.close()
+    path = self.run_dir / "metrics.jsonl"
+    kept, dropped = [], 0
+    for line in path.read_text(encoding="utf-8").splitlines():
+      try:
+        record = json.loads(line)
+      except json.JSONDecodeError:
+        dropped += 1  # a line torn by a kill
+        continue
+      if record.get("stage") == stage and int(record.get("step", 0)) > after_step:
+        dropped += 1
+      else:
+        kept.append(line)
+    if dropped:
+      tmp = path.with_suffix(".jsonl.tmp")
+      tmp.write_text("".join(line + "\n" for line in kept), encoding="utf-8")
+      os.replace(tmp, path)
+    self._jsonl = open(path, "a", encoding="utf-8")  # noqa: SIM115
+    return dropped
 
   def info(self, text: str) -> None:
     tqdm.tqdm.write(f"[{time.time() - self._start:7.1f}s] {text}", file=self._stream)

@@ -9,8 +9,11 @@ a resumed AWAC stage refills it from fresh rollouts of the restored policy.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import logging
 import math
+import os
 import pathlib
 import time
 from typing import Any
@@ -59,34 +62,120 @@ def _run_dir(config) -> pathlib.Path:
 _FOLDER_KEYS = ("out_given",)
 
 
-def prepare_run_dir(config) -> tuple[pathlib.Path, Any]:
-  """Creates or reopens the run folder; on --resume the stored config is the run's config."""
-  run_dir = _run_dir(config)
+def _resumed_config(config, run_dir: pathlib.Path, given) -> Any:
+  """The stored config of ``run_dir`` with the allowed flags of this call applied; refuses a
+  flag that conflicts with the stored run, naming it."""
   config_path = run_dir / "config.json"
-  if config.resume:
-    if not config_path.is_file():
-      raise errors.RunFolderError(
-          f"--resume: no run to resume in {run_dir} (no config.json); start it without --resume")
+  if not config_path.is_file():
+    raise errors.RunFolderError(
+        f"--resume: no run to resume in {run_dir} (no config.json); start it without --resume")
+  try:
     stored = ckpt.read_json(config_path)
+    if not isinstance(stored, dict):
+      raise ValueError("it does not hold a JSON object")
     for key in _FOLDER_KEYS:
       stored.pop(key, None)
     stored.update(resume=True, out=str(run_dir))
-    try:
-      resumed = train_lib.TrainConfig(**stored)
-    except (TypeError, ValueError) as e:
-      raise errors.RunFolderError(
-          f"--resume: {config_path} is not a valid run config: {e}") from None
-    return run_dir, resumed
+    resumed = train_lib.TrainConfig(**stored)
+  except (TypeError, ValueError, OSError) as e:
+    raise errors.RunFolderError(
+        f"--resume: {config_path} is not a valid run config ({e}); restore it or start a new "
+        "run in another --out") from None
+  wanted = config.to_dict()
+  changed = {k for k in frozenset(given or ()) - set(train_lib.RUN_LOCATION)
+             if wanted[k] != stored[k]}
+  conflicts = sorted(changed - set(train_lib.RESUME_MAY_CHANGE))
+  if conflicts:
+    listed = ", ".join(f"--{k.replace('_', '-')}={wanted[k]} (the run has {stored[k]!r})"
+                       for k in conflicts)
+    raise errors.RunConfigError(
+        f"--resume: {listed} conflict with the run in {run_dir}; drop them to resume it, or "
+        f"start a new run in another --out. Flags that may change on resume: "
+        + ", ".join("--" + k.replace("_", "-") for k in train_lib.RESUME_MAY_CHANGE))
+  if changed:
+    resumed = train_lib.TrainConfig(**{**resumed.to_dict(), **{k: wanted[k] for k in changed}})
+    if is_main_process():
+      ckpt.write_json_atomic(config_path, {**ckpt.read_json(config_path),
+                                           **{k: wanted[k] for k in changed}})
+  return resumed
+
+
+def check_startable(config) -> None:
+  """Refuses, before anything is written, a run that cannot start: an unknown env or a
+  ``--demos`` file that does not exist."""
+  import envs  # pylint: disable=import-outside-toplevel
+  if config.env not in envs.registered():
+    raise errors.RunConfigError(
+        f"--env={config.env!r} is not a registered env; choose one of "
+        f"{', '.join(envs.registered())}")
+  if config.demos and not pathlib.Path(config.demos).expanduser().is_file():
+    raise errors.RunConfigError(f"--demos={config.demos!r}: no such file")
+
+
+def _is_failed_start(run_dir: pathlib.Path) -> bool:
+  """A folder whose start stopped before it made demos or checkpoints: safe to start over."""
+  checkpoints = run_dir / "checkpoints"
+  has_checkpoint = checkpoints.is_dir() and any(checkpoints.glob("*/*"))
+  return not (run_dir / "demos.hdf5").exists() and not has_checkpoint
+
+
+def prepare_run_dir(config, given=None) -> tuple[pathlib.Path, Any]:
+  """Creates or reopens the run folder; on --resume the stored config is the run's config.
+
+  A new run is checked (:func:`check_startable`) before its folder is written, and a folder
+  left by a start that failed before any demos or checkpoint were saved is started over.
+  ``given``: see :func:`cfjax.train.train`.
+  """
+  run_dir = _run_dir(config)
+  if config.resume:
+    config = _resumed_config(config, run_dir, given)
+    check_startable(config)
+    return run_dir, config
+  check_startable(config)
   given_out = config.out
   config = train_lib.TrainConfig(**{**config.to_dict(), "out": str(run_dir)})
   if not is_main_process():  # process 0 checks and writes the folder
     return run_dir, config
-  if config_path.exists():
+  config_path = run_dir / "config.json"
+  if config_path.exists() and not _is_failed_start(run_dir):
     raise errors.RunFolderError(
         f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
-  run_dir.mkdir(parents=True, exist_ok=True)
-  ckpt.write_json_atomic(config_path, {**config.to_dict(), "out_given": given_out})
+  try:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ckpt.write_json_atomic(config_path, {**config.to_dict(), "out_given": given_out})
+  except OSError as e:
+    raise errors.RunFolderError(
+        f"cannot write the run folder {run_dir} (--out={given_out or default_out(config)!r}): "
+        f"{e.strerror or e}") from None
   return run_dir, config
+
+
+@contextlib.contextmanager
+def run_lock(run_dir: pathlib.Path):
+  """Holds an exclusive lock on ``run_dir/.lock`` for the run's life (``fcntl.flock``: the
+  kernel drops it when the holder dies, so a stale lock never blocks a resume). A second run
+  on the same folder stops at once, naming the holder's PID."""
+  if not is_main_process():
+    yield
+    return
+  path = run_dir / ".lock"
+  handle = open(path, "a+", encoding="utf-8")  # noqa: SIM115  (held for the run's life)
+  try:
+    try:
+      fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      handle.seek(0)
+      holder = handle.read().strip() or "unknown"
+      raise errors.RunLockedError(
+          f"{run_dir} is in use by another run (PID {holder}); wait for it to finish or stop "
+          "it, then --resume") from None
+    handle.seek(0)
+    handle.truncate()
+    handle.write(str(os.getpid()))
+    handle.flush()
+    yield
+  finally:
+    handle.close()  # releases the lock
 
 
 def record_provenance(run_dir: pathlib.Path, resumed: bool) -> dict:
@@ -172,16 +261,18 @@ def _resume_stage(manager, stage: str, state, expect: dict, log: RunLogger):
     ``(state, step, finished)``: ``step`` 0 and ``state`` unchanged when nothing was saved;
     ``finished`` when the stage's final checkpoint exists (the stage is skipped).
   """
-  final = ckpt.latest(manager, f"{stage}_final")
-  if final is not None:
-    state, _ = ckpt.restore(manager, final[0], state, expect=expect, stage=f"{stage}_final")
+  final = ckpt.restore_latest(manager, state, expect=expect, stage=f"{stage}_final")
+  if final is not None:  # (an unreadable final is set aside; the stage's own ones follow)
     log.info(f"{stage}: finished earlier (step {final[0]}); using {stage}_final")
-    return state, final[0], True
+    return final[1], final[0], True
   found = ckpt.restore_latest(manager, state, expect=expect, stage=stage)
   if found is None:
+    log.drop(stage)  # rows of a start killed before its first checkpoint
     return state, 0, False
   step, state, _ = found
-  log.info(f"{stage}: resumed from step {step}")
+  dropped = log.drop(stage, after_step=step)
+  log.info(f"{stage}: resumed from step {step}"
+           + (f" (dropped {dropped} metrics.jsonl rows logged after it)" if dropped else ""))
   return state, step, False
 
 
@@ -311,13 +402,18 @@ def run_awac(config, env, policy, critics, params, demos, manager, log: RunLogge
   return state.params
 
 
-def run(config) -> dict:
-  """The whole pipeline (see :mod:`cfjax.train`)."""
-  import envs  # pylint: disable=import-outside-toplevel
+def run(config, given=None) -> dict:
+  """The whole pipeline (see :mod:`cfjax.train`); ``given`` as in :func:`cfjax.train.train`."""
 
   if config.distributed:
     distributed.initialize_distributed()
-  run_dir, config = prepare_run_dir(config)
+  run_dir, config = prepare_run_dir(config, given)
+  with run_lock(run_dir):
+    return _run_locked(config, run_dir)
+
+
+def _run_locked(config, run_dir: pathlib.Path) -> dict:
+  import envs  # pylint: disable=import-outside-toplevel
   mesh = make_run_mesh(config)
   started = time.time()
   origin = record_provenance(run_dir, config.resume)
@@ -336,11 +432,13 @@ def run(config) -> dict:
       log.info("evaluating the BC policy")
       bc_eval = evaluation.evaluate(env, policy, bc_params,
                                     executors={"chunkflow": executors["chunkflow"]}, **eval_kw)
+      log.drop("eval_bc")  # one evaluation record per run, the newest
       log.scalars("eval_bc", 0, flat_eval_record(bc_eval), line_keys=("chunkflow/success",))
       params = run_awac(config, env, policy, critics, bc_params, demos, manager, log, mesh)
       log.info("evaluating the final policy with every executor")
       final_eval = evaluation.evaluate(env, policy, params, executors=executors,
                                        return_trajectories=True, measure_arl=True, **eval_kw)
+      log.drop("eval")
       log.scalars("eval", 0, flat_eval_record(final_eval),
                   line_keys=[f"{name}/success" for name in final_eval.table])
     elapsed = time.time() - started

@@ -76,11 +76,17 @@ def plot_trace(trajectories: dict, path: pathlib.Path, control_hz: float, joint:
 _BLEND_SOURCE = {"raw": "raw chunk (the paper's equation)", "plan": "plan"}
 
 
+# Row entries report.md leaves out: counts, the return (the sparse reward: equal to success)
+# and final/success (the latched success again).
+_NOT_SHOWN = ("mean_return", "final/success", "num_episodes")
+
+
 def _rows(final_eval, bc_eval, field: str) -> dict:
   """``{report row: {metric: value}}`` of one EvalResult field (table, ci95, ...)."""
   rows = {("none (O=0)" if k == "none" else k): v for k, v in getattr(final_eval, field).items()}
   rows.update({f"BC only, {k}": v for k, v in getattr(bc_eval, field).items()})
-  return rows
+  return {row: {k: v for k, v in metrics.items() if k not in _NOT_SHOWN}
+          for row, metrics in rows.items()}
 
 
 def write_report(run_dir: pathlib.Path, config, env, final_eval, bc_eval, elapsed_s: float,
@@ -98,7 +104,7 @@ def write_report(run_dir: pathlib.Path, config, env, final_eval, bc_eval, elapse
     plot_psd(trajectories, run_dir / "psd.png", control_hz)
     plot_trace(trajectories, run_dir / "trace.png", control_hz)
   rows, ci95 = _rows(final_eval, bc_eval, "table"), _rows(final_eval, bc_eval, "ci95")
-  episodes = sorted({int(row.get("num_episodes", 0)) for row in rows.values()})
+  episodes = sorted({int(row.get("num_episodes", 0)) for row in final_eval.table.values()})
   record = provenance or {"device": machine_description()}
   lines = [
       f"# cfjax run: {config.env}, preset {config.preset}, seed {config.seed}",

@@ -136,6 +136,23 @@ def _check_int(name, value, minimum):
   return int(value)
 
 
+def raw_key(key, name: str = "key", batched: bool = False) -> jax.Array:
+  """A PRNG key as the raw ``uint32 [2]`` array the envs take (``[B, 2]`` when ``batched``):
+  typed keys (``jax.random.key``) are unwrapped; anything else is refused naming ``name``."""
+  key = key if isinstance(key, jax.Array) else jnp.asarray(key)
+  if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+    key = jax.random.key_data(key)
+  rank = 2 if batched else 1
+  shape = tuple(key.shape)
+  if len(shape) != rank or shape[-1] != 2 or key.dtype != jnp.uint32:
+    raise ValueError(f"{name} must be a PRNG key{'s' if batched else ''} (jax.random.key or "
+                     f"PRNGKey; raw uint32 [{'B, ' if batched else ''}2]), got "
+                     f"{key.dtype}{list(shape)}")
+  if batched and shape[0] == 0:
+    raise ValueError(f"{name} must hold at least one key, got shape {shape}")
+  return key
+
+
 class RolloutFn:
   """Jitted batched rollout with static structure bound (build with :func:`make_rollout`).
 
@@ -157,6 +174,11 @@ class RolloutFn:
     self.executor = executor
     self.horizon = _check_int("horizon", horizon, 1)
     self.history_len = _check_int("history_len", history_len, 0)
+    policy_p = getattr(getattr(policy, "config", None), "p", None)
+    if policy_p is not None and policy_p != self.history_len:
+      raise ValueError(f"history_len={self.history_len} differs from the policy's history "
+                       f"length p={policy_p} (its NetworkConfig.p); pass history_len={policy_p} "
+                       "or leave it out")
     self.deterministic = bool(deterministic)
     noise_scale = float(noise_scale)
     if not noise_scale >= 0:
@@ -182,6 +204,9 @@ class RolloutFn:
   # ------------------------------------------------------------------ public
 
   def __call__(self, params, key, num_envs=None, *, reset_keys=None) -> Trajectory:
+    key = raw_key(key, "key")
+    if reset_keys is not None:
+      reset_keys = raw_key(reset_keys, "reset_keys", batched=True)
     if reset_keys is None:
       if num_envs is None:
         raise ValueError("pass num_envs or reset_keys")

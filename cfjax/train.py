@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 from typing import Any, Sequence
 
@@ -36,6 +37,7 @@ from cfjax import bc as bc_lib
 from cfjax import chunking
 from cfjax import checkpoint as ckpt
 from cfjax import data as data_lib
+from cfjax import errors
 from cfjax.errors import NonFiniteLossError, RunFolderError  # noqa: F401  (re-exported)
 from cfjax import history as history_lib
 from cfjax import losses
@@ -199,7 +201,51 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+# Allowed range of every float flag: (low, high, low_open, high_open); None = unbounded.
+FLOAT_RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
+    "lambda_tv": (0, None, False, False), "lambda_d2": (0, None, False, False),
+    "lambda_b": (0, None, False, False), "lambda_prior": (0, None, False, False),
+    "hist_drop": (0, 1, False, False), "hist_noise": (0, None, False, False),
+    "alpha_max": (0, 1, False, False), "log_std_min": (None, None, False, False),
+    "demo_action_noise": (0, None, False, False), "bc_lr": (0, None, True, False),
+    "ema_decay": (0, 1, False, True), "actor_lr": (0, None, True, False),
+    "critic_lr": (0, None, True, False), "gamma": (0, 1, False, False),
+    "expectile": (0, 1, True, True), "temperature": (0, None, True, False),
+    "w_max": (1, None, False, False), "beta_kl": (0, None, False, False),
+    "lambda_h": (0, None, False, False), "demo_fraction": (0, 1, False, False),
+    "awac_log_std_floor": (None, None, False, False), "awac_noise_scale": (0, None, False, False),
+    "ema_alpha": (0, 1, True, False), "te_m": (0, None, False, False),
+}
+
+
+def _range_text(low, high, low_open, high_open) -> str:
+  if low is None and high is None:
+    return "a finite number"
+  if high is None:
+    return f"a finite number {'>' if low_open else '>='} {low}"
+  return (f"a finite number in {'(' if low_open else '['}{low}, {high}"
+          f"{')' if high_open else ']'}")
+
+
+def _check_floats(c: TrainConfig) -> None:
+  """Every float flag is finite and inside its :data:`FLOAT_RANGES` range (at parse time, so a
+  NaN never reaches a later stage)."""
+  for field in dataclasses.fields(c):
+    if field.type not in ("float", float):
+      continue
+    value = getattr(c, field.name)
+    low, high, low_open, high_open = FLOAT_RANGES[field.name]
+    ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
+          and math.isfinite(value)
+          and (low is None or (value > low if low_open else value >= low))
+          and (high is None or (value < high if high_open else value <= high)))
+    if not ok:
+      raise ValueError(f"--{field.name.replace('_', '-')} must be "
+                       f"{_range_text(low, high, low_open, high_open)}, got {value!r}")
+
+
 def _validate(c: TrainConfig) -> None:
+  _check_floats(c)
   if c.preset not in PRESETS:
     raise ValueError(f"--preset must be one of {PRESETS_ORDER}, got {c.preset!r}")
   try:
@@ -226,13 +272,6 @@ def _validate(c: TrainConfig) -> None:
   if c.awac_likelihood_positions not in awac_lib.LIKELIHOOD_POSITIONS:
     raise ValueError(f"--awac-likelihood-positions must be one of "
                      f"{awac_lib.LIKELIHOOD_POSITIONS}, got {c.awac_likelihood_positions!r}")
-  if not c.awac_noise_scale >= 0:
-    raise ValueError(f"--awac-noise-scale must be >= 0, got {c.awac_noise_scale!r}")
-  if not c.demo_action_noise >= 0:
-    raise ValueError(f"--demo-action-noise must be >= 0, got {c.demo_action_noise!r}")
-  for name in ("bc_lr", "actor_lr", "critic_lr"):
-    if not getattr(c, name) > 0:
-      raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(c, name)!r}")
   if isinstance(c.devices, bool) or not isinstance(c.devices, int) or c.devices < 0:
     raise ValueError(f"--devices must be an int >= 0 (0 = all), got {c.devices!r}")
   if c.devices > 1:
@@ -375,28 +414,39 @@ def build_parser() -> argparse.ArgumentParser:
   return parser
 
 
-def config_from_args(argv: Sequence[str] | None = None) -> TrainConfig:
-  """Defaults <- preset <- the flags given on the command line."""
+def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, frozenset[str]]:
+  """``(config, given)``: defaults <- preset <- the flags given on the command line, and the
+  names of the fields given there (``--resume`` checks them against the stored run)."""
   parser = build_parser()
   args = parser.parse_args(argv)
-  given = {f.name for f in dataclasses.fields(TrainConfig)
-           if any(a == _flag(f.name) or a.startswith(_flag(f.name) + "=")
-                  for a in (argv if argv is not None else sys.argv[1:]))}
+  given = frozenset(f.name for f in dataclasses.fields(TrainConfig)
+                    if any(a == _flag(f.name) or a.startswith(_flag(f.name) + "=")
+                           for a in (argv if argv is not None else sys.argv[1:])))
   values = dict(PRESETS[args.preset])
   values.update({k: v for k, v in vars(args).items() if k in given or k not in values})
   try:
-    return TrainConfig(**values)
+    return TrainConfig(**values), given
   except ValueError as e:
     parser.error(str(e))
     raise  # unreachable
 
 
+def config_from_args(argv: Sequence[str] | None = None) -> TrainConfig:
+  """Defaults <- preset <- the flags given on the command line."""
+  return parse_args(argv)[0]
+
+
+# What ``main`` reports as one ``error:`` line (exit 2) instead of a traceback.
+USER_ERRORS = (NonFiniteLossError, RunFolderError, errors.RunConfigError, errors.RunLockedError,
+               ckpt.CheckpointMismatchError, ckpt.CheckpointCorruptError,
+               data_lib.DemoFormatError)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-  config = config_from_args(argv)
+  config, given = parse_args(argv)
   try:
-    result = train(config)
-  except (NonFiniteLossError, ckpt.CheckpointMismatchError, ckpt.CheckpointCorruptError,
-          data_lib.DemoFormatError, RunFolderError) as e:
+    result = train(config, given=given)
+  except USER_ERRORS as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   print(f"report: {result['report']}")
@@ -407,11 +457,24 @@ def main(argv: Sequence[str] | None = None) -> int:
 # The run.
 
 
-def train(config: TrainConfig) -> dict:
-  """Runs the whole pipeline; returns ``{"run_dir", "report", "results", ...}``."""
+def train(config: TrainConfig, given: frozenset[str] | None = None) -> dict:
+  """Runs the whole pipeline; returns ``{"run_dir", "report", "results", ...}``.
+
+  ``given``: the fields set explicitly (the CLI's flags); with ``--resume`` each must equal the
+  stored run's value unless it is one of :data:`RESUME_MAY_CHANGE` (then the new value is used
+  and stored). None (the Python API's default): the stored config is used as it is.
+  """
   # Imported here so `--help` and config errors answer without building MJX models.
   from cfjax import pipeline  # pylint: disable=import-outside-toplevel
-  return pipeline.run(config)
+  return pipeline.run(config, given=given)
+
+
+# Flags that may change on --resume (what is evaluated and how it is logged or run, not what is
+# trained); the new values are stored in config.json and the change in provenance.json.
+RESUME_MAY_CHANGE = ("eval_envs", "eval_executors", "ema_alpha", "te_m", "log_every",
+                     "ckpt_every", "keep", "rollout_loop", "devices", "distributed")
+# Flags that locate or start the run rather than configure it.
+RUN_LOCATION = ("out", "resume")
 
 
 if __name__ == "__main__":

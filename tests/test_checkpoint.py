@@ -357,6 +357,15 @@ def test_corrupt_files_raise_corrupt_error_naming_path(tmp_path, state):
   step, restored, found = ck.restore_latest(run, state, expect=ck.expect_from(meta))
   assert step == 1 and found["step"] == 1
   _assert_trees_equal(restored, _state(seed=1))
+  # The run resumed from step 1 saves step 3 again: the garbled step 3 was moved aside (it
+  # used to be refused as "already has a good checkpoint at step 3", on every resume).
+  assert ck.good_steps(run, "bc") == [1]
+  assert any(p.name.startswith("bc-3-") for p in (tmp_path / "checkpoints" / "_quarantine")
+             .iterdir())
+  ck.save(run, 3, stage="bc", state_pytree=_state(seed=5), meta=meta)
+  step, restored, _ = ck.restore_latest(run, state, expect=ck.expect_from(meta))
+  assert step == 3
+  _assert_trees_equal(restored, _state(seed=5))
   ck.close(run)
 
 

@@ -340,6 +340,16 @@ CORRUPTIONS = {
     "final_obs_some": (_del("data/demo_1/final_obs"),
                        r"/data/demo_1 lacks final_obs, but the earlier episodes have it"),
     "missing_demo": (_del("data/demo_2"), r"has 2 demo_<i> groups, but num_demos=3"),
+    # Finite values that are wrong: a changed entry breaks the episode's digest; without a
+    # digest (a file from before it), an absurd magnitude is still refused.
+    "edited_value": (lambda p: _edit(p, lambda f: f["data/demo_1/actions"].__setitem__(
+        (0, 0), 1e30)), r"/data/demo_1 does not match its sha256 digest"),
+    "small_edit": (lambda p: _edit(p, lambda f: f["data/demo_0/obs"].__setitem__(
+        (1, 1), f["data/demo_0/obs"][1, 1] + 1e-3)), r"/data/demo_0 does not match its sha256"),
+    "absurd_without_digest": (lambda p: _edit(p, lambda f: (
+        f["data/demo_1"].attrs.__delitem__("sha256"),
+        f["data/demo_1/actions"].__setitem__((0, 0), 1e30))),
+        r"/data/demo_1/actions holds 1e\+30, beyond the ±10000"),
 }
 
 

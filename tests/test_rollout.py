@@ -365,6 +365,30 @@ def test_rejects_bad_arguments(env, reset_keys):
     fn(PARAMS, jax.random.PRNGKey(0), reset_keys=reset_keys)
 
 
+def test_keys_typed_or_raw_and_empty_batches(env, reset_keys):
+  # Typed keys (jax.random.key) give the same trajectory as the raw uint32 keys they wrap.
+  fn = rollouts.make_rollout(env, ToyPolicy(5), chunking.make_executor("blend", SPEC_D0),
+                             horizon=T, history_len=3)
+  raw = fn(PARAMS, jax.random.PRNGKey(0), reset_keys=reset_keys)
+  typed = fn(PARAMS, jax.random.wrap_key_data(jax.random.PRNGKey(0)),
+             reset_keys=jax.random.wrap_key_data(reset_keys))
+  np.testing.assert_array_equal(typed.actions, raw.actions)
+  np.testing.assert_array_equal(fn(PARAMS, jax.random.key(3), 2).actions.shape, (2, T, A))
+  with pytest.raises(ValueError, match="reset_keys must hold at least one key"):
+    fn(PARAMS, jax.random.PRNGKey(0), reset_keys=reset_keys[:0])
+  with pytest.raises(ValueError, match="key must be a PRNG key"):
+    fn(PARAMS, jnp.zeros(3), 2)
+
+
+def test_history_len_must_match_the_policy(env):
+  from cfjax import networks  # pylint: disable=import-outside-toplevel
+  policy = networks.make_policy(networks.NetworkConfig(L=5, p=2, hidden_sizes=(8,)), 3, A, 2)
+  with pytest.raises(ValueError, match=r"history_len=4 differs from the policy's history "
+                                       r"length p=2"):
+    rollouts.make_rollout(env, policy, chunking.make_executor("blend", SPEC_D0), horizon=T,
+                          history_len=4)
+
+
 def test_arm_reach_rollout_is_finite():
   envs = pytest.importorskip("envs")
   if not hasattr(envs, "make"):
