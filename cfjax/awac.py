@@ -69,7 +69,7 @@ class AWACConfig:
       committed itself. With O > 0 most executed actions come from the positions j >= S of
       earlier chunks (at O = 8, S = 2 the blend weights the new chunk 0 and 1/7), so
       ``"committed"`` leaves the positions that drive execution with no likelihood term (only
-      the KL holds them) and AWAC drifted arm_insert from 76% to 27% (docs/design.md §8).
+      the KL holds them): measured in docs/design.md §8.
     loss: the AWAC coefficients (τ, w_max, λs, β, λ_H, τ_e, γ).
   """
 

@@ -44,8 +44,7 @@ LAMBDA_PRIOR = 2e-4
 # (pulling a log-std towards 0 would pull the std towards 1), and so are embedding tables: a
 # token embedding only gets gradient when its token matters, so under Adam the prior's constant
 # sign gradient dominates it and drives it to 0 at the learning rate. On arm_insert that erased
-# the instruction (the colour word): with embeddings in the prior, 15-31% of BC episodes
-# carried the block to the wrong fixture.
+# the instruction (the colour word; measured in docs/design.md §8).
 WEIGHT_LEAF_NAMES = ("kernel",)
 
 BC_KINDS = ("nll", "mse")

@@ -71,13 +71,13 @@ class TrainConfig:
   overlap: int = _help("O, overlap of consecutive chunks (0 <= O < L)", default=8)
   delay: int = _help("d, inference delay in control steps (0 <= d <= min(L-O, O))", default=0)
   history_len: int = _help(
-      "p, executed-action history length (the paper's is 4; on arm_insert BC conditioned on "
-      "it copies its own past actions: 59%% success at p=4 against 76%% at p=0, same demos "
-      "and seed; docs/design.md §8)", default=0)
+      "p, executed-action history length (the paper's is 4; a BC policy conditioned on its "
+      "own executed actions can copy them: measurements in README and docs/design.md §8)",
+      default=0)
   blend_against: str = _help(
       "blend the new chunk against the previous 'raw' chunk (the paper's equation) or the "
-      "previous 'plan' (which averages every chunk's prediction of a step: 76%% success "
-      "against 49%% raw on arm_insert at p=0; docs/design.md §8)", default="plan")
+      "previous 'plan' (which averages every chunk's prediction of a step; measurements in "
+      "README and docs/design.md §8)", default="plan")
   # Supervised objective.
   bc_loss: str = _help("BC likelihood: nll (Gaussian) or mse (on the mean)", default="nll")
   lambda_tv: float = _help("λ_TV, TV-L1 weight inside a chunk", default=losses.LAMBDA_TV)
@@ -137,8 +137,8 @@ class TrainConfig:
   awac_likelihood_positions: str = _help(
       "chunk positions of AWAC's weighted log π(ã | s): 'chunk' = all L, each against the "
       "action executed at that time; 'committed' = the S the chunk committed itself (with "
-      "O = 8 nothing then holds the positions execution mostly uses, and AWAC took arm_insert "
-      "from 76%% to 27%%)", default="chunk")
+      "O = 8 nothing then holds the positions execution mostly uses; docs/design.md §8)",
+      default="chunk")
   replay_episodes: int = _help("online replay capacity in episodes", default=1024)
   num_envs: int = _help("parallel envs of each AWAC rollout", default=64)
   awac_noise_scale: float = _help(

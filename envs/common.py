@@ -295,9 +295,9 @@ def make_ik(mx, idx: ArmIndex, iterations: int = 6, damping: float = 1e-2,
   ``J_p[:, j] = axis_j x (p - anchor_j)``, ``J_r[:, j] = axis_j``: what ``mj_jacSite``
   computes for hinge joints in a serial chain (tested against it).
 
-  Why not ``jax.jacfwd`` through ``mjx.kinematics``: same Jacobian, but it compiles ~2.5x
-  slower on XLA:CPU (29 s vs 11 s for a batched Jacobian on the shared 2-core CPU), a cost
-  every expert-using test and demo script would pay; at run time both are ~0.5 ms / 8 envs.
+  Why not ``jax.jacfwd`` through ``mjx.kinematics``: same Jacobian, but it compiled much
+  slower on XLA:CPU (docs/envs.md), a cost every expert-using test and demo script would pay;
+  at run time both cost about the same.
 
   ``mx`` is the MJX model of the arm alone (``arm.xml``; the tasks keep the arm's joints first
   and its base at the origin, so these kinematics are theirs, and the IK never traces the

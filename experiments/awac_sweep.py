@@ -7,7 +7,7 @@ with the run's ChunkFlow executor on the run's held-out resets, beside the BC po
 This is how the AWAC recipe's choices (likelihood positions, KL weight, rollout noise, ...)
 were measured:
 
-  python experiments/awac_sweep.py --run runs/arm_insert-cpu-s0 \\
+  python -m experiments.awac_sweep --run runs/arm_insert-cpu-s0 \\
       --variant "committed:awac-likelihood-positions=committed" \\
       --variant "chunk:awac-likelihood-positions=chunk" --variant "beta1:beta-kl=1.0"
 
@@ -28,12 +28,11 @@ import sys
 import tempfile
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import cfjax  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402
 
-from bc_sweep import parse_variant  # noqa: E402
+from experiments.bc_sweep import parse_variant  # noqa: E402
 from cfjax import checkpoint as ckpt  # noqa: E402
 from cfjax import evaluation, pipeline, train  # noqa: E402
 from cfjax.logging_utils import RunLogger  # noqa: E402

@@ -7,7 +7,7 @@ demonstrations and evaluated with ChunkFlow's executor on the same held-out rese
 how the training recipe's choices (normalisation, network size, history, log-std floor, ...)
 were measured; the same script runs the ablations over O, L, p and the λs.
 
-  python experiments/bc_sweep.py --env arm_insert --seeds 0,1 --base "num-demos=256" \\
+  python -m experiments.bc_sweep --env arm_insert --seeds 0,1 --base "num-demos=256" \\
       --variant "base:" --variant "p0:history-len=0" --variant "dart:demo-action-noise=0.03"
 
 Variant syntax: ``name:flag=value flag=value`` (flags without the leading ``--`` work too).
@@ -25,7 +25,6 @@ import shlex
 import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import cfjax  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402

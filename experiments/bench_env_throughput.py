@@ -1,6 +1,6 @@
 """Env throughput: batched MJX env steps/s beside single-thread C MuJoCo, with compile times.
 
-  python experiments/bench_env_throughput.py [--envs arm_reach,arm_insert]
+  python -m experiments.bench_env_throughput [--envs arm_reach,arm_insert]
       [--batch-sizes 1,256,1024,4096] [--steps 20] [--repeats 2] [--mujoco-steps 300]
       [--actions random|zero] [--out bench.json]
 

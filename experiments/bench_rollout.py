@@ -15,8 +15,8 @@ For each batch size B it measures, in one run on one machine:
 Prints a Markdown table and writes JSON naming the machine. Usable unchanged on a GPU
 (``--batch-sizes 1,1024,4096,16384,65536``).
 
-  python experiments/bench_rollout.py                       # CPU defaults: B = 1, 1024, 4096
-  python experiments/bench_rollout.py --loops flat,unrolled --horizon 20 --batch-sizes 256
+  python -m experiments.bench_rollout                       # CPU defaults: B = 1, 1024, 4096
+  python -m experiments.bench_rollout --loops flat,unrolled --horizon 20 --batch-sizes 256
 """
 
 from __future__ import annotations
@@ -25,10 +25,8 @@ import argparse
 import json
 import os
 import platform
-import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import cfjax  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402

@@ -24,8 +24,8 @@ On CPU, ``--host-devices N`` makes XLA expose N host devices; they share the sam
 CPU "scaling" measures the partitioning overhead, not a speed-up. Prints a Markdown table and
 writes JSON naming the machine.
 
-  python experiments/bench_scaling.py --host-devices 8          # CPU: overhead of 1..8 devices
-  python experiments/bench_scaling.py --batch-per-device 4096 --bc-batch-per-device 1024  # GPUs
+  python -m experiments.bench_scaling --host-devices 8          # CPU: overhead of 1..8 devices
+  python -m experiments.bench_scaling --batch-per-device 4096 --bc-batch-per-device 1024  # GPUs
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ Restores ``bc_final`` or ``awac_final`` of a ``python -m cfjax.train`` run folde
 ``config.json`` and ``demos.hdf5`` rebuild the network and its normalisers) and evaluates the
 named executors on the run's held-out resets, side by side:
 
-  python experiments/eval_checkpoint.py --run runs/arm_insert-cpu-s0 --stage bc_final \\
+  python -m experiments.eval_checkpoint --run runs/arm_insert-cpu-s0 --stage bc_final \\
       --executors "blend_raw:blend against=raw" "blend_plan:blend against=plan" \\
       "latest:latest" "blend_O4:blend O=4"
 
@@ -17,10 +17,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import cfjax  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402

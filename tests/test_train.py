@@ -325,3 +325,52 @@ def test_help_documents_every_flag(capsys):
                "--bc-steps", "--awac-iters", "--preset", "--resume", "--out"):
     assert flag in text, flag
   assert "default:" in text
+
+
+def test_sigkilled_run_resumes_to_the_same_metrics(smoke_run, tmp_path):
+  # The real CLI killed with SIGKILL at random moments (seeded), once while BC runs and once
+  # during AWAC or the evaluations, then resumed each time with --resume: it finishes with
+  # the uninterrupted run's metrics. (The smoke preset's single AWAC iteration is checkpointed
+  # only when it ends, so a kill inside it re-runs it from the BC policy with the same keys;
+  # with several iterations the online replay of the finished ones is lost on resume and the
+  # rest of the stage differs: docs/design.md §8.)
+  import random  # pylint: disable=import-outside-toplevel
+  import threading  # pylint: disable=import-outside-toplevel
+  out = tmp_path / "killed"
+  env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+             PYTHONUNBUFFERED="1",
+             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
+             PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+  demos = pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5"
+  argv = [sys.executable, "-m", "cfjax.train", *SMOKE, f"--out={out}", f"--demos={demos}"]
+  rng = random.Random(11)
+  kills = []
+  for marker in ("bc step", "awac"):  # kill a random moment after this text appears
+    cmd = argv + (["--resume"] if (out / "config.json").is_file() else [])
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    for line in proc.stdout:
+      if marker in line:
+        break
+    # Keep draining its output so that it never blocks on a full pipe before the kill.
+    threading.Thread(target=proc.stdout.read, daemon=True).start()
+    delay = rng.uniform(0.0, 4.0)
+    try:
+      proc.wait(timeout=delay)
+    except subprocess.TimeoutExpired:
+      proc.kill()  # SIGKILL
+    proc.wait()
+    kills.append((marker, delay, proc.returncode))
+  done = subprocess.run(argv + ["--resume"], cwd=tmp_path, env=env, capture_output=True,
+                        text=True, timeout=900, check=False)
+  assert done.returncode == 0, (kills, done.stdout[-2000:], done.stderr[-2000:])
+  results = json.loads((out / "results.json").read_text())
+  for stage, key in (("bc_results", "bc"), ("results", "final")):
+    for name, row in smoke_run[stage].items():
+      for metric, value in row.items():
+        if metric != "arl":
+          assert results[key][name][metric] == pytest.approx(value, rel=1e-6, abs=1e-9,
+                                                             nan_ok=True), (kills, stage, metric)
+  records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+  bc_steps = [r["step"] for r in records if r["stage"] == "bc"]
+  assert bc_steps == sorted(set(bc_steps)), (kills, bc_steps)  # no (stage, step) twice
