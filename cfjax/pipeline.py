@@ -230,7 +230,7 @@ def generate(config, env, key) -> data_lib.DemoSet:
   import envs  # pylint: disable=import-outside-toplevel
   if config.demo_action_noise > 0:
     env = envs.make(config.env, action_noise=config.demo_action_noise)
-  loop = "host" if config.rollout_loop == "host" else "scan"
+  loop = "host" if train_lib.rollout_loop(config) == "host" else "scan"
   return data_lib.generate_demos(env, key, config.num_demos, batch_size=config.demo_batch,
                                  env_name=config.env, loop=loop,
                                  attrs={"action_noise": config.demo_action_noise})
@@ -370,7 +370,7 @@ def run_awac(config, env, policy, critics, params, demos, manager, log: RunLogge
   executor = train_lib.executors(config)["chunkflow"]
   collect = rollouts.make_rollout(env, policy, executor, horizon=env.horizon,
                                   history_len=config.history_len, deterministic=False,
-                                  record_obs=True, loop=config.rollout_loop,
+                                  record_obs=True, loop=train_lib.rollout_loop(config),
                                   noise_scale=config.awac_noise_scale)
   demo_eps = _on_mesh(awac_lib.episodes_from_demos(demos), mesh)
   replay = None
@@ -420,6 +420,7 @@ def _run_locked(config, run_dir: pathlib.Path) -> dict:
   with RunLogger(run_dir, write_files=is_main_process()) as log:
     log.info(f"run folder {run_dir} ({'resumed' if config.resume else 'new'}); "
              f"devices {jax.devices()}; mesh {'none' if mesh is None else mesh.shape}; "
+             f"rollout loop {train_lib.rollout_loop(config)}; "
              f"git {origin['git']['commit']}{' (dirty)' if origin['git']['dirty'] else ''}")
     env = envs.make(config.env)
     demos = demonstrations(config, env, run_dir, log)
@@ -427,7 +428,7 @@ def _run_locked(config, run_dir: pathlib.Path) -> dict:
     with ckpt.open_run_checkpoints(run_dir, max_to_keep=config.keep) as manager:
       bc_params = run_bc(config, env, policy, demos, manager, log, mesh)
       eval_kw = dict(num_envs=config.eval_envs, seed=config.seed + train_lib.EVAL_SEED_OFFSET,
-                     horizon=env.horizon, loop=config.rollout_loop, mesh=mesh)
+                     horizon=env.horizon, loop=train_lib.rollout_loop(config), mesh=mesh)
       executors = train_lib.executors(config)
       log.info("evaluating the BC policy")
       bc_eval = evaluation.evaluate(env, policy, bc_params,

@@ -47,7 +47,7 @@ EVAL_SEED_OFFSET = 1_000_003
 PRESETS_ORDER = ("smoke", "cpu", "gpu")
 # Batches split over the data mesh (--devices).
 MESH_BATCHES = ("bc_batch", "awac_batch", "num_envs", "eval_envs")
-ROLLOUT_LOOPS = ("flat", "unrolled", "nested", "host")
+ROLLOUT_LOOPS = ("auto", "flat", "unrolled", "nested", "host")
 EVAL_EXECUTORS = ("chunkflow", "none", "latest", "temporal_ensemble", "temporal_ensemble_stride",
                   "ema", "blend_ema")
 DEFAULT_EVAL_EXECUTORS = EVAL_EXECUTORS[:6]  # blend_ema on request (one more evaluation)
@@ -146,9 +146,10 @@ class TrainConfig:
       "policy's std is wide where the demos vary, e.g. the gripper's timing, and sampling it "
       "at full width wrecks most episodes)", default=0.3)
   rollout_loop: str = _help(
-      "rollout loop of demos, AWAC and evaluation (cfjax.rollouts): host compiles the env step "
-      "once for all of them (the expert, the AWAC rollouts and every executor), flat compiles "
-      "one program each", default="host")
+      "rollout loop of demos, AWAC and evaluation (cfjax.rollouts): 'auto' = 'host' on a CPU "
+      "backend (a Python loop over one compiled env step, shared by the expert, the AWAC "
+      "rollouts and every executor: the least compile time) and 'flat' on GPU/TPU (one "
+      "compiled scan per rollout: no host round trip per step); or name one", default="auto")
   devices: int = _help(
       "devices of the data mesh (cfjax.distributed): 1 = one device, no mesh; 0 = every "
       "device JAX sees; N = the first N. Env batches, BC and AWAC batches are split over them "
@@ -318,6 +319,17 @@ def _awac_config(c: TrainConfig) -> awac_lib.AWACConfig:
                              updates_per_call=c.awac_updates, lambda_prior=c.lambda_prior,
                              log_std_floor=c.awac_log_std_floor,
                              likelihood_positions=c.awac_likelihood_positions, loss=loss)
+
+
+def rollout_loop(c: TrainConfig, backend: str | None = None) -> str:
+  """The rollout loop the run uses: ``--rollout-loop``, with ``auto`` resolved by the JAX
+  backend (``host`` on CPU, ``flat`` elsewhere)."""
+  if c.rollout_loop != "auto":
+    return c.rollout_loop
+  if backend is None:
+    import jax  # pylint: disable=import-outside-toplevel
+    backend = jax.default_backend()
+  return "host" if backend == "cpu" else "flat"
 
 
 def network_config(c: TrainConfig, demos: data_lib.DemoSet | None = None,

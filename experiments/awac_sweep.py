@@ -72,7 +72,7 @@ def main(argv=None) -> int:
     result = evaluation.evaluate(env, policy, params, executors={"chunkflow": executor},
                                  num_envs=args.eval_envs or config.eval_envs,
                                  seed=config.seed + train.EVAL_SEED_OFFSET,
-                                 loop=config.rollout_loop)
+                                 loop=train.rollout_loop(config))
     return {k: float(v) for k, v in result.table["chunkflow"].items()}
 
   rows = {"BC (no AWAC)": {"flags": [], **evaluate(base, bc_params)}}

@@ -64,7 +64,7 @@ def train_and_eval(config: train.TrainConfig, env, demos, seed: int, eval_envs: 
   start = time.time()
   result = evaluation.evaluate(env, policy, state.params,
                                executors={"chunkflow": train.executors(config)["chunkflow"]},
-                               num_envs=eval_envs, seed=eval_seed, loop=config.rollout_loop)
+                               num_envs=eval_envs, seed=eval_seed, loop=train.rollout_loop(config))
   row = result.table["chunkflow"]
   distance = next((v for k, v in row.items() if k.startswith("final/") and k.endswith(
       "_to_target")), float("nan"))

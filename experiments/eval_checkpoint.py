@@ -61,7 +61,7 @@ def main(argv=None) -> int:
   result = evaluation.evaluate(env, policy, params, executors=executors,
                                num_envs=args.eval_envs or config.eval_envs,
                                seed=config.seed + train.EVAL_SEED_OFFSET,
-                               loop=config.rollout_loop)
+                               loop=train.rollout_loop(config))
   print(result.markdown)
   with open(args.out, "w") as f:
     json.dump({"run": args.run, "stage": args.stage, "table": result.table,

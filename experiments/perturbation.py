@@ -52,7 +52,7 @@ def evaluate_run(run_dir: str, stage: str, push_step: int, push_distance: float,
     raise ValueError(f"the push exists on arm_insert only; {run_dir} trained {config.env!r}")
   executors = train.executors(config, names)
   kw = dict(num_envs=config.eval_envs, horizon=env.horizon,
-            seed=config.seed + train.EVAL_SEED_OFFSET, loop=config.rollout_loop)
+            seed=config.seed + train.EVAL_SEED_OFFSET, loop=train.rollout_loop(config))
   # The run's own evaluation (same checkpoint, resets and code path) gives the unpushed
   # success when it is there; only the executors it lacks are evaluated again.
   stored = {}

@@ -374,3 +374,17 @@ def test_sigkilled_run_resumes_to_the_same_metrics(smoke_run, tmp_path):
   records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
   bc_steps = [r["step"] for r in records if r["stage"] == "bc"]
   assert bc_steps == sorted(set(bc_steps)), (kills, bc_steps)  # no (stage, step) twice
+
+
+def test_rollout_loop_follows_the_backend():
+  # auto: the host loop on CPU (one compiled env step for everything), the compiled flat scan
+  # on an accelerator (no host round trip per step); a named loop wins either way.
+  auto = train.TrainConfig()
+  assert auto.rollout_loop == "auto"
+  assert train.rollout_loop(auto, backend="cpu") == "host"
+  assert train.rollout_loop(auto, backend="gpu") == "flat"
+  assert train.rollout_loop(auto, backend="tpu") == "flat"
+  for loop in ("host", "flat"):
+    named = train.TrainConfig(rollout_loop=loop)
+    assert train.rollout_loop(named, backend="gpu") == loop
+    assert train.rollout_loop(named, backend="cpu") == loop
