@@ -10,7 +10,9 @@ at control step ``--push-step`` (before the grasp; ``envs.arm_insert`` ``push_st
 direction drawn per episode. Per executor: success with and without the push, and the
 re-aim time: control steps from the push until the tcp is within 1 cm (horizontally) of the
 block again (episodes that never get there count as the horizon). Across runs (seeds):
-mean ± 95% CI and the paired difference to ``chunkflow``. Writes ``OUT.md`` and ``OUT.json``.
+mean ± 95% CI and the paired difference to ``chunkflow``. Writes ``OUT.md`` and ``OUT.json``;
+each run's numbers are also kept in its folder (``perturbation-<stage>-step<k>-<d>m.json``)
+and reused by later calls.
 """
 
 from __future__ import annotations
@@ -125,7 +127,16 @@ def main(argv=None) -> int:
   names = [n for n in args.executors.split(",") if n] or None
   per_run = {}
   for run in args.runs:
-    per_run[run] = evaluate_run(run, args.stage, args.push_step, args.push_distance, names)
+    # Each run's result is kept in its folder, so that a table over more runs (or a killed
+    # sweep) reuses the evaluations already made.
+    cache = (pathlib.Path(run) / f"perturbation-{args.stage}-step{args.push_step}-"
+             f"{args.push_distance:g}m.json")
+    cached = json.loads(cache.read_text()) if cache.is_file() else None
+    if cached is not None and (names is None or set(names) <= set(cached)):
+      per_run[run] = {n: cached[n] for n in (names or cached)}
+    else:
+      per_run[run] = evaluate_run(run, args.stage, args.push_step, args.push_distance, names)
+      cache.write_text(json.dumps(per_run[run], indent=2))
     print(f"{run}: {json.dumps(per_run[run])}", flush=True)
   agg = aggregate(per_run)
   text = markdown(agg, args.runs, args)
