@@ -325,10 +325,12 @@ class ArmInsert(common.ArmEnv):
     _, dist = self._task(d, info)
     info["block_to_target"] = dist
     info["expert"] = self._expert_plan(k_exp, d, block_xy, block_yaw, half)
-    # Drawn from a key of its own (fold_in), so the other reset draws stay as they were.
-    push_angle = jax.random.uniform(jax.random.fold_in(rng, 0x9054), (), maxval=2 * math.pi)
-    info["push_offset"] = cfg.push_distance * jnp.stack([jnp.cos(push_angle),
-                                                         jnp.sin(push_angle)])
+    if cfg.push_step >= 0:
+      # Only with a push (so the default env's compiled reset is unchanged), from a key of
+      # its own (fold_in), so the other reset draws stay as they were.
+      push_angle = jax.random.uniform(jax.random.fold_in(rng, 0x9054), (), maxval=2 * math.pi)
+      info["push_offset"] = cfg.push_distance * jnp.stack([jnp.cos(push_angle),
+                                                           jnp.sin(push_angle)])
     metrics = {"success": jnp.zeros(()), "block_to_target": dist}
     return State(pipeline_state=d, obs=self._obs(d, k_obs), reward=jnp.zeros(()),
                  done=jnp.zeros(()), metrics=metrics, info=info)
