@@ -95,7 +95,7 @@ def aggregate(per_run: dict[str, dict]) -> dict:
 def markdown(agg: dict, runs: list[str], args) -> str:
   def cell(s):
     return f"{s['mean']:.3f} ± {s['ci95']:.3f}" if s["n"] >= 2 else f"{s['mean']:.3f}"
-  lines = [f"# Push test: block moved {args.push_distance * 100:.0f} cm at step {args.push_step}",
+  lines = [f"# Push test: block moved {args.push_distance * 100:.1f} cm at step {args.push_step}",
            "", f"{len(runs)} runs ({args.stage}); mean ± 95% CI across runs (Student t).", "",
            "| executor | success | success, pushed | re-aim steps after the push | "
            "prediction age (steps) |", "|---|---:|---:|---:|---:|"]
