@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import pathlib
 import sys
 import time
@@ -18,6 +17,8 @@ from typing import Iterable, Mapping
 
 import tqdm
 from tensorboardX import SummaryWriter
+
+from cfjax import checkpoint as ckpt
 
 
 class RunLogger:
@@ -66,9 +67,7 @@ class RunLogger:
       else:
         kept.append(line)
     if dropped:
-      tmp = path.with_suffix(".jsonl.tmp")
-      tmp.write_text("".join(line + "\n" for line in kept), encoding="utf-8")
-      os.replace(tmp, path)
+      ckpt.write_text_atomic(path, "".join(line + "\n" for line in kept))
     self._jsonl = open(path, "a", encoding="utf-8")  # noqa: SIM115
     return dropped
 

@@ -70,11 +70,10 @@ def _resumed_config(config, run_dir: pathlib.Path, given) -> Any:
     raise errors.RunFolderError(
         f"--resume: no run to resume in {run_dir} (no config.json); start it without --resume")
   try:
-    stored = ckpt.read_json(config_path)
-    if not isinstance(stored, dict):
+    on_disk = ckpt.read_json(config_path)
+    if not isinstance(on_disk, dict):
       raise ValueError("it does not hold a JSON object")
-    for key in _FOLDER_KEYS:
-      stored.pop(key, None)
+    stored = {k: v for k, v in on_disk.items() if k not in _FOLDER_KEYS}
     stored.update(resume=True, out=str(run_dir))
     resumed = train_lib.TrainConfig(**stored)
   except (TypeError, ValueError, OSError) as e:
@@ -95,8 +94,7 @@ def _resumed_config(config, run_dir: pathlib.Path, given) -> Any:
   if changed:
     resumed = train_lib.TrainConfig(**{**resumed.to_dict(), **{k: wanted[k] for k in changed}})
     if is_main_process():
-      ckpt.write_json_atomic(config_path, {**ckpt.read_json(config_path),
-                                           **{k: wanted[k] for k in changed}})
+      ckpt.write_json_atomic(config_path, {**on_disk, **{k: wanted[k] for k in changed}})
   return resumed
 
 
