@@ -9,8 +9,29 @@ import importlib as _importlib  # noqa: E402  (after the XLA set-up above)
 __version__ = "0.1.0"
 
 _SUBMODULES = (
-    "chunking", "losses", "history", "metrics", "networks", "rollouts", "data", "bc",
-    "awac", "checkpoint", "train", "evaluation", "distributed",
+  "chunking",
+  "losses",
+  "rl_losses",
+  "loss_checks",
+  "history",
+  "metrics",
+  "filters",
+  "spectra",
+  "timing",
+  "tables",
+  "networks",
+  "compiled",
+  "rollouts",
+  "data",
+  "bc",
+  "awac",
+  "checkpoint",
+  "train",
+  "evaluation",
+  "distributed",
+  "config",
+  "fileio",
+  "checkpoint_meta",
 )
 
 

@@ -48,8 +48,9 @@ def installed_jaxlib_version() -> tuple[int, ...]:
   return tuple(int(p) for p in text.split(".")[:2] if p.isdigit())
 
 
-def configure_xla_flags(environ: dict | None = None,
-                        jaxlib_version: tuple[int, ...] | None = None) -> str:
+def configure_xla_flags(
+  environ: dict | None = None, jaxlib_version: tuple[int, ...] | None = None
+) -> str:
   """Appends cfjax's CPU flags to ``XLA_FLAGS``, each unless the user already names it.
 
   Args:
@@ -82,12 +83,14 @@ def use_hlo_cholesky_on_cpu() -> bool:
     True when the CPU lowering was replaced.
   """
   import jaxlib  # pylint: disable=import-outside-toplevel
+
   version = tuple(int(p) for p in jaxlib.__version__.split(".")[:2] if p.isdigit())
   if version >= (0, 11):
     return False
   # pylint: disable=import-outside-toplevel,protected-access
   from jax._src.interpreters import mlir
   from jax._src.lax import linalg
+
   mlir.register_lowering(linalg.cholesky_p, linalg._cholesky_lowering, platform="cpu")
   return True
 

@@ -2,7 +2,7 @@
 
 Data are *episodes* of executed (post-blend) actions: the demonstrations, and a ring buffer of
 the current policy's batched rollouts with the blending executor. Both use one layout,
-:class:`Episodes`, so every sampler below serves both.
+:class:`cfjax.data.replay.Episodes`, and one set of samplers (:mod:`cfjax.data.replay`).
 
 Decision state of step t: ``s_t = (o_t, h̃_k, l)`` where ``k = t // S`` is the chunk that
 produced ``ã_t`` and ``h̃_k = (ã_{t_k-p}, ..., ã_{t_k-1})`` its executed history (zero-padded
@@ -20,7 +20,7 @@ Actor: on chunk windows ``k`` aligned to query times (``t_k = k S``, ``k >= 1``)
 on the S executed positions with weights ``clip(exp(max(0, A)/τ), 1, w_max)`` from the target
 critics, the TV/curvature terms on the raw chunk, the seam term against ``sg(c_{k-1})`` (the
 current policy on window k-1), ``β KL(π_θ || π_old)`` with π_old the policy at the start of the
-iteration, and ``-λ_H H(π_θ)`` (:func:`cfjax.losses.awac_policy_loss`), plus the L1 prior.
+iteration, and ``-λ_H H(π_θ)`` (:func:`cfjax.rl_losses.awac_policy_loss`), plus the L1 prior.
 """
 
 from __future__ import annotations
@@ -36,10 +36,12 @@ import optax
 from flax import struct
 
 from cfjax import bc as bc_lib
-from cfjax import data as data_lib
 from cfjax import distributed
 from cfjax import losses
+from cfjax import rl_losses
 from cfjax.chunking import ChunkSpec
+from cfjax.data import replay as replay_lib
+from cfjax.data.replay import Episodes, Replay, Transitions
 
 
 LIKELIHOOD_POSITIONS = ("chunk", "committed")
@@ -48,6 +50,9 @@ LIKELIHOOD_POSITIONS = ("chunk", "committed")
 @dataclasses.dataclass(frozen=True)
 class AWACConfig:
   """Settings of the AWAC stage; frozen and hashable.
+
+  Its defaults are the paper's where it gives one and generic otherwise; the recommended
+  recipe is built by :mod:`cfjax.config` (the table in docs/design.md §9).
 
   Attributes:
     batch_size: transitions (critic) and chunk windows (actor) per update.
@@ -83,7 +88,7 @@ class AWACConfig:
   lambda_prior: float = losses.LAMBDA_PRIOR
   log_std_floor: float | None = None
   likelihood_positions: str = "chunk"
-  loss: losses.AWACLossConfig = losses.AWACLossConfig()
+  loss: rl_losses.AWACLossConfig = rl_losses.AWACLossConfig()
 
   def __post_init__(self):
     for name in ("batch_size", "updates_per_call"):
@@ -94,204 +99,18 @@ class AWACConfig:
       if not getattr(self, name) > 0:
         raise ValueError(f"AWACConfig.{name} must be > 0, got {getattr(self, name)!r}")
     if self.log_std_floor is not None and not np.isfinite(self.log_std_floor):
-      raise ValueError(f"AWACConfig.log_std_floor must be None or finite, got "
-                       f"{self.log_std_floor!r}")
+      raise ValueError(
+        f"AWACConfig.log_std_floor must be None or finite, got {self.log_std_floor!r}"
+      )
     if not 0 < self.polyak <= 1:
       raise ValueError(f"AWACConfig.polyak must be in (0, 1], got {self.polyak!r}")
     if not 0 <= self.demo_fraction <= 1:
       raise ValueError(f"AWACConfig.demo_fraction must be in [0, 1], got {self.demo_fraction!r}")
     if self.likelihood_positions not in LIKELIHOOD_POSITIONS:
-      raise ValueError(f"AWACConfig.likelihood_positions must be one of "
-                       f"{LIKELIHOOD_POSITIONS}, got {self.likelihood_positions!r}")
-
-
-@struct.dataclass
-class Episodes:
-  """Episodes of executed actions, padded to T steps.
-
-  Attributes:
-    obs: ``[N, T + 1, obs]`` ``o_0 .. o_T`` (``o_{t+1}`` follows ``ã_t``), zero past the end.
-    actions: ``[N, T, A]`` executed actions.
-    rewards: ``[N, T]``.
-    terminal: ``[N, T]`` 1 on the step whose successor is terminal (success latched).
-    length: ``[N] int32`` valid steps.
-    instruction: ``[N, W] int32``.
-  """
-
-  obs: jax.Array
-  actions: jax.Array
-  rewards: jax.Array
-  terminal: jax.Array
-  length: jax.Array
-  instruction: jax.Array
-
-  @property
-  def capacity(self) -> int:
-    return int(self.actions.shape[0])
-
-
-@struct.dataclass
-class Replay:
-  """A ring buffer of online episodes: ``episodes`` with ``count`` filled, next slot ``cursor``."""
-
-  episodes: Episodes
-  count: jax.Array
-  cursor: jax.Array
-
-
-def episodes_from_demos(demos: data_lib.DemoSet) -> Episodes:
-  """Demonstrations as :class:`Episodes` (reward 1 and terminal on a successful last step)."""
-  demos = demos.as_numpy()
-  num, steps = demos.actions.shape[:2]
-  if demos.final_obs is None:
-    raise ValueError("episodes_from_demos needs demos with final_obs (o_T after the last "
-                     "action); generate them with cfjax.data.generate_demos")
-  obs = np.concatenate([demos.obs, np.zeros_like(demos.obs[:, :1])], axis=1)
-  obs[np.arange(num), demos.length] = demos.final_obs
-  last = (np.arange(steps)[None] == (demos.length[:, None] - 1))
-  rewards = (last & demos.success[:, None]).astype(np.float32)
-  return Episodes(obs=jnp.asarray(obs), actions=jnp.asarray(demos.actions),
-                  rewards=jnp.asarray(rewards), terminal=jnp.asarray(rewards),
-                  length=jnp.asarray(demos.length, jnp.int32),
-                  instruction=jnp.asarray(demos.instruction, jnp.int32))
-
-
-def episodes_from_trajectory(traj) -> Episodes:
-  """A rollout :class:`cfjax.rollouts.Trajectory` (with observations) as :class:`Episodes`.
-
-  Invalid steps (after done) are zeroed; the terminal flag is the step's reward (the env's
-  sparse success reward marks the step that latched success).
-  """
-  if traj.observations is None or traj.final_observation is None:
-    raise ValueError("episodes_from_trajectory needs a rollout made with record_obs=True")
-  valid = traj.valid.astype(jnp.float32)
-  length = jnp.sum(valid, axis=1).astype(jnp.int32)
-  steps = traj.actions.shape[1]
-  obs = jnp.concatenate([traj.observations, traj.final_observation[:, None]], axis=1)
-  # o_{length} is the observation after the last valid action.
-  idx = jnp.minimum(length, steps - 1)
-  after_last = jnp.take_along_axis(traj.observations, idx[:, None, None], axis=1)[:, 0]
-  after_last = jnp.where((length == steps)[:, None], traj.final_observation, after_last)
-  obs_valid = (jnp.arange(steps + 1)[None] < length[:, None]).astype(obs.dtype)
-  obs = obs * obs_valid[..., None]
-  obs = obs.at[jnp.arange(obs.shape[0]), length].set(after_last)
-  rewards = traj.rewards * valid
-  return Episodes(obs=obs, actions=traj.actions * valid[..., None], rewards=rewards,
-                  terminal=(rewards > 0).astype(jnp.float32), length=length,
-                  instruction=traj.instruction.astype(jnp.int32))
-
-
-def init_replay(capacity: int, like: Episodes) -> Replay:
-  """An empty ring buffer of ``capacity`` episodes shaped like ``like``."""
-  if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
-    raise ValueError(f"replay capacity must be an int >= 1, got {capacity!r}")
-  empty = jax.tree_util.tree_map(
-      lambda x: jnp.zeros((capacity,) + x.shape[1:], x.dtype), like)
-  return Replay(episodes=empty, count=jnp.zeros((), jnp.int32), cursor=jnp.zeros((), jnp.int32))
-
-
-@jax.jit
-def add_episodes(replay: Replay, new: Episodes) -> Replay:
-  """Writes ``new`` into the ring at the cursor (oldest overwritten first)."""
-  capacity = replay.episodes.capacity
-  num = new.capacity
-  if num > capacity:
-    raise ValueError(f"cannot add {num} episodes to a replay of capacity {capacity}")
-  idx = (replay.cursor + jnp.arange(num)) % capacity
-  episodes = jax.tree_util.tree_map(lambda buf, x: buf.at[idx].set(x), replay.episodes, new)
-  return Replay(episodes=episodes, count=jnp.minimum(replay.count + num, capacity),
-                cursor=(replay.cursor + num) % capacity)
-
-
-def chunk_history(actions: jax.Array, t_k: jax.Array, p: int):
-  """``h̃_k`` of one episode: ``(ã_{t_k-p}, ..., ã_{t_k-1})`` ``[p, A]`` and its mask ``[p]``."""
-  times = t_k - p + jnp.arange(p)
-  valid = times >= 0
-  hist = actions[jnp.clip(times, 0, actions.shape[0] - 1)] * valid[:, None]
-  return hist, valid.astype(jnp.float32)
-
-
-@struct.dataclass
-class Transitions:
-  """Critic batch: decision states ``s_t``, ``s_{t+1}`` and what links them (leading axis B)."""
-
-  obs: jax.Array
-  history: jax.Array
-  history_mask: jax.Array
-  position: jax.Array
-  action: jax.Array
-  reward: jax.Array
-  terminal: jax.Array
-  next_obs: jax.Array
-  next_history: jax.Array
-  next_history_mask: jax.Array
-  instruction: jax.Array
-  mask: jax.Array
-
-
-def _transition(ep: Episodes, n, t, spec: ChunkSpec, p: int) -> Transitions:
-  actions = ep.actions[n]
-  t_k = (t // spec.S) * spec.S
-  t_next = t + 1
-  hist, hmask = chunk_history(actions, t_k, p)
-  next_hist, next_hmask = chunk_history(actions, (t_next // spec.S) * spec.S, p)
-  return Transitions(
-      obs=ep.obs[n, t], history=hist, history_mask=hmask, position=(t - t_k).astype(jnp.int32),
-      action=actions[t], reward=ep.rewards[n, t], terminal=ep.terminal[n, t],
-      next_obs=ep.obs[n, t_next], next_history=next_hist, next_history_mask=next_hmask,
-      instruction=ep.instruction[n], mask=(t < ep.length[n]).astype(jnp.float32))
-
-
-def _sample_steps(key, length: jax.Array, count, batch_size: int, stride: int, first: int):
-  """Uniform (episode, t) with ``t = first + stride * i < length`` among the first ``count``."""
-  num_choices = jnp.maximum((length - first + stride - 1) // stride, 0)  # [N]
-  num_choices = jnp.where(jnp.arange(length.shape[0]) < count, num_choices, 0)
-  cum = jnp.cumsum(num_choices)
-  total = cum[-1]
-  u = jax.random.randint(key, (batch_size,), 0, jnp.maximum(total, 1))
-  n = jnp.clip(jnp.searchsorted(cum, u, side="right"), 0, length.shape[0] - 1)
-  i = u - (cum[n] - num_choices[n])
-  valid = total > 0
-  return n.astype(jnp.int32), (first + stride * i).astype(jnp.int32), valid
-
-
-def sample_transitions(key, ep: Episodes, count, batch_size: int, spec: ChunkSpec,
-                       p: int) -> Transitions:
-  """``batch_size`` transitions uniform over the valid steps of the first ``count`` episodes."""
-  n, t, valid = _sample_steps(key, ep.length, count, batch_size, 1, 0)
-  tr = jax.vmap(_transition, (None, 0, 0, None, None))(ep, n, t, spec, p)
-  return tr.replace(mask=tr.mask * valid)
-
-
-def sample_chunk_windows(key, ep: Episodes, count, batch_size: int, spec: ChunkSpec,
-                         p: int) -> tuple[data_lib.ChunkPairBatch, Transitions]:
-  """Window pairs ``(t_k - S, t_k)`` at query times ``t_k = k S``, ``k >= 1``.
-
-  Targets are the executed actions ``ã_{t_k..t_k+L-1}``; histories the executed ``h̃``.
-
-  Returns:
-    ``(batch, steps)``: the :class:`cfjax.data.ChunkPairBatch` and the :class:`Transitions`
-    ``[B, L]`` of the steps ``t_k + j`` of window k, each at its *own* decision state: the
-    observation ``o_{t_k+j}``, the history of the chunk that committed it (``t_{k'} =
-    S floor((t_k + j) / S)``) and its position ``(t_k + j) - t_{k'} < S`` there. Those are the
-    inputs :func:`critic_loss` trains Q and V on, so the actor's advantages are read where the
-    critics were fitted (DESIGN.md §3), never at positions ``>= S`` the critics never see.
-  """
-  n, t, valid = _sample_steps(key, ep.length, count, batch_size, spec.S, spec.S)
-  as_demos = data_lib.DemoSet(obs=ep.obs[:, :-1], actions=ep.actions,
-                              instruction=ep.instruction, length=ep.length, success=None)
-  batch = jax.vmap(data_lib.slice_chunk_pair, (None, 0, 0, None, None))(as_demos, n, t, spec, p)
-  batch = batch.replace(history_mask=batch.history_mask * valid,
-                        target_mask=batch.target_mask * valid)
-  steps = jax.vmap(window_transitions, (None, 0, 0, None, None))(ep, n, t, spec, p)
-  return batch, steps.replace(mask=steps.mask * valid)
-
-
-def window_transitions(ep: Episodes, n, t_k, spec: ChunkSpec, p: int) -> Transitions:
-  """The :class:`Transitions` ``[L]`` of steps ``t_k .. t_k + L - 1`` of episode ``n`` (each
-  with its own decision state and in-chunk position; ``mask`` 0 past the episode end)."""
-  times = t_k + jnp.arange(spec.L, dtype=jnp.int32)
-  return jax.vmap(_transition, (None, None, 0, None, None))(ep, n, times, spec, p)
+      raise ValueError(
+        f"AWACConfig.likelihood_positions must be one of "
+        f"{LIKELIHOOD_POSITIONS}, got {self.likelihood_positions!r}"
+      )
 
 
 def _concat(a, b):
@@ -317,47 +136,66 @@ def init_awac_state(critics, policy_params, key: jax.Array, config: AWACConfig) 
   critic_params = critics.init(key)
   copy = lambda t: jax.tree_util.tree_map(jnp.copy, t)  # noqa: E731  (own buffers: donated)
   return AWACState(
-      params=copy(policy_params), old_params=copy(policy_params),
-      actor_opt=bc_lib.make_optimizer(config.actor_lr, config.grad_clip).init(policy_params),
-      critic_params=critic_params, target_q_params=copy(critic_params["q"]),
-      critic_opt=bc_lib.make_optimizer(config.critic_lr, config.grad_clip).init(critic_params),
-      step=jnp.zeros((), jnp.int32))
+    params=copy(policy_params),
+    old_params=copy(policy_params),
+    actor_opt=bc_lib.make_optimizer(config.actor_lr, config.grad_clip).init(policy_params),
+    critic_params=critic_params,
+    target_q_params=copy(critic_params["q"]),
+    critic_opt=bc_lib.make_optimizer(config.critic_lr, config.grad_clip).init(critic_params),
+    step=jnp.zeros((), jnp.int32),
+  )
 
 
 def critic_loss(critic_params, target_q_params, tr: Transitions, *, critics, config: AWACConfig):
   """``L_Q + L_V`` on one transition batch; returns ``(loss, metrics)``."""
   q_net, v_net = critics.q, critics.v
   cfg = config.loss
-  next_v = v_net.apply(critic_params["v"], tr.next_obs, tr.next_history, tr.next_history_mask,
-                       tr.instruction)
-  q = q_net.apply(critic_params["q"], tr.obs, tr.history, tr.history_mask, tr.instruction,
-                  tr.action, tr.position).T  # [H, B]
-  lq, metrics = losses.q_loss(q, tr.reward, tr.terminal, jax.lax.stop_gradient(next_v),
-                              discount=cfg.discount, mask=tr.mask)
-  q_target = q_net.apply(target_q_params, tr.obs, tr.history, tr.history_mask, tr.instruction,
-                         tr.action, tr.position).T  # [H, B]
+  next_v = v_net.apply(
+    critic_params["v"], tr.next_obs, tr.next_history, tr.next_history_mask, tr.instruction
+  )
+  q = q_net.apply(
+    critic_params["q"], tr.obs, tr.history, tr.history_mask, tr.instruction, tr.action, tr.position
+  ).T  # [H, B]
+  lq, metrics = rl_losses.q_loss(
+    q, tr.reward, tr.terminal, jax.lax.stop_gradient(next_v), discount=cfg.discount, mask=tr.mask
+  )
+  q_target = q_net.apply(
+    target_q_params, tr.obs, tr.history, tr.history_mask, tr.instruction, tr.action, tr.position
+  ).T  # [H, B]
   v = v_net.apply(critic_params["v"], tr.obs, tr.history, tr.history_mask, tr.instruction)
-  lv, v_metrics = losses.value_loss(q_target, v, expectile=cfg.expectile, mask=tr.mask)
+  lv, v_metrics = rl_losses.value_loss(q_target, v, expectile=cfg.expectile, mask=tr.mask)
   metrics.update(v_metrics)
   return lq + lv, metrics
 
 
-def actor_loss(params, old_params, critic_params, target_q_params, batch,
-               steps: Transitions, *, policy, critics, spec: ChunkSpec, config: AWACConfig):
+def actor_loss(
+  params,
+  old_params,
+  critic_params,
+  target_q_params,
+  batch,
+  steps: Transitions,
+  *,
+  policy,
+  critics,
+  spec: ChunkSpec,
+  config: AWACConfig,
+):
   """``L_total`` + L1 prior on window pairs; returns ``(loss, metrics)``.
 
   Args:
     batch: :class:`cfjax.data.ChunkPairBatch` of executed windows (axis 1: k-1, k).
-    steps: :class:`Transitions` ``[B, L]`` of the steps of window k at their own decision
-      states (:func:`window_transitions`): the advantage of ``ã_{t_k+j}`` is
-      ``min_h Q_target(s_{t_k+j}, ã_{t_k+j}, pos) - V(s_{t_k+j})`` with the inputs of
-      :func:`critic_loss` for that transition.
+    steps: :class:`cfjax.data.replay.Transitions` ``[B, L]`` of the steps of window k at their
+      own decision states (:func:`cfjax.data.replay.window_transitions`): the advantage of
+      ``ã_{t_k+j}`` is ``min_h Q_target(s_{t_k+j}, ã_{t_k+j}, pos) - V(s_{t_k+j})`` with the
+      inputs of :func:`critic_loss` for that transition.
   """
   num, L = batch.target.shape[0], spec.L
   obs_k, hist_k, hmask_k = batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1]
   mean, log_std = policy.apply(params, obs_k, hist_k, hmask_k, batch.instruction)
-  prev_mean, _ = policy.apply(params, batch.obs[:, 0], batch.history[:, 0],
-                              batch.history_mask[:, 0], batch.instruction)
+  prev_mean, _ = policy.apply(
+    params, batch.obs[:, 0], batch.history[:, 0], batch.history_mask[:, 0], batch.instruction
+  )
   prev_mean = jax.lax.stop_gradient(prev_mean)
   mean_old, log_std_old = policy.apply(old_params, obs_k, hist_k, hmask_k, batch.instruction)
   if config.log_std_floor is not None:
@@ -367,17 +205,30 @@ def actor_loss(params, old_params, critic_params, target_q_params, batch,
       floor = floor + jnp.log(jnp.asarray(scale, mean.dtype))
     log_std, log_std_old = jnp.maximum(log_std, floor), jnp.maximum(log_std_old, floor)
   adv = jax.lax.stop_gradient(
-      advantages(critic_params, target_q_params, steps, critics=critics))  # [B, L]
+    advantages(critic_params, target_q_params, steps, critics=critics)
+  )  # [B, L]
   chunk_mask = batch.target_mask[:, 1]
   exec_mask = chunk_mask
   if config.likelihood_positions == "committed":
     exec_mask = chunk_mask * (jnp.arange(L) < spec.S)[None]
   prev_valid = batch.target_mask[:, 0]
   seam_mask = chunk_mask * jnp.concatenate(
-      [prev_valid[:, spec.S:], jnp.zeros((num, spec.S), prev_valid.dtype)], axis=1)
-  loss, metrics = losses.awac_policy_loss_batch(
-      mean, log_std, batch.target[:, 1], adv, exec_mask, chunk_mask, prev_mean, seam_mask,
-      jax.lax.stop_gradient(mean_old), jax.lax.stop_gradient(log_std_old), spec, config.loss)
+    [prev_valid[:, spec.S :], jnp.zeros((num, spec.S), prev_valid.dtype)], axis=1
+  )
+  loss, metrics = rl_losses.awac_policy_loss_batch(
+    mean,
+    log_std,
+    batch.target[:, 1],
+    adv,
+    exec_mask,
+    chunk_mask,
+    prev_mean,
+    seam_mask,
+    jax.lax.stop_gradient(mean_old),
+    jax.lax.stop_gradient(log_std_old),
+    spec,
+    config.loss,
+  )
   prior, prior_metrics = losses.l1_prior(params, config.lambda_prior)
   metrics.update(prior_metrics)
   metrics["awac/adv_mean"] = losses.masked_mean(adv, exec_mask)
@@ -389,12 +240,53 @@ def advantages(critic_params, target_q_params, steps: Transitions, *, critics) -
   (the same inputs as :func:`critic_loss`); returns ``[...]``."""
   lead = steps.action.shape[:-1]
   size = int(np.prod(lead))  # explicit: with p = 0 the history has no entries to infer -1 from
-  flat = jax.tree_util.tree_map(lambda x: x.reshape((size,) + x.shape[len(lead):]), steps)
-  q = critics.q.apply(target_q_params, flat.obs, flat.history, flat.history_mask,
-                      flat.instruction, flat.action, flat.position)  # [N, H]
-  v = critics.v.apply(critic_params["v"], flat.obs, flat.history, flat.history_mask,
-                      flat.instruction)
+  flat = jax.tree_util.tree_map(lambda x: x.reshape((size,) + x.shape[len(lead) :]), steps)
+  q = critics.q.apply(
+    target_q_params,
+    flat.obs,
+    flat.history,
+    flat.history_mask,
+    flat.instruction,
+    flat.action,
+    flat.position,
+  )  # [N, H]
+  v = critics.v.apply(
+    critic_params["v"], flat.obs, flat.history, flat.history_mask, flat.instruction
+  )
   return (jnp.min(q, axis=-1) - v).reshape(lead)
+
+
+def _make_batch_mixer(n_demo: int, n_online: int, mesh):
+  """Returns ``mix(key, demos, replay, sampler)``: ``n_demo`` rows sampled from the
+  demonstrations and ``n_online`` from the replay (from the demonstrations too while the replay
+  is empty), concatenated, and constrained along the mesh's data axis when there is a mesh.
+
+  ``sampler(key, episodes, count, num)`` draws ``num`` rows from the first ``count`` episodes.
+  """
+
+  def mix(key, demos: Episodes, replay: Replay, sampler):
+    key_demo, key_online = jax.random.split(key)
+    parts = []
+    if n_demo:
+      parts.append(sampler(key_demo, demos, demos.capacity, n_demo))
+    if n_online:
+      online = sampler(key_online, replay.episodes, replay.count, n_online)
+      if not n_demo:
+        parts.append(online)
+      else:
+        # While the replay is empty, draw those rows from the demonstrations too.
+        fallback = sampler(key_online, demos, demos.capacity, n_online)
+        parts.append(
+          jax.tree_util.tree_map(lambda a, b: jnp.where(replay.count > 0, a, b), online, fallback)
+        )
+    out = parts[0]
+    for part in parts[1:]:
+      out = _concat(out, part)
+    if mesh is not None:
+      out = distributed.constrain_batch(out, mesh)
+    return out
+
+  return mix
 
 
 def make_awac_update(policy, critics, spec: ChunkSpec, config: AWACConfig, mesh=None):
@@ -415,56 +307,52 @@ def make_awac_update(policy, critics, spec: ChunkSpec, config: AWACConfig, mesh=
   if mesh is not None:
     distributed.check_batch_size(config.batch_size, mesh, "AWACConfig.batch_size")
   n_demo = int(round(config.batch_size * config.demo_fraction))
-  n_online = config.batch_size - n_demo
-
-  def sample(key, demos: Episodes, replay: Replay, sampler):
-    key_demo, key_online = jax.random.split(key)
-    parts = []
-    if n_demo:
-      parts.append(sampler(key_demo, demos, demos.capacity, n_demo))
-    if n_online:
-      online = sampler(key_online, replay.episodes, replay.count, n_online)
-      if not n_demo:
-        parts.append(online)
-      else:
-        # While the replay is empty, draw those rows from the demonstrations too.
-        fallback = sampler(key_online, demos, demos.capacity, n_online)
-        parts.append(jax.tree_util.tree_map(
-            lambda a, b: jnp.where(replay.count > 0, a, b), online, fallback))
-    out = parts[0]
-    for part in parts[1:]:
-      out = _concat(out, part)
-    if mesh is not None:
-      out = distributed.constrain_batch(out, mesh)
-    return out
+  sample = _make_batch_mixer(n_demo, config.batch_size - n_demo, mesh)
 
   def transitions(key, ep, count, num):
-    return sample_transitions(key, ep, count, num, spec, p)
+    return replay_lib.sample_transitions(key, ep, count, num, spec, p)
 
   def windows(key, ep, count, num):
-    return sample_chunk_windows(key, ep, count, num, spec, p)
+    return replay_lib.sample_chunk_windows(key, ep, count, num, spec, p)
 
   def one_update(state: AWACState, key, demos: Episodes, replay: Replay):
     key_tr, key_win = jax.random.split(key)
     tr = sample(key_tr, demos, replay, transitions)
     (_, c_metrics), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-        state.critic_params, state.target_q_params, tr, critics=critics, config=config)
-    c_updates, critic_opt_state = critic_opt.update(c_grads, state.critic_opt,
-                                                    state.critic_params)
+      state.critic_params, state.target_q_params, tr, critics=critics, config=config
+    )
+    c_updates, critic_opt_state = critic_opt.update(c_grads, state.critic_opt, state.critic_params)
     critic_params = optax.apply_updates(state.critic_params, c_updates)
-    target_q = optax.incremental_update(critic_params["q"], state.target_q_params,
-                                        config.polyak)
+    target_q = optax.incremental_update(critic_params["q"], state.target_q_params, config.polyak)
     batch, steps = sample(key_win, demos, replay, windows)
     (_, a_metrics), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-        state.params, state.old_params, critic_params, target_q, batch, steps,
-        policy=policy, critics=critics, spec=spec, config=config)
+      state.params,
+      state.old_params,
+      critic_params,
+      target_q,
+      batch,
+      steps,
+      policy=policy,
+      critics=critics,
+      spec=spec,
+      config=config,
+    )
     a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt, state.params)
     params = optax.apply_updates(state.params, a_updates)
-    metrics = {**c_metrics, **a_metrics, "awac/actor_grad_norm": optax.tree.norm(a_grads),
-               "critic/grad_norm": optax.tree.norm(c_grads)}
-    return state.replace(params=params, actor_opt=actor_opt_state, critic_params=critic_params,
-                         target_q_params=target_q, critic_opt=critic_opt_state,
-                         step=state.step + 1), metrics
+    metrics = {
+      **c_metrics,
+      **a_metrics,
+      "awac/actor_grad_norm": optax.tree.norm(a_grads),
+      "critic/grad_norm": optax.tree.norm(c_grads),
+    }
+    return state.replace(
+      params=params,
+      actor_opt=actor_opt_state,
+      critic_params=critic_params,
+      target_q_params=target_q,
+      critic_opt=critic_opt_state,
+      step=state.step + 1,
+    ), metrics
 
   def update(state: AWACState, demos: Episodes, replay: Replay, key: jax.Array):
     # π_old: the policy at the start of this call (the KL anchor of one iteration).

@@ -38,6 +38,9 @@ from cfjax.chunking import ChunkSpec
 class BCConfig:
   """Settings of the BC stage; frozen and hashable (a static jit argument).
 
+  Its defaults are the paper's where it gives one and generic otherwise; the recommended
+  recipe is built by :mod:`cfjax.config` (the table in docs/design.md §9).
+
   Attributes:
     batch_size: chunk-window pairs per update.
     learning_rate: Adam step size.
@@ -101,8 +104,9 @@ def init_bc_state(policy, key: jax.Array, config: BCConfig, params: Any = None) 
     params = policy.init(key)
   opt_state = make_optimizer(config.learning_rate, config.grad_clip).init(params)
   ema_params = jax.tree_util.tree_map(jnp.copy, params)  # own buffers: the state is donated
-  return BCState(params=params, ema_params=ema_params, opt_state=opt_state,
-                 step=jnp.zeros((), jnp.int32))
+  return BCState(
+    params=params, ema_params=ema_params, opt_state=opt_state, step=jnp.zeros((), jnp.int32)
+  )
 
 
 def covering_positions(spec: ChunkSpec, p: int) -> tuple[jax.Array, jax.Array]:
@@ -117,8 +121,14 @@ def covering_positions(spec: ChunkSpec, p: int) -> tuple[jax.Array, jax.Array]:
   return jnp.clip(pos, 0, spec.L - 1).astype(jnp.int32), covered.astype(jnp.float32)
 
 
-def corrupted_histories(key: jax.Array, batch: data_lib.ChunkPairBatch, prev_prediction,
-                        spec: ChunkSpec, alpha, config: history_lib.HistoryConfig):
+def corrupted_histories(
+  key: jax.Array,
+  batch: data_lib.ChunkPairBatch,
+  prev_prediction,
+  spec: ChunkSpec,
+  alpha,
+  config: history_lib.HistoryConfig,
+):
   """Corrupts both windows' histories.
 
   Args:
@@ -141,11 +151,23 @@ def corrupted_histories(key: jax.Array, batch: data_lib.ChunkPairBatch, prev_pre
   prediction = prev_prediction[:, pos]  # [B, p, A]
   prediction_valid = jnp.broadcast_to(covered, (num, p))
   hist_prev = history_lib.corrupt_history_batch(
-      key_prev, batch.history[:, 0], batch.history_mask[:, 0], q=config.q, sigma=config.sigma,
-      alpha=0.0)
+    key_prev,
+    batch.history[:, 0],
+    batch.history_mask[:, 0],
+    q=config.q,
+    sigma=config.sigma,
+    alpha=0.0,
+  )
   hist_new = history_lib.corrupt_history_batch(
-      key_new, batch.history[:, 1], batch.history_mask[:, 1], prediction, prediction_valid,
-      q=config.q, sigma=config.sigma, alpha=alpha)
+    key_new,
+    batch.history[:, 1],
+    batch.history_mask[:, 1],
+    prediction,
+    prediction_valid,
+    q=config.q,
+    sigma=config.sigma,
+    alpha=alpha,
+  )
   return jnp.stack([hist_prev, hist_new], axis=1)
 
 
@@ -154,32 +176,54 @@ def apply_pair(policy, params, batch: data_lib.ChunkPairBatch, history: jax.Arra
   num = batch.obs.shape[0]
   flat = lambda x: x.reshape((num * 2,) + x.shape[2:])  # noqa: E731
   instruction = jnp.repeat(batch.instruction, 2, axis=0)
-  mean, log_std = policy.apply(params, flat(batch.obs), flat(history),
-                               flat(batch.history_mask), instruction)
+  mean, log_std = policy.apply(
+    params, flat(batch.obs), flat(history), flat(batch.history_mask), instruction
+  )
   unflat = lambda x: x.reshape((num, 2) + x.shape[1:])  # noqa: E731
   return unflat(mean), unflat(log_std)
 
 
-def bc_loss(params, ema_params, batch: data_lib.ChunkPairBatch, key: jax.Array, step,
-            *, policy, spec: ChunkSpec, config: BCConfig):
+def bc_loss(
+  params,
+  ema_params,
+  batch: data_lib.ChunkPairBatch,
+  key: jax.Array,
+  step,
+  *,
+  policy,
+  spec: ChunkSpec,
+  config: BCConfig,
+):
   """``L_sup`` + prior on one batch of window pairs; returns ``(loss, metrics)``."""
-  mean_ema, _ = policy.apply(ema_params, batch.obs[:, 0], batch.history[:, 0],
-                             batch.history_mask[:, 0], batch.instruction)
+  mean_ema, _ = policy.apply(
+    ema_params, batch.obs[:, 0], batch.history[:, 0], batch.history_mask[:, 0], batch.instruction
+  )
   hc = config.history
-  alpha = history_lib.alpha_schedule(step, warmup_steps=hc.warmup_steps,
-                                     ramp_steps=hc.ramp_steps, alpha_max=hc.alpha_max)
+  alpha = history_lib.alpha_schedule(
+    step, warmup_steps=hc.warmup_steps, ramp_steps=hc.ramp_steps, alpha_max=hc.alpha_max
+  )
   history = corrupted_histories(key, batch, jax.lax.stop_gradient(mean_ema), spec, alpha, hc)
   mean, log_std = apply_pair(policy, params, batch, history)
   sup, metrics = losses.supervised_loss_batch(
-      mean[:, 0], log_std[:, 0], batch.target[:, 0], batch.target_mask[:, 0],
-      mean[:, 1], log_std[:, 1], batch.target[:, 1], batch.target_mask[:, 1], spec, config.loss)
+    mean[:, 0],
+    log_std[:, 0],
+    batch.target[:, 0],
+    batch.target_mask[:, 0],
+    mean[:, 1],
+    log_std[:, 1],
+    batch.target[:, 1],
+    batch.target_mask[:, 1],
+    spec,
+    config.loss,
+  )
   prior, prior_metrics = losses.l1_prior(params, config.lambda_prior)
   metrics.update(prior_metrics)
   loss = sup + prior
   metrics["bc/loss"] = loss
   metrics["bc/alpha"] = alpha
   metrics["bc/mean_abs_err"] = losses.masked_mean(
-      jnp.mean(jnp.abs(mean[:, 1] - batch.target[:, 1]), -1), batch.target_mask[:, 1])
+    jnp.mean(jnp.abs(mean[:, 1] - batch.target[:, 1]), -1), batch.target_mask[:, 1]
+  )
   return loss, metrics
 
 
@@ -206,14 +250,23 @@ def make_bc_update(policy, spec: ChunkSpec, config: BCConfig, mesh=None):
     if mesh is not None:
       batch = distributed.constrain_batch(batch, mesh)
     grad_fn = jax.value_and_grad(bc_loss, has_aux=True)
-    (_, metrics), grads = grad_fn(state.params, state.ema_params, batch, key_hist, state.step,
-                                  policy=policy, spec=spec, config=config)
+    (_, metrics), grads = grad_fn(
+      state.params,
+      state.ema_params,
+      batch,
+      key_hist,
+      state.step,
+      policy=policy,
+      spec=spec,
+      config=config,
+    )
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     ema_params = optax.incremental_update(params, state.ema_params, 1.0 - config.ema_decay)
     metrics["bc/grad_norm"] = optax.tree.norm(grads)
-    return BCState(params=params, ema_params=ema_params, opt_state=opt_state,
-                   step=state.step + 1), metrics
+    return BCState(
+      params=params, ema_params=ema_params, opt_state=opt_state, step=state.step + 1
+    ), metrics
 
   def update(state: BCState, demos: data_lib.DemoSet, key: jax.Array):
     if mesh is not None:

@@ -60,18 +60,20 @@ Typical trainer use::
 Logging: orbax logs dozens of INFO lines per save through absl. Importing this module installs a
 filter on the ``absl`` logger that drops orbax's records below WARNING (others' absl records pass
 untouched); :func:`set_orbax_log_level` changes the threshold.
+
+What ``meta`` and ``layout`` hold and how they are compared with a run lives in
+:mod:`cfjax.checkpoint_meta` (:func:`make_meta`, :func:`expect_from`,
+:class:`CheckpointMismatchError`, :data:`REQUIRED_META_FIELDS`, :data:`MATCH_FIELDS` are
+re-exported here); the atomic file writes in :mod:`cfjax.fileio`.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import logging
 import os
 import pathlib
 import re
 import shutil
-import tempfile
 import time
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -81,46 +83,47 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from cfjax import fileio
+from cfjax.checkpoint_meta import (
+  MATCH_FIELDS,
+  REQUIRED_META_FIELDS,
+  CheckpointMismatchError,
+  check_int,
+  check_match,
+  check_target_leaves,
+  expect_from,
+  make_meta,
+  stamp_meta,
+  state_layout,
+)
+
 __all__ = [
-    "CheckpointCorruptError", "CheckpointMismatchError", "DEFAULT_STAGES", "MATCH_FIELDS",
-    "REQUIRED_META_FIELDS", "RunCheckpoints", "close", "expect_from", "good_steps", "latest",
-    "make_meta", "open_run_checkpoints", "read_json", "restore", "restore_latest", "save",
-    "set_orbax_log_level", "write_json_atomic",
+  "CheckpointCorruptError",
+  "CheckpointMismatchError",
+  "DEFAULT_STAGES",
+  "MATCH_FIELDS",
+  "REQUIRED_META_FIELDS",
+  "RunCheckpoints",
+  "close",
+  "expect_from",
+  "good_steps",
+  "latest",
+  "make_meta",
+  "open_run_checkpoints",
+  "restore",
+  "restore_latest",
+  "save",
+  "set_orbax_log_level",
 ]
 
 DEFAULT_STAGES = ("bc", "bc_final", "awac", "awac_final")
 FINAL_SUFFIX = "_final"
-# Fields every checkpoint's meta must carry (make_meta builds them).
-REQUIRED_META_FIELDS = (
-    "env", "observation_size", "action_size", "chunk", "history_length", "network",
-    "run_config")
-# Fields that must agree to resume training or to evaluate a checkpoint with a given setup.
-MATCH_FIELDS = (
-    "env", "observation_size", "action_size", "chunk", "history_length", "network")
-# Fields save() writes itself.
-_RESERVED_META_FIELDS = ("stage", "step", "cfjax_version")
-
 _STAGE_RE = re.compile(r"[a-z][a-z0-9_]*\Z")
 _ITEMS = ("state", "meta", "layout")
-_COMMIT_FILE = "commit_success.txt"      # orbax atomicity_types.COMMIT_SUCCESS_FILE
+_COMMIT_FILE = "commit_success.txt"  # orbax atomicity_types.COMMIT_SUCCESS_FILE
 _STEP_METADATA_FILE = "_CHECKPOINT_METADATA"
 _QUARANTINE = "_quarantine"
 _TRASH = "_trash"
-_MAX_LISTED = 10
-
-
-class CheckpointMismatchError(ValueError):
-  """A checkpoint was written for another setup (meta fields or state shapes differ).
-
-  Attributes:
-    path: the step folder.
-    differences: one human-readable line per differing field or leaf.
-  """
-
-  def __init__(self, path: os.PathLike | str, header: str, differences: Sequence[str]):
-    self.path = pathlib.Path(path)
-    self.differences = tuple(differences)
-    super().__init__(f"{header}: " + "; ".join(self.differences))
 
 
 class CheckpointCorruptError(ValueError):
@@ -171,298 +174,6 @@ def set_orbax_log_level(level: int = logging.WARNING) -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# JSON helpers.
-
-
-def _jsonable(obj: Any, where: str) -> Any:
-  """Converts ``obj`` to plain JSON types (dicts with str keys, lists, str, numbers, None)."""
-  if obj is None or isinstance(obj, (bool, str, int, float)):
-    return obj
-  if isinstance(obj, np.generic):
-    return _jsonable(obj.item(), where)
-  if isinstance(obj, (np.ndarray, jax.Array)):
-    return _jsonable(np.asarray(obj).tolist(), where)
-  if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-    return {f.name: _jsonable(getattr(obj, f.name), f"{where}.{f.name}")
-            for f in dataclasses.fields(obj)}
-  if isinstance(obj, Mapping):
-    out = {}
-    for key, value in obj.items():
-      if not isinstance(key, str):
-        raise ValueError(
-            f"{where} has a key {key!r} of type {type(key).__name__}; JSON keys must be str")
-      out[key] = _jsonable(value, f"{where}.{key}")
-    return out
-  if isinstance(obj, (list, tuple)):
-    return [_jsonable(v, f"{where}[{i}]") for i, v in enumerate(obj)]
-  if isinstance(obj, os.PathLike):
-    return os.fspath(obj)
-  raise ValueError(
-      f"{where} holds a {type(obj).__name__} ({str(obj)[:80]!r}); allowed in JSON: dict with "
-      "str keys, list/tuple, str, int, float, bool, None, numpy scalars/arrays, dataclasses, "
-      "paths")
-
-
-def _fsync_dir(path: os.PathLike | str) -> None:
-  try:
-    fd = os.open(path, os.O_RDONLY)
-  except OSError:
-    return
-  try:
-    os.fsync(fd)
-  except OSError:  # some file systems refuse fsync on directories
-    pass
-  finally:
-    os.close(fd)
-
-
-def _fsync_tree(root: pathlib.Path) -> None:
-  """Flushes every file and folder under ``root`` (and ``root``'s entry in its parent)."""
-  for dirpath, _, filenames in os.walk(root):
-    for name in filenames:
-      fd = os.open(os.path.join(dirpath, name), os.O_RDONLY)
-      try:
-        os.fsync(fd)
-      finally:
-        os.close(fd)
-    _fsync_dir(dirpath)
-  _fsync_dir(root.parent)
-
-
-def write_json_atomic(path: os.PathLike | str, obj: Any, *, indent: int | None = 2
-                      ) -> pathlib.Path:
-  """Writes ``obj`` as JSON to ``path`` atomically: temp file, fsync, ``os.replace``.
-
-  Readers see either the old file or the complete new one, never a partial write. The parent
-  folder is created if needed and fsynced after the rename.
-
-  Args:
-    path: destination file.
-    obj: JSON-able value (dataclasses such as ``ChunkSpec``, tuples, numpy scalars and paths are
-      converted; anything else raises ``ValueError`` naming where it sits).
-    indent: ``json.dump`` indent.
-
-  Returns:
-    The destination path.
-  """
-  path = pathlib.Path(path)
-  data = json.dumps(_jsonable(obj, path.name), indent=indent, sort_keys=False) + "\n"
-  return write_text_atomic(path, data)
-
-
-def write_text_atomic(path: os.PathLike | str, text: str) -> pathlib.Path:
-  """Writes ``text`` (UTF-8) to ``path`` atomically: temp file, fsync, ``os.replace``.
-
-  Readers see either the old file or the complete new one, never a partial write. The parent
-  folder is created if needed and fsynced after the rename. Returns the destination path.
-  """
-  path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-  try:
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-      f.write(text)
-      f.flush()
-      os.fsync(f.fileno())
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.unlink(tmp)
-    raise
-  _fsync_dir(path.parent)
-  return path
-
-
-def read_json(path: os.PathLike | str) -> Any:
-  """Reads a JSON file; a garbled file raises ``ValueError`` naming the path.
-
-  Raises:
-    FileNotFoundError: no file at ``path``.
-    ValueError: the file is not valid JSON.
-  """
-  path = pathlib.Path(path)
-  text = path.read_text(encoding="utf-8")
-  try:
-    return json.loads(text)
-  except json.JSONDecodeError as e:
-    raise ValueError(f"{path} is not valid JSON: {e}") from None
-
-
-# --------------------------------------------------------------------------------------------
-# Meta.
-
-
-def _check_int(name: str, value: Any, minimum: int) -> int:
-  if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-    raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
-  return int(value)
-
-
-def make_meta(*, env: str, observation_size: int, action_size: int, spec: Any,
-              history_length: int, network: Mapping[str, Any], run_config: Mapping[str, Any],
-              **extra: Any) -> dict:
-  """Builds the meta dict :func:`save` requires (field names shared with ``expect``).
-
-  Args:
-    env: environment name (``envs.make`` name).
-    observation_size: observation vector size.
-    action_size: action size A.
-    spec: the chunk geometry, a ``cfjax.chunking.ChunkSpec`` or a mapping with ``L``, ``O``, ``d``.
-    history_length: p.
-    network: the config that rebuilds the networks (JSON-able).
-    run_config: the full run config (JSON-able).
-    **extra: further JSON-able fields, stored as given.
-
-  Returns:
-    ``{"env", "observation_size", "action_size", "chunk": {"L", "O", "d"}, "history_length",
-    "network", "run_config", **extra}`` in plain JSON types.
-  """
-  if not isinstance(env, str) or not env:
-    raise ValueError(f"env must be a non-empty str, got {env!r}")
-  if isinstance(spec, Mapping):
-    missing = [k for k in ("L", "O", "d") if k not in spec]
-    if missing:
-      raise ValueError(f"spec mapping must have keys L, O, d; missing {missing} in {dict(spec)}")
-    chunk = {k: _check_int(f"spec.{k}", spec[k], 0) for k in ("L", "O", "d")}
-  elif all(hasattr(spec, k) for k in ("L", "O", "d")):
-    chunk = {k: _check_int(f"spec.{k}", getattr(spec, k), 0) for k in ("L", "O", "d")}
-  else:
-    raise ValueError(f"spec must be a ChunkSpec or a mapping with L, O, d; got {spec!r}")
-  for name, value in (("network", network), ("run_config", run_config)):
-    if not isinstance(value, Mapping):
-      raise ValueError(f"{name} must be a mapping (a JSON-able config), got {type(value).__name__}")
-  clash = sorted(set(extra) & (set(REQUIRED_META_FIELDS) | set(_RESERVED_META_FIELDS)))
-  if clash:
-    raise ValueError(f"extra meta fields {clash} clash with fields make_meta/save set")
-  meta = {
-      "env": env,
-      "observation_size": _check_int("observation_size", observation_size, 1),
-      "action_size": _check_int("action_size", action_size, 1),
-      "chunk": chunk,
-      "history_length": _check_int("history_length", history_length, 0),
-      "network": network,
-      "run_config": run_config,
-      **extra,
-  }
-  return _jsonable(meta, "meta")
-
-
-def expect_from(meta: Mapping[str, Any], fields: Iterable[str] = MATCH_FIELDS) -> dict:
-  """The ``expect`` dict for :func:`restore`: ``meta``'s values of ``fields``.
-
-  Raises:
-    ValueError: a field is not in ``meta``.
-  """
-  fields = tuple(fields)
-  missing = [f for f in fields if f not in meta]
-  if missing:
-    raise ValueError(f"meta lacks fields {missing}; it has {sorted(meta)}")
-  return {f: meta[f] for f in fields}
-
-
-_ABSENT = object()
-
-
-def _same(a: Any, b: Any) -> bool:
-  """JSON-value equality where True != 1 (``==`` alone would call them equal)."""
-  if isinstance(a, bool) or isinstance(b, bool):
-    return type(a) is type(b) and a == b
-  if isinstance(a, list) and isinstance(b, list):
-    return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
-  if isinstance(a, dict) and isinstance(b, dict):
-    return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
-  return a == b
-
-
-def _diff(stored: Any, expected: Any, field: str, top: bool = False) -> list[str]:
-  """Lines naming each field where ``stored`` and ``expected`` differ (dicts recursed)."""
-  if isinstance(stored, dict) and isinstance(expected, dict):
-    keys = list(expected) if top else sorted(set(stored) | set(expected))
-    out = []
-    for key in keys:
-      name = f"{field}.{key}" if field else key
-      out += _diff(stored.get(key, _ABSENT), expected.get(key, _ABSENT), name)
-    return out
-  if stored is _ABSENT:
-    return [f"checkpoint has no {field}, this run is {field}={expected!r}"]
-  if expected is _ABSENT:
-    return [f"checkpoint was written for {field}={stored!r}, this run has no {field}"]
-  if _same(stored, expected):
-    return []
-  return [f"checkpoint was written for {field}={stored!r}, this run is {field}={expected!r}"]
-
-
-# --------------------------------------------------------------------------------------------
-# State layout.
-
-
-def _leaf_info(leaf: Any) -> tuple[tuple[int, ...], str, bool]:
-  """(shape, dtype name, is_prng_key) of an array, scalar or ShapeDtypeStruct."""
-  dtype = getattr(leaf, "dtype", None)
-  if dtype is None:
-    dtype = np.asarray(leaf).dtype
-  shape = tuple(int(s) for s in getattr(leaf, "shape", np.shape(leaf)))
-  is_key = bool(jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key))
-  return shape, str(dtype), is_key
-
-
-_ALLOWED_LEAVES = (jax.Array, np.ndarray, np.generic, bool, int, float)
-
-
-def _layout(state_pytree: Any) -> dict:
-  """JSON layout of a state pytree: leaf path -> shape, dtype (refuses non-array leaves)."""
-  leaves, treedef = jax.tree_util.tree_flatten_with_path(state_pytree)
-  if not leaves:
-    raise ValueError("state_pytree has no array leaves; nothing to checkpoint")
-  out = []
-  for path, leaf in leaves:
-    name = jax.tree_util.keystr(path)
-    if not isinstance(leaf, _ALLOWED_LEAVES):
-      raise ValueError(
-          f"state_pytree leaf {name} is a {type(leaf).__name__}; allowed leaves: jax/numpy "
-          "arrays (PRNG keys included) and python int/float/bool. Checkpoints hold arrays "
-          "only; rebuild functions and modules from the meta config")
-    shape, dtype, _ = _leaf_info(leaf)
-    out.append({"path": name, "shape": list(shape), "dtype": dtype})
-  return {"leaves": out, "treedef": str(treedef)}
-
-
-def _check_target_leaves(target: Any) -> None:
-  for path, leaf in jax.tree_util.tree_flatten_with_path(target)[0]:
-    if not isinstance(leaf, (*_ALLOWED_LEAVES, jax.ShapeDtypeStruct)):
-      raise ValueError(
-          f"target_pytree leaf {jax.tree_util.keystr(path)} is a {type(leaf).__name__}; "
-          "allowed: jax/numpy arrays, jax.ShapeDtypeStruct, python int/float/bool")
-
-
-def _layout_differences(stored: Mapping[str, Any], target: Any) -> list[str]:
-  """Lines naming each leaf where the stored layout and the target pytree disagree."""
-  stored_leaves = {d["path"]: (tuple(d["shape"]), d["dtype"]) for d in stored["leaves"]}
-  target_leaves = {}
-  for path, leaf in jax.tree_util.tree_flatten_with_path(target)[0]:
-    shape, dtype, _ = _leaf_info(leaf)
-    target_leaves[jax.tree_util.keystr(path)] = (shape, dtype)
-  lines = []
-  for name, (shape, dtype) in stored_leaves.items():
-    if name not in target_leaves:
-      lines.append(f"leaf {name} ({dtype}{list(shape)}) is in the checkpoint but not in the "
-                   "target")
-      continue
-    t_shape, t_dtype = target_leaves[name]
-    keyish = dtype.startswith("key<") or t_dtype.startswith("key<")
-    if t_shape != shape or (keyish and t_dtype != dtype):
-      lines.append(f"leaf {name}: checkpoint has shape {shape} ({dtype}), target has shape "
-                   f"{t_shape} ({t_dtype})")
-  for name, (shape, dtype) in target_leaves.items():
-    if name not in stored_leaves:
-      lines.append(f"leaf {name} ({dtype}{list(shape)}) is in the target but not in the "
-                   "checkpoint")
-  if len(lines) > _MAX_LISTED:
-    lines = lines[:_MAX_LISTED] + [f"... and {len(lines) - _MAX_LISTED} more"]
-  return lines
-
-
-# --------------------------------------------------------------------------------------------
 # The run's managers.
 
 
@@ -487,8 +198,10 @@ class RunCheckpoints:
     self._managers: dict[str, ocp.CheckpointManager] = {}
 
   def __repr__(self) -> str:
-    return (f"RunCheckpoints({str(self.directory)!r}, max_to_keep={self.max_to_keep}, "
-            f"stages={self.stages})")
+    return (
+      f"RunCheckpoints({str(self.directory)!r}, max_to_keep={self.max_to_keep}, "
+      f"stages={self.stages})"
+    )
 
   def __enter__(self) -> "RunCheckpoints":
     return self
@@ -518,10 +231,10 @@ class RunCheckpoints:
       # deleter rmtrees step folders in place, so a kill mid-deletion would leave a
       # half-deleted folder that still looks committed.
       options = ocp.CheckpointManagerOptions(
-          max_to_keep=None,
-          save_interval_steps=1,
-          create=True,
-          enable_async_checkpointing=False,
+        max_to_keep=None,
+        save_interval_steps=1,
+        create=True,
+        enable_async_checkpointing=False,
       )
       self._managers[stage] = ocp.CheckpointManager(self.stage_dir(stage), options=options)
     return self._managers[stage]
@@ -534,9 +247,13 @@ class RunCheckpoints:
     return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit() and p.is_dir())
 
 
-def open_run_checkpoints(run_dir: os.PathLike | str, *, max_to_keep: int = 3,
-                         stages: Sequence[str] = DEFAULT_STAGES,
-                         create: bool = True) -> RunCheckpoints:
+def open_run_checkpoints(
+  run_dir: os.PathLike | str,
+  *,
+  max_to_keep: int = 3,
+  stages: Sequence[str] = DEFAULT_STAGES,
+  create: bool = True,
+) -> RunCheckpoints:
   """Opens (and by default creates) the checkpoint tree of a run.
 
   Args:
@@ -550,7 +267,7 @@ def open_run_checkpoints(run_dir: os.PathLike | str, *, max_to_keep: int = 3,
   Returns:
     A :class:`RunCheckpoints`.
   """
-  max_to_keep = _check_int("max_to_keep", max_to_keep, 1)
+  max_to_keep = check_int("max_to_keep", max_to_keep, 1)
   if isinstance(stages, str):
     raise ValueError(f"stages must be a sequence of stage names, got the string {stages!r}")
   stages = tuple(stages)
@@ -559,7 +276,8 @@ def open_run_checkpoints(run_dir: os.PathLike | str, *, max_to_keep: int = 3,
   for stage in stages:
     if not isinstance(stage, str) or not _STAGE_RE.match(stage):
       raise ValueError(
-          f"stage names must match [a-z][a-z0-9_]* (e.g. 'bc', 'bc_final'), got {stage!r}")
+        f"stage names must match [a-z][a-z0-9_]* (e.g. 'bc', 'bc_final'), got {stage!r}"
+      )
   if len(set(stages)) != len(stages):
     raise ValueError(f"stages must be unique, got {stages}")
   run_dir = pathlib.Path(run_dir).absolute()  # orbax refuses relative paths
@@ -590,21 +308,26 @@ def _read_json_items(manager: RunCheckpoints, stage: str, step: int) -> tuple[di
     raise CheckpointCorruptError(step_dir, "the folder does not exist")
   if not (step_dir / _COMMIT_FILE).is_file():
     raise CheckpointCorruptError(
-        step_dir, f"no orbax commit marker {_COMMIT_FILE}: the save never finished")
-  missing = [name for name in (_STEP_METADATA_FILE, *_ITEMS)
-             if not (step_dir / name).exists()]
+      step_dir, f"no orbax commit marker {_COMMIT_FILE}: the save never finished"
+    )
+  missing = [name for name in (_STEP_METADATA_FILE, *_ITEMS) if not (step_dir / name).exists()]
   if missing:
     raise CheckpointCorruptError(step_dir, f"missing {', '.join(missing)}")
   mgr = manager.orbax_manager(stage)
   try:
-    items = mgr.restore(step, args=ocp.args.Composite(
-        meta=ocp.args.JsonRestore(), layout=ocp.args.JsonRestore()))
+    items = mgr.restore(
+      step, args=ocp.args.Composite(meta=ocp.args.JsonRestore(), layout=ocp.args.JsonRestore())
+    )
     meta, layout = items["meta"], items["layout"]
   except Exception as e:  # pylint: disable=broad-except
     raise CheckpointCorruptError(
-        step_dir, f"meta/layout unreadable ({type(e).__name__}: {str(e)[:200]})") from e
-  if not isinstance(meta, dict) or not isinstance(layout, dict) or not isinstance(
-      layout.get("leaves"), list):
+      step_dir, f"meta/layout unreadable ({type(e).__name__}: {str(e)[:200]})"
+    ) from e
+  if (
+    not isinstance(meta, dict)
+    or not isinstance(layout, dict)
+    or not isinstance(layout.get("leaves"), list)
+  ):
     raise CheckpointCorruptError(step_dir, "meta/layout JSON does not have the expected form")
   return meta, layout
 
@@ -657,9 +380,14 @@ def _resolve_stage(manager: RunCheckpoints, stage: str | None) -> str:
   return found[1]["stage"]
 
 
-def restore(manager: RunCheckpoints, step: int, target_pytree: Any, *,
-            expect: Mapping[str, Any] | None = None,
-            stage: str | None = None) -> tuple[Any, dict]:
+def restore(
+  manager: RunCheckpoints,
+  step: int,
+  target_pytree: Any,
+  *,
+  expect: Mapping[str, Any] | None = None,
+  stage: str | None = None,
+) -> tuple[Any, dict]:
   """Restores a checkpoint into the structure, shapes and placement of ``target_pytree``.
 
   Checks, in order: the folder is good (else :class:`CheckpointCorruptError`); every field of
@@ -681,45 +409,47 @@ def restore(manager: RunCheckpoints, step: int, target_pytree: Any, *,
     ``(state, meta)``: the restored pytree (same structure as ``target_pytree``) and the meta.
   """
   stage = _resolve_stage(manager, stage)
-  step = _check_int("step", step, 0)
+  step = check_int("step", step, 0)
   if expect is not None and not isinstance(expect, Mapping):
     raise ValueError(f"expect must be a mapping of meta fields, got {type(expect).__name__}")
-  _check_target_leaves(target_pytree)
+  check_target_leaves(target_pytree)
   step_dir = manager.step_dir(stage, step)
   if not step_dir.is_dir():
     raise ValueError(
-        f"no checkpoint at step {step} of stage {stage!r} ({step_dir}); good steps: "
-        f"{good_steps(manager, stage)}")
+      f"no checkpoint at step {step} of stage {stage!r} ({step_dir}); good steps: "
+      f"{good_steps(manager, stage)}"
+    )
   manager.orbax_manager(stage).reload()
   meta, layout = _read_json_items(manager, stage, step)
-  if expect:
-    lines = _diff(meta, _jsonable(dict(expect), "expect"), "", top=True)
-    if lines:
-      raise CheckpointMismatchError(step_dir, f"checkpoint {step_dir} does not match this run",
-                                    lines)
-  lines = _layout_differences(layout, target_pytree)
-  if lines:
-    raise CheckpointMismatchError(
-        step_dir, f"checkpoint {step_dir} does not fit the target pytree", lines)
+  check_match(step_dir, meta, layout, target_pytree, expect)
   # orbax restores into np.ndarray but not into numpy scalars: ask for 0-d arrays, convert back.
   orbax_target = jax.tree.map(
-      lambda x: np.asarray(x) if isinstance(x, np.generic) else x, target_pytree)
+    lambda x: np.asarray(x) if isinstance(x, np.generic) else x, target_pytree
+  )
   try:
     restored = manager.orbax_manager(stage).restore(
-        step, args=ocp.args.Composite(state=ocp.args.StandardRestore(orbax_target)))
+      step, args=ocp.args.Composite(state=ocp.args.StandardRestore(orbax_target))
+    )
     state = restored["state"]
   except Exception as e:  # pylint: disable=broad-except
     raise CheckpointCorruptError(
-        step_dir, f"state unreadable ({type(e).__name__}: {str(e)[:300]})") from e
+      step_dir, f"state unreadable ({type(e).__name__}: {str(e)[:300]})"
+    ) from e
   state = jax.tree.map(
-      lambda t, x: np.asarray(x, dtype=t.dtype)[()] if isinstance(t, np.generic) else x,
-      target_pytree, state)
+    lambda t, x: np.asarray(x, dtype=t.dtype)[()] if isinstance(t, np.generic) else x,
+    target_pytree,
+    state,
+  )
   return state, meta
 
 
-def restore_latest(manager: RunCheckpoints, target_pytree: Any, *,
-                   expect: Mapping[str, Any] | None = None,
-                   stage: str | None = None) -> tuple[int, Any, dict] | None:
+def restore_latest(
+  manager: RunCheckpoints,
+  target_pytree: Any,
+  *,
+  expect: Mapping[str, Any] | None = None,
+  stage: str | None = None,
+) -> tuple[int, Any, dict] | None:
   """Restores the newest checkpoint of a stage that reads back, falling back past corrupt ones.
 
   Mismatches (wrong env, sizes, geometry, shapes) are not skipped: they raise, since an older
@@ -765,7 +495,8 @@ def _quarantine(manager: RunCheckpoints, stage: str, step: int) -> pathlib.Path:
   dst = dst_dir / f"{stage}-{step}-{time.time_ns()}"
   os.replace(src, dst)
   logging.getLogger(__name__).warning(
-      "moved incomplete checkpoint folder %s to %s before saving step %d", src, dst, step)
+    "moved incomplete checkpoint folder %s to %s before saving step %d", src, dst, step
+  )
   return dst
 
 
@@ -802,13 +533,14 @@ def _collect_garbage(manager: RunCheckpoints, stage: str, newest: int) -> None:
   trash.mkdir(parents=True, exist_ok=True)
   for step in doomed:
     os.replace(manager.step_dir(stage, step), trash / f"{stage}-{step}-{time.time_ns()}")
-  _fsync_dir(manager.stage_dir(stage))
+  fileio.fsync_dir(manager.stage_dir(stage))
   _empty_trash(manager)
   manager.orbax_manager(stage).reload()
 
 
-def save(manager: RunCheckpoints, step: int, *, stage: str, state_pytree: Any,
-         meta: Mapping[str, Any]) -> pathlib.Path:
+def save(
+  manager: RunCheckpoints, step: int, *, stage: str, state_pytree: Any, meta: Mapping[str, Any]
+) -> pathlib.Path:
   """Saves ``state_pytree`` and ``meta`` as step ``step`` of ``stage``; returns when durable.
 
   Steps must increase within a stage. Incomplete or unreadable folders at this step or later
@@ -830,21 +562,9 @@ def save(manager: RunCheckpoints, step: int, *, stage: str, state_pytree: Any,
     The committed step folder.
   """
   manager.check_stage(stage)
-  step = _check_int("step", step, 0)
-  if not isinstance(meta, Mapping):
-    raise ValueError(f"meta must be a mapping, got {type(meta).__name__}")
-  missing = [f for f in REQUIRED_META_FIELDS if f not in meta]
-  if missing:
-    raise ValueError(
-        f"meta lacks required fields {missing} (required: {list(REQUIRED_META_FIELDS)}; build "
-        "it with cfjax.checkpoint.make_meta)")
-  meta = _jsonable(dict(meta), "meta")
-  own = {"stage": stage, "step": step, "cfjax_version": cfjax.__version__}
-  for key, value in own.items():
-    if key in meta and meta[key] != value:
-      raise ValueError(f"meta[{key!r}]={meta[key]!r} contradicts the saved {key}={value!r}")
-  meta.update(own)
-  layout = _layout(state_pytree)
+  step = check_int("step", step, 0)
+  meta = stamp_meta(meta, stage=stage, step=step)
+  layout = state_layout(state_pytree)
 
   _empty_trash(manager)  # leftovers of a deletion that a crash interrupted
   mgr = manager.orbax_manager(stage)
@@ -860,22 +580,28 @@ def save(manager: RunCheckpoints, step: int, *, stage: str, state_pytree: Any,
       moved = True
       continue
     raise ValueError(
-        f"stage {stage!r} already has a good checkpoint at step {existing} "
-        f"({manager.step_dir(stage, existing)}); steps must increase, got step={step}")
+      f"stage {stage!r} already has a good checkpoint at step {existing} "
+      f"({manager.step_dir(stage, existing)}); steps must increase, got step={step}"
+    )
   if moved:
     mgr.reload()
 
-  saved = mgr.save(step, args=ocp.args.Composite(
+  saved = mgr.save(
+    step,
+    args=ocp.args.Composite(
       state=ocp.args.StandardSave(state_pytree),
       meta=ocp.args.JsonSave(meta),
-      layout=ocp.args.JsonSave(layout)))
+      layout=ocp.args.JsonSave(layout),
+    ),
+  )
   mgr.wait_until_finished()
   step_dir = manager.step_dir(stage, step)
   if not saved or not step_dir.is_dir():
     raise RuntimeError(
-        f"orbax did not save step {step} of stage {stage!r} in {manager.stage_dir(stage)} "
-        f"(its steps: {list(mgr.all_steps())})")
-  _fsync_tree(step_dir)
-  _fsync_dir(manager.stage_dir(stage))
+      f"orbax did not save step {step} of stage {stage!r} in {manager.stage_dir(stage)} "
+      f"(its steps: {list(mgr.all_steps())})"
+    )
+  fileio.fsync_tree(step_dir)
+  fileio.fsync_dir(manager.stage_dir(stage))
   _collect_garbage(manager, stage, step)
   return step_dir

@@ -54,11 +54,11 @@ class ChunkSpec:
     if self.L < 1:
       raise ValueError(f"ChunkSpec.L must be >= 1, got L={self.L}")
     if not 0 <= self.O < self.L:
-      raise ValueError(
-          f"ChunkSpec.O must satisfy 0 <= O < L={self.L}, got O={self.O}")
+      raise ValueError(f"ChunkSpec.O must satisfy 0 <= O < L={self.L}, got O={self.O}")
     if not 0 <= self.d <= min(self.S, self.O):
       raise ValueError(
-          f"ChunkSpec.d must satisfy 0 <= d <= min(S={self.S}, O={self.O}), got d={self.d}")
+        f"ChunkSpec.d must satisfy 0 <= d <= min(S={self.S}, O={self.O}), got d={self.d}"
+      )
 
   @property
   def S(self) -> int:  # pylint: disable=invalid-name
@@ -78,8 +78,9 @@ DEFAULT_ENSEMBLE_M = 0.01
 
 def _check_spec(spec) -> None:
   if not isinstance(spec, ChunkSpec):
-    raise ValueError(f"spec must be a cfjax.chunking.ChunkSpec, got {type(spec).__name__}: "
-                     f"{spec!r}")
+    raise ValueError(
+      f"spec must be a cfjax.chunking.ChunkSpec, got {type(spec).__name__}: {spec!r}"
+    )
 
 
 def _check_schedule(schedule) -> None:
@@ -119,8 +120,10 @@ def _check_pair(prev_chunk, new_chunk, spec: ChunkSpec) -> None:
   _check_chunk("prev_chunk", prev_chunk, spec)
   _check_chunk("new_chunk", new_chunk, spec)
   if np.shape(prev_chunk) != np.shape(new_chunk):
-    raise ValueError(f"prev_chunk and new_chunk must have the same shape [L, A], got "
-                     f"{tuple(np.shape(prev_chunk))} and {tuple(np.shape(new_chunk))}")
+    raise ValueError(
+      f"prev_chunk and new_chunk must have the same shape [L, A], got "
+      f"{tuple(np.shape(prev_chunk))} and {tuple(np.shape(new_chunk))}"
+    )
 
 
 def _shift(chunk: jax.Array, spec: ChunkSpec) -> jax.Array:
@@ -129,7 +132,7 @@ def _shift(chunk: jax.Array, spec: ChunkSpec) -> jax.Array:
   Aligns an older chunk (or plan) with the new chunk's time axis.
   """
   pad = jnp.zeros((spec.S,) + chunk.shape[1:], chunk.dtype)
-  return jnp.concatenate([chunk[spec.S:], pad], axis=0)
+  return jnp.concatenate([chunk[spec.S :], pad], axis=0)
 
 
 def seam_discrepancy(prev_chunk: jax.Array, new_chunk: jax.Array, spec: ChunkSpec) -> jax.Array:
@@ -145,7 +148,7 @@ def seam_discrepancy(prev_chunk: jax.Array, new_chunk: jax.Array, spec: ChunkSpe
   """
   _check_spec(spec)
   _check_pair(prev_chunk, new_chunk, spec)
-  return new_chunk[:spec.O] - prev_chunk[spec.S:]
+  return new_chunk[: spec.O] - prev_chunk[spec.S :]
 
 
 # --------------------------------------------------------------------------- weights
@@ -176,12 +179,16 @@ def chunk_weights(spec: ChunkSpec, schedule: str = "linear") -> np.ndarray:
   ``blend_weights`` on the overlap ``[0, O)`` and 1 on the future zone ``[O, L)``, so that
   ``plan = w * new + (1 - w) * shift(prev)`` for every position.
   """
-  return np.concatenate([blend_weights(spec, schedule),
-                         np.ones(spec.L - spec.O, np.float32)])
+  return np.concatenate([blend_weights(spec, schedule), np.ones(spec.L - spec.O, np.float32)])
 
 
-def _combine(ref: jax.Array, new: jax.Array, weights: np.ndarray, spec: ChunkSpec,
-             frozen_from: jax.Array | None) -> jax.Array:
+def _combine(
+  ref: jax.Array,
+  new: jax.Array,
+  weights: np.ndarray,
+  spec: ChunkSpec,
+  frozen_from: jax.Array | None,
+) -> jax.Array:
   """Shared plan builder: ``w*new + (1-w)*ref[j+S]``, frozen zone from ``frozen_from[j+S]``."""
   w = jnp.asarray(weights, new.dtype)[:, None]
   plan = w * new + (1.0 - w) * _shift(ref.astype(new.dtype), spec)
@@ -191,8 +198,14 @@ def _combine(ref: jax.Array, new: jax.Array, weights: np.ndarray, spec: ChunkSpe
   return plan
 
 
-def blend(prev_chunk: jax.Array, new_chunk: jax.Array, spec: ChunkSpec,
-          schedule: str = "linear", *, frozen_from: jax.Array | None = None) -> jax.Array:
+def blend(
+  prev_chunk: jax.Array,
+  new_chunk: jax.Array,
+  spec: ChunkSpec,
+  schedule: str = "linear",
+  *,
+  frozen_from: jax.Array | None = None,
+) -> jax.Array:
   """ChunkFlow overlap blend (paper Eq. blend; DESIGN.md §1).
 
   ``plan[j] = w_j new[j] + (1 - w_j) prev[j + S]`` for ``j < O``, ``plan[j] = new[j]`` for
@@ -215,8 +228,10 @@ def blend(prev_chunk: jax.Array, new_chunk: jax.Array, spec: ChunkSpec,
   _check_schedule(schedule)
   _check_pair(prev_chunk, new_chunk, spec)
   if frozen_from is not None and np.shape(frozen_from) != np.shape(new_chunk):
-    raise ValueError(f"frozen_from must have the chunk shape {tuple(np.shape(new_chunk))}, "
-                     f"got {tuple(np.shape(frozen_from))}")
+    raise ValueError(
+      f"frozen_from must have the chunk shape {tuple(np.shape(new_chunk))}, "
+      f"got {tuple(np.shape(frozen_from))}"
+    )
   if spec.O == 0:
     return new_chunk
   return _combine(prev_chunk, new_chunk, chunk_weights(spec, schedule), spec, frozen_from)
@@ -332,8 +347,13 @@ class Executor:
 
   def config(self) -> dict[str, Any]:
     """JSON-friendly description (name, geometry and the options in effect)."""
-    out = {"name": self.name, "L": self.spec.L, "O": self.spec.O, "d": self.spec.d,
-           "query_period": self.query_period}
+    out = {
+      "name": self.name,
+      "L": self.spec.L,
+      "O": self.spec.O,
+      "d": self.spec.d,
+      "query_period": self.query_period,
+    }
     for key in ("blend_against", "schedule", "alpha", "m"):
       if getattr(self, key) is not None:
         out[key] = getattr(self, key)
@@ -341,30 +361,37 @@ class Executor:
 
   def init(self, action_size: int, dtype=jnp.float32) -> ExecState:
     """Empty per-stream state for actions of size ``action_size``."""
-    if isinstance(action_size, bool) or not isinstance(action_size, (int, np.integer)) \
-        or action_size < 1:
+    if (
+      isinstance(action_size, bool)
+      or not isinstance(action_size, (int, np.integer))
+      or action_size < 1
+    ):
       raise ValueError(f"action_size must be a positive int, got {action_size!r}")
     m, length, a = self.num_slots, self.spec.L, int(action_size)
     zeros_a = jnp.zeros((a,), dtype)
     return ExecState(
-        chunks=jnp.zeros((m, length, a), dtype),
-        age=jnp.zeros((m,), jnp.int32),
-        valid=jnp.zeros((m,), bool),
-        sync=jnp.zeros((m,), bool),
-        raw=jnp.zeros((length, a), dtype),
-        num_updates=jnp.zeros((), jnp.int32),
-        num_acts=jnp.zeros((), jnp.int32),
-        last=zeros_a,
-        filtered=zeros_a)
+      chunks=jnp.zeros((m, length, a), dtype),
+      age=jnp.zeros((m,), jnp.int32),
+      valid=jnp.zeros((m,), bool),
+      sync=jnp.zeros((m,), bool),
+      raw=jnp.zeros((length, a), dtype),
+      num_updates=jnp.zeros((), jnp.int32),
+      num_acts=jnp.zeros((), jnp.int32),
+      last=zeros_a,
+      filtered=zeros_a,
+    )
 
   def _check_state(self, state: ExecState) -> None:
     if not isinstance(state, ExecState):
-      raise ValueError(f"state must be an ExecState from {self.name}.init, got "
-                       f"{type(state).__name__}")
+      raise ValueError(
+        f"state must be an ExecState from {self.name}.init, got {type(state).__name__}"
+      )
     shape = tuple(state.chunks.shape)
     if len(shape) != 3 or shape[:2] != (self.num_slots, self.spec.L):
-      raise ValueError(f"state.chunks must have shape [{self.num_slots}, {self.spec.L}, A] "
-                       f"for executor {self.name!r}, got {shape}")
+      raise ValueError(
+        f"state.chunks must have shape [{self.num_slots}, {self.spec.L}, A] "
+        f"for executor {self.name!r}, got {shape}"
+      )
     chex.assert_shape([state.age, state.valid, state.sync], (self.num_slots,))
     chex.assert_shape([state.last, state.filtered], shape[2:])
 
@@ -373,27 +400,30 @@ class Executor:
     self._check_state(state)
     action_size = state.chunks.shape[-1]
     if tuple(np.shape(chunk)) != (self.spec.L, action_size):
-      raise ValueError(f"chunk must have shape [L={self.spec.L}, A={action_size}], got "
-                       f"{tuple(np.shape(chunk))}")
+      raise ValueError(
+        f"chunk must have shape [L={self.spec.L}, A={action_size}], got {tuple(np.shape(chunk))}"
+      )
     chunk = jnp.asarray(chunk, state.chunks.dtype)
     first = state.num_updates == 0
     if self.is_ensemble:
       # Push the new chunk into slot 0; the oldest slot falls off.
       new_state = state.replace(
-          chunks=jnp.concatenate([chunk[None], state.chunks[:-1]], axis=0),
-          age=jnp.concatenate([jnp.zeros((1,), jnp.int32), state.age[:-1]]),
-          valid=jnp.concatenate([jnp.ones((1,), bool), state.valid[:-1]]),
-          sync=jnp.concatenate([first[None], state.sync[:-1]]))
+        chunks=jnp.concatenate([chunk[None], state.chunks[:-1]], axis=0),
+        age=jnp.concatenate([jnp.zeros((1,), jnp.int32), state.age[:-1]]),
+        valid=jnp.concatenate([jnp.ones((1,), bool), state.valid[:-1]]),
+        sync=jnp.concatenate([first[None], state.sync[:-1]]),
+      )
     else:
       prev_plan = state.chunks[0]
       ref = state.raw if self.blend_against == "raw" else prev_plan
       plan = _combine(ref, chunk, np.asarray(self.weights, np.float32), self.spec, prev_plan)
       plan = jnp.where(first, chunk, plan)
       new_state = state.replace(
-          chunks=plan[None],
-          age=jnp.zeros((1,), jnp.int32),
-          valid=jnp.ones((1,), bool),
-          sync=first[None])
+        chunks=plan[None],
+        age=jnp.zeros((1,), jnp.int32),
+        valid=jnp.ones((1,), bool),
+        sync=first[None],
+      )
     return new_state.replace(raw=chunk, num_updates=state.num_updates + 1)
 
   def _ensemble_action(self, state: ExecState) -> jax.Array:
@@ -422,19 +452,18 @@ class Executor:
       # y_0 = x_0: the filter starts from the first executed action.
       smoothed = (1.0 - self.alpha) * state.filtered + self.alpha * x
       y = jnp.where(state.num_acts > 0, smoothed, x)
-    new_state = state.replace(age=state.age + 1, num_acts=state.num_acts + 1, last=x,
-                              filtered=y)
+    new_state = state.replace(age=state.age + 1, num_acts=state.num_acts + 1, last=x, filtered=y)
     return new_state, y
 
 
 # Options each executor accepts, with their defaults.
 _EXECUTOR_OPTIONS: dict[str, dict[str, Any]] = {
-    "none": {},
-    "latest": {},
-    "blend": {"schedule": "linear", "blend_against": "raw"},
-    "temporal_ensemble": {"m": DEFAULT_ENSEMBLE_M, "query_every": "step"},
-    "ema": {"alpha": DEFAULT_EMA_ALPHA},
-    "blend_ema": {"schedule": "linear", "blend_against": "raw", "alpha": DEFAULT_EMA_ALPHA},
+  "none": {},
+  "latest": {},
+  "blend": {"schedule": "linear", "blend_against": "raw"},
+  "temporal_ensemble": {"m": DEFAULT_ENSEMBLE_M, "query_every": "step"},
+  "ema": {"alpha": DEFAULT_EMA_ALPHA},
+  "blend_ema": {"schedule": "linear", "blend_against": "raw", "alpha": DEFAULT_EMA_ALPHA},
 }
 
 
@@ -449,6 +478,9 @@ def _as_real(name: str, value) -> float:
 
 def make_executor(name: str, spec: ChunkSpec, **options) -> Executor:
   """Builds an executor (see :class:`Executor` for the exact semantics of each).
+
+  The option defaults are the paper's (``blend_against="raw"``, its blend equation);
+  :func:`cfjax.config.executors` builds the run's executors with the recipe's options.
 
   Args:
     name: one of ``EXECUTOR_NAMES``: ``none`` (raw chunks back to back; requires O = 0),
@@ -473,12 +505,16 @@ def make_executor(name: str, spec: ChunkSpec, **options) -> Executor:
   allowed = _EXECUTOR_OPTIONS[name]
   unknown = sorted(set(options) - set(allowed))
   if unknown:
-    raise ValueError(f"executor {name!r} got unknown options {unknown}; allowed: "
-                     f"{tuple(sorted(allowed)) or 'none'}")
+    raise ValueError(
+      f"executor {name!r} got unknown options {unknown}; allowed: "
+      f"{tuple(sorted(allowed)) or 'none'}"
+    )
   opts = {**allowed, **options}
   if name == "none" and spec.O != 0:
-    raise ValueError(f"executor 'none' requires spec.O == 0, got O={spec.O}; use 'latest' "
-                     f"for overlapping chunks or a spec with O = 0")
+    raise ValueError(
+      f"executor 'none' requires spec.O == 0, got O={spec.O}; use 'latest' "
+      f"for overlapping chunks or a spec with O = 0"
+    )
 
   fields: dict[str, Any] = {}
   if "schedule" in opts:
@@ -486,8 +522,9 @@ def make_executor(name: str, spec: ChunkSpec, **options) -> Executor:
     fields["schedule"] = opts["schedule"]
   if "blend_against" in opts:
     if opts["blend_against"] not in BLEND_AGAINST:
-      raise ValueError(f"blend_against must be one of {BLEND_AGAINST}, got "
-                       f"{opts['blend_against']!r}")
+      raise ValueError(
+        f"blend_against must be one of {BLEND_AGAINST}, got {opts['blend_against']!r}"
+      )
     fields["blend_against"] = opts["blend_against"]
   if "alpha" in opts:
     alpha = _as_real("alpha", opts["alpha"])
@@ -502,8 +539,9 @@ def make_executor(name: str, spec: ChunkSpec, **options) -> Executor:
 
   if name == "temporal_ensemble":
     if opts["query_every"] not in ENSEMBLE_QUERIES:
-      raise ValueError(f"query_every must be one of {ENSEMBLE_QUERIES}, got "
-                       f"{opts['query_every']!r}")
+      raise ValueError(
+        f"query_every must be one of {ENSEMBLE_QUERIES}, got {opts['query_every']!r}"
+      )
     period = 1 if opts["query_every"] == "step" else spec.S
     return Executor(name=name, spec=spec, query_period=period, **fields)
   if name in ("blend", "blend_ema"):
@@ -511,8 +549,9 @@ def make_executor(name: str, spec: ChunkSpec, **options) -> Executor:
   else:  # none, latest, ema: the new chunk wins outside the frozen zone.
     # Weight 1 on the new chunk outside the frozen zone (which reads the old plan).
     weights = np.where(frozen_mask(spec), 0.0, 1.0).astype(np.float32)
-  return Executor(name=name, spec=spec, query_period=spec.S,
-                  weights=tuple(float(w) for w in weights), **fields)
+  return Executor(
+    name=name, spec=spec, query_period=spec.S, weights=tuple(float(w) for w in weights), **fields
+  )
 
 
 def num_queries(executor: Executor, num_steps: int) -> int:
@@ -536,8 +575,7 @@ def execute_chunks(executor: Executor, chunks: jax.Array, num_steps: int) -> jax
   """
   if not isinstance(executor, Executor):
     raise ValueError(f"executor must come from make_executor, got {type(executor).__name__}")
-  if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) \
-      or num_steps < 0:
+  if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) or num_steps < 0:
     raise ValueError(f"num_steps must be a non-negative int, got {num_steps!r}")
   spec = executor.spec
   shape = tuple(np.shape(chunks))
@@ -545,17 +583,19 @@ def execute_chunks(executor: Executor, chunks: jax.Array, num_steps: int) -> jax
     raise ValueError(f"chunks must have shape [K, L={spec.L}, A], got {shape}")
   needed = num_queries(executor, int(num_steps))
   if shape[0] < needed:
-    raise ValueError(f"executor {executor.name!r} (query_period={executor.query_period}) needs "
-                     f"K >= {needed} chunks for num_steps={num_steps}, got K={shape[0]}")
+    raise ValueError(
+      f"executor {executor.name!r} (query_period={executor.query_period}) needs "
+      f"K >= {needed} chunks for num_steps={num_steps}, got K={shape[0]}"
+    )
   chunks = jnp.asarray(chunks)
   if not jnp.issubdtype(chunks.dtype, jnp.floating):
     chunks = chunks.astype(jnp.float32)
   period = executor.query_period
 
   def step(state, t):
-    state = jax.lax.cond(t % period == 0,
-                         lambda s: executor.update(s, chunks[t // period]),
-                         lambda s: s, state)
+    state = jax.lax.cond(
+      t % period == 0, lambda s: executor.update(s, chunks[t // period]), lambda s: s, state
+    )
     return executor.act(state)
 
   state = executor.init(shape[2], chunks.dtype)
@@ -581,6 +621,7 @@ def prediction_ages(executor: Executor, num_steps: int) -> np.ndarray:
   num_chunks = num_queries(executor, int(num_steps))
   times = (np.arange(num_chunks, dtype=np.float64) * period).astype(np.float32)
   chunks = np.broadcast_to(times[:, None, None], (num_chunks, executor.spec.L, 1))
-  executed = np.asarray(jax.jit(execute_chunks, static_argnums=(0, 2))(
-      executor, jnp.asarray(chunks), int(num_steps)))[:, 0]
+  executed = np.asarray(
+    jax.jit(execute_chunks, static_argnums=(0, 2))(executor, jnp.asarray(chunks), int(num_steps))
+  )[:, 0]
   return np.arange(int(num_steps), dtype=np.float64) - executed.astype(np.float64)

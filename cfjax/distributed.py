@@ -34,7 +34,6 @@ order).
 
 from __future__ import annotations
 
-import functools
 import os
 from typing import Any
 
@@ -43,6 +42,8 @@ from cfjax import _platform
 import jax
 import numpy as np
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
+
+from cfjax import compiled
 
 DATA_AXIS = "data"
 
@@ -72,23 +73,28 @@ def make_mesh(num_devices: int | None = None, axis_name: str = DATA_AXIS) -> Mes
   devices = jax.devices()
   if num_devices is None:
     num_devices = 0
-  if (isinstance(num_devices, bool) or not isinstance(num_devices, (int, np.integer))
-      or num_devices < 0):
+  if (
+    isinstance(num_devices, bool)
+    or not isinstance(num_devices, (int, np.integer))
+    or num_devices < 0
+  ):
     raise ValueError(f"num_devices must be None or an int >= 0 (0 = all), got {num_devices!r}")
   num_devices = int(num_devices) or len(devices)
   if num_devices > len(devices):
     raise ValueError(
-        f"num_devices={num_devices} requested but only {len(devices)} device(s) exist: "
-        f"{_describe(devices)}. On CPU, XLA_FLAGS=--xla_force_host_platform_device_count=N "
-        f"(set before jax is imported) creates N host devices.")
+      f"num_devices={num_devices} requested but only {len(devices)} device(s) exist: "
+      f"{_describe(devices)}. On CPU, XLA_FLAGS=--xla_force_host_platform_device_count=N "
+      f"(set before jax is imported) creates N host devices."
+    )
   chosen = devices[:num_devices]
   if jax.process_count() > 1:
     missing = sorted(set(range(jax.process_count())) - {d.process_index for d in chosen})
     if missing:
       raise ValueError(
-          f"num_devices={num_devices} leaves process(es) {missing} of this "
-          f"{jax.process_count()}-process run without a device; every process must own part "
-          f"of the mesh (use num_devices=None for all {len(devices)} devices)")
+        f"num_devices={num_devices} leaves process(es) {missing} of this "
+        f"{jax.process_count()}-process run without a device; every process must own part "
+        f"of the mesh (use num_devices=None for all {len(devices)} devices)"
+      )
   return Mesh(np.asarray(chosen), (axis_name,), axis_types=(AxisType.Auto,))
 
 
@@ -126,8 +132,9 @@ def check_batch_size(batch_size: int, mesh: Mesh, what: str = "batch") -> int:
     below, above = (int(batch_size) // num) * num, (int(batch_size) // num + 1) * num
     hint = f"{below} or {above}" if below > 0 else f"{above}"
     raise ValueError(
-        f"{what} size {int(batch_size)} does not divide by the device count {num} of the mesh "
-        f"(axis {mesh.axis_names[0]!r}); use a multiple of {num}, e.g. {hint}")
+      f"{what} size {int(batch_size)} does not divide by the device count {num} of the mesh "
+      f"(axis {mesh.axis_names[0]!r}); use a multiple of {num}, e.g. {hint}"
+    )
   return int(batch_size)
 
 
@@ -136,8 +143,10 @@ def _leading_sizes(tree) -> list[int]:
   for path, leaf in jax.tree_util.tree_leaves_with_path(tree):
     shape = np.shape(leaf)
     if len(shape) == 0:
-      raise ValueError(f"cannot split a scalar along the batch axis: leaf "
-                       f"{jax.tree_util.keystr(path) or '<root>'} has shape ()")
+      raise ValueError(
+        f"cannot split a scalar along the batch axis: leaf "
+        f"{jax.tree_util.keystr(path) or '<root>'} has shape ()"
+      )
     sizes.append(shape[0])
   return sizes
 
@@ -188,10 +197,12 @@ def shard_local_batch(tree, mesh: Mesh):
   for size in _leading_sizes(tree):
     if size < 1 or size % len(local):
       raise ValueError(
-          f"local batch size {size} of process {jax.process_index()} does not divide by its "
-          f"{len(local)} device(s) in the mesh; use a multiple of {len(local)}")
+        f"local batch size {size} of process {jax.process_index()} does not divide by its "
+        f"{len(local)} device(s) in the mesh; use a multiple of {len(local)}"
+      )
   return jax.tree_util.tree_map(
-      lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), tree)
+    lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), tree
+  )
 
 
 def replicate(tree, mesh: Mesh):
@@ -213,13 +224,16 @@ def constrain_replicated(tree, mesh: Mesh):
 def to_host(tree):
   """The tree as numpy on this host; a multi-process global array is gathered from all hosts
   (``multihost_utils.process_allgather``; every process must make the same call)."""
+
   def get(x):
     if isinstance(x, jax.Array) and not x.is_fully_addressable:
       if x.is_fully_replicated:  # every process already holds all of it
         return np.asarray(x.addressable_data(0))
       from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
+
       return np.asarray(multihost_utils.process_allgather(x, tiled=True))
     return np.asarray(jax.device_get(x))
+
   return jax.tree_util.tree_map(get, tree)
 
 
@@ -241,10 +255,14 @@ def _env_int(name: str, environ) -> int | None:
     raise ValueError(f"environment variable {name}={text!r} must be an int") from None
 
 
-def initialize_distributed(coordinator_address: str | None = None,
-                           num_processes: int | None = None,
-                           process_id: int | None = None, *,
-                           local_device_ids=None, environ=None) -> bool:
+def initialize_distributed(
+  coordinator_address: str | None = None,
+  num_processes: int | None = None,
+  process_id: int | None = None,
+  *,
+  local_device_ids=None,
+  environ=None,
+) -> bool:
   """Joins a multi-process JAX run (``jax.distributed.initialize``) when there is one.
 
   Call it first thing, before any other JAX call (``jax.devices()`` included). Resolution:
@@ -280,8 +298,9 @@ def initialize_distributed(coordinator_address: str | None = None,
   if process_id is None:
     process_id = _env_int("JAX_PROCESS_ID", environ)
   for name, value, low in (("num_processes", num_processes, 1), ("process_id", process_id, 0)):
-    if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer))
-                              or value < low):
+    if value is not None and (
+      isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low
+    ):
       raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
   cluster = None
   for var, launcher in _CLUSTER_SIZE_VARS:
@@ -293,25 +312,30 @@ def initialize_distributed(coordinator_address: str | None = None,
   if num_processes == 1 or (all(v is None for v in explicit) and cluster is None):
     return False  # one process: nothing to join
   if cluster is None:
-    missing = [name for name, value in zip(("coordinator_address", "num_processes",
-                                            "process_id"), explicit) if value is None]
+    missing = [
+      name
+      for name, value in zip(("coordinator_address", "num_processes", "process_id"), explicit)
+      if value is None
+    ]
     if missing:
       raise ValueError(
-          f"a multi-process run outside Slurm / Open MPI needs coordinator_address, "
-          f"num_processes and process_id (or JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
-          f"JAX_PROCESS_ID); missing: {', '.join(missing)}")
+        f"a multi-process run outside Slurm / Open MPI needs coordinator_address, "
+        f"num_processes and process_id (or JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
+        f"JAX_PROCESS_ID); missing: {', '.join(missing)}"
+      )
   if num_processes is not None and process_id is not None and process_id >= num_processes:
-    raise ValueError(f"process_id must be in [0, num_processes={num_processes}), "
-                     f"got {process_id}")
+    raise ValueError(f"process_id must be in [0, num_processes={num_processes}), got {process_id}")
   if _platform.jax_already_initialised():
     raise RuntimeError(
-        "initialize_distributed must run before any JAX computation or jax.devices() call "
-        "in this process (JAX's backend is already up); call it first thing in main()")
+      "initialize_distributed must run before any JAX computation or jax.devices() call "
+      "in this process (JAX's backend is already up); call it first thing in main()"
+    )
   jax.distributed.initialize(
-      coordinator_address=coordinator_address,
-      num_processes=None if num_processes is None else int(num_processes),
-      process_id=None if process_id is None else int(process_id),
-      local_device_ids=local_device_ids)
+    coordinator_address=coordinator_address,
+    num_processes=None if num_processes is None else int(num_processes),
+    process_id=None if process_id is None else int(process_id),
+    local_device_ids=local_device_ids,
+  )
   return True
 
 
@@ -319,7 +343,7 @@ def initialize_distributed(coordinator_address: str | None = None,
 # Rollouts.
 
 
-@functools.lru_cache(maxsize=64)
+@compiled.cached(maxsize=64)
 def _reset_key_fn(mesh: Mesh, num_envs: int):
   """Jitted ``key -> (key_rest, reset_keys [num_envs, ...])``, the keys sharded along data."""
 
@@ -343,8 +367,15 @@ def sharded_reset_keys(key: jax.Array, num_envs: int, mesh: Mesh):
   return _reset_key_fn(mesh, int(num_envs))(replicate(key, mesh))
 
 
-def sharded_rollout(rollout_fn, params, key: jax.Array, num_envs: int | None = None,
-                    mesh: Mesh | None = None, *, reset_keys=None):
+def sharded_rollout(
+  rollout_fn,
+  params,
+  key: jax.Array,
+  num_envs: int | None = None,
+  mesh: Mesh | None = None,
+  *,
+  reset_keys=None,
+):
   """Runs a jitted batched rollout with its env batch split over the mesh.
 
   Same episodes and numbers as ``rollout_fn(params, key, num_envs)`` on one device (to float
@@ -382,8 +413,9 @@ def sharded_rollout(rollout_fn, params, key: jax.Array, num_envs: int | None = N
     key_rest, reset_keys = sharded_reset_keys(key, num_envs, mesh)
   else:
     if num_envs is not None and num_envs != np.shape(reset_keys)[0]:
-      raise ValueError(f"num_envs={num_envs} disagrees with reset_keys of shape "
-                       f"{tuple(np.shape(reset_keys))}")
+      raise ValueError(
+        f"num_envs={num_envs} disagrees with reset_keys of shape {tuple(np.shape(reset_keys))}"
+      )
     reset_keys = shard_batch(reset_keys, mesh)
     key_rest = replicate(key, mesh)
   return rollout_fn(replicate(params, mesh), key_rest, reset_keys=reset_keys)
@@ -398,22 +430,43 @@ def is_batch_sharded(x: jax.Array, mesh: Mesh) -> bool:
 
 def batch_shardings(tree, mesh: Mesh) -> dict[str, bool]:
   """``{leaf path: is_batch_sharded}`` for every array leaf (a check for logs and tests)."""
-  return {jax.tree_util.keystr(path): is_batch_sharded(leaf, mesh)
-          for path, leaf in jax.tree_util.tree_leaves_with_path(tree)}
+  return {
+    jax.tree_util.keystr(path): is_batch_sharded(leaf, mesh)
+    for path, leaf in jax.tree_util.tree_leaves_with_path(tree)
+  }
 
 
 def device_summary() -> dict[str, Any]:
   """Processes and devices this run sees (for logs and benchmark JSON)."""
   devices = jax.devices()
-  return {"process_index": jax.process_index(), "process_count": jax.process_count(),
-          "device_count": len(devices), "local_device_count": jax.local_device_count(),
-          "platform": devices[0].platform,
-          "device_kind": getattr(devices[0], "device_kind", devices[0].platform),
-          "devices": _describe(devices)}
+  return {
+    "process_index": jax.process_index(),
+    "process_count": jax.process_count(),
+    "device_count": len(devices),
+    "local_device_count": jax.local_device_count(),
+    "platform": devices[0].platform,
+    "device_kind": getattr(devices[0], "device_kind", devices[0].platform),
+    "devices": _describe(devices),
+  }
 
 
-__all__ = ["DATA_AXIS", "make_mesh", "data_axis", "data_sharding", "replicated",
-           "check_batch_size", "shard_batch", "shard_local_batch", "replicate",
-           "constrain_batch", "constrain_replicated", "to_host", "initialize_distributed",
-           "sharded_reset_keys", "sharded_rollout", "is_batch_sharded", "batch_shardings",
-           "device_summary"]
+__all__ = [
+  "DATA_AXIS",
+  "make_mesh",
+  "data_axis",
+  "data_sharding",
+  "replicated",
+  "check_batch_size",
+  "shard_batch",
+  "shard_local_batch",
+  "replicate",
+  "constrain_batch",
+  "constrain_replicated",
+  "to_host",
+  "initialize_distributed",
+  "sharded_reset_keys",
+  "sharded_rollout",
+  "is_batch_sharded",
+  "batch_shardings",
+  "device_summary",
+]

@@ -31,6 +31,8 @@ from cfjax import chunking
 from cfjax import distributed
 from cfjax import metrics as metrics_lib
 from cfjax import rollouts
+from cfjax import tables
+from cfjax import timing
 
 EVAL_STREAM = 0x5EED_E7A1 & 0x7FFFFFFF
 
@@ -50,7 +52,7 @@ class EvalResult:
     ci95: ``{executor name: {key: half-width of the 95% CI of the mean}}`` (Student t over
       the episodes where the value is defined; :func:`cfjax.metrics.ci95_halfwidth`).
     counts: ``{executor name: {key: episodes where the value is defined}}`` (n of each mean).
-    markdown: the table via :func:`cfjax.metrics.to_markdown` (``final/*`` and
+    markdown: the table via :func:`cfjax.tables.to_markdown` (``final/*`` and
       ``mean_return`` left out; mean ± 95% CI).
     trajectories: ``{executor name: Trajectory}`` when asked, else None.
     config: JSON-friendly description of the run (seed, num_envs, horizon, executors, ...).
@@ -99,35 +101,53 @@ def _named_executors(executors) -> dict[str, chunking.Executor]:
         name = f"{name}#{sum(1 for n in named if n.split('#')[0] == ex.name)}"
       named[name] = ex
   else:
-    raise ValueError(f"executors must be an Executor, a list of them or a dict name -> "
-                     f"Executor, got {type(executors).__name__}")
+    raise ValueError(
+      f"executors must be an Executor, a list of them or a dict name -> "
+      f"Executor, got {type(executors).__name__}"
+    )
   if not named:
     raise ValueError("executors must name at least one executor")
   for name, ex in named.items():
     if not isinstance(ex, chunking.Executor):
-      raise ValueError(f"executor {name!r} must come from cfjax.chunking.make_executor, got "
-                       f"{type(ex).__name__}")
+      raise ValueError(
+        f"executor {name!r} must come from cfjax.chunking.make_executor, got {type(ex).__name__}"
+      )
   return named
 
 
 def _policy_call_times(policy, params, env, history_len, batch_size, n):
-  """Wall seconds ``[n]`` of the jitted policy call at ``batch_size`` (metrics.arl input)."""
+  """Wall seconds ``[n]`` of the jitted policy call at ``batch_size`` (timing.arl input)."""
   state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), batch_size))
   A = env.action_size
   history = jax.numpy.zeros((batch_size, history_len, A), state.obs.dtype)
   mask = jax.numpy.ones((batch_size, history_len), state.obs.dtype)
   fn = jax.jit(policy.apply)
-  return metrics_lib.time_policy_calls(
-      fn, (params, state.obs, history, mask, state.info["instruction"]), n=n, warmup=2)
+  return timing.time_policy_calls(
+    fn, (params, state.obs, history, mask, state.info["instruction"]), n=n, warmup=2
+  )
 
 
-def evaluate(env, policy, params, *, executors, num_envs: int, seed: int,
-             horizon: int | None = None, history_len: int | None = None,
-             deterministic: bool = True, jitter: float | None = None,
-             control_hz: float | None = None, hf_cutoff: float = 0.5,
-             return_trajectories: bool = False, record_obs: bool = False,
-             measure_arl: bool = False, arl_calls: int = 20,
-             loop: str = "flat", mesh=None) -> EvalResult:
+def evaluate(
+  env,
+  policy,
+  params,
+  *,
+  executors,
+  num_envs: int,
+  seed: int,
+  horizon: int | None = None,
+  history_len: int | None = None,
+  deterministic: bool = True,
+  jitter: float | None = None,
+  control_hz: float | None = None,
+  hf_cutoff: float = 0.5,
+  return_trajectories: bool = False,
+  record_obs: bool = False,
+  measure_arl: bool = False,
+  arl_calls: int = 20,
+  loop: str = "flat",
+  mesh=None,
+) -> EvalResult:
   """Evaluates one or several executors side by side on the same params and episodes.
 
   Args:
@@ -147,7 +167,7 @@ def evaluate(env, policy, params, *, executors, num_envs: int, seed: int,
     return_trajectories: keep the trajectories in the result.
     record_obs: record observations in the kept trajectories.
     measure_arl: also time the jitted policy call at batch 1 (deployment latency) and add
-      ``arl`` (seconds per executed action, :func:`cfjax.metrics.arl`) to each row.
+      ``arl`` (seconds per executed action, :func:`cfjax.timing.arl`) to each row.
     arl_calls: timed policy calls for the ARL.
     loop: rollout loop structure (``cfjax.rollouts.LOOPS``).
     mesh: a ``cfjax.distributed`` data mesh: the episodes are split over its devices
@@ -179,49 +199,96 @@ def evaluate(env, policy, params, *, executors, num_envs: int, seed: int,
 
   table, spread, ci95, counts, trajectories = {}, {}, {}, {}, {}
   for name, ex in named.items():
-    traj = rollouts.rollout(env, policy, params, key, executor=ex, horizon=horizon,
-                            history_len=history_len, deterministic=deterministic,
-                            record_obs=record_obs and return_trajectories, jitter=jitter,
-                            loop=loop, reset_keys=reset_keys)
-    spec = metrics_spec(ex)
-    args = (traj.actions, traj.chunks, spec, traj.valid, traj.chunk_valid, control_hz,
-            hf_cutoff)
-    means = jax.device_get(metrics_lib.compute(*args))
-    per_episode = jax.device_get(metrics_lib.compute_per_episode(*args))
-    per_episode.pop("num_valid_steps", None)
-    per_episode["success"] = np.asarray(traj.success)
-    per_episode["mean_return"] = np.asarray(traj.rewards.sum(axis=1))
-    for k, v in traj.final_metrics.items():
-      v = np.asarray(v)
-      if v.ndim == 1:
-        per_episode[f"final/{k}"] = v
-    summary = metrics_lib.summarize(per_episode)
-    row = {"success": float(metrics_lib.success_rate(traj.success))}
-    row.update({k: float(means[k]) for k in metrics_lib.METRIC_KEYS})
-    row["num_episodes"] = int(means["num_episodes"])
-    row["mean_return"] = summary["mean_return"]["mean"]
-    row.update({k: summary[k]["mean"] for k in per_episode if k.startswith("final/")})
-    spread[name] = {k: summary[k]["sem"] for k in per_episode}
-    ci95[name] = {k: summary[k]["ci95"] for k in per_episode}
-    counts[name] = {k: summary[k]["n"] for k in per_episode}
-    row["prediction_age"] = mean_prediction_age(ex, int(horizon))
-    if call_times is not None:
-      row["arl"] = metrics_lib.arl(call_times, spec)
-    table[name] = row
+    traj = rollouts.rollout(
+      env,
+      policy,
+      params,
+      key,
+      executor=ex,
+      horizon=horizon,
+      history_len=history_len,
+      deterministic=deterministic,
+      record_obs=record_obs and return_trajectories,
+      jitter=jitter,
+      loop=loop,
+      reset_keys=reset_keys,
+    )
+    table[name], spread[name], ci95[name], counts[name] = _executor_summary(
+      traj, ex, int(horizon), control_hz, hf_cutoff, call_times
+    )
     if return_trajectories:
       trajectories[name] = traj
 
-  shown = {name: {k: v for k, v in row.items()
-                  if not k.startswith("final/") and k not in ("mean_return", "num_episodes")}
-           for name, row in table.items()}
-  markdown = metrics_lib.to_markdown(shown, spread=ci95)
-  config = {"seed": int(seed), "num_envs": int(num_envs), "horizon": int(horizon),
-            "deterministic": bool(deterministic), "jitter_ms": jitter,
-            "control_hz": control_hz, "hf_cutoff": hf_cutoff, "eval_stream": EVAL_STREAM,
-            "metrics_version": metrics_lib.METRICS_VERSION,
-            "executors": {name: ex.config() for name, ex in named.items()}}
-  return EvalResult(table=table, spread=spread, ci95=ci95, counts=counts, markdown=markdown,
-                    trajectories=trajectories if return_trajectories else None, config=config)
+  config = {
+    "seed": int(seed),
+    "num_envs": int(num_envs),
+    "horizon": int(horizon),
+    "deterministic": bool(deterministic),
+    "jitter_ms": jitter,
+    "control_hz": control_hz,
+    "hf_cutoff": hf_cutoff,
+    "eval_stream": EVAL_STREAM,
+    "metrics_version": metrics_lib.METRICS_VERSION,
+    "executors": {name: ex.config() for name, ex in named.items()},
+  }
+  return EvalResult(
+    table=table,
+    spread=spread,
+    ci95=ci95,
+    counts=counts,
+    markdown=_markdown(table, ci95),
+    trajectories=trajectories if return_trajectories else None,
+    config=config,
+  )
+
+
+def _per_episode_values(traj: rollouts.Trajectory, metric_args) -> tuple[dict, dict]:
+  """``(means, per_episode)``: the batch means of the metrics, and the per-episode values of
+  the metrics, success, return and the env's final ``[B]`` metrics (``final/<key>``)."""
+  means = jax.device_get(metrics_lib.compute(*metric_args))
+  per_episode = jax.device_get(metrics_lib.compute_per_episode(*metric_args))
+  per_episode.pop("num_valid_steps", None)
+  per_episode["success"] = np.asarray(traj.success)
+  per_episode["mean_return"] = np.asarray(traj.rewards.sum(axis=1))
+  for k, v in traj.final_metrics.items():
+    v = np.asarray(v)
+    if v.ndim == 1:
+      per_episode[f"final/{k}"] = v
+  return means, per_episode
+
+
+def _executor_summary(traj, ex, horizon: int, control_hz: float, hf_cutoff: float, call_times):
+  """One executor's ``(table row, spread, ci95, counts)`` (:class:`EvalResult`'s entries)."""
+  spec = metrics_spec(ex)
+  means, per_episode = _per_episode_values(
+    traj, (traj.actions, traj.chunks, spec, traj.valid, traj.chunk_valid, control_hz, hf_cutoff)
+  )
+  summary = metrics_lib.summarize(per_episode)
+  row = {"success": float(metrics_lib.success_rate(traj.success))}
+  row.update({k: float(means[k]) for k in metrics_lib.METRIC_KEYS})
+  row["num_episodes"] = int(means["num_episodes"])
+  row["mean_return"] = summary["mean_return"]["mean"]
+  row.update({k: summary[k]["mean"] for k in per_episode if k.startswith("final/")})
+  spread = {k: summary[k]["sem"] for k in per_episode}
+  ci95 = {k: summary[k]["ci95"] for k in per_episode}
+  counts = {k: summary[k]["n"] for k in per_episode}
+  row["prediction_age"] = mean_prediction_age(ex, horizon)
+  if call_times is not None:
+    row["arl"] = timing.arl(call_times, spec)
+  return row, spread, ci95, counts
+
+
+def _markdown(table, ci95) -> str:
+  """The table without ``final/*``, ``mean_return`` and ``num_episodes``, mean ± 95% CI."""
+  shown = {
+    name: {
+      k: v
+      for k, v in row.items()
+      if not k.startswith("final/") and k not in ("mean_return", "num_episodes")
+    }
+    for name, row in table.items()
+  }
+  return tables.to_markdown(shown, spread=ci95)
 
 
 __all__ = ["EvalResult", "evaluate", "eval_keys", "metrics_spec", "EVAL_STREAM"]

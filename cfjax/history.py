@@ -21,40 +21,67 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from cfjax.losses import ShapeError, _check_real, _expect
+from cfjax.loss_checks import ShapeError, check_real, expect
 
 
 def _check_history(fn_name: str, history, valid, prediction, prediction_valid, batched: bool):
   lead = "B, " if batched else ""
   rank = 3 if batched else 2
-  _expect(fn_name, f"history must be [{lead}p, A], got shape {jnp.shape(history)}",
-          chex.assert_rank, history, rank)
+  expect(
+    fn_name,
+    f"history must be [{lead}p, A], got shape {jnp.shape(history)}",
+    chex.assert_rank,
+    history,
+    rank,
+  )
   shape = jnp.shape(history)
-  _expect(fn_name, f"valid must be [{lead}p] = {shape[:-1]}, got shape {jnp.shape(valid)}",
-          chex.assert_shape, valid, shape[:-1])
+  expect(
+    fn_name,
+    f"valid must be [{lead}p] = {shape[:-1]}, got shape {jnp.shape(valid)}",
+    chex.assert_shape,
+    valid,
+    shape[:-1],
+  )
   if prediction is None:
     if prediction_valid is not None:
-      raise ValueError(f"{fn_name}: prediction_valid given without prediction; pass both or "
-                       f"neither")
+      raise ValueError(
+        f"{fn_name}: prediction_valid given without prediction; pass both or neither"
+      )
     return
-  _expect(fn_name, f"prediction must be [{lead}p, A] = {shape}, got shape "
-          f"{jnp.shape(prediction)}", chex.assert_shape, prediction, shape)
+  expect(
+    fn_name,
+    f"prediction must be [{lead}p, A] = {shape}, got shape {jnp.shape(prediction)}",
+    chex.assert_shape,
+    prediction,
+    shape,
+  )
   if prediction_valid is not None:
-    _expect(fn_name, f"prediction_valid must be [{lead}p] = {shape[:-1]}, got shape "
-            f"{jnp.shape(prediction_valid)}", chex.assert_shape, prediction_valid, shape[:-1])
+    expect(
+      fn_name,
+      f"prediction_valid must be [{lead}p] = {shape[:-1]}, got shape {jnp.shape(prediction_valid)}",
+      chex.assert_shape,
+      prediction_valid,
+      shape[:-1],
+    )
 
 
 def _check_rates(fn_name: str, q, sigma, alpha) -> None:
-  _check_real(fn_name, "q", q, low=0.0, high=1.0)
-  _check_real(fn_name, "sigma", sigma, low=0.0)
-  _check_real(fn_name, "alpha", alpha, low=0.0, high=1.0)
+  check_real(fn_name, "q", q, low=0.0, high=1.0)
+  check_real(fn_name, "sigma", sigma, low=0.0)
+  check_real(fn_name, "alpha", alpha, low=0.0, high=1.0)
 
 
-def corrupt_history(key: jax.Array, history: jax.Array, valid: jax.Array,
-                    prediction: jax.Array | None = None,
-                    prediction_valid: jax.Array | None = None, *,
-                    q: float | jax.Array, sigma: float | jax.Array,
-                    alpha: float | jax.Array) -> jax.Array:
+def corrupt_history(
+  key: jax.Array,
+  history: jax.Array,
+  valid: jax.Array,
+  prediction: jax.Array | None = None,
+  prediction_valid: jax.Array | None = None,
+  *,
+  q: float | jax.Array,
+  sigma: float | jax.Array,
+  alpha: float | jax.Array,
+) -> jax.Array:
   """Corrupts one example's executed-action history (paper Eq. history_dropout).
 
   Args:
@@ -82,19 +109,28 @@ def corrupt_history(key: jax.Array, history: jax.Array, valid: jax.Array,
   noise = sigma * jax.random.normal(key_noise, jnp.shape(history), dtype)
   entry = jnp.where(keep[:, None], history + noise, 0.0)
   if prediction is not None:
-    covered = (jnp.ones((p,), dtype) if prediction_valid is None
-               else jnp.asarray(prediction_valid).astype(dtype))
+    covered = (
+      jnp.ones((p,), dtype)
+      if prediction_valid is None
+      else jnp.asarray(prediction_valid).astype(dtype)
+    )
     a = jnp.asarray(alpha, dtype) * covered[:, None]  # [p, 1]; α = 0 where nothing covers
     entry = (1.0 - a) * entry + a * jax.lax.stop_gradient(prediction)
   valid_f = jnp.asarray(valid).astype(dtype)
   return jnp.where(valid_f[:, None] > 0, entry, 0.0).astype(history.dtype)
 
 
-def corrupt_history_batch(key: jax.Array, history: jax.Array, valid: jax.Array,
-                          prediction: jax.Array | None = None,
-                          prediction_valid: jax.Array | None = None, *,
-                          q: float | jax.Array, sigma: float | jax.Array,
-                          alpha: float | jax.Array) -> jax.Array:
+def corrupt_history_batch(
+  key: jax.Array,
+  history: jax.Array,
+  valid: jax.Array,
+  prediction: jax.Array | None = None,
+  prediction_valid: jax.Array | None = None,
+  *,
+  q: float | jax.Array,
+  sigma: float | jax.Array,
+  alpha: float | jax.Array,
+) -> jax.Array:
   """:func:`corrupt_history` vmapped with one key per example.
 
   Args:
@@ -116,8 +152,9 @@ def corrupt_history_batch(key: jax.Array, history: jax.Array, valid: jax.Array,
   return jax.vmap(one)(keys, history, valid, prediction, prediction_valid)
 
 
-def alpha_schedule(step: int | jax.Array, *, warmup_steps: int, ramp_steps: int,
-                   alpha_max: float) -> jax.Array:
+def alpha_schedule(
+  step: int | jax.Array, *, warmup_steps: int, ramp_steps: int, alpha_max: float
+) -> jax.Array:
   """Scheduled-sampling ratio: 0 during warm-up, a linear ramp, then ``alpha_max``.
 
   ``α(step) = α_max · clip((step - warmup_steps) / ramp_steps, 0, 1)``; with
@@ -133,9 +170,14 @@ def alpha_schedule(step: int | jax.Array, *, warmup_steps: int, ramp_steps: int,
     float32 scalar.
   """
   _check_steps("alpha_schedule", warmup_steps, ramp_steps)
-  _check_real("alpha_schedule", "alpha_max", alpha_max, low=0.0, high=1.0)
-  _expect("alpha_schedule", f"step must be a scalar, got shape {jnp.shape(step)}",
-          chex.assert_rank, jnp.asarray(step), 0)
+  check_real("alpha_schedule", "alpha_max", alpha_max, low=0.0, high=1.0)
+  expect(
+    "alpha_schedule",
+    f"step must be a scalar, got shape {jnp.shape(step)}",
+    chex.assert_rank,
+    jnp.asarray(step),
+    0,
+  )
   step = jnp.asarray(step, jnp.float32)
   if ramp_steps == 0:
     frac = (step >= warmup_steps).astype(jnp.float32)
@@ -153,6 +195,9 @@ def _check_steps(fn_name: str, warmup_steps, ramp_steps) -> None:
 @dataclasses.dataclass(frozen=True)
 class HistoryConfig:
   """History corruption settings the trainer passes around; frozen and hashable.
+
+  Its defaults are the paper's where it gives one and generic otherwise; the recommended
+  recipe is built by :mod:`cfjax.config` (the table in docs/design.md §9).
 
   The paper gives no values; the defaults are ours (actions normalised to about [-1, 1]).
 
@@ -175,23 +220,43 @@ class HistoryConfig:
       value = getattr(self, name)
       if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ValueError(f"HistoryConfig.{name} must be a Python number, got {value!r}")
-    _check_real("HistoryConfig", "q", self.q, low=0.0, high=1.0)
-    _check_real("HistoryConfig", "sigma", self.sigma, low=0.0)
-    _check_real("HistoryConfig", "alpha_max", self.alpha_max, low=0.0, high=1.0)
+    check_real("HistoryConfig", "q", self.q, low=0.0, high=1.0)
+    check_real("HistoryConfig", "sigma", self.sigma, low=0.0)
+    check_real("HistoryConfig", "alpha_max", self.alpha_max, low=0.0, high=1.0)
     _check_steps("HistoryConfig", self.warmup_steps, self.ramp_steps)
 
   def alpha(self, step: int | jax.Array) -> jax.Array:
     """:func:`alpha_schedule` at ``step`` with this config."""
-    return alpha_schedule(step, warmup_steps=self.warmup_steps, ramp_steps=self.ramp_steps,
-                          alpha_max=self.alpha_max)
+    return alpha_schedule(
+      step, warmup_steps=self.warmup_steps, ramp_steps=self.ramp_steps, alpha_max=self.alpha_max
+    )
 
-  def corrupt_batch(self, key: jax.Array, step: int | jax.Array, history: jax.Array,
-                    valid: jax.Array, prediction: jax.Array | None = None,
-                    prediction_valid: jax.Array | None = None) -> jax.Array:
+  def corrupt_batch(
+    self,
+    key: jax.Array,
+    step: int | jax.Array,
+    history: jax.Array,
+    valid: jax.Array,
+    prediction: jax.Array | None = None,
+    prediction_valid: jax.Array | None = None,
+  ) -> jax.Array:
     """:func:`corrupt_history_batch` with this config's q, σ and α(step); ``[B, p, A]``."""
-    return corrupt_history_batch(key, history, valid, prediction, prediction_valid, q=self.q,
-                                 sigma=self.sigma, alpha=self.alpha(step))
+    return corrupt_history_batch(
+      key,
+      history,
+      valid,
+      prediction,
+      prediction_valid,
+      q=self.q,
+      sigma=self.sigma,
+      alpha=self.alpha(step),
+    )
 
 
-__all__ = ["HistoryConfig", "ShapeError", "alpha_schedule", "corrupt_history",
-           "corrupt_history_batch"]
+__all__ = [
+  "HistoryConfig",
+  "ShapeError",
+  "alpha_schedule",
+  "corrupt_history",
+  "corrupt_history_batch",
+]

@@ -18,7 +18,7 @@ from typing import Iterable, Mapping
 import tqdm
 from tensorboardX import SummaryWriter
 
-from cfjax import checkpoint as ckpt
+from cfjax import fileio
 
 
 class RunLogger:
@@ -67,15 +67,20 @@ class RunLogger:
       else:
         kept.append(line)
     if dropped:
-      ckpt.write_text_atomic(path, "".join(line + "\n" for line in kept))
+      fileio.write_text_atomic(path, "".join(line + "\n" for line in kept))
     self._jsonl = open(path, "a", encoding="utf-8")  # noqa: SIM115
     return dropped
 
   def info(self, text: str) -> None:
     tqdm.tqdm.write(f"[{time.time() - self._start:7.1f}s] {text}", file=self._stream)
 
-  def scalars(self, stage: str, step: int, metrics: Mapping[str, float],
-              line_keys: Iterable[str] | None = None) -> None:
+  def scalars(
+    self,
+    stage: str,
+    step: int,
+    metrics: Mapping[str, float],
+    line_keys: Iterable[str] | None = None,
+  ) -> None:
     """Logs ``metrics`` of ``stage`` at ``step``; prints ``line_keys`` (all if None) on one line."""
     record = {"stage": stage, "step": int(step), "time": round(time.time() - self._start, 3)}
     record.update({k: float(v) for k, v in metrics.items()})
@@ -92,8 +97,15 @@ class RunLogger:
   @contextlib.contextmanager
   def progress(self, stage: str, total: int, initial: int = 0):
     """A tqdm bar with ETA for one stage."""
-    bar = tqdm.tqdm(total=total, initial=initial, desc=stage, file=self._stream,
-                    dynamic_ncols=True, leave=True, mininterval=1.0)
+    bar = tqdm.tqdm(
+      total=total,
+      initial=initial,
+      desc=stage,
+      file=self._stream,
+      dynamic_ncols=True,
+      leave=True,
+      mininterval=1.0,
+    )
     try:
       yield bar
     finally:

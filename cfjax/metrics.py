@@ -52,18 +52,19 @@ Undefined values (no valid difference, no valid seam, O too small) are NaN per e
 left out of the episode average; a batch value is NaN only when no episode defines it. NaNs in
 the inputs propagate. ``EPS = 1e-8`` (action units) guards the two Bratio denominators.
 
-Also here: ARL and a wall-time helper for policy calls, success rate, post-hoc filters of
-executed actions (scipy; the paper's filter table), PSDs for plots and a markdown table writer.
+Also here: success rate, the host-side summary of per-episode values (mean, s.e., 95% CI), and
+the argument checks shared by the modules built on these definitions. Elsewhere: ARL and
+policy-call timing (:mod:`cfjax.timing`), post-hoc filters of executed actions
+(:mod:`cfjax.filters`), PSDs for plots (:mod:`cfjax.spectra`), the Markdown results table
+(:mod:`cfjax.tables`).
 """
 
 from __future__ import annotations
 
 import functools
-import inspect
 import math
 import numbers
-import time
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping
 
 from cfjax import _platform  # noqa: F401  (XLA flags before jax)
 
@@ -71,8 +72,6 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy import interpolate as sp_interpolate
-from scipy import signal as sp_signal
 import scipy.stats
 
 from cfjax import chunking
@@ -80,24 +79,38 @@ from cfjax.chunking import ChunkSpec
 
 METRICS_VERSION = 1
 EPS = 1e-8
-METRIC_KEYS = ("msd1", "msd2", "msd3", "tv_l1", "bjump", "bratio", "bratio_step", "hf_ratio",
-               "hf_ratio_delta", "seam_step", "seam_step_ratio")
+METRIC_KEYS = (
+  "msd1",
+  "msd2",
+  "msd3",
+  "tv_l1",
+  "bjump",
+  "bratio",
+  "bratio_step",
+  "hf_ratio",
+  "hf_ratio_delta",
+  "seam_step",
+  "seam_step_ratio",
+)
 
 
 # --------------------------------------------------------------------------- validation
+# The public checks are shared with cfjax.filters, cfjax.spectra and cfjax.timing.
 
 
 def _is_tracer(x) -> bool:
   return isinstance(x, jax.core.Tracer)
 
 
-def _check_spec(spec) -> None:
+def check_spec(spec) -> None:
+  """Raises unless ``spec`` is a :class:`cfjax.chunking.ChunkSpec`."""
   if not isinstance(spec, ChunkSpec):
     raise ValueError(f"spec must be a cfjax.chunking.ChunkSpec, got {spec!r}")
 
 
-def _check_static_real(name: str, value, low: float, high: float, low_open: bool,
-                       high_open: bool) -> float:
+def _check_static_real(
+  name: str, value, low: float, high: float, low_open: bool, high_open: bool
+) -> float:
   if isinstance(value, bool) or not isinstance(value, numbers.Real) or _is_tracer(value):
     raise ValueError(f"{name} must be a static Python real number, got {value!r}")
   value = float(value)
@@ -113,9 +126,9 @@ def _check_hf_cutoff(hf_cutoff) -> float:
   return _check_static_real("hf_cutoff", hf_cutoff, 0.0, 1.0, low_open=True, high_open=False)
 
 
-def _check_control_hz(control_hz) -> float:
-  return _check_static_real("control_hz", control_hz, 0.0, math.inf, low_open=True,
-                            high_open=True)
+def check_control_hz(control_hz) -> float:
+  """``control_hz`` as a float, or raises unless it is a static real number > 0."""
+  return _check_static_real("control_hz", control_hz, 0.0, math.inf, low_open=True, high_open=True)
 
 
 def _as_float(x) -> jax.Array:
@@ -130,7 +143,7 @@ def _as_bool(x) -> jax.Array:
   return x if x.dtype == jnp.bool_ else x != 0
 
 
-def _check_prefix_mask(mask, what: str = "mask") -> None:
+def check_prefix_mask(mask, what: str = "mask") -> None:
   """Raises when a concrete ``[B, T]`` mask is not a valid prefix per row (no-op under jit)."""
   if _is_tracer(mask):
     return
@@ -140,8 +153,16 @@ def _check_prefix_mask(mask, what: str = "mask") -> None:
   bad = np.nonzero(np.any(m != prefix, axis=-1))[0]
   if bad.size:
     raise ValueError(
-        f"{what} rows must be valid prefixes (episodes are valid prefixes); rows {bad[:8].tolist()}"
-        f" have invalid steps before valid ones")
+      f"{what} rows must be valid prefixes (episodes are valid prefixes); rows {bad[:8].tolist()}"
+      f" have invalid steps before valid ones"
+    )
+
+
+def check_int(owner: str, name: str, value, low: int) -> int:
+  """``value`` as an int, or raises (naming ``owner`` and ``name``) unless it is an int >= low."""
+  if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+    raise ValueError(f"{owner}: {name} must be an int >= {low}, got {name}={value!r}")
+  return int(value)
 
 
 def _num_chunks(num_steps: int, spec: ChunkSpec) -> int:
@@ -150,7 +171,7 @@ def _num_chunks(num_steps: int, spec: ChunkSpec) -> int:
 
 def _check_batch(executed, chunks, spec, mask, chunk_mask):
   """Shape checks of :func:`compute`; returns (B, T, K, A)."""
-  _check_spec(spec)
+  check_spec(spec)
   if executed.ndim != 3:
     raise ValueError(f"executed must be [B, T, A], got shape {tuple(executed.shape)}")
   if chunks.ndim != 4:
@@ -161,24 +182,28 @@ def _check_batch(executed, chunks, spec, mask, chunk_mask):
     raise ValueError(f"executed needs T >= 1 and A >= 1, got shape {tuple(executed.shape)}")
   if bc != b or ac != a:
     raise ValueError(
-        f"executed [B, T, A] = {tuple(executed.shape)} and chunks [B, K, L, A] = "
-        f"{tuple(chunks.shape)} disagree on B or A")
+      f"executed [B, T, A] = {tuple(executed.shape)} and chunks [B, K, L, A] = "
+      f"{tuple(chunks.shape)} disagree on B or A"
+    )
   if l != spec.L:
     raise ValueError(f"chunks [B, K, L, A] = {tuple(chunks.shape)} has L={l}, spec has L={spec.L}")
   k_expected = _num_chunks(t, spec)
   if k != k_expected:
     raise ValueError(
-        f"chunks [B, K, L, A] = {tuple(chunks.shape)} has K={k}; executed [B, T, A] = "
-        f"{tuple(executed.shape)} with stride S={spec.S} (spec {spec}) needs "
-        f"K = ceil(T/S) = {k_expected} (chunk k starts at step k*S)")
+      f"chunks [B, K, L, A] = {tuple(chunks.shape)} has K={k}; executed [B, T, A] = "
+      f"{tuple(executed.shape)} with stride S={spec.S} (spec {spec}) needs "
+      f"K = ceil(T/S) = {k_expected} (chunk k starts at step k*S)"
+    )
   if mask is not None and tuple(mask.shape) != (b, t):
     raise ValueError(
-        f"mask must be [B, T] = {(b, t)} to match executed {tuple(executed.shape)}, got shape "
-        f"{tuple(mask.shape)}")
+      f"mask must be [B, T] = {(b, t)} to match executed {tuple(executed.shape)}, got shape "
+      f"{tuple(mask.shape)}"
+    )
   if chunk_mask is not None and tuple(chunk_mask.shape) != (b, k):
     raise ValueError(
-        f"chunk_mask must be [B, K] = {(b, k)} to match chunks {tuple(chunks.shape)}, got shape "
-        f"{tuple(chunk_mask.shape)}")
+      f"chunk_mask must be [B, K] = {(b, k)} to match chunks {tuple(chunks.shape)}, got shape "
+      f"{tuple(chunk_mask.shape)}"
+    )
   return b, t, k, a
 
 
@@ -221,8 +246,9 @@ _MAX_MASKED_STEPS = 46340  # t² must fit in int32 for the chirp phases
 def _check_masked_length(num_steps: int) -> None:
   if num_steps > _MAX_MASKED_STEPS:
     raise ValueError(
-        f"masked HF ratios support T <= {_MAX_MASKED_STEPS} steps (int32 chirp phases), got "
-        f"T={num_steps}")
+      f"masked HF ratios support T <= {_MAX_MASKED_STEPS} steps (int32 chirp phases), got "
+      f"T={num_steps}"
+    )
 
 
 def _prefix_dft(xc: jax.Array, n: jax.Array) -> jax.Array:
@@ -252,8 +278,9 @@ def _prefix_dft(xc: jax.Array, n: jax.Array) -> jax.Array:
   tau = jnp.where(inside, tau, 0)
   kernel = jnp.exp(1j * (jnp.pi * ((tau * tau) % (2 * n_safe)).astype(real) / n_real))
   kernel = jnp.where(inside, kernel, 0)
-  conv = jnp.fft.ifft(jnp.fft.fft(xc * chirp[:, None], n=size, axis=0)
-                      * jnp.fft.fft(kernel)[:, None], axis=0)[:num_steps]
+  conv = jnp.fft.ifft(
+    jnp.fft.fft(xc * chirp[:, None], n=size, axis=0) * jnp.fft.fft(kernel)[:, None], axis=0
+  )[:num_steps]
   return conv * chirp[:, None]
 
 
@@ -289,8 +316,9 @@ def _hf_ratio(x: jax.Array, n: jax.Array | None, first_high: np.ndarray):
   return ratio, jnp.asarray(length >= 2)
 
 
-def _episode(executed, chunks, valid, chunk_valid, use_prefix: bool, spec: ChunkSpec,
-             hf_cutoff: float):
+def _episode(
+  executed, chunks, valid, chunk_valid, use_prefix: bool, spec: ChunkSpec, hf_cutoff: float
+):
   """Per-episode metric values and definedness (two dicts of scalars)."""
   chex.assert_rank([executed, chunks, valid, chunk_valid], [2, 3, 1, 1])
   num_steps, action_size = executed.shape
@@ -304,31 +332,33 @@ def _episode(executed, chunks, valid, chunk_valid, use_prefix: bool, spec: Chunk
   d, v = _differences(executed, valid, 1)
   values["tv_l1"], defined["tv_l1"] = _masked_mean(jnp.sum(jnp.abs(d), -1), v)
 
-  seam_valid = chunk_valid[1:] & chunk_valid[:-1]                          # [K-1]
+  seam_valid = chunk_valid[1:] & chunk_valid[:-1]  # [K-1]
   delta = jax.vmap(lambda p, c: chunking.seam_discrepancy(p, c, spec))(chunks[:-1], chunks[1:])
-  seam_norm = _norm(delta)                                                 # [K-1, O]
+  seam_norm = _norm(delta)  # [K-1, O]
   if spec.O >= 1:
     values["bjump"], defined["bjump"] = _masked_mean(
-        seam_norm, jnp.broadcast_to(seam_valid[:, None], seam_norm.shape))
+      seam_norm, jnp.broadcast_to(seam_valid[:, None], seam_norm.shape)
+    )
   else:
     values["bjump"], defined["bjump"] = jnp.zeros((), executed.dtype), jnp.asarray(False)
   mean_norm, any_valid = _masked_mean(_norm(executed), valid)
   values["bratio"] = values["bjump"] / jnp.maximum(mean_norm, EPS)
   defined["bratio"] = defined["bjump"] & any_valid
   if spec.O >= 2:
-    steps = _norm(chunks[1:, 1:spec.O] - chunks[1:, :spec.O - 1])          # [K-1, O-1]
+    steps = _norm(chunks[1:, 1 : spec.O] - chunks[1:, : spec.O - 1])  # [K-1, O-1]
     per_seam = jnp.mean(seam_norm, axis=1) / jnp.maximum(jnp.mean(steps, axis=1), EPS)
     values["bratio_step"], defined["bratio_step"] = _masked_mean(per_seam, seam_valid)
   else:
-    values["bratio_step"], defined["bratio_step"] = (jnp.zeros((), executed.dtype),
-                                                     jnp.asarray(False))
+    values["bratio_step"], defined["bratio_step"] = (
+      jnp.zeros((), executed.dtype),
+      jnp.asarray(False),
+    )
 
   seam_t = np.arange(1, chunks.shape[0]) * spec.S
   seam_t = seam_t[seam_t < num_steps]
   if seam_t.size:
-    step_norm = _norm(d)                                                   # [T-1]: t -> t+1
-    values["seam_step"], defined["seam_step"] = _masked_mean(step_norm[seam_t - 1],
-                                                             v[seam_t - 1])
+    step_norm = _norm(d)  # [T-1]: t -> t+1
+    values["seam_step"], defined["seam_step"] = _masked_mean(step_norm[seam_t - 1], v[seam_t - 1])
     mean_step, any_step = _masked_mean(step_norm, v)
     values["seam_step_ratio"] = values["seam_step"] / jnp.maximum(mean_step, EPS)
     defined["seam_step_ratio"] = defined["seam_step"] & any_step
@@ -342,10 +372,13 @@ def _episode(executed, chunks, valid, chunk_valid, use_prefix: bool, spec: Chunk
   if num_steps >= 2:
     dn = None if n is None else jnp.maximum(n - 1, 0)
     values["hf_ratio_delta"], defined["hf_ratio_delta"] = _hf_ratio(
-        executed[1:] - executed[:-1], dn, first_high)
+      executed[1:] - executed[:-1], dn, first_high
+    )
   else:
-    values["hf_ratio_delta"], defined["hf_ratio_delta"] = (jnp.zeros((), executed.dtype),
-                                                           jnp.asarray(False))
+    values["hf_ratio_delta"], defined["hf_ratio_delta"] = (
+      jnp.zeros((), executed.dtype),
+      jnp.asarray(False),
+    )
   return values, defined
 
 
@@ -355,13 +388,13 @@ def _batch(executed, chunks, spec, mask, chunk_mask, control_hz, hf_cutoff):
   mask = None if mask is None else _as_bool(mask)
   chunk_mask = None if chunk_mask is None else _as_bool(chunk_mask)
   b, t, k, _ = _check_batch(executed, chunks, spec, mask, chunk_mask)
-  _check_control_hz(control_hz)
+  check_control_hz(control_hz)
   hf_cutoff = _check_hf_cutoff(hf_cutoff)
   use_prefix = mask is not None
   if mask is None:
     valid = jnp.ones((b, t), dtype=bool)
   else:
-    _check_prefix_mask(mask)
+    check_prefix_mask(mask)
     _check_masked_length(t)
     valid = mask
   if chunk_mask is None:
@@ -371,9 +404,14 @@ def _batch(executed, chunks, spec, mask, chunk_mask, control_hz, hf_cutoff):
   return values, defined, jnp.any(valid, axis=1)
 
 
-def episode_metrics(executed: jax.Array, chunks: jax.Array, spec: ChunkSpec,
-                    mask: jax.Array | None = None, chunk_mask: jax.Array | None = None,
-                    hf_cutoff: float = 0.5) -> dict[str, jax.Array]:
+def episode_metrics(
+  executed: jax.Array,
+  chunks: jax.Array,
+  spec: ChunkSpec,
+  mask: jax.Array | None = None,
+  chunk_mask: jax.Array | None = None,
+  hf_cutoff: float = 0.5,
+) -> dict[str, jax.Array]:
   """All metrics of ONE episode (vmap it, or use :func:`compute_per_episode`).
 
   Args:
@@ -389,15 +427,26 @@ def episode_metrics(executed: jax.Array, chunks: jax.Array, spec: ChunkSpec,
   """
   chex.assert_rank([executed, chunks], [2, 3])
   values, defined, _ = _batch(
-      jnp.asarray(executed)[None], jnp.asarray(chunks)[None], spec,
-      None if mask is None else jnp.asarray(mask)[None],
-      None if chunk_mask is None else jnp.asarray(chunk_mask)[None], 10.0, hf_cutoff)
+    jnp.asarray(executed)[None],
+    jnp.asarray(chunks)[None],
+    spec,
+    None if mask is None else jnp.asarray(mask)[None],
+    None if chunk_mask is None else jnp.asarray(chunk_mask)[None],
+    10.0,
+    hf_cutoff,
+  )
   return {key: jnp.where(defined[key][0], values[key][0], jnp.nan) for key in METRIC_KEYS}
 
 
-def compute_per_episode(executed: jax.Array, chunks: jax.Array, spec: ChunkSpec,
-                        mask: jax.Array | None = None, chunk_mask: jax.Array | None = None,
-                        control_hz: float = 10.0, hf_cutoff: float = 0.5) -> dict[str, jax.Array]:
+def compute_per_episode(
+  executed: jax.Array,
+  chunks: jax.Array,
+  spec: ChunkSpec,
+  mask: jax.Array | None = None,
+  chunk_mask: jax.Array | None = None,
+  control_hz: float = 10.0,
+  hf_cutoff: float = 0.5,
+) -> dict[str, jax.Array]:
   """Per-episode metrics (definition version 1), for tables that show spread.
 
   Same arguments as :func:`compute`. Returns ``{key: float[B]}`` for :data:`METRIC_KEYS` plus
@@ -413,9 +462,15 @@ def compute_per_episode(executed: jax.Array, chunks: jax.Array, spec: ChunkSpec,
   return out
 
 
-def compute(executed: jax.Array, chunks: jax.Array, spec: ChunkSpec,
-            mask: jax.Array | None = None, chunk_mask: jax.Array | None = None,
-            control_hz: float = 10.0, hf_cutoff: float = 0.5) -> dict[str, jax.Array]:
+def compute(
+  executed: jax.Array,
+  chunks: jax.Array,
+  spec: ChunkSpec,
+  mask: jax.Array | None = None,
+  chunk_mask: jax.Array | None = None,
+  control_hz: float = 10.0,
+  hf_cutoff: float = 0.5,
+) -> dict[str, jax.Array]:
   """Smoothness and seam metrics (definition version 1), averaged over episodes.
 
   Jittable with ``spec``, ``control_hz`` and ``hf_cutoff`` static (or use :func:`make_compute`).
@@ -438,8 +493,9 @@ def compute(executed: jax.Array, chunks: jax.Array, spec: ChunkSpec,
   Raises:
     ValueError: on shapes that disagree (named in the message) or bad parameters.
   """
-  values, defined, has_steps = _batch(executed, chunks, spec, mask, chunk_mask, control_hz,
-                                      hf_cutoff)
+  values, defined, has_steps = _batch(
+    executed, chunks, spec, mask, chunk_mask, control_hz, hf_cutoff
+  )
   out = {}
   for key in METRIC_KEYS:
     mean, any_defined = _masked_mean(values[key], defined[key])
@@ -448,14 +504,15 @@ def compute(executed: jax.Array, chunks: jax.Array, spec: ChunkSpec,
   return out
 
 
-def make_compute(spec: ChunkSpec, *, control_hz: float = 10.0, hf_cutoff: float = 0.5,
-                 per_episode: bool = False) -> Callable[..., dict[str, jax.Array]]:
+def make_compute(
+  spec: ChunkSpec, *, control_hz: float = 10.0, hf_cutoff: float = 0.5, per_episode: bool = False
+) -> Callable[..., dict[str, jax.Array]]:
   """Jitted ``fn(executed, chunks, mask=None, chunk_mask=None) -> dict`` with static config.
 
   ``per_episode`` selects :func:`compute_per_episode` instead of :func:`compute`.
   """
-  _check_spec(spec)
-  _check_control_hz(control_hz)
+  check_spec(spec)
+  check_control_hz(control_hz)
   _check_hf_cutoff(hf_cutoff)
   base = compute_per_episode if per_episode else compute
 
@@ -472,27 +529,31 @@ def metric_spec(spec: ChunkSpec, query_period: int) -> ChunkSpec:
   ``L - query_period`` steps (temporal ensembling: ``query_period = 1``, overlap ``L - 1``).
   Returns ``spec`` itself when ``query_period == spec.S``; the delay d is irrelevant to metrics.
   """
-  _check_spec(spec)
-  if isinstance(query_period, bool) or not isinstance(query_period, numbers.Integral) or not (
-      1 <= query_period <= spec.L):
+  check_spec(spec)
+  if (
+    isinstance(query_period, bool)
+    or not isinstance(query_period, numbers.Integral)
+    or not (1 <= query_period <= spec.L)
+  ):
     raise ValueError(f"query_period must be an int in [1, L={spec.L}], got {query_period!r}")
   if int(query_period) == spec.S:
     return spec
   return ChunkSpec(L=spec.L, O=spec.L - int(query_period))
 
 
-def compute_trajectory(traj, spec: ChunkSpec, control_hz: float = 10.0, hf_cutoff: float = 0.5,
-                       per_episode: bool = False) -> dict[str, jax.Array]:
+def compute_trajectory(
+  traj, spec: ChunkSpec, control_hz: float = 10.0, hf_cutoff: float = 0.5, per_episode: bool = False
+) -> dict[str, jax.Array]:
   """:func:`compute` (or :func:`compute_per_episode`) on a ``cfjax.rollouts.Trajectory``.
 
   Uses ``traj.actions [B, T, A]``, ``traj.chunks [B, K, L, A]``, ``traj.valid [B, T]``,
   ``traj.chunk_valid [B, K]`` and the seam geometry ``metric_spec(spec, traj.query_period)``.
-  Success rate and ARL are separate (:func:`success_rate` on ``traj.success``, :func:`arl`).
+  Success rate and ARL are separate (:func:`success_rate` on ``traj.success``,
+  :func:`cfjax.timing.arl`).
   """
   mspec = metric_spec(spec, traj.query_period)
   base = compute_per_episode if per_episode else compute
-  return base(traj.actions, traj.chunks, mspec, traj.valid, traj.chunk_valid, control_hz,
-              hf_cutoff)
+  return base(traj.actions, traj.chunks, mspec, traj.valid, traj.chunk_valid, control_hz, hf_cutoff)
 
 
 def hf_ratio(signal: jax.Array, hf_cutoff: float = 0.5, mask: jax.Array | None = None) -> jax.Array:
@@ -514,7 +575,7 @@ def hf_ratio(signal: jax.Array, hf_cutoff: float = 0.5, mask: jax.Array | None =
     n = None
   else:
     chex.assert_shape(mask, (num_steps,))
-    _check_prefix_mask(jnp.asarray(mask)[None])
+    check_prefix_mask(jnp.asarray(mask)[None])
     _check_masked_length(num_steps)
     n = jnp.sum(_as_bool(mask)).astype(jnp.int32)
   ratio, defined = _hf_ratio(signal, n, _first_high_bins(num_steps, hf_cutoff))
@@ -546,12 +607,17 @@ def summarize(per_episode: Mapping[str, Any]) -> dict[str, dict[str, float]]:
     n = int(v.size)
     mean = float(v.mean()) if n else float("nan")
     std = float(v.std(ddof=1)) if n >= 2 else 0.0
-    out[key] = {"mean": mean, "std": std, "sem": std / math.sqrt(n) if n else float("nan"),
-                "ci95": ci95_halfwidth(std, n), "n": n}
+    out[key] = {
+      "mean": mean,
+      "std": std,
+      "sem": std / math.sqrt(n) if n else float("nan"),
+      "ci95": ci95_halfwidth(std, n),
+      "n": n,
+    }
   return out
 
 
-# --------------------------------------------------------------------------- success, latency
+# --------------------------------------------------------------------------- success
 
 
 def success_rate(success: jax.Array, mask: jax.Array | None = None) -> jax.Array:
@@ -571,374 +637,3 @@ def success_rate(success: jax.Array, mask: jax.Array | None = None) -> jax.Array
     chex.assert_equal_shape([success, valid])
   mean, defined = _masked_mean(success, valid)
   return jnp.where(defined, mean, jnp.nan)
-
-
-def arl(call_times_s, spec: ChunkSpec) -> float:
-  """Average Reasoning Latency ``Σ_c T_c / Σ_c |a_c|``, ``|a_1| = L``, ``|a_c| = S`` (c >= 2).
-
-  Args:
-    call_times_s: ``[C]`` wall seconds of the C policy calls of one episode, or ``[N, C]`` for N
-      episodes (each row restarts with a first call worth L actions). For a batched call, T_c is
-      the wall time of the whole call, so this is the latency every stream sees; divide by the
-      batch size for the amortised compute per action. For an executor that queries every step
-      (temporal ensembling) pass the spec with S = 1.
-    spec: chunk geometry.
-
-  Returns:
-    Seconds per executed action.
-  """
-  _check_spec(spec)
-  times = np.asarray(call_times_s, dtype=np.float64)
-  if times.ndim not in (1, 2) or times.shape[-1] < 1:
-    raise ValueError(f"call_times_s must be [C] or [N, C] with C >= 1, got shape {times.shape}")
-  if not np.all(np.isfinite(times)) or np.any(times < 0):
-    raise ValueError(f"call_times_s must be finite and >= 0, got {times}")
-  rows = times.reshape(-1, times.shape[-1])
-  num_actions = rows.shape[0] * (spec.L + (rows.shape[1] - 1) * spec.S)
-  return float(rows.sum() / num_actions)
-
-
-def time_policy_calls(fn: Callable[..., Any], args: Sequence[Any], n: int,
-                      warmup: int = 1) -> np.ndarray:
-  """Wall time of ``fn(*args)`` per call, each waited for with ``jax.block_until_ready``.
-
-  Args:
-    fn: the policy call (jitted, normally).
-    args: its positional arguments.
-    n: timed calls (>= 1).
-    warmup: untimed calls first (compilation, caches), >= 0.
-
-  Returns:
-    ``float64[n]`` seconds.
-  """
-  if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-    raise ValueError(f"n must be an int >= 1, got n={n!r}")
-  if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
-    raise ValueError(f"warmup must be an int >= 0, got warmup={warmup!r}")
-  for _ in range(warmup):
-    jax.block_until_ready(fn(*args))
-  times = np.empty((n,), np.float64)
-  for i in range(n):
-    start = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    times[i] = time.perf_counter() - start
-  return times
-
-
-# --------------------------------------------------------------------------- post-hoc filters
-# Each filter maps one episode's valid prefix, float64 [n, A], to [n, A] along time.
-
-
-def _check_int(filter_name: str, name: str, value, low: int) -> int:
-  if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
-    raise ValueError(f"{filter_name}: {name} must be an int >= {low}, got {name}={value!r}")
-  return int(value)
-
-
-def savgol(x: np.ndarray, control_hz: float, window_length: int = 5, polyorder: int = 2,
-           mode: str = "interp") -> np.ndarray:
-  """Savitzky–Golay smoothing (``scipy.signal.savgol_filter``) of ``x [n, A]`` along time."""
-  del control_hz  # in steps
-  window_length = _check_int("savgol", "window_length", window_length, 1)
-  polyorder = _check_int("savgol", "polyorder", polyorder, 0)
-  if polyorder >= window_length:
-    raise ValueError(f"savgol: polyorder={polyorder} must be < window_length={window_length}")
-  if window_length > x.shape[0]:
-    raise ValueError(
-        f"savgol: window_length={window_length} is longer than the episode ({x.shape[0]} valid "
-        f"steps)")
-  modes = ("mirror", "constant", "nearest", "wrap", "interp")
-  if mode not in modes:
-    raise ValueError(f"savgol: mode={mode!r} is not one of {modes}")
-  return sp_signal.savgol_filter(x, window_length, polyorder, axis=0, mode=mode)
-
-
-def butterworth(x: np.ndarray, control_hz: float, cutoff_hz: float = 2.5,
-                order: int = 2) -> np.ndarray:
-  """Zero-phase Butterworth low-pass (``scipy.signal.butter`` + ``sosfiltfilt``) along time.
-
-  ``cutoff_hz`` in Hz, ``0 < cutoff_hz < control_hz / 2`` (Nyquist). Default 2.5 Hz: the lower
-  edge of the paper's HF band at 10 Hz control.
-  """
-  order = _check_int("butterworth", "order", order, 1)
-  nyquist = control_hz / 2.0
-  if (isinstance(cutoff_hz, bool) or not isinstance(cutoff_hz, numbers.Real)
-      or not 0.0 < float(cutoff_hz) < nyquist):
-    raise ValueError(
-        f"butterworth: cutoff_hz={cutoff_hz!r} must lie in (0, Nyquist = control_hz/2 = {nyquist})")
-  sos = sp_signal.butter(order, float(cutoff_hz), btype="low", fs=control_hz, output="sos")
-  # sosfiltfilt's default edge padding; the episode must be longer than it.
-  padlen = 3 * (2 * len(sos) + 1 - min(int((sos[:, 2] == 0).sum()), int((sos[:, 5] == 0).sum())))
-  if x.shape[0] <= padlen:
-    raise ValueError(
-        f"butterworth: order={order} pads {padlen} steps at each edge and needs an episode longer "
-        f"than that, got {x.shape[0]} valid steps")
-  return sp_signal.sosfiltfilt(sos, x, axis=0)
-
-
-def smoothing_spline(x: np.ndarray, control_hz: float, lam: float | None = None) -> np.ndarray:
-  """Cubic smoothing spline (``scipy.interpolate.make_smoothing_spline``) per action dimension.
-
-  Abscissa: time in seconds (``t / control_hz``). ``lam`` is the curvature penalty λ (>= 0);
-  None picks it per dimension by generalised cross-validation. Needs >= 5 valid steps.
-  """
-  if lam is not None and (isinstance(lam, bool) or not isinstance(lam, numbers.Real)
-                          or not float(lam) >= 0.0):
-    raise ValueError(f"smoothing_spline: lam must be None or a real >= 0, got lam={lam!r}")
-  if x.shape[0] < 5:
-    raise ValueError(
-        f"smoothing_spline: needs at least 5 valid steps per episode, got {x.shape[0]}")
-  t = np.arange(x.shape[0], dtype=np.float64) / control_hz
-  out = np.empty_like(x)
-  for a in range(x.shape[1]):
-    out[:, a] = sp_interpolate.make_smoothing_spline(t, x[:, a], lam=lam)(t)
-  return out
-
-
-def knot_spline(x: np.ndarray, control_hz: float, knot_every: int = 4) -> np.ndarray:
-  """Cubic interpolating spline (``scipy.interpolate.CubicSpline``, not-a-knot) through every
-  ``knot_every``-th step (and the last step), evaluated at every step."""
-  del control_hz  # knots in steps
-  knot_every = _check_int("knot_spline", "knot_every", knot_every, 1)
-  n = x.shape[0]
-  if knot_every > n - 1:
-    raise ValueError(
-        f"knot_spline: knot_every={knot_every} leaves fewer than 2 knots in an episode of {n} "
-        f"valid steps (need knot_every <= n - 1 = {n - 1})")
-  knots = np.arange(0, n, knot_every)
-  if knots[-1] != n - 1:
-    knots = np.append(knots, n - 1)
-  return sp_interpolate.CubicSpline(knots, x[knots], axis=0)(np.arange(n))
-
-
-FILTERS: dict[str, Callable[..., np.ndarray]] = {
-    "savgol": savgol,
-    "butterworth": butterworth,
-    "smoothing_spline": smoothing_spline,
-    "knot_spline": knot_spline,
-}
-
-
-def apply_filter(name: str, executed, mask=None, control_hz: float = 10.0,
-                 **params) -> np.ndarray:
-  """Post-hoc filter of executed actions along time (numpy in, numpy out).
-
-  Args:
-    name: a key of :data:`FILTERS` (``savgol``, ``butterworth``, ``smoothing_spline``,
-      ``knot_spline``).
-    executed: ``[B, T, A]`` (or ``[T, A]``) executed actions.
-    mask: optional ``[B, T]`` (or ``[T]``) valid-step prefix mask; each episode's valid prefix is
-      filtered on its own, steps past it are returned unchanged, empty episodes untouched.
-    control_hz: control rate (Butterworth cutoff and spline abscissa are in Hz / seconds).
-    **params: the filter's parameters (see each filter).
-
-  Returns:
-    float64 array of ``executed``'s shape.
-
-  Raises:
-    ValueError: unknown filter or parameter, or a parameter the data cannot take (window
-      longer than an episode, cutoff at or above Nyquist, ...), named in the message.
-  """
-  if name not in FILTERS:
-    raise ValueError(f"unknown filter {name!r}; choose one of {sorted(FILTERS)}")
-  fn = FILTERS[name]
-  allowed = [p for p in inspect.signature(fn).parameters if p not in ("x", "control_hz")]
-  unknown = sorted(set(params) - set(allowed))
-  if unknown:
-    raise ValueError(f"filter {name!r} got unknown parameters {unknown}; allowed: {allowed}")
-  control_hz = _check_control_hz(control_hz)
-  x = np.asarray(executed, dtype=np.float64)
-  single = x.ndim == 2
-  if single:
-    x = x[None]
-  if x.ndim != 3:
-    raise ValueError(f"executed must be [B, T, A] or [T, A], got shape {np.shape(executed)}")
-  if mask is None:
-    lengths = np.full((x.shape[0],), x.shape[1])
-  else:
-    m = np.asarray(mask) != 0
-    if single:
-      m = m[None]
-    if m.shape != x.shape[:2]:
-      raise ValueError(
-          f"mask shape {np.shape(mask)} does not match executed {np.shape(executed)} on [B, T]")
-    _check_prefix_mask(m)
-    lengths = m.sum(axis=1)
-  out = x.copy()
-  for i, n in enumerate(lengths):
-    if n == 0:
-      continue
-    try:
-      out[i, :n] = fn(x[i, :n], control_hz, **params)
-    except ValueError as err:
-      raise ValueError(f"episode {i}: {err}") from err
-  return out[0] if single else out
-
-
-# --------------------------------------------------------------------------- spectra
-
-
-def psd(signal, control_hz: float = 10.0, order: int = 0, mask=None, nperseg: int | None = None,
-        return_sem: bool = False):
-  """Welch power spectral density of the actions or of their differences, for plots.
-
-  Per episode (valid prefix) and action dimension: ``Δ^order`` (differences per control step,
-  not divided by dt), ``scipy.signal.welch`` (Hann window, constant detrend, density scaling,
-  50% overlap), then the mean over episodes and dimensions.
-
-  Args:
-    signal: ``[T, A]`` or ``[B, T, A]``.
-    control_hz: sample rate in Hz.
-    order: 0 (actions), 1 (Δã), 2 (Δ²ã) or 3 (Δ³ã).
-    mask: optional ``[T]`` / ``[B, T]`` valid-step prefix mask.
-    nperseg: Welch segment length (one grid for all episodes); default
-      ``min(64, shortest differenced episode)``.
-    return_sem: also return the standard error over episode × dimension spectra.
-
-  Returns:
-    ``(freqs [F], power [F])`` or ``(freqs, power, sem)``, numpy float64; power in units² / Hz.
-  """
-  control_hz = _check_control_hz(control_hz)
-  if isinstance(order, bool) or order not in (0, 1, 2, 3):
-    raise ValueError(f"order must be 0, 1, 2 or 3, got order={order!r}")
-  x = np.asarray(signal, dtype=np.float64)
-  if x.ndim == 2:
-    x = x[None]
-    m = None if mask is None else (np.asarray(mask) != 0)[None]
-  else:
-    m = None if mask is None else np.asarray(mask) != 0
-  if x.ndim != 3:
-    raise ValueError(f"signal must be [T, A] or [B, T, A], got shape {np.shape(signal)}")
-  if m is not None:
-    if m.shape != x.shape[:2]:
-      raise ValueError(f"mask shape {np.shape(mask)} does not match signal {np.shape(signal)}")
-    _check_prefix_mask(m)
-    lengths = m.sum(axis=1)
-  else:
-    lengths = np.full((x.shape[0],), x.shape[1])
-  diff_lengths = np.maximum(lengths - order, 0)
-  usable = diff_lengths >= 2
-  if not usable.any():
-    raise ValueError(
-        f"psd needs an episode with at least {order + 2} valid steps for order={order}; "
-        f"valid lengths are {lengths.tolist()}")
-  shortest = int(diff_lengths[usable].min())
-  if nperseg is None:
-    nperseg = min(64, shortest)
-  nperseg = _check_int("psd", "nperseg", nperseg, 2)
-  if nperseg > shortest:
-    raise ValueError(
-        f"psd: nperseg={nperseg} is longer than the shortest differenced episode ({shortest} "
-        f"samples at order={order})")
-  spectra = []
-  freqs = None
-  for i in np.nonzero(usable)[0]:
-    d = np.diff(x[i, :lengths[i]], n=order, axis=0)
-    freqs, p = sp_signal.welch(d, fs=control_hz, nperseg=nperseg, axis=0, detrend="constant",
-                               scaling="density")
-    spectra.append(p.T)                                                     # [A, F]
-  spectra = np.concatenate(spectra, axis=0)                                 # [episodes*A, F]
-  power = spectra.mean(axis=0)
-  if not return_sem:
-    return freqs, power
-  count = spectra.shape[0]
-  sem = spectra.std(axis=0, ddof=1) / math.sqrt(count) if count >= 2 else np.zeros_like(power)
-  return freqs, power, sem
-
-
-# --------------------------------------------------------------------------- tables
-
-# (key, header, +1 higher is better / -1 lower is better), in table order.
-_COLUMNS = (
-    ("success", "Success", +1),
-    ("msd1", "MSD-Δa", -1),
-    ("msd2", "MSD-Δ²a", -1),
-    ("msd3", "MSD-Δ³a", -1),
-    ("bjump", "Bjump", -1),
-    ("bratio", "Bratio", -1),
-    ("bratio_step", "Bratio_step", -1),
-    ("hf_ratio", "HF_ratio", -1),
-    ("hf_ratio_delta", "HF_ratio_Δ", -1),
-    ("tv_l1", "TV-L1", -1),
-    ("seam_step", "Seam step", -1),
-    ("seam_step_ratio", "Seam step ratio", -1),
-    ("prediction_age", "Pred. age (steps)", -1),
-    ("arl", "ARL (ms)", -1),
-)
-_ALIASES = {alias.lower(): key for key, header, _ in _COLUMNS for alias in (key, header)}
-_ALIASES.update({"arl (ms)": "arl", "success_rate": "success"})
-_SKIPPED = ("num_episodes", "num_valid_steps")
-
-
-def _cell(value, spread, precision: int, scale: float) -> str:
-  v = float(value)
-  if math.isnan(v):
-    return "n/a"
-  text = f"{v * scale:.{precision}f}"
-  if spread is not None and not math.isnan(float(spread)):
-    text += f" ± {float(spread) * scale:.{precision}f}"
-  return text
-
-
-def to_markdown(table: Mapping[str, Mapping[str, Any]],
-                spread: Mapping[str, Mapping[str, Any]] | None = None, precision: int = 3,
-                bold_best: bool = False) -> str:
-  """A markdown results table: one row per executor, metric columns in the paper's order.
-
-  Columns (where present in any row): Success, MSD-Δa, MSD-Δ²a, MSD-Δ³a, Bjump, Bratio,
-  Bratio_step, HF_ratio, HF_ratio_Δ, TV-L1, ARL (ms); then any other keys as given. Metric keys
-  may be this module's keys (``msd1``, ...) or the headers; the counts ``num_episodes`` and
-  ``num_valid_steps`` of :func:`compute` are skipped, so its output can be passed as a row.
-  ``arl`` is in SECONDS (what :func:`arl` returns) and shown in milliseconds. NaN prints
-  ``n/a``, a missing cell ``—``.
-
-  Args:
-    table: ``{row: {metric: value}}``.
-    spread: optional ``{row: {metric: std or sem}}`` printed as ``mean ± spread``.
-    precision: decimals.
-    bold_best: bold the column best (highest Success, lowest otherwise; extra columns never).
-
-  Returns:
-    The table as a string (no trailing newline).
-  """
-  if not table:
-    raise ValueError("table must hold at least one row")
-  rows = {}
-  extra = []
-  for row, metrics in table.items():
-    rows[row] = {}
-    for name, value in metrics.items():
-      if name in _SKIPPED:
-        continue
-      key = _ALIASES.get(str(name).lower(), name)
-      rows[row][key] = value
-      if key not in _ALIASES.values() and key not in extra:
-        extra.append(key)
-  spreads = {}
-  for row, metrics in (spread or {}).items():
-    if row not in rows:
-      raise ValueError(f"spread row {row!r} is not a table row; rows are {list(rows)}")
-    spreads[row] = {_ALIASES.get(str(k).lower(), k): v for k, v in metrics.items()}
-  present = {k for metrics in rows.values() for k in metrics}
-  columns = [(k, h, s) for k, h, s in _COLUMNS if k in present] + [(k, str(k), 0) for k in extra]
-  best = {}
-  if bold_best:
-    for key, _, sense in columns:
-      vals = [float(m[key]) for m in rows.values() if key in m and not math.isnan(float(m[key]))]
-      if sense and vals:
-        best[key] = max(vals) if sense > 0 else min(vals)
-  lines = ["| Executor | " + " | ".join(h for _, h, _ in columns) + " |",
-           "|---|" + "---:|" * len(columns)]
-  for row, metrics in rows.items():
-    cells = []
-    for key, _, _ in columns:
-      if key not in metrics:
-        cells.append("—")
-        continue
-      scale = 1000.0 if key == "arl" else 1.0
-      text = _cell(metrics[key], spreads.get(row, {}).get(key), precision, scale)
-      if key in best and float(metrics[key]) == best[key]:
-        text = f"**{text}**"
-      cells.append(text)
-    lines.append(f"| {row} | " + " | ".join(cells) + " |")
-  return "\n".join(lines)

@@ -37,23 +37,32 @@ import jax.numpy as jnp
 import numpy as np
 
 _ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
-    "relu": nn.relu,
-    "gelu": nn.gelu,
-    "swish": nn.swish,
-    "silu": nn.silu,
-    "tanh": jnp.tanh,
-    "elu": nn.elu,
+  "relu": nn.relu,
+  "gelu": nn.gelu,
+  "swish": nn.swish,
+  "silu": nn.silu,
+  "tanh": jnp.tanh,
+  "elu": nn.elu,
 }
 _TRUNKS = ("mlp", "transformer")
 
 
-_TUPLE_FIELDS = ("hidden_sizes", "residual_obs_index", "obs_shift", "obs_scale",
-                 "action_shift", "action_scale")
+_TUPLE_FIELDS = (
+  "hidden_sizes",
+  "residual_obs_index",
+  "obs_shift",
+  "obs_scale",
+  "action_shift",
+  "action_scale",
+)
 
 
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
   """Static network configuration; frozen and hashable (a valid static jit argument).
+
+  Its defaults are the paper's where it gives one and generic otherwise; the recommended
+  recipe is built by :mod:`cfjax.config` (the table in docs/design.md §9).
 
   Attributes:
     L: chunk length the policy emits.
@@ -105,8 +114,14 @@ class NetworkConfig:
   action_scale: tuple[float, ...] = ()
 
   def __post_init__(self):
-    for name in ("L", "embed_size", "transformer_dim", "transformer_layers",
-                 "transformer_heads", "num_q"):
+    for name in (
+      "L",
+      "embed_size",
+      "transformer_dim",
+      "transformer_layers",
+      "transformer_heads",
+      "num_q",
+    ):
       value = getattr(self, name)
       if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"NetworkConfig.{name} must be an int >= 1, got {value!r}")
@@ -120,37 +135,50 @@ class NetworkConfig:
     for kind in ("obs", "action"):
       shift, scale = getattr(self, f"{kind}_shift"), getattr(self, f"{kind}_scale")
       if len(shift) != len(scale):
-        raise ValueError(f"NetworkConfig.{kind}_shift and {kind}_scale must have the same "
-                         f"length, got {len(shift)} and {len(scale)}")
+        raise ValueError(
+          f"NetworkConfig.{kind}_shift and {kind}_scale must have the same "
+          f"length, got {len(shift)} and {len(scale)}"
+        )
       if any(not math.isfinite(float(v)) for v in shift) or any(
-          not (math.isfinite(float(v)) and float(v) > 0) for v in scale):
-        raise ValueError(f"NetworkConfig.{kind}_shift must be finite and {kind}_scale finite "
-                         f"and > 0")
-    if any(isinstance(i, bool) or not isinstance(i, int) or i < -1
-           for i in self.residual_obs_index):
-      raise ValueError(f"NetworkConfig.residual_obs_index must hold ints >= -1 (-1: no offset), "
-                       f"got {self.residual_obs_index!r}")
-    if (not isinstance(self.hidden_sizes, tuple) or not self.hidden_sizes or
-        any(isinstance(h, bool) or not isinstance(h, int) or h < 1
-            for h in self.hidden_sizes)):
+        not (math.isfinite(float(v)) and float(v) > 0) for v in scale
+      ):
+        raise ValueError(
+          f"NetworkConfig.{kind}_shift must be finite and {kind}_scale finite and > 0"
+        )
+    if any(
+      isinstance(i, bool) or not isinstance(i, int) or i < -1 for i in self.residual_obs_index
+    ):
       raise ValueError(
-          f"NetworkConfig.hidden_sizes must be a non-empty tuple of ints >= 1, "
-          f"got {self.hidden_sizes!r}")
+        f"NetworkConfig.residual_obs_index must hold ints >= -1 (-1: no offset), "
+        f"got {self.residual_obs_index!r}"
+      )
+    if (
+      not isinstance(self.hidden_sizes, tuple)
+      or not self.hidden_sizes
+      or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in self.hidden_sizes)
+    ):
+      raise ValueError(
+        f"NetworkConfig.hidden_sizes must be a non-empty tuple of ints >= 1, "
+        f"got {self.hidden_sizes!r}"
+      )
     if self.activation not in _ACTIVATIONS:
-      raise ValueError(f"NetworkConfig.activation must be one of {sorted(_ACTIVATIONS)}, "
-                       f"got {self.activation!r}")
+      raise ValueError(
+        f"NetworkConfig.activation must be one of {sorted(_ACTIVATIONS)}, got {self.activation!r}"
+      )
     if self.trunk not in _TRUNKS:
       raise ValueError(f"NetworkConfig.trunk must be one of {_TRUNKS}, got {self.trunk!r}")
     if not float(self.log_std_min) < float(self.log_std_max):
       raise ValueError(
-          f"NetworkConfig.log_std_min must be < log_std_max, got "
-          f"log_std_min={self.log_std_min!r}, log_std_max={self.log_std_max!r}")
+        f"NetworkConfig.log_std_min must be < log_std_max, got "
+        f"log_std_min={self.log_std_min!r}, log_std_max={self.log_std_max!r}"
+      )
     if not float(self.obs_clip) > 0:
       raise ValueError(f"NetworkConfig.obs_clip must be > 0, got {self.obs_clip!r}")
     if self.transformer_dim % self.transformer_heads:
       raise ValueError(
-          f"NetworkConfig.transformer_dim={self.transformer_dim} must be divisible by "
-          f"transformer_heads={self.transformer_heads}")
+        f"NetworkConfig.transformer_dim={self.transformer_dim} must be divisible by "
+        f"transformer_heads={self.transformer_heads}"
+      )
 
   def to_dict(self) -> dict[str, Any]:
     """JSON-friendly dict that rebuilds the config via ``NetworkConfig(**d)``."""
@@ -225,8 +253,7 @@ class _StateEncoder(nn.Module):
     hm = history_mask.astype(obs.dtype)
     # Padded history entries are zeroed, so their values cannot reach the output.
     hist = (history * hm[..., None]).reshape(history.shape[0], -1)
-    emb = nn.Embed(self.vocab_size, self.config.embed_size,
-                   name="instruction_embed")(instruction)
+    emb = nn.Embed(self.vocab_size, self.config.embed_size, name="instruction_embed")(instruction)
     lang = pool_instruction(emb, instruction)
     return jnp.concatenate([obs, hist, hm, lang], axis=-1)
 
@@ -243,9 +270,9 @@ class _TransformerBlock(nn.Module):
   @nn.compact
   def __call__(self, x, attn_mask):
     y = nn.LayerNorm(name="ln_attn")(x)
-    y = nn.MultiHeadDotProductAttention(num_heads=self.heads, qkv_features=self.dim,
-                                        out_features=self.dim, name="attn")(
-                                            y, y, mask=attn_mask)
+    y = nn.MultiHeadDotProductAttention(
+      num_heads=self.heads, qkv_features=self.dim, out_features=self.dim, name="attn"
+    )(y, y, mask=attn_mask)
     x = x + y
     y = nn.LayerNorm(name="ln_mlp")(x)
     y = nn.Dense(4 * self.dim, name="mlp_in")(y)
@@ -267,7 +294,8 @@ class _PolicyModule(nn.Module):
     L, A = cfg.L, self.action_size
     if cfg.trunk == "mlp":
       x = _StateEncoder(cfg, self.vocab_size, name="encoder")(
-          obs, history, history_mask, instruction)
+        obs, history, history_mask, instruction
+      )
       x = _MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="trunk")(x)
       mean = nn.Dense(L * A, name="mean")(x).reshape(-1, L, A)
       raw_log_std = nn.Dense(L * A, name="log_std")(x).reshape(-1, L, A)
@@ -297,20 +325,23 @@ class _PolicyModule(nn.Module):
     emb = nn.Embed(self.vocab_size, cfg.embed_size, name="instruction_embed")(instruction)
     lang = pool_instruction(emb, instruction)
     context = _MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="context_mlp")(
-        jnp.concatenate([_normalise_obs(cfg, obs), lang], axis=-1))
-    context = nn.Dense(D, name="context_proj")(context)[:, None, :]            # [B,1,D]
+      jnp.concatenate([_normalise_obs(cfg, obs), lang], axis=-1)
+    )
+    context = nn.Dense(D, name="context_proj")(context)[:, None, :]  # [B,1,D]
     hist_pos = self.param("history_pos", nn.initializers.normal(0.02), (max(p, 1), D))[:p]
     hist_tok = nn.Dense(D, name="history_proj")(history * hm[..., None]) + hist_pos
     query_pos = self.param("chunk_pos", nn.initializers.normal(0.02), (L, D))
-    queries = jnp.broadcast_to(query_pos, (B, L, D)) + context                  # [B,L,D]
-    x = jnp.concatenate([context, hist_tok, queries], axis=1)                  # [B,1+p+L,D]
+    queries = jnp.broadcast_to(query_pos, (B, L, D)) + context  # [B,L,D]
+    x = jnp.concatenate([context, hist_tok, queries], axis=1)  # [B,1+p+L,D]
     key_valid = jnp.concatenate(
-        [jnp.ones((B, 1), bool), history_mask.astype(bool), jnp.ones((B, L), bool)], axis=1)
+      [jnp.ones((B, 1), bool), history_mask.astype(bool), jnp.ones((B, L), bool)], axis=1
+    )
     attn_mask = nn.make_attention_mask(jnp.ones_like(key_valid), key_valid)  # [B,1,N,N]
     for i in range(cfg.transformer_layers):
       x = _TransformerBlock(D, cfg.transformer_heads, cfg.activation, name=f"block_{i}")(
-          x, attn_mask)
-    x = nn.LayerNorm(name="ln_out")(x[:, 1 + p:, :])                          # [B,L,D]
+        x, attn_mask
+      )
+    x = nn.LayerNorm(name="ln_out")(x[:, 1 + p :, :])  # [B,L,D]
     mean = nn.Dense(A, name="mean")(x)
     raw_log_std = nn.Dense(A, name="log_std")(x)
     return mean, raw_log_std
@@ -323,8 +354,7 @@ class _QModule(nn.Module):
   @nn.compact
   def __call__(self, obs, history, history_mask, instruction, action, position):
     cfg = self.config
-    s = _StateEncoder(cfg, self.vocab_size, name="encoder")(
-        obs, history, history_mask, instruction)
+    s = _StateEncoder(cfg, self.vocab_size, name="encoder")(obs, history, history_mask, instruction)
     pos = jax.nn.one_hot(position, cfg.L, dtype=obs.dtype)
     x = jnp.concatenate([s, action, pos], axis=-1)
     qs = []
@@ -341,8 +371,7 @@ class _VModule(nn.Module):
   @nn.compact
   def __call__(self, obs, history, history_mask, instruction):
     cfg = self.config
-    s = _StateEncoder(cfg, self.vocab_size, name="encoder")(
-        obs, history, history_mask, instruction)
+    s = _StateEncoder(cfg, self.vocab_size, name="encoder")(obs, history, history_mask, instruction)
     h = _MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="trunk")(s)
     return nn.Dense(1, name="out")(h)[:, 0]
 
@@ -354,18 +383,21 @@ class _VModule(nn.Module):
 
 def _vocab_size(instruction_vocab) -> int:
   if isinstance(instruction_vocab, bool):
-    raise ValueError(f"instruction_vocab must be an int >= 1 or a sequence of words, "
-                     f"got {instruction_vocab!r}")
+    raise ValueError(
+      f"instruction_vocab must be an int >= 1 or a sequence of words, got {instruction_vocab!r}"
+    )
   if isinstance(instruction_vocab, int):
     size = instruction_vocab
   elif isinstance(instruction_vocab, Sequence) and not isinstance(instruction_vocab, str):
     size = len(instruction_vocab)
   else:
-    raise ValueError(f"instruction_vocab must be an int >= 1 or a sequence of words, "
-                     f"got {instruction_vocab!r}")
+    raise ValueError(
+      f"instruction_vocab must be an int >= 1 or a sequence of words, got {instruction_vocab!r}"
+    )
   if size < 1:
-    raise ValueError(f"instruction_vocab must hold at least one token (id 0 = pad), "
-                     f"got size {size}")
+    raise ValueError(
+      f"instruction_vocab must hold at least one token (id 0 = pad), got size {size}"
+    )
   return size
 
 
@@ -408,8 +440,12 @@ class Policy:
   def dummy_inputs(self, batch_size: int = 1, instruction_length: int = 1):
     """Zero inputs of the right shapes: ``(obs, history, history_mask, instruction)``."""
     p, A = self.config.p, self.action_size
-    return (jnp.zeros((batch_size, self.obs_size)), jnp.zeros((batch_size, p, A)),
-            jnp.zeros((batch_size, p)), jnp.zeros((batch_size, instruction_length), jnp.int32))
+    return (
+      jnp.zeros((batch_size, self.obs_size)),
+      jnp.zeros((batch_size, p, A)),
+      jnp.zeros((batch_size, p)),
+      jnp.zeros((batch_size, instruction_length), jnp.int32),
+    )
 
   def init(self, key: jax.Array):
     """Returns the parameter pytree (a flax variables dict)."""
@@ -417,8 +453,9 @@ class Policy:
 
   def apply(self, params, obs, history, history_mask, instruction):
     """``-> (mean [B, L, A], log_std [B, L, A])``; see the class docstring."""
-    _check_state(obs, history, history_mask, instruction, self.obs_size, self.action_size,
-                 self.config.p)
+    _check_state(
+      obs, history, history_mask, instruction, self.obs_size, self.action_size, self.config.p
+    )
     return self.module.apply(params, obs, history, history_mask, instruction)
 
 
@@ -442,17 +479,23 @@ class QNetwork:
 
   def init(self, key: jax.Array):
     p, A = self.config.p, self.action_size
-    return self.module.init(key, jnp.zeros((1, self.obs_size)), jnp.zeros((1, p, A)),
-                            jnp.zeros((1, p)), jnp.zeros((1, 1), jnp.int32),
-                            jnp.zeros((1, A)), jnp.zeros((1,), jnp.int32))
+    return self.module.init(
+      key,
+      jnp.zeros((1, self.obs_size)),
+      jnp.zeros((1, p, A)),
+      jnp.zeros((1, p)),
+      jnp.zeros((1, 1), jnp.int32),
+      jnp.zeros((1, A)),
+      jnp.zeros((1,), jnp.int32),
+    )
 
   def apply(self, params, obs, history, history_mask, instruction, action, position):
-    _check_state(obs, history, history_mask, instruction, self.obs_size, self.action_size,
-                 self.config.p)
+    _check_state(
+      obs, history, history_mask, instruction, self.obs_size, self.action_size, self.config.p
+    )
     chex.assert_shape(action, (obs.shape[0], self.action_size))
     chex.assert_shape(position, (obs.shape[0],))
-    return self.module.apply(params, obs, history, history_mask, instruction, action,
-                             position)
+    return self.module.apply(params, obs, history, history_mask, instruction, action, position)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -471,12 +514,18 @@ class VNetwork:
 
   def init(self, key: jax.Array):
     p, A = self.config.p, self.action_size
-    return self.module.init(key, jnp.zeros((1, self.obs_size)), jnp.zeros((1, p, A)),
-                            jnp.zeros((1, p)), jnp.zeros((1, 1), jnp.int32))
+    return self.module.init(
+      key,
+      jnp.zeros((1, self.obs_size)),
+      jnp.zeros((1, p, A)),
+      jnp.zeros((1, p)),
+      jnp.zeros((1, 1), jnp.int32),
+    )
 
   def apply(self, params, obs, history, history_mask, instruction):
-    _check_state(obs, history, history_mask, instruction, self.obs_size, self.action_size,
-                 self.config.p)
+    _check_state(
+      obs, history, history_mask, instruction, self.obs_size, self.action_size, self.config.p
+    )
     return self.module.apply(params, obs, history, history_mask, instruction)
 
 
@@ -496,8 +545,10 @@ def _check_normaliser(config: NetworkConfig, obs_size: int, action_size: int) ->
   for kind, size in (("obs", obs_size), ("action", action_size)):
     shift = getattr(config, f"{kind}_shift")
     if shift and len(shift) != size:
-      raise ValueError(f"NetworkConfig.{kind}_shift / {kind}_scale have {len(shift)} entries "
-                       f"but the {'observation' if kind == 'obs' else 'action'} has {size}")
+      raise ValueError(
+        f"NetworkConfig.{kind}_shift / {kind}_scale have {len(shift)} entries "
+        f"but the {'observation' if kind == 'obs' else 'action'} has {size}"
+      )
 
 
 def obs_normalizer(obs, mask=None, *, min_scale: float = 1e-2) -> dict[str, tuple[float, ...]]:
@@ -508,8 +559,9 @@ def obs_normalizer(obs, mask=None, *, min_scale: float = 1e-2) -> dict[str, tupl
   return _normalizer("obs", obs, mask, min_scale)
 
 
-def action_normalizer(actions, mask=None, *, min_scale: float = 1e-2
-                      ) -> dict[str, tuple[float, ...]]:
+def action_normalizer(
+  actions, mask=None, *, min_scale: float = 1e-2
+) -> dict[str, tuple[float, ...]]:
   """As :func:`obs_normalizer` for the policy's targets ``actions [..., A]``:
   ``{"action_shift", "action_scale"}``. With ``residual_obs_index``, pass the targets
   relative to their observed offsets."""
@@ -524,20 +576,21 @@ def _normalizer(kind: str, x, mask, min_scale: float) -> dict[str, tuple[float, 
   if mask is not None:
     mask = np.asarray(mask, bool)
     if mask.shape != obs.shape[:-1]:
-      raise ValueError(f"mask must have shape {obs.shape[:-1]} ({kind} without its last axis),"
-                       f" got {mask.shape}")
+      raise ValueError(
+        f"mask must have shape {obs.shape[:-1]} ({kind} without its last axis), got {mask.shape}"
+      )
     flat = flat[mask.reshape(-1)]
   if flat.shape[0] == 0 or not np.all(np.isfinite(flat)):
     raise ValueError(f"{kind}_normalizer needs at least one valid, finite entry")
   if not min_scale > 0:
     raise ValueError(f"min_scale must be > 0, got {min_scale!r}")
   scale = np.maximum(flat.std(0), min_scale)
-  return {f"{kind}_shift": tuple(flat.mean(0).tolist()),
-          f"{kind}_scale": tuple(scale.tolist())}
+  return {f"{kind}_shift": tuple(flat.mean(0).tolist()), f"{kind}_scale": tuple(scale.tolist())}
 
 
-def make_policy(config: NetworkConfig, obs_size: int, action_size: int,
-                instruction_vocab) -> Policy:
+def make_policy(
+  config: NetworkConfig, obs_size: int, action_size: int, instruction_vocab
+) -> Policy:
   """Builds the chunked policy.
 
   Args:
@@ -553,15 +606,18 @@ def make_policy(config: NetworkConfig, obs_size: int, action_size: int,
   _check_size("action_size", action_size)
   index = config.residual_obs_index
   if index and (len(index) != action_size or max(index) >= obs_size):
-    raise ValueError(f"NetworkConfig.residual_obs_index must have one entry per action dim "
-                     f"({action_size}), each -1 or an observation index < {obs_size}; "
-                     f"got {index}")
+    raise ValueError(
+      f"NetworkConfig.residual_obs_index must have one entry per action dim "
+      f"({action_size}), each -1 or an observation index < {obs_size}; "
+      f"got {index}"
+    )
   _check_normaliser(config, obs_size, action_size)
   return Policy(config, obs_size, action_size, _vocab_size(instruction_vocab))
 
 
-def make_critics(config: NetworkConfig, obs_size: int, action_size: int,
-                 instruction_vocab) -> Critics:
+def make_critics(
+  config: NetworkConfig, obs_size: int, action_size: int, instruction_vocab
+) -> Critics:
   """Builds the twin-Q and V critics (arguments as :func:`make_policy`)."""
   if not isinstance(config, NetworkConfig):
     raise ValueError(f"config must be a NetworkConfig, got {type(config).__name__}")
@@ -569,8 +625,10 @@ def make_critics(config: NetworkConfig, obs_size: int, action_size: int,
   _check_size("action_size", action_size)
   _check_normaliser(config, obs_size, action_size)
   vocab = _vocab_size(instruction_vocab)
-  return Critics(q=QNetwork(config, obs_size, action_size, vocab),
-                 v=VNetwork(config, obs_size, action_size, vocab))
+  return Critics(
+    q=QNetwork(config, obs_size, action_size, vocab),
+    v=VNetwork(config, obs_size, action_size, vocab),
+  )
 
 
 def param_count(params) -> int:
@@ -598,12 +656,14 @@ class RunningStats:
 
 def init_running_stats(obs_size: int) -> RunningStats:
   _check_size("obs_size", obs_size)
-  return RunningStats(mean=jnp.zeros((obs_size,)), summed_var=jnp.zeros((obs_size,)),
-                      count=jnp.zeros(()))
+  return RunningStats(
+    mean=jnp.zeros((obs_size,)), summed_var=jnp.zeros((obs_size,)), count=jnp.zeros(())
+  )
 
 
-def update_running_stats(stats: RunningStats, obs: jax.Array,
-                         mask: jax.Array | None = None) -> RunningStats:
+def update_running_stats(
+  stats: RunningStats, obs: jax.Array, mask: jax.Array | None = None
+) -> RunningStats:
   """Adds a batch of observations ``[N, obs]`` (optional ``mask [N]``) to the statistics."""
   chex.assert_rank(obs, 2)
   chex.assert_shape(obs, (None,) + stats.mean.shape)
@@ -615,12 +675,13 @@ def update_running_stats(stats: RunningStats, obs: jax.Array,
   total = stats.count + n
   delta = batch_mean - stats.mean
   mean = stats.mean + delta * n / jnp.maximum(total, 1.0)
-  m2 = stats.summed_var + batch_m2 + delta ** 2 * stats.count * n / jnp.maximum(total, 1.0)
+  m2 = stats.summed_var + batch_m2 + delta**2 * stats.count * n / jnp.maximum(total, 1.0)
   return RunningStats(mean=mean, summed_var=m2, count=total)
 
 
-def normalize(stats: RunningStats, obs: jax.Array, std_min: float = 1e-6,
-              max_abs: float = 10.0) -> jax.Array:
+def normalize(
+  stats: RunningStats, obs: jax.Array, std_min: float = 1e-6, max_abs: float = 10.0
+) -> jax.Array:
   """``clip((obs - mean) / max(std, std_min), ±max_abs)``; identity at count 0.
 
   ``obs [..., obs]``.

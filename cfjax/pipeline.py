@@ -1,5 +1,11 @@
 """The stages behind ``python -m cfjax.train``: run folder, demos, BC, AWAC, evaluation.
 
+Every stage takes the run's :class:`cfjax.config.TrainConfig` and an optional
+``progress_fn(stage, step, metrics)`` (called with the same flat float metrics the stage logs,
+as Brax's ``train(progress_fn=...)``), so sweeps and the paper-table runner call the stages
+rather than re-implementing them. A stage given no checkpoint manager (``manager=None``) trains
+from scratch and saves nothing.
+
 Each stage resumes from the run folder: demonstrations are generated once and kept in
 ``demos.hdf5``; BC and AWAC restore their newest good checkpoint (refusing one written for
 another env, action size, chunk geometry, history length or network); a finished stage's
@@ -16,7 +22,7 @@ import math
 import os
 import pathlib
 import time
-from typing import Any
+from typing import Any, Callable, Mapping
 
 import cfjax  # noqa: F401  (XLA flags before jax)
 import jax
@@ -26,18 +32,23 @@ import numpy as np
 from cfjax import awac as awac_lib
 from cfjax import bc as bc_lib
 from cfjax import checkpoint as ckpt
+from cfjax import config as config_lib
 from cfjax import data as data_lib
+from cfjax.data import replay as replay_lib
 from cfjax import distributed
 from cfjax import errors
 from cfjax import evaluation
+from cfjax import fileio
 from cfjax import networks
 from cfjax import provenance
 from cfjax import report as report_lib
 from cfjax import rollouts
-from cfjax import train as train_lib
 from cfjax.logging_utils import RunLogger
 
 LOG = logging.getLogger("cfjax.train")
+
+# progress_fn(stage, step, metrics): what every stage reports after each logged interval.
+ProgressFn = Callable[[str, int, Mapping[str, float]], None]
 
 
 def is_main_process() -> bool:
@@ -68,44 +79,48 @@ def _resumed_config(config, run_dir: pathlib.Path, given) -> Any:
   config_path = run_dir / "config.json"
   if not config_path.is_file():
     raise errors.RunFolderError(
-        f"--resume: no run to resume in {run_dir} (no config.json); start it without --resume")
+      f"--resume: no run to resume in {run_dir} (no config.json); start it without --resume"
+    )
   try:
-    on_disk = ckpt.read_json(config_path)
+    on_disk = fileio.read_json(config_path)
     if not isinstance(on_disk, dict):
       raise ValueError("it does not hold a JSON object")
     stored = {k: v for k, v in on_disk.items() if k not in _FOLDER_KEYS}
     stored.update(resume=True, out=str(run_dir))
-    resumed = train_lib.TrainConfig(**stored)
+    resumed = config_lib.TrainConfig(**stored)
   except (TypeError, ValueError, OSError) as e:
     raise errors.RunFolderError(
-        f"--resume: {config_path} is not a valid run config ({e}); restore it or start a new "
-        "run in another --out") from None
+      f"--resume: {config_path} is not a valid run config ({e}); restore it or start a new "
+      "run in another --out"
+    ) from None
   wanted = config.to_dict()
-  changed = {k for k in frozenset(given or ()) - set(train_lib.RUN_LOCATION)
-             if wanted[k] != stored[k]}
-  conflicts = sorted(changed - set(train_lib.RESUME_MAY_CHANGE))
+  changed = {
+    k for k in frozenset(given or ()) - set(config_lib.RUN_LOCATION) if wanted[k] != stored[k]
+  }
+  conflicts = sorted(changed - set(config_lib.RESUME_MAY_CHANGE))
   if conflicts:
-    listed = ", ".join(f"--{k.replace('_', '-')}={wanted[k]} (the run has {stored[k]!r})"
-                       for k in conflicts)
+    listed = ", ".join(
+      f"--{k.replace('_', '-')}={wanted[k]} (the run has {stored[k]!r})" for k in conflicts
+    )
     raise errors.RunConfigError(
-        f"--resume: {listed} conflict with the run in {run_dir}; drop them to resume it, or "
-        f"start a new run in another --out. Flags that may change on resume: "
-        + ", ".join("--" + k.replace("_", "-") for k in train_lib.RESUME_MAY_CHANGE))
+      f"--resume: {listed} conflict with the run in {run_dir}; drop them to resume it, or "
+      f"start a new run in another --out. Flags that may change on resume: "
+      + ", ".join("--" + k.replace("_", "-") for k in config_lib.RESUME_MAY_CHANGE)
+    )
   if changed:
-    resumed = train_lib.TrainConfig(**{**resumed.to_dict(), **{k: wanted[k] for k in changed}})
+    resumed = config_lib.TrainConfig(**{**resumed.to_dict(), **{k: wanted[k] for k in changed}})
     if is_main_process():
-      ckpt.write_json_atomic(config_path, {**on_disk, **{k: wanted[k] for k in changed}})
+      fileio.write_json_atomic(config_path, {**on_disk, **{k: wanted[k] for k in changed}})
   return resumed
 
 
 def check_startable(config) -> None:
-  """Refuses, before anything is written, a run that cannot start: an unknown env or a
-  ``--demos`` file that does not exist."""
-  import envs  # pylint: disable=import-outside-toplevel
-  if config.env not in envs.registered():
-    raise errors.RunConfigError(
-        f"--env={config.env!r} is not a registered env; choose one of "
-        f"{', '.join(envs.registered())}")
+  """Refuses, before anything is written, a run that cannot start: an unknown env, env options
+  its config does not accept, or a ``--demos`` file that does not exist."""
+  try:
+    config_lib.check_env(config)
+  except ValueError as e:
+    raise errors.RunConfigError(str(e)) from None
   if config.demos and not pathlib.Path(config.demos).expanduser().is_file():
     raise errors.RunConfigError(f"--demos={config.demos!r}: no such file")
 
@@ -131,20 +146,22 @@ def prepare_run_dir(config, given=None) -> tuple[pathlib.Path, Any]:
     return run_dir, config
   check_startable(config)
   given_out = config.out
-  config = train_lib.TrainConfig(**{**config.to_dict(), "out": str(run_dir)})
+  config = config_lib.TrainConfig(**{**config.to_dict(), "out": str(run_dir)})
   if not is_main_process():  # process 0 checks and writes the folder
     return run_dir, config
   config_path = run_dir / "config.json"
   if config_path.exists() and not _is_failed_start(run_dir):
     raise errors.RunFolderError(
-        f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
+      f"{run_dir} already holds a run; pass --resume to continue it or choose another --out"
+    )
   try:
     run_dir.mkdir(parents=True, exist_ok=True)
-    ckpt.write_json_atomic(config_path, {**config.to_dict(), "out_given": given_out})
+    fileio.write_json_atomic(config_path, {**config.to_dict(), "out_given": given_out})
   except OSError as e:
     raise errors.RunFolderError(
-        f"cannot write the run folder {run_dir} (--out={given_out or default_out(config)!r}): "
-        f"{e.strerror or e}") from None
+      f"cannot write the run folder {run_dir} (--out={given_out or default_out(config)!r}): "
+      f"{e.strerror or e}"
+    ) from None
   return run_dir, config
 
 
@@ -165,8 +182,9 @@ def run_lock(run_dir: pathlib.Path):
       handle.seek(0)
       holder = handle.read().strip() or "unknown"
       raise errors.RunLockedError(
-          f"{run_dir} is in use by another run (PID {holder}); wait for it to finish or stop "
-          "it, then --resume") from None
+        f"{run_dir} is in use by another run (PID {holder}); wait for it to finish or stop "
+        "it, then --resume"
+      ) from None
     handle.seek(0)
     handle.truncate()
     handle.write(str(os.getpid()))
@@ -179,45 +197,97 @@ def run_lock(run_dir: pathlib.Path):
 def record_provenance(run_dir: pathlib.Path, resumed: bool) -> dict:
   """Appends this start's :func:`cfjax.provenance.describe` to ``provenance.json`` (a list,
   one entry per start or resume) and returns it."""
-  record = {"resumed": bool(resumed), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            **provenance.describe()}
+  record = {
+    "resumed": bool(resumed),
+    "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    **provenance.describe(),
+  }
   path = run_dir / "provenance.json"
   history = []
   if path.is_file():
     try:
-      history = list(ckpt.read_json(path))
+      history = list(fileio.read_json(path))
     except (ValueError, TypeError):
       history = []  # a garbled record is replaced, never a reason to stop the run
   if is_main_process():
-    ckpt.write_json_atomic(path, history + [record])
+    fileio.write_json_atomic(path, history + [record])
   return record
 
 
-def demonstrations(config, env, run_dir: pathlib.Path, log: RunLogger) -> data_lib.DemoSet:
-  """Loads ``demos.hdf5`` of the run, or ``--demos``, or runs the expert (then saves)."""
-  path = run_dir / "demos.hdf5"
-  expect = dict(env_name=config.env, obs_size=env.observation_size,
-                action_size=env.action_size)
-  if path.is_file():
+def _report(
+  log: RunLogger | None,
+  progress_fn: ProgressFn | None,
+  stage: str,
+  step: int,
+  metrics: Mapping[str, float],
+  line_keys=None,
+) -> None:
+  """Logs one interval's ``metrics`` (console, metrics.jsonl, TensorBoard) and calls
+  ``progress_fn`` with them."""
+  if log is not None:
+    log.scalars(stage, step, metrics, line_keys=line_keys)
+  if progress_fn is not None:
+    progress_fn(stage, int(step), dict(metrics))
+
+
+def _info(log: RunLogger | None, text: str) -> None:
+  if log is not None:
+    log.info(text)
+
+
+def _bar(log: RunLogger | None, stage: str, total: int, initial: int):
+  return (
+    log.progress(stage, total=total, initial=initial)
+    if log is not None
+    else (contextlib.nullcontext(_NoBar()))
+  )
+
+
+class _NoBar:
+  def update(self, n: int) -> None:  # pylint: disable=unused-argument
+    return None
+
+
+def demonstrations(
+  config,
+  env,
+  run_dir: pathlib.Path | None,
+  log: RunLogger | None = None,
+  progress_fn: ProgressFn | None = None,
+) -> data_lib.DemoSet:
+  """The demonstrations stage: ``run_dir/demos.hdf5`` if it exists, else ``--demos``, else the
+  expert's (:func:`generate`, seed stream ``demos``); saved to ``run_dir/demos.hdf5`` (when
+  ``run_dir`` is given). ``progress_fn("demos", 0, {"expert_success", "kept"})`` after the
+  expert ran."""
+  path = None if run_dir is None else pathlib.Path(run_dir) / "demos.hdf5"
+  expect = dict(env_name=config.env, obs_size=env.observation_size, action_size=env.action_size)
+  if path is not None and path.is_file():
     demos = data_lib.load_demos(path, **expect)
-    log.info(f"demos: {demos.num_episodes} episodes from {path}")
+    _info(log, f"demos: {demos.num_episodes} episodes from {path}")
     return demos
   if config.demos:
     demos = data_lib.load_demos(config.demos, **expect)
-    log.info(f"demos: {demos.num_episodes} episodes from {config.demos}")
+    _info(log, f"demos: {demos.num_episodes} episodes from {config.demos}")
   else:
     start = time.time()
-    key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 1)
-    demos = generate(config, env, key)
+    demos = generate(config, env, config_lib.stream_key(config.seed, "demos"))
     attrs = demos.attrs
-    log.info(f"demos: expert kept {demos.num_episodes}/{config.num_demos} episodes "
-             f"(success {attrs.get('success_rate', float('nan')):.1%}) in "
-             f"{time.time() - start:.0f}s")
-    log.scalars("demos", 0, {"expert_success": float(attrs.get("success_rate", 0.0)),
-                             "kept": float(demos.num_episodes)})
+    _info(
+      log,
+      f"demos: expert kept {demos.num_episodes}/{config.num_demos} episodes "
+      f"(success {attrs.get('success_rate', float('nan')):.1%}) in "
+      f"{time.time() - start:.0f}s",
+    )
+    _report(
+      log,
+      progress_fn,
+      "demos",
+      0,
+      {"expert_success": float(attrs.get("success_rate", 0.0)), "kept": float(demos.num_episodes)},
+    )
   if demos.num_episodes == 0:
     raise ValueError("no successful demonstrations to train on")
-  if is_main_process():
+  if path is not None and is_main_process():
     data_lib.save_demos(path, demos)
   return demos
 
@@ -225,58 +295,88 @@ def demonstrations(config, env, run_dir: pathlib.Path, log: RunLogger) -> data_l
 def generate(config, env, key) -> data_lib.DemoSet:
   """The expert's demonstrations for ``config`` (with ``--demo-action-noise`` the expert acts
   in a copy of the env that perturbs its actions; the clean expert actions are recorded)."""
-  import envs  # pylint: disable=import-outside-toplevel
   if config.demo_action_noise > 0:
-    env = envs.make(config.env, action_noise=config.demo_action_noise)
-  loop = "host" if train_lib.rollout_loop(config) == "host" else "scan"
-  return data_lib.generate_demos(env, key, config.num_demos, batch_size=config.demo_batch,
-                                 env_name=config.env, loop=loop,
-                                 attrs={"action_noise": config.demo_action_noise})
+    env = config_lib.make_env(config, action_noise=config.demo_action_noise)
+  loop = "host" if config_lib.rollout_loop(config) == "host" else "scan"
+  return data_lib.generate_demos(
+    env,
+    key,
+    config.num_demos,
+    batch_size=config.demo_batch,
+    env_name=config.env,
+    loop=loop,
+    attrs={"action_noise": config.demo_action_noise},
+  )
 
 
 def _meta(config, env, net_config, stage_extra: dict | None = None) -> dict:
-  return ckpt.make_meta(env=config.env, observation_size=env.observation_size,
-                        action_size=env.action_size, spec=config.spec,
-                        history_length=config.history_len, network=net_config.to_dict(),
-                        run_config=config.to_dict(), **(stage_extra or {}))
+  return ckpt.make_meta(
+    env=config.env,
+    observation_size=env.observation_size,
+    action_size=env.action_size,
+    spec=config.spec,
+    history_length=config.history_len,
+    network=net_config.to_dict(),
+    run_config=config.to_dict(),
+    **(stage_extra or {}),
+  )
 
 
 def _check_finite(stage: str, step: int, metrics: dict, manager) -> None:
   bad = {k: float(v) for k, v in metrics.items() if not math.isfinite(float(v))}
-  if bad:
+  if not bad:
+    return
+  if manager is None:
+    last = "no checkpoints are kept (no checkpoint manager)"
+  else:
     found = ckpt.latest(manager)
-    last = (f"the last good checkpoint is {found[1]['stage']} step {found[0]}" if found
-            else "no checkpoint was written yet")
-    raise errors.NonFiniteLossError(
-        f"non-finite loss in stage {stage} at step {step} ({bad}); the run stopped and "
-        f"{last} in {manager.directory}")
+    last = (
+      f"the last good checkpoint is {found[1]['stage']} step {found[0]}"
+      if found
+      else "no checkpoint was written yet"
+    ) + f" in {manager.directory}"
+  raise errors.NonFiniteLossError(
+    f"non-finite loss in stage {stage} at step {step} ({bad}); the run stopped and {last}"
+  )
 
 
-def _resume_stage(manager, stage: str, state, expect: dict, log: RunLogger):
+def _resume_stage(manager, stage: str, state, expect: dict, log: RunLogger | None):
   """Restores ``stage``'s ``*_final`` checkpoint, else its newest good one, into ``state``.
 
   Returns:
-    ``(state, step, finished)``: ``step`` 0 and ``state`` unchanged when nothing was saved;
-    ``finished`` when the stage's final checkpoint exists (the stage is skipped).
+    ``(state, step, finished)``: ``step`` 0 and ``state`` unchanged when nothing was saved (or
+    ``manager`` is None); ``finished`` when the stage's final checkpoint exists (the stage is
+    skipped).
   """
+  if manager is None:
+    return state, 0, False
   final = ckpt.restore_latest(manager, state, expect=expect, stage=f"{stage}_final")
   if final is not None:  # (an unreadable final is set aside; the stage's own ones follow)
-    log.info(f"{stage}: finished earlier (step {final[0]}); using {stage}_final")
+    _info(log, f"{stage}: finished earlier (step {final[0]}); using {stage}_final")
     return final[1], final[0], True
   found = ckpt.restore_latest(manager, state, expect=expect, stage=stage)
   if found is None:
-    log.drop(stage)  # rows of a start killed before its first checkpoint
+    if log is not None:
+      log.drop(stage)  # rows of a start killed before its first checkpoint
     return state, 0, False
   step, state, _ = found
-  dropped = log.drop(stage, after_step=step)
-  log.info(f"{stage}: resumed from step {step}"
-           + (f" (dropped {dropped} metrics.jsonl rows logged after it)" if dropped else ""))
+  dropped = log.drop(stage, after_step=step) if log is not None else 0
+  _info(
+    log,
+    f"{stage}: resumed from step {step}"
+    + (f" (dropped {dropped} metrics.jsonl rows logged after it)" if dropped else ""),
+  )
   return state, step, False
 
 
+def _save(manager, step: int, stage: str, state, meta: dict) -> None:
+  if manager is not None:
+    ckpt.save(manager, step, stage=stage, state_pytree=state, meta=meta)
+
+
 def build_networks(config, env, demos: data_lib.DemoSet):
-  """``(policy, critics)`` of the run (``train.network_config``: normalisers from ``demos``)."""
-  net_config = train_lib.network_config(config, demos, env)
+  """``(policy, critics)`` of the run (``config.network_config``: normalisers from ``demos``)."""
+  net_config = config_lib.network_config(config, demos, env)
   sizes = (env.observation_size, env.action_size, env.vocab)
   return networks.make_policy(net_config, *sizes), networks.make_critics(net_config, *sizes)
 
@@ -287,18 +387,21 @@ def restore_finished(run_dir, stage: str):
   Returns ``(config, env, demos, policy, critics, params)``: the run's stored config, its
   env, ``demos.hdf5``, the networks they rebuild and the stage's policy params.
   """
-  import envs  # pylint: disable=import-outside-toplevel
   if stage not in ("bc_final", "awac_final"):
     raise ValueError(f"stage must be 'bc_final' or 'awac_final', got {stage!r}")
-  run_dir, config = prepare_run_dir(train_lib.TrainConfig(out=str(run_dir), resume=True))
-  env = envs.make(config.env)
+  run_dir, config = prepare_run_dir(config_lib.TrainConfig(out=str(run_dir), resume=True))
+  env = config_lib.make_env(config)
   demos = data_lib.load_demos(run_dir / "demos.hdf5", env_name=config.env)
   policy, critics = build_networks(config, env, demos)
   if stage == "bc_final":
-    target = bc_lib.init_bc_state(policy, jax.random.PRNGKey(0), train_lib._bc_config(config))  # pylint: disable=protected-access
+    target = bc_lib.init_bc_state(policy, jax.random.PRNGKey(0), config_lib.bc_config(config))
   else:
-    target = awac_lib.init_awac_state(critics, policy.init(jax.random.PRNGKey(0)),
-                                      jax.random.PRNGKey(1), train_lib._awac_config(config))  # pylint: disable=protected-access
+    target = awac_lib.init_awac_state(
+      critics,
+      policy.init(jax.random.PRNGKey(0)),
+      jax.random.PRNGKey(1),
+      config_lib.awac_config(config),
+    )
   with ckpt.open_run_checkpoints(run_dir, create=False) as manager:
     found = ckpt.latest(manager, stage)
     if found is None:
@@ -312,7 +415,7 @@ def make_run_mesh(config):
   if config.devices == 1:
     return None
   mesh = distributed.make_mesh(config.devices)
-  for name in train_lib.MESH_BATCHES:
+  for name in config_lib.MESH_BATCHES:
     distributed.check_batch_size(getattr(config, name), mesh, f"--{name.replace('_', '-')}")
   return mesh
 
@@ -321,133 +424,226 @@ def _on_mesh(tree, mesh):
   return tree if mesh is None else distributed.replicate(tree, mesh)
 
 
-def run_bc(config, env, policy, demos, manager, log: RunLogger, mesh=None):
-  """The BC stage; returns the trained policy params (resuming from checkpoints)."""
-  bc_config = train_lib._bc_config(config)  # pylint: disable=protected-access
-  spec = config.spec
+BC_LINE_KEYS = ("bc/loss", "bc/mean_abs_err", "seam/loss", "bc/alpha")
+AWAC_LINE_KEYS = ("rollout/success", "awac/loss", "critic/q_loss", "awac/adv_mean", "awac/kl")
+
+
+def run_bc(
+  config,
+  env,
+  policy,
+  demos,
+  manager=None,
+  log: RunLogger | None = None,
+  mesh=None,
+  progress_fn: ProgressFn | None = None,
+):
+  """The BC stage (seed streams ``bc_init`` and ``bc``); returns the trained policy params.
+
+  With a checkpoint ``manager`` it resumes from the stage's newest good checkpoint and saves
+  every ``--ckpt-every`` updates and at the end (``bc_final``). ``progress_fn("bc", step,
+  metrics)`` after every jitted call of ``--log-every`` updates.
+  """
+  bc_config = config_lib.bc_config(config)
   meta = _meta(config, env, policy.config)
-  expect = ckpt.expect_from(meta)
-  init_key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 2)
+  init_key = config_lib.stream_key(config.seed, "bc_init")
   state = _on_mesh(bc_lib.init_bc_state(policy, init_key, bc_config), mesh)
-  state, _, finished = _resume_stage(manager, "bc", state, expect, log)
+  state, _, finished = _resume_stage(manager, "bc", state, ckpt.expect_from(meta), log)
   if finished:
     return state.params
-  update = bc_lib.make_bc_update(policy, spec, bc_config, mesh=mesh)
+  update = bc_lib.make_bc_update(policy, config.spec, bc_config, mesh=mesh)
   demos_jax = _on_mesh(demos.as_jax(), mesh)
   step = int(state.step)
-  key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 3)
-  with log.progress("bc", total=config.bc_steps, initial=step) as bar:
+  key = config_lib.stream_key(config.seed, "bc")
+  with _bar(log, "bc", config.bc_steps, step) as bar:
     while step < config.bc_steps:
       state, metrics = update(state, demos_jax, _on_mesh(jax.random.fold_in(key, step), mesh))
       step = int(state.step)
       metrics = {k: float(v) for k, v in metrics.items()}
       _check_finite("bc", step, metrics, manager)
       bar.update(bc_config.updates_per_call)
-      log.scalars("bc", step, metrics, line_keys=("bc/loss", "bc/mean_abs_err", "seam/loss",
-                                                  "bc/alpha"))
+      _report(log, progress_fn, "bc", step, metrics, BC_LINE_KEYS)
       if step % config.ckpt_every < bc_config.updates_per_call or step >= config.bc_steps:
-        ckpt.save(manager, step, stage="bc", state_pytree=state, meta=meta)
-  ckpt.save(manager, step, stage="bc_final", state_pytree=state, meta=meta)
+        _save(manager, step, "bc", state, meta)
+  _save(manager, step, "bc_final", state, meta)
   return state.params
 
 
-def run_awac(config, env, policy, critics, params, demos, manager, log: RunLogger,
-             mesh=None):
-  """The AWAC stage from BC params; returns the fine-tuned params."""
+def _awac_collect(config, env, policy):
+  """The AWAC stage's rollout: the chunkflow executor, sampled actions, observations kept."""
+  executor = config_lib.executors(config, ["chunkflow"])["chunkflow"]
+  return rollouts.make_rollout(
+    env,
+    policy,
+    executor,
+    horizon=env.horizon,
+    history_len=config.history_len,
+    deterministic=False,
+    record_obs=True,
+    loop=config_lib.rollout_loop(config),
+    noise_scale=config.awac_noise_scale,
+  )
+
+
+def run_awac(
+  config,
+  env,
+  policy,
+  critics,
+  params,
+  demos,
+  manager=None,
+  log: RunLogger | None = None,
+  mesh=None,
+  progress_fn: ProgressFn | None = None,
+):
+  """The AWAC stage from BC ``params`` (seed stream ``awac``); returns the fine-tuned params.
+
+  Each iteration rolls out ``--num-envs`` episodes of the current policy, adds them to the
+  online replay and runs ``--awac-updates`` updates; ``progress_fn("awac", iteration, metrics)``
+  after each (with ``rollout/success``). Checkpoints as in :func:`run_bc`, one per iteration.
+  """
   if config.awac_iters == 0:
     return params
-  awac_config = train_lib._awac_config(config)  # pylint: disable=protected-access
+  awac_config = config_lib.awac_config(config)
   meta = _meta(config, env, policy.config)
-  expect = ckpt.expect_from(meta)
-  key = jax.random.fold_in(jax.random.PRNGKey(config.seed), 4)
-  state = _on_mesh(awac_lib.init_awac_state(critics, params, jax.random.fold_in(key, 0),
-                                            awac_config), mesh)
-  state, iteration, finished = _resume_stage(manager, "awac", state, expect, log)
+  key = config_lib.stream_key(config.seed, "awac")
+  state = _on_mesh(
+    awac_lib.init_awac_state(critics, params, jax.random.fold_in(key, 0), awac_config), mesh
+  )
+  state, iteration, finished = _resume_stage(manager, "awac", state, ckpt.expect_from(meta), log)
   if finished:
     return state.params
-  executor = train_lib.executors(config)["chunkflow"]
-  collect = rollouts.make_rollout(env, policy, executor, horizon=env.horizon,
-                                  history_len=config.history_len, deterministic=False,
-                                  record_obs=True, loop=train_lib.rollout_loop(config),
-                                  noise_scale=config.awac_noise_scale)
-  demo_eps = _on_mesh(awac_lib.episodes_from_demos(demos), mesh)
+  collect = _awac_collect(config, env, policy)
+  demo_eps = _on_mesh(replay_lib.episodes_from_demos(demos), mesh)
   replay = None
   update = awac_lib.make_awac_update(policy, critics, config.spec, awac_config, mesh=mesh)
-  with log.progress("awac", total=config.awac_iters, initial=iteration) as bar:
+  with _bar(log, "awac", config.awac_iters, iteration) as bar:
     while iteration < config.awac_iters:
       iteration += 1
       collect_key = jax.random.fold_in(key, iteration)
       if mesh is None:
         traj = collect(state.params, collect_key, config.num_envs)
       else:  # the env batch split over the mesh; the replay is kept replicated
-        traj = distributed.sharded_rollout(collect, state.params, collect_key, config.num_envs,
-                                           mesh)
-      episodes = awac_lib.episodes_from_trajectory(traj)
+        traj = distributed.sharded_rollout(
+          collect, state.params, collect_key, config.num_envs, mesh
+        )
+      episodes = replay_lib.episodes_from_trajectory(traj)
       if replay is None:
-        replay = awac_lib.init_replay(config.replay_episodes, episodes)
-      replay = _on_mesh(awac_lib.add_episodes(replay, episodes), mesh)
-      state, metrics = update(state, demo_eps, replay,
-                              _on_mesh(jax.random.fold_in(key, 10_000 + iteration), mesh))
+        replay = replay_lib.init_replay(config.replay_episodes, episodes)
+      replay = _on_mesh(replay_lib.add_episodes(replay, episodes), mesh)
+      state, metrics = update(
+        state, demo_eps, replay, _on_mesh(jax.random.fold_in(key, 10_000 + iteration), mesh)
+      )
       metrics = {k: float(v) for k, v in metrics.items()}
       metrics["rollout/success"] = float(jnp.mean(traj.success))
       _check_finite("awac", iteration, metrics, manager)
       bar.update(1)
-      log.scalars("awac", iteration, metrics,
-                  line_keys=("rollout/success", "awac/loss", "critic/q_loss", "awac/adv_mean",
-                             "awac/kl"))
-      ckpt.save(manager, iteration, stage="awac", state_pytree=state, meta=meta)
-  ckpt.save(manager, iteration, stage="awac_final", state_pytree=state, meta=meta)
+      _report(log, progress_fn, "awac", iteration, metrics, AWAC_LINE_KEYS)
+      _save(manager, iteration, "awac", state, meta)
+  _save(manager, iteration, "awac_final", state, meta)
   return state.params
 
 
-def run(config, given=None) -> dict:
-  """The whole pipeline (see :mod:`cfjax.train`); ``given`` as in :func:`cfjax.train.train`."""
+def evaluate_run(
+  config,
+  env,
+  policy,
+  params,
+  *,
+  executors=None,
+  num_envs: int | None = None,
+  stage: str = "eval",
+  log: RunLogger | None = None,
+  mesh=None,
+  progress_fn: ProgressFn | None = None,
+  **kwargs,
+) -> evaluation.EvalResult:
+  """The evaluation stage: ``params`` under ``executors`` (default: the run's
+  ``--eval-executors``; names of :func:`cfjax.config.executors` or ``{name: Executor}``) on
+  ``num_envs`` (default ``--eval-envs``) held-out episodes of seed
+  :func:`cfjax.config.eval_seed`, with the run's rollout loop. ``kwargs`` go to
+  :func:`cfjax.evaluation.evaluate` (``return_trajectories``, ``measure_arl``, ...). Logs one
+  ``stage`` record (replacing an earlier one) and calls ``progress_fn(stage, 0, record)``."""
+  if executors is None or not isinstance(executors, Mapping):
+    executors = config_lib.executors(config, executors)
+  result = evaluation.evaluate(
+    env,
+    policy,
+    params,
+    executors=executors,
+    num_envs=config.eval_envs if num_envs is None else num_envs,
+    seed=config_lib.eval_seed(config.seed),
+    horizon=env.horizon,
+    loop=config_lib.rollout_loop(config),
+    mesh=mesh,
+    **kwargs,
+  )
+  if log is not None:
+    log.drop(stage)  # one evaluation record per run, the newest
+  _report(
+    log,
+    progress_fn,
+    stage,
+    0,
+    flat_eval_record(result),
+    [f"{name}/success" for name in result.table],
+  )
+  return result
 
+
+def run(config, given=None, progress_fn: ProgressFn | None = None) -> dict:
+  """The whole pipeline (see :mod:`cfjax.train`); ``given`` as in :func:`cfjax.train.train`;
+  ``progress_fn(stage, step, metrics)`` is called by every stage (``demos``, ``bc``,
+  ``eval_bc``, ``awac``, ``eval``)."""
   if config.distributed:
     distributed.initialize_distributed()
   run_dir, config = prepare_run_dir(config, given)
   with run_lock(run_dir):
-    return _run_locked(config, run_dir)
+    return _run_locked(config, run_dir, progress_fn)
 
 
-def _run_locked(config, run_dir: pathlib.Path) -> dict:
-  import envs  # pylint: disable=import-outside-toplevel
+def _run_locked(config, run_dir: pathlib.Path, progress_fn: ProgressFn | None) -> dict:
   mesh = make_run_mesh(config)
   started = time.time()
   origin = record_provenance(run_dir, config.resume)
   with RunLogger(run_dir, write_files=is_main_process()) as log:
-    log.info(f"run folder {run_dir} ({'resumed' if config.resume else 'new'}); "
-             f"devices {jax.devices()}; mesh {'none' if mesh is None else mesh.shape}; "
-             f"rollout loop {train_lib.rollout_loop(config)}; "
-             f"git {origin['git']['commit']}{' (dirty)' if origin['git']['dirty'] else ''}")
-    env = envs.make(config.env)
-    demos = demonstrations(config, env, run_dir, log)
+    log.info(
+      f"run folder {run_dir} ({'resumed' if config.resume else 'new'}); "
+      f"devices {jax.devices()}; mesh {'none' if mesh is None else mesh.shape}; "
+      f"rollout loop {config_lib.rollout_loop(config)}; "
+      f"git {origin['git']['commit']}{' (dirty)' if origin['git']['dirty'] else ''}"
+    )
+    env = config_lib.make_env(config)
+    demos = demonstrations(config, env, run_dir, log, progress_fn)
     policy, critics = build_networks(config, env, demos)
+    stage_kw = dict(log=log, mesh=mesh, progress_fn=progress_fn)
     with ckpt.open_run_checkpoints(run_dir, max_to_keep=config.keep) as manager:
-      bc_params = run_bc(config, env, policy, demos, manager, log, mesh)
-      eval_kw = dict(num_envs=config.eval_envs, seed=config.seed + train_lib.EVAL_SEED_OFFSET,
-                     horizon=env.horizon, loop=train_lib.rollout_loop(config), mesh=mesh)
-      executors = train_lib.executors(config)
+      bc_params = run_bc(config, env, policy, demos, manager, **stage_kw)
       log.info("evaluating the BC policy")
-      bc_eval = evaluation.evaluate(env, policy, bc_params,
-                                    executors={"chunkflow": executors["chunkflow"]}, **eval_kw)
-      log.drop("eval_bc")  # one evaluation record per run, the newest
-      log.scalars("eval_bc", 0, flat_eval_record(bc_eval), line_keys=("chunkflow/success",))
-      params = run_awac(config, env, policy, critics, bc_params, demos, manager, log, mesh)
+      bc_eval = evaluate_run(
+        config, env, policy, bc_params, executors=["chunkflow"], stage="eval_bc", **stage_kw
+      )
+      params = run_awac(config, env, policy, critics, bc_params, demos, manager, **stage_kw)
       log.info("evaluating the final policy with every executor")
-      final_eval = evaluation.evaluate(env, policy, params, executors=executors,
-                                       return_trajectories=True, measure_arl=True, **eval_kw)
-      log.drop("eval")
-      log.scalars("eval", 0, flat_eval_record(final_eval),
-                  line_keys=[f"{name}/success" for name in final_eval.table])
+      final_eval = evaluate_run(
+        config, env, policy, params, return_trajectories=True, measure_arl=True, **stage_kw
+      )
     elapsed = time.time() - started
     report = run_dir / "report.md"
     if is_main_process():
-      report = report_lib.write_report(run_dir, config, env, final_eval, bc_eval, elapsed,
-                                       provenance=origin)
+      report = report_lib.write_report(
+        run_dir, config, env, final_eval, bc_eval, elapsed, provenance=origin
+      )
     log.info(f"done in {elapsed / 60:.1f} min; report {report}")
-  return {"run_dir": str(run_dir), "report": str(report), "results": final_eval.table,
-          "bc_results": bc_eval.table, "elapsed_s": elapsed, "config": config}
+  return {
+    "run_dir": str(run_dir),
+    "report": str(report),
+    "results": final_eval.table,
+    "bc_results": bc_eval.table,
+    "elapsed_s": elapsed,
+    "config": config,
+  }
 
 
 def flat_eval_record(result: evaluation.EvalResult) -> dict:
@@ -460,8 +656,7 @@ def flat_eval_record(result: evaluation.EvalResult) -> dict:
       if not np.isscalar(value):
         continue
       out[f"{name}/{metric}"] = float(value)
-      for part, source in (("sem", result.spread), ("ci95", result.ci95),
-                           ("n", result.counts)):
+      for part, source in (("sem", result.spread), ("ci95", result.ci95), ("n", result.counts)):
         if metric in source.get(name, {}):
           out[f"{name}/{metric}/{part}"] = float(source[name][metric])
   return out

@@ -17,9 +17,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-from cfjax import checkpoint as ckpt  # noqa: E402
-from cfjax import metrics as metrics_lib  # noqa: E402
+from cfjax import fileio  # noqa: E402
 from cfjax import provenance as provenance_lib  # noqa: E402
+from cfjax import spectra  # noqa: E402
+from cfjax import tables  # noqa: E402
 
 
 def machine_description() -> str:
@@ -32,7 +33,7 @@ def plot_psd(trajectories: dict, path: pathlib.Path, control_hz: float) -> None:
   for name, traj in trajectories.items():
     actions, valid = np.asarray(traj.actions), np.asarray(traj.valid)
     try:
-      freqs, power = metrics_lib.psd(actions, control_hz, order=1, mask=valid)
+      freqs, power = spectra.psd(actions, control_hz, order=1, mask=valid)
     except ValueError:
       continue
     ax.semilogy(freqs[1:], power[1:], label=name)
@@ -46,14 +47,18 @@ def plot_psd(trajectories: dict, path: pathlib.Path, control_hz: float) -> None:
   plt.close(fig)
 
 
-def plot_trace(trajectories: dict, path: pathlib.Path, control_hz: float, joint: int = 0,
-               names=("chunkflow", "none")) -> None:
+def plot_trace(
+  trajectories: dict,
+  path: pathlib.Path,
+  control_hz: float,
+  joint: int = 0,
+  names=("chunkflow", "none"),
+) -> None:
   names = [n for n in names if n in trajectories]
   # The episode that runs longest under every shown executor (the most to look at).
   shortest = np.min([np.asarray(trajectories[n].valid).sum(1) for n in names], axis=0)
   episode = int(np.argmax(shortest))
-  fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.4 * len(names)), sharex=True,
-                           squeeze=False)
+  fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.4 * len(names)), sharex=True, squeeze=False)
   for ax, name in zip(axes[:, 0], names):
     traj = trajectories[name]
     valid = np.asarray(traj.valid[episode]) > 0
@@ -64,8 +69,7 @@ def plot_trace(trajectories: dict, path: pathlib.Path, control_hz: float, joint:
     for k in range(1, (steps + period - 1) // period):
       ax.axvline(k * period / control_hz, color="0.8", lw=0.6, zorder=0)
     label = "none (O=0)" if name == "none" else name
-    ax.set_title(f"{label}: joint {joint}, episode {episode} (grey lines: chunk seams)",
-                 fontsize=9)
+    ax.set_title(f"{label}: joint {joint}, episode {episode} (grey lines: chunk seams)", fontsize=9)
     ax.set_ylabel("action")
   axes[-1, 0].set_xlabel("time (s)")
   fig.tight_layout()
@@ -85,12 +89,20 @@ def _rows(final_eval, bc_eval, field: str) -> dict:
   """``{report row: {metric: value}}`` of one EvalResult field (table, ci95, ...)."""
   rows = {("none (O=0)" if k == "none" else k): v for k, v in getattr(final_eval, field).items()}
   rows.update({f"BC only, {k}": v for k, v in getattr(bc_eval, field).items()})
-  return {row: {k: v for k, v in metrics.items() if k not in _NOT_SHOWN}
-          for row, metrics in rows.items()}
+  return {
+    row: {k: v for k, v in metrics.items() if k not in _NOT_SHOWN} for row, metrics in rows.items()
+  }
 
 
-def write_report(run_dir: pathlib.Path, config, env, final_eval, bc_eval, elapsed_s: float,
-                 provenance: dict | None = None):
+def write_report(
+  run_dir: pathlib.Path,
+  config,
+  env,
+  final_eval,
+  bc_eval,
+  elapsed_s: float,
+  provenance: dict | None = None,
+):
   """Writes ``report.md`` (+ plots) and ``results.json``; returns the report's path.
 
   Every cell is the mean over the held-out episodes ± the half-width of its 95% confidence
@@ -107,34 +119,50 @@ def write_report(run_dir: pathlib.Path, config, env, final_eval, bc_eval, elapse
   episodes = sorted({int(row.get("num_episodes", 0)) for row in final_eval.table.values()})
   record = provenance or {"device": machine_description()}
   lines = [
-      f"# cfjax run: {config.env}, preset {config.preset}, seed {config.seed}",
-      "",
-      f"Machine: {record.get('device')}. Wall time {elapsed_s / 60:.1f} min.",
-      f"Chunk geometry L={config.chunk_len}, O={config.overlap}, d={config.delay}, "
-      f"p={config.history_len}; blending against the previous "
-      f"{_BLEND_SOURCE.get(config.blend_against, config.blend_against)}.",
-      f"Evaluation: n = {', '.join(map(str, episodes))} held-out episodes per executor (reset "
-      f"seed {config.seed} + offset), the same resets for every row; each cell is the mean "
-      "over the episodes ± the half-width of its 95% confidence interval (Student t; for "
-      "Success on the 0/1 outcomes). This is one training seed: across seeds see "
-      "experiments/seeds.py. Metrics per cfjax.metrics v1 (Bratio = Bjump / mean ||ã||; "
-      "Bratio_step = the released code's normalisation).",
-      "",
-      metrics_lib.to_markdown(rows, spread=ci95),
-      "",
+    f"# cfjax run: {config.env}, preset {config.preset}, seed {config.seed}",
+    "",
+    f"Machine: {record.get('device')}. Wall time {elapsed_s / 60:.1f} min.",
+    f"Chunk geometry L={config.chunk_len}, O={config.overlap}, d={config.delay}, "
+    f"p={config.history_len}; blending against the previous "
+    f"{_BLEND_SOURCE.get(config.blend_against, config.blend_against)}.",
+    f"Evaluation: n = {', '.join(map(str, episodes))} held-out episodes per executor (reset "
+    f"seed {config.seed} + offset), the same resets for every row; each cell is the mean "
+    "over the episodes ± the half-width of its 95% confidence interval (Student t; for "
+    "Success on the 0/1 outcomes). This is one training seed: across seeds see "
+    "experiments/seeds.py. Metrics per cfjax.metrics v1 (Bratio = Bjump / mean ||ã||; "
+    "Bratio_step = the released code's normalisation).",
+    "",
+    tables.to_markdown(rows, spread=ci95),
+    "",
   ]
   if trajectories:
     lines += ["![PSD of action differences](psd.png)", "", "![joint trace](trace.png)", ""]
-  lines += ["Command: `python -m cfjax.train " + " ".join(
-      f"--{k.replace('_', '-')}={v}" for k, v in config.to_dict().items()
-      if k in ("env", "preset", "seed")) + "` (the whole config: config.json)", ""]
+  lines += [
+    "Command: `python -m cfjax.train "
+    + " ".join(
+      f"--{k.replace('_', '-')}={v}"
+      for k, v in config.to_dict().items()
+      if k in ("env", "preset", "seed")
+    )
+    + "` (the whole config: config.json)",
+    "",
+  ]
   if provenance is not None:
     lines += [provenance_lib.markdown(provenance), ""]
   path = run_dir / "report.md"
-  ckpt.write_text_atomic(path, "\n".join(lines))
-  ckpt.write_json_atomic(run_dir / "results.json", {
-      "final": final_eval.table, "bc": bc_eval.table,
-      "final_ci95": final_eval.ci95, "bc_ci95": bc_eval.ci95,
-      "final_sem": final_eval.spread, "bc_sem": bc_eval.spread,
-      "elapsed_s": elapsed_s, "machine": record.get("device"), "provenance": provenance})
+  fileio.write_text_atomic(path, "\n".join(lines))
+  fileio.write_json_atomic(
+    run_dir / "results.json",
+    {
+      "final": final_eval.table,
+      "bc": bc_eval.table,
+      "final_ci95": final_eval.ci95,
+      "bc_ci95": bc_eval.ci95,
+      "final_sem": final_eval.spread,
+      "bc_sem": bc_eval.spread,
+      "elapsed_s": elapsed_s,
+      "machine": record.get("device"),
+      "provenance": provenance,
+    },
+  )
   return path

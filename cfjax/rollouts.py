@@ -18,20 +18,19 @@ Per stream the protocol is the one of docs/interfaces.md::
 The inference delay ``d`` lives in the executor (frozen zone); the rollout queries the policy
 at the query times with the observation and history of that time.
 
-Loop structure (``loop=``; all give identical trajectories). ``"flat"`` (default): one
-``lax.scan`` over control steps; the policy runs under ``lax.cond`` whose predicate is the
-*unbatched* step counter (``vmap`` is applied inside the scan body, so the cond stays a real
-branch and does not become a select that runs the policy every step); the env step is traced
-once. ``"unrolled"``: a ``lax.scan`` over query periods with the period's steps unrolled in
-Python (no cond; the env step is traced ``query_period`` times, so compile time grows with the
-stride). ``"nested"``: a scan over periods with a nested ``lax.scan`` over the steps (14-99x
-slower than raw stepping on an H200; on CPU as fast as the others; kept for profiling).
-``"host"``: the control steps run from Python, the env's batched ``reset``/``step`` are
-jitted once per env and batch size and shared by every rollout over that env
-(:func:`batched_env`), the policy query, executor and bookkeeping are small jits of their own.
-On CPU, where an MJX step takes milliseconds and compiling the env takes tens of seconds, this
-compiles the env once for all executors, the expert and the training rollouts; it is not
-itself traceable (no ``jax.jit`` around it). docs/rollout.md has the profile.
+Loop structure (``loop=``, :data:`LOOPS`; both give identical trajectories). ``"flat"``
+(default): one ``lax.scan`` over control steps; the policy runs under ``lax.cond`` whose
+predicate is the *unbatched* step counter (``vmap`` is applied inside the scan body, so the cond
+stays a real branch and does not become a select that runs the policy every step); the env step
+is traced once. ``"host"``: the control steps run from Python, the env's batched
+``reset``/``step`` are jitted once per env and batch size and shared by every rollout over that
+env (:func:`batched_env`), the policy query, executor and bookkeeping are small jits of their
+own. On CPU, where compiling an MJX env costs far more than dispatching its steps, this compiles
+the env once for all executors, the expert and the training rollouts; it is not itself traceable
+(no ``jax.jit`` around it). The loops over query periods that the benchmark profiles
+(``experiments/bench_rollout.py``) are built from the public step pieces of :class:`RolloutFn`
+(:meth:`~RolloutFn.init_carry`, :meth:`~RolloutFn.query`, :meth:`~RolloutFn.act_and_step`,
+:meth:`~RolloutFn.trajectory`). docs/rollout.md has the profile.
 
 Control-delay jitter (``jitter`` = j ms, the paper's ±j ms). Each control step draws a delay
 ``δ_t ~ U(-j, j)`` ms for the command ``ã_t``; an early command (δ <= 0) is applied at its tick
@@ -51,7 +50,6 @@ those steps are marked invalid (``valid = 0``), rewards there are zeroed, and su
 
 from __future__ import annotations
 
-import collections
 import functools
 from typing import Any, Callable, NamedTuple
 
@@ -64,8 +62,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from cfjax import chunking
+from cfjax import compiled
 
-LOOPS = ("flat", "unrolled", "nested", "host")
+LOOPS = ("flat", "host")
 
 
 @struct.dataclass
@@ -120,13 +119,13 @@ class Trajectory:
 
 @struct.dataclass
 class _Carry:
-  env_state: Any          # batched env State
-  exec_state: Any         # batched ExecState
-  history: jax.Array      # [B, p, A]
+  env_state: Any  # batched env State
+  exec_state: Any  # batched ExecState
+  history: jax.Array  # [B, p, A]
   history_mask: jax.Array  # [B, p]
   prev_action: jax.Array  # [B, A] executed action of the previous step
-  done: jax.Array         # [B] latched
-  success: jax.Array      # [B]
+  done: jax.Array  # [B] latched
+  success: jax.Array  # [B]
   final_metrics: dict
 
 
@@ -145,9 +144,11 @@ def raw_key(key, name: str = "key", batched: bool = False) -> jax.Array:
   rank = 2 if batched else 1
   shape = tuple(key.shape)
   if len(shape) != rank or shape[-1] != 2 or key.dtype != jnp.uint32:
-    raise ValueError(f"{name} must be a PRNG key{'s' if batched else ''} (jax.random.key or "
-                     f"PRNGKey; raw uint32 [{'B, ' if batched else ''}2]), got "
-                     f"{key.dtype}{list(shape)}")
+    raise ValueError(
+      f"{name} must be a PRNG key{'s' if batched else ''} (jax.random.key or "
+      f"PRNGKey; raw uint32 [{'B, ' if batched else ''}2]), got "
+      f"{key.dtype}{list(shape)}"
+    )
   if batched and shape[0] == 0:
     raise ValueError(f"{name} must hold at least one key, got shape {shape}")
   return key
@@ -162,11 +163,24 @@ class RolloutFn:
   :class:`Trajectory`. ``trace_count`` counts how often the rollout was traced.
   """
 
-  def __init__(self, env, policy, executor, *, horizon, history_len, deterministic=True,
-               record_obs=False, jitter=None, loop="flat", noise_scale=1.0):
+  def __init__(
+    self,
+    env,
+    policy,
+    executor,
+    *,
+    horizon,
+    history_len,
+    deterministic=True,
+    record_obs=False,
+    jitter=None,
+    loop="flat",
+    noise_scale=1.0,
+  ):
     if not isinstance(executor, chunking.Executor):
-      raise ValueError(f"executor must come from cfjax.chunking.make_executor, got "
-                       f"{type(executor).__name__}")
+      raise ValueError(
+        f"executor must come from cfjax.chunking.make_executor, got {type(executor).__name__}"
+      )
     if loop not in LOOPS:
       raise ValueError(f"loop must be one of {LOOPS}, got {loop!r}")
     self.env = env
@@ -176,9 +190,11 @@ class RolloutFn:
     self.history_len = _check_int("history_len", history_len, 0)
     policy_p = getattr(getattr(policy, "config", None), "p", None)
     if policy_p is not None and policy_p != self.history_len:
-      raise ValueError(f"history_len={self.history_len} differs from the policy's history "
-                       f"length p={policy_p} (its NetworkConfig.p); pass history_len={policy_p} "
-                       "or leave it out")
+      raise ValueError(
+        f"history_len={self.history_len} differs from the policy's history "
+        f"length p={policy_p} (its NetworkConfig.p); pass history_len={policy_p} "
+        "or leave it out"
+      )
     self.deterministic = bool(deterministic)
     noise_scale = float(noise_scale)
     if not noise_scale >= 0:
@@ -214,8 +230,9 @@ class RolloutFn:
       key_reset, key = jax.random.split(key)
       reset_keys = jax.random.split(key_reset, num_envs)
     elif num_envs is not None and num_envs != reset_keys.shape[0]:
-      raise ValueError(f"num_envs={num_envs} disagrees with reset_keys of shape "
-                       f"{tuple(reset_keys.shape)}")
+      raise ValueError(
+        f"num_envs={num_envs} disagrees with reset_keys of shape {tuple(reset_keys.shape)}"
+      )
     if self.loop == "host":
       return self._host(params, jnp.asarray(reset_keys), key)
     return self._jitted(params, reset_keys, key)
@@ -226,13 +243,25 @@ class RolloutFn:
       raise ValueError("loop='host' has no single program to lower; use 'flat'")
     return self._jitted.lower(params, reset_keys, key)
 
-  # ------------------------------------------------------------------ pieces
+  # ------------------------------------------------------------------ step pieces
+  # Public so that other loop structures (experiments/bench_rollout.py) reuse them; each is
+  # traceable and batched over the envs.
 
-  def _query(self, params, carry: _Carry, t, key):
-    """Queries the policy at step t (batched) and hands the chunk to the executors."""
+  def query(self, params, carry: _Carry, t, key):
+    """Queries the policy at step t (batched) and hands the chunk to the executors.
+
+    Returns ``(carry, (chunk [B, L, A], history [B, p, A], history_mask [B, p]))``.
+    """
     exec_state, outs = self._query_arrays(
-        params, carry.exec_state, carry.env_state.obs, carry.env_state.info["instruction"],
-        carry.history, carry.history_mask, t, key)
+      params,
+      carry.exec_state,
+      carry.env_state.obs,
+      carry.env_state.info["instruction"],
+      carry.history,
+      carry.history_mask,
+      t,
+      key,
+    )
     return carry.replace(exec_state=exec_state), outs
 
   def _query_arrays(self, params, exec_state, obs, instruction, history, history_mask, t, key):
@@ -240,14 +269,17 @@ class RolloutFn:
     mean, log_std = self.policy.apply(params, obs, history, history_mask, instruction)
     B, A = obs.shape[0], self.env.action_size
     if tuple(mean.shape) != (B, self.spec.L, A):
-      raise ValueError(f"policy.apply returned a chunk mean of shape {tuple(mean.shape)}; the "
-                       f"executor's spec needs [B={B}, L={self.spec.L}, A={A}]")
+      raise ValueError(
+        f"policy.apply returned a chunk mean of shape {tuple(mean.shape)}; the "
+        f"executor's spec needs [B={B}, L={self.spec.L}, A={A}]"
+      )
     if self.deterministic:
       chunk = mean
     else:
       key_chunk = jax.random.fold_in(jax.random.fold_in(key, t), 0)
       noise = jax.vmap(lambda k: jax.random.normal(k, mean.shape[1:], mean.dtype))(
-          jax.random.split(key_chunk, B))
+        jax.random.split(key_chunk, B)
+      )
       chunk = mean + self.noise_scale * jnp.exp(log_std) * noise
     exec_state = jax.vmap(self.executor.update)(exec_state, chunk.astype(history.dtype))
     return exec_state, (chunk.astype(history.dtype), history, history_mask)
@@ -278,29 +310,46 @@ class RolloutFn:
     done = jnp.maximum(carry.done, env_done.astype(carry.done.dtype))
     success = jnp.maximum(carry.success, valid * env_success.astype(carry.success.dtype))
     final_metrics = jax.tree.map(
-        lambda new, old: jnp.where(valid.astype(bool).reshape((-1,) + (1,) * (new.ndim - 1)),
-                                   new, old), metrics, carry.final_metrics)
+      lambda new, old: jnp.where(
+        valid.astype(bool).reshape((-1,) + (1,) * (new.ndim - 1)), new, old
+      ),
+      metrics,
+      carry.final_metrics,
+    )
     if self.history_len > 0:
       history = jnp.concatenate([carry.history[:, 1:], action[:, None]], axis=1)
       history_mask = jnp.concatenate(
-          [carry.history_mask[:, 1:], jnp.ones_like(carry.history_mask[:, :1])], axis=1)
+        [carry.history_mask[:, 1:], jnp.ones_like(carry.history_mask[:, :1])], axis=1
+      )
     else:
       history, history_mask = carry.history, carry.history_mask
-    new_carry = carry.replace(exec_state=exec_state, history=history,
-                              history_mask=history_mask, prev_action=action, done=done,
-                              success=success, final_metrics=final_metrics)
-    out = {"actions": action, "applied_actions": applied, "rewards": reward * valid,
-           "done": done, "valid": valid}
+    new_carry = carry.replace(
+      exec_state=exec_state,
+      history=history,
+      history_mask=history_mask,
+      prev_action=action,
+      done=done,
+      success=success,
+      final_metrics=final_metrics,
+    )
+    out = {
+      "actions": action,
+      "applied_actions": applied,
+      "rewards": reward * valid,
+      "done": done,
+      "valid": valid,
+    }
     if self.record_obs:
       out["observations"] = obs
     return new_carry, out
 
-  def _act_and_step(self, carry: _Carry, t, key):
+  def act_and_step(self, carry: _Carry, t, key):
     """Executes one control step (batched); returns the new carry and the step's outputs."""
     exec_state, action, applied = self._act(carry, t, key)
     env_state = jax.vmap(self.env.step)(carry.env_state, applied)
-    new_carry, out = self._record(carry, _stepped(env_state), exec_state, action, applied,
-                                  carry.env_state.obs)
+    new_carry, out = self._record(
+      carry, _stepped(env_state), exec_state, action, applied, carry.env_state.obs
+    )
     return new_carry.replace(env_state=env_state), out
 
   # ------------------------------------------------------------------ loops
@@ -311,123 +360,102 @@ class RolloutFn:
     B = carry.prev_action.shape[0]
     p, A, L = self.history_len, carry.prev_action.shape[-1], self.spec.L
     dtype = carry.prev_action.dtype
-    buffers = (jnp.zeros((K, B, L, A), dtype), jnp.zeros((K, B, p, A), dtype),
-               jnp.zeros((K, B, p), carry.history_mask.dtype))
+    buffers = (
+      jnp.zeros((K, B, L, A), dtype),
+      jnp.zeros((K, B, p, A), dtype),
+      jnp.zeros((K, B, p), carry.history_mask.dtype),
+    )
 
     def body(state, t):
       carry, buffers = state
       k = t // P
       if P == 1:  # every step queries (temporal_ensemble): no branch needed
-        carry, outs = self._query(params, carry, t, key)
+        carry, outs = self.query(params, carry, t, key)
       else:
         # Only the executor state and this period's record pass through the cond; the
         # [K, ...] buffers stay outside it and are written in place every step (with the
         # slot's current value on non-query steps), so no branch copies them.
-        current = tuple(jax.lax.dynamic_index_in_dim(buf, k, 0, keepdims=False)
-                        for buf in buffers)
+        current = tuple(jax.lax.dynamic_index_in_dim(buf, k, 0, keepdims=False) for buf in buffers)
         # The env state stays outside the cond too: only what the query reads or writes.
         query = lambda ex, obs, ins, h, hm, _: self._query_arrays(  # noqa: E731
-            params, ex, obs, ins, h, hm, t, key)
+          params, ex, obs, ins, h, hm, t, key
+        )
         exec_state, outs = jax.lax.cond(
-            t % P == 0, query, lambda ex, obs, ins, h, hm, cur: (ex, cur),
-            carry.exec_state, carry.env_state.obs, carry.env_state.info["instruction"],
-            carry.history, carry.history_mask, current)
+          t % P == 0,
+          query,
+          lambda ex, obs, ins, h, hm, cur: (ex, cur),
+          carry.exec_state,
+          carry.env_state.obs,
+          carry.env_state.info["instruction"],
+          carry.history,
+          carry.history_mask,
+          current,
+        )
         carry = carry.replace(exec_state=exec_state)
-      buffers = tuple(jax.lax.dynamic_update_index_in_dim(buf, x, k, 0)
-                      for buf, x in zip(buffers, outs))
-      carry, out = self._act_and_step(carry, t, key)
+      buffers = tuple(
+        jax.lax.dynamic_update_index_in_dim(buf, x, k, 0) for buf, x in zip(buffers, outs)
+      )
+      carry, out = self.act_and_step(carry, t, key)
       return (carry, buffers), out
 
     (carry, buffers), outs = jax.lax.scan(
-        body, (carry, buffers), jnp.arange(self.horizon, dtype=jnp.int32))
+      body, (carry, buffers), jnp.arange(self.horizon, dtype=jnp.int32)
+    )
     return carry, buffers, outs
-
-  def _periods(self, params, carry, key, nested: bool):
-    """Scan over query periods; the period's steps unrolled in Python or a nested scan."""
-    P = self.query_period
-    T = self.horizon
-    num_full, rest = divmod(T, P)
-
-    def steps(carry, t0, n):
-      if nested:
-        return jax.lax.scan(lambda c, i: self._act_and_step(c, t0 + i, key), carry,
-                            jnp.arange(n, dtype=jnp.int32))
-      outs = []
-      for i in range(n):
-        carry, out = self._act_and_step(carry, t0 + i, key)
-        outs.append(out)
-      return carry, jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
-
-    def period(carry, k):
-      t0 = k * P
-      carry, q = self._query(params, carry, t0, key)
-      carry, s = steps(carry, t0, P)
-      return carry, (q, s)
-
-    queries, step_outs = [], []
-    if num_full:
-      carry, (q, s) = jax.lax.scan(period, carry, jnp.arange(num_full, dtype=jnp.int32))
-      queries.append(q)
-      step_outs.append(jax.tree.map(lambda x: x.reshape((num_full * P,) + x.shape[2:]), s))
-    if rest:
-      t0 = jnp.asarray(num_full * P, jnp.int32)
-      carry, q = self._query(params, carry, t0, key)
-      queries.append(jax.tree.map(lambda x: x[None], q))
-      carry, s = steps(carry, t0, rest)
-      step_outs.append(s)
-    cat = lambda *xs: jnp.concatenate(xs, axis=0)  # noqa: E731
-    return carry, jax.tree.map(cat, *queries), jax.tree.map(cat, *step_outs)
 
   # ------------------------------------------------------------------ whole rollout
 
-  def _init_carry(self, env_state, B: int) -> _Carry:
+  def init_carry(self, env_state, B: int) -> _Carry:
+    """The loop state at step 0 of ``B`` envs reset to the batched ``env_state``."""
     A = self.env.action_size
     p = self.history_len
     dtype = env_state.obs.dtype
     return _Carry(
-        env_state=env_state,
-        exec_state=jax.vmap(lambda _: self.executor.init(A, dtype))(jnp.arange(B)),
-        history=jnp.zeros((B, p, A), dtype),
-        history_mask=jnp.zeros((B, p), dtype),
-        prev_action=jnp.zeros((B, A), dtype),
-        done=jnp.zeros((B,), dtype),
-        success=jnp.asarray(env_state.info["success"], dtype),
-        final_metrics=jax.tree.map(jnp.asarray, env_state.metrics))
+      env_state=env_state,
+      exec_state=jax.vmap(lambda _: self.executor.init(A, dtype))(jnp.arange(B)),
+      history=jnp.zeros((B, p, A), dtype),
+      history_mask=jnp.zeros((B, p), dtype),
+      prev_action=jnp.zeros((B, A), dtype),
+      done=jnp.zeros((B,), dtype),
+      success=jnp.asarray(env_state.info["success"], dtype),
+      final_metrics=jax.tree.map(jnp.asarray, env_state.metrics),
+    )
 
-  def _trajectory(self, carry, queries, outs, instruction, final_obs) -> Trajectory:
-    """Assembles the Trajectory from time-major ``[K, B, ...]`` / ``[T, B, ...]`` records."""
+  def trajectory(self, carry, queries, outs, instruction, final_obs) -> Trajectory:
+    """Assembles the Trajectory from time-major ``[K, B, ...]`` / ``[T, B, ...]`` records.
+
+    ``queries``: the stacked outputs of :meth:`query`; ``outs``: of :meth:`act_and_step`;
+    ``instruction [B, W]``; ``final_obs [B, obs]`` the observation after the last step.
+    """
     chunks, hist, hmask = queries
     swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, B, ...] -> [B, T, ...]
     outs = jax.tree.map(swap, outs)
     valid = outs["valid"]
     return Trajectory(
-        actions=outs["actions"],
-        applied_actions=outs["applied_actions"],
-        chunks=swap(chunks),
-        history=swap(hist),
-        history_mask=swap(hmask),
-        rewards=outs["rewards"],
-        done=outs["done"],
-        valid=valid,
-        chunk_valid=valid[:, ::self.query_period],
-        success=carry.success,
-        instruction=instruction,
-        final_metrics=carry.final_metrics,
-        observations=outs.get("observations"),
-        final_observation=final_obs if self.record_obs else None,
-        query_period=self.query_period)
+      actions=outs["actions"],
+      applied_actions=outs["applied_actions"],
+      chunks=swap(chunks),
+      history=swap(hist),
+      history_mask=swap(hmask),
+      rewards=outs["rewards"],
+      done=outs["done"],
+      valid=valid,
+      chunk_valid=valid[:, :: self.query_period],
+      success=carry.success,
+      instruction=instruction,
+      final_metrics=carry.final_metrics,
+      observations=outs.get("observations"),
+      final_observation=final_obs if self.record_obs else None,
+      query_period=self.query_period,
+    )
 
   def _run(self, params, reset_keys, key) -> Trajectory:
     self.trace_count += 1
     chex.assert_rank(reset_keys, 2)
     env_state = jax.vmap(self.env.reset)(reset_keys)
-    carry = self._init_carry(env_state, reset_keys.shape[0])
-    if self.loop == "flat":
-      carry, queries, outs = self._flat(params, carry, key)
-    else:
-      carry, queries, outs = self._periods(params, carry, key, nested=self.loop == "nested")
-    return self._trajectory(carry, queries, outs, env_state.info["instruction"],
-                            carry.env_state.obs)
+    carry = self.init_carry(env_state, reset_keys.shape[0])
+    carry, queries, outs = self._flat(params, carry, key)
+    return self.trajectory(carry, queries, outs, env_state.info["instruction"], carry.env_state.obs)
 
   # ------------------------------------------------------------------ host loop
 
@@ -437,11 +465,12 @@ class RolloutFn:
 
     def init(env_state):
       self.trace_count += 1
-      return self._init_carry(env_state, env_state.obs.shape[0]).replace(env_state=None)
+      return self.init_carry(env_state, env_state.obs.shape[0]).replace(env_state=None)
 
     def query(params, carry, obs, instruction, t, key):
-      exec_state, outs = self._query_arrays(params, carry.exec_state, obs, instruction,
-                                            carry.history, carry.history_mask, t, key)
+      exec_state, outs = self._query_arrays(
+        params, carry.exec_state, obs, instruction, carry.history, carry.history_mask, t, key
+      )
       return carry.replace(exec_state=exec_state), outs
 
     return jax.jit(init), jax.jit(query), jax.jit(self._act), jax.jit(self._record)
@@ -451,8 +480,8 @@ class RolloutFn:
 
     The batched env ``reset``/``step`` are compiled once per env and batch size and shared
     by every rollout, executor and policy over that env (:func:`batched_env`), so evaluating
-    several executors compiles the env once; the per-step dispatch costs microseconds against
-    an MJX step's milliseconds on CPU. Same trajectories as the jitted loops.
+    several executors compiles the env once; the per-step dispatch is small against an MJX
+    step on CPU (docs/rollout.md). Same trajectories as the jitted loop.
     """
     chex.assert_rank(reset_keys, 2)
     env_fns = batched_env(self.env)
@@ -463,8 +492,7 @@ class RolloutFn:
     for t in range(self.horizon):
       t_arr = jnp.asarray(t, jnp.int32)
       if t % self.query_period == 0:
-        carry, q = query(params, carry, env_state.obs, env_state.info["instruction"], t_arr,
-                         key)
+        carry, q = query(params, carry, env_state.obs, env_state.info["instruction"], t_arr, key)
         queries.append(q)
       exec_state, action, applied = act(carry, t_arr, key)
       obs = env_state.obs
@@ -472,8 +500,13 @@ class RolloutFn:
       carry, out = record(carry, _stepped(env_state), exec_state, action, applied, obs)
       outs.append(out)
     stack = lambda *xs: jnp.stack(xs)  # noqa: E731
-    return self._trajectory(carry, jax.tree.map(stack, *queries), jax.tree.map(stack, *outs),
-                            env_state.info["instruction"], env_state.obs)
+    return self.trajectory(
+      carry,
+      jax.tree.map(stack, *queries),
+      jax.tree.map(stack, *outs),
+      env_state.info["instruction"],
+      env_state.obs,
+    )
 
 
 def _stepped(env_state):
@@ -488,7 +521,8 @@ class BatchedEnv(NamedTuple):
   step: Callable
 
 
-_ENV_CACHE: "collections.OrderedDict[tuple, BatchedEnv]" = collections.OrderedDict()
+_CACHE_SIZE = 32
+_ENV_CACHE = compiled.Cache("rollouts.batched_env", _CACHE_SIZE)
 
 
 def batched_env(env) -> BatchedEnv:
@@ -497,14 +531,24 @@ def batched_env(env) -> BatchedEnv:
   Everything that steps an env from Python (``loop="host"`` rollouts, host-loop demo
   generation) goes through these, so an env is compiled once per batch size per process.
   """
-  return _cached(_ENV_CACHE, _cache_token(env), lambda: BatchedEnv(
-      reset=jax.jit(jax.vmap(env.reset)), step=jax.jit(jax.vmap(env.step))))
+  return _ENV_CACHE.get(
+    (env,), lambda: BatchedEnv(reset=jax.jit(jax.vmap(env.reset)), step=jax.jit(jax.vmap(env.step)))
+  )
 
 
-def make_rollout(env, policy, executor, *, horizon: int, history_len: int | None = None,
-                 deterministic: bool = True, record_obs: bool = False,
-                 jitter: float | None = None, loop: str = "flat",
-                 noise_scale: float = 1.0) -> RolloutFn:
+def make_rollout(
+  env,
+  policy,
+  executor,
+  *,
+  horizon: int,
+  history_len: int | None = None,
+  deterministic: bool = True,
+  record_obs: bool = False,
+  jitter: float | None = None,
+  loop: str = "flat",
+  noise_scale: float = 1.0,
+) -> RolloutFn:
   """Builds the jitted batched rollout.
 
   Args:
@@ -520,7 +564,7 @@ def make_rollout(env, policy, executor, *, horizon: int, history_len: int | None
       distribution; smaller explores less), when not deterministic.
     record_obs: also return the observations.
     jitter: control-delay jitter amplitude in ms (module docstring), or None.
-    loop: ``"flat"`` (default), ``"unrolled"``, ``"nested"`` or ``"host"`` (module docstring).
+    loop: ``"flat"`` (default) or ``"host"`` (module docstring).
 
   Returns:
     A :class:`RolloutFn`: ``fn(params, key, num_envs)`` or ``fn(params, key,
@@ -531,40 +575,40 @@ def make_rollout(env, policy, executor, *, horizon: int, history_len: int | None
     if config is None or not hasattr(config, "p"):
       raise ValueError("history_len is required when the policy has no config.p")
     history_len = config.p
-  return RolloutFn(env, policy, executor, horizon=horizon, history_len=history_len,
-                   deterministic=deterministic, record_obs=record_obs, jitter=jitter,
-                   loop=loop, noise_scale=noise_scale)
+  return RolloutFn(
+    env,
+    policy,
+    executor,
+    horizon=horizon,
+    history_len=history_len,
+    deterministic=deterministic,
+    record_obs=record_obs,
+    jitter=jitter,
+    loop=loop,
+    noise_scale=noise_scale,
+  )
 
 
-_CACHE: "collections.OrderedDict[tuple, RolloutFn]" = collections.OrderedDict()
-_CACHE_SIZE = 32
+_CACHE = compiled.Cache("rollouts.rollout", _CACHE_SIZE)
 
 
-def _cache_token(obj):
-  try:
-    hash(obj)
-    return ("h", obj)
-  except TypeError:
-    return ("id", id(obj))  # the cached RolloutFn keeps obj alive, so the id stays unique
-
-
-def _cached(cache: collections.OrderedDict, token, make):
-  """LRU lookup: ``cache[token]``, built by ``make()`` when missing; at most _CACHE_SIZE."""
-  value = cache.get(token)
-  if value is None:
-    value = cache[token] = make()
-    while len(cache) > _CACHE_SIZE:
-      cache.popitem(last=False)
-  else:
-    cache.move_to_end(token)
-  return value
-
-
-def rollout(env, policy, params, key, *, executor, num_envs: int | None = None,
-            horizon: int | None = None, history_len: int | None = None,
-            deterministic: bool = True, record_obs: bool = False,
-            jitter: float | None = None, loop: str = "flat", reset_keys=None,
-            noise_scale: float = 1.0) -> Trajectory:
+def rollout(
+  env,
+  policy,
+  params,
+  key,
+  *,
+  executor,
+  num_envs: int | None = None,
+  horizon: int | None = None,
+  history_len: int | None = None,
+  deterministic: bool = True,
+  record_obs: bool = False,
+  jitter: float | None = None,
+  loop: str = "flat",
+  reset_keys=None,
+  noise_scale: float = 1.0,
+) -> Trajectory:
   """One-call rollout; caches the compiled :class:`RolloutFn` on its static arguments.
 
   ``horizon`` defaults to ``env.horizon``; other arguments as :func:`make_rollout` and
@@ -574,12 +618,33 @@ def rollout(env, policy, params, key, *, executor, num_envs: int | None = None,
     horizon = getattr(env, "horizon", None)
     if horizon is None:
       raise ValueError("horizon is required when the env has no .horizon")
-  token = (_cache_token(env), _cache_token(policy), executor, horizon, history_len,
-           bool(deterministic), bool(record_obs), jitter, loop, float(noise_scale))
-  fn = _cached(_CACHE, token, lambda: make_rollout(
-      env, policy, executor, horizon=horizon, history_len=history_len,
-      deterministic=deterministic, record_obs=record_obs, jitter=jitter, loop=loop,
-      noise_scale=noise_scale))
+  static = (
+    env,
+    policy,
+    executor,
+    horizon,
+    history_len,
+    bool(deterministic),
+    bool(record_obs),
+    jitter,
+    loop,
+    float(noise_scale),
+  )
+  fn = _CACHE.get(
+    static,
+    lambda: make_rollout(
+      env,
+      policy,
+      executor,
+      horizon=horizon,
+      history_len=history_len,
+      deterministic=deterministic,
+      record_obs=record_obs,
+      jitter=jitter,
+      loop=loop,
+      noise_scale=noise_scale,
+    ),
+  )
   return fn(params, key, num_envs, reset_keys=reset_keys)
 
 
@@ -613,5 +678,14 @@ def raw_env_rollout(env, horizon: int):
   return run
 
 
-__all__ = ["Trajectory", "RolloutFn", "make_rollout", "rollout", "clear_cache",
-           "raw_env_rollout", "LOOPS", "BatchedEnv", "batched_env"]
+__all__ = [
+  "Trajectory",
+  "RolloutFn",
+  "make_rollout",
+  "rollout",
+  "clear_cache",
+  "raw_env_rollout",
+  "LOOPS",
+  "BatchedEnv",
+  "batched_env",
+]

@@ -62,6 +62,9 @@ class ArmInsertConfig:
     max_joint_speed: rate limit (rad/s) of the arm's joint setpoints (the servo targets
       move toward the commanded joint targets no faster than this; 0 = off). pi rad/s is
       a typical industrial arm's joint speed and above every speed the scripted expert asks.
+    solver_iterations, ls_iterations, cone: MuJoCo's constraint solver (``opt.iterations``,
+      ``opt.ls_iterations``, ``opt.cone``: "pyramidal" or "elliptic"); the defaults are the
+      measured choice (docs/envs.md, "MJX configuration").
     home_tcp: tcp position of the home pose (pointing down, facing +x).
     init_qpos_noise: uniform +- noise on the home joint angles at reset.
     block_half_size: block half extents (x, y, z).
@@ -99,6 +102,9 @@ class ArmInsertConfig:
   control_hz: float = 10.0
   timestep: float = 0.005
   max_joint_speed: float = math.pi
+  solver_iterations: int = 6
+  ls_iterations: int = 8
+  cone: str = "pyramidal"
   home_tcp: tuple = (0.30, 0.0, 0.25)
   init_qpos_noise: float = 0.02
   block_half_size: tuple = (0.02, 0.02, 0.03)
@@ -132,6 +138,7 @@ class ArmInsertConfig:
     common.check_positive("control_hz", self.control_hz)
     common.check_positive("timestep", self.timestep)
     common.check_positive("max_joint_speed", self.max_joint_speed, allow_zero=True)
+    common.check_solver(self)
     common.substeps_for(self.timestep, self.control_hz)
     common.check_vec("home_tcp", self.home_tcp, 3)
     common.check_vec("block_half_size", self.block_half_size, 3)
@@ -139,35 +146,54 @@ class ArmInsertConfig:
       raise ValueError(f"block_half_size must be > 0.005 m each, got {self.block_half_size}")
     if abs(self.block_half_size[0] - self.block_half_size[1]) > 1e-9:
       raise ValueError(
-          f"block_half_size must be square in x, y (the pocket is), got {self.block_half_size}")
+        f"block_half_size must be square in x, y (the pocket is), got {self.block_half_size}"
+      )
     common.check_vec("block_region_low", self.block_region_low, 2)
     common.check_vec("block_region_high", self.block_region_high, 2)
     if any(lo > hi for lo, hi in zip(self.block_region_low, self.block_region_high)):
-      raise ValueError(f"block_region_low={self.block_region_low} must be <= "
-                       f"block_region_high={self.block_region_high}")
+      raise ValueError(
+        f"block_region_low={self.block_region_low} must be <= "
+        f"block_region_high={self.block_region_high}"
+      )
     if len(self.fixture_xy) != NUM_FIXTURES or len(self.fixture_yaw) != NUM_FIXTURES:
-      raise ValueError(f"fixture_xy and fixture_yaw need {NUM_FIXTURES} entries ({COLOURS}), "
-                       f"got {self.fixture_xy!r}, {self.fixture_yaw!r}")
+      raise ValueError(
+        f"fixture_xy and fixture_yaw need {NUM_FIXTURES} entries ({COLOURS}), "
+        f"got {self.fixture_xy!r}, {self.fixture_yaw!r}"
+      )
     for xy in self.fixture_xy:
       common.check_vec("fixture_xy entry", xy, 2)
     common.check_vec("fixture_yaw", self.fixture_yaw, NUM_FIXTURES)
     for name in ("fixture_clearance", "wall_height", "wall_thickness", "insert_depth"):
       common.check_positive(name, getattr(self, name))
     if self.insert_depth > self.wall_height:
-      raise ValueError(f"insert_depth={self.insert_depth} must be <= wall_height="
-                       f"{self.wall_height}")
+      raise ValueError(
+        f"insert_depth={self.insert_depth} must be <= wall_height={self.wall_height}"
+      )
     if self.wall_height >= 2 * self.block_half_size[2] - 2 * PAD_HALF_HEIGHT:
       raise ValueError(
-          f"wall_height={self.wall_height} leaves no room for the finger pads above the "
-          f"walls; it must be < {2 * self.block_half_size[2] - 2 * PAD_HALF_HEIGHT:.3f} for "
-          f"block_half_size={self.block_half_size}")
-    for name in ("init_qpos_noise", "block_yaw_range", "fixture_pos_jitter",
-                 "fixture_yaw_jitter", "block_size_jitter", "friction_jitter", "obs_noise",
-                 "action_noise", "dense_reward_scale", "expert_noise", "expert_path_scale"):
+        f"wall_height={self.wall_height} leaves no room for the finger pads above the "
+        f"walls; it must be < {2 * self.block_half_size[2] - 2 * PAD_HALF_HEIGHT:.3f} for "
+        f"block_half_size={self.block_half_size}"
+      )
+    for name in (
+      "init_qpos_noise",
+      "block_yaw_range",
+      "fixture_pos_jitter",
+      "fixture_yaw_jitter",
+      "block_size_jitter",
+      "friction_jitter",
+      "obs_noise",
+      "action_noise",
+      "dense_reward_scale",
+      "expert_noise",
+      "expert_path_scale",
+    ):
       common.check_positive(name, getattr(self, name), allow_zero=True)
     if self.block_size_jitter > 0.5 * self.fixture_clearance:
-      raise ValueError(f"block_size_jitter={self.block_size_jitter} must be <= "
-                       f"fixture_clearance / 2 = {0.5 * self.fixture_clearance}")
+      raise ValueError(
+        f"block_size_jitter={self.block_size_jitter} must be <= "
+        f"fixture_clearance / 2 = {0.5 * self.fixture_clearance}"
+      )
     if self.friction_jitter >= 1:
       raise ValueError(f"friction_jitter must be < 1, got {self.friction_jitter}")
     for name in ("dense_reward", "terminate_on_success"):
@@ -187,8 +213,12 @@ def _build_model(cfg: ArmInsertConfig) -> mujoco.MjModel:
   half_t, half_h = 0.5 * cfg.wall_thickness, 0.5 * cfg.wall_height
   along = inner + cfg.wall_thickness  # half length: the walls overlap at the corners
   off = inner + half_t
-  walls = [((off, 0), (half_t, along)), ((-off, 0), (half_t, along)),
-           ((0, off), (along, half_t)), ((0, -off), (along, half_t))]
+  walls = [
+    ((off, 0), (half_t, along)),
+    ((-off, 0), (half_t, along)),
+    ((0, off), (along, half_t)),
+    ((0, -off), (along, half_t)),
+  ]
   for colour in COLOURS:
     for j, ((px, py), (sx, sy)) in enumerate(walls):
       g = spec.geom(f"{colour}_wall{j}")
@@ -207,29 +237,39 @@ class ArmInsert(common.ArmEnv):
     config = common.replace_config(config or default_config(), overrides)
     self.config = config
     mj_model = _build_model(config)
-    self._init_model(mj_model, config.timestep, config.control_hz, config.horizon,
-                     config.max_joint_speed)
+    common.set_solver(mj_model, config)
+    self._init_model(
+      mj_model, config.timestep, config.control_hz, config.horizon, config.max_joint_speed
+    )
     heading = math.atan2(config.home_tcp[1], config.home_tcp[0])
     self._home_q = common.ik_numpy(
-        mj_model, self._idx, np.asarray(config.home_tcp), np.asarray(common.top_down(heading)),
-        np.array([heading, 0.3, 1.2, 0.0, 1.5, 0.0]))
+      mj_model,
+      self._idx,
+      np.asarray(config.home_tcp),
+      np.asarray(common.top_down(heading)),
+      np.array([heading, 0.3, 1.2, 0.0, 1.5, 0.0]),
+    )
     name2id = lambda t, n: mujoco.mj_name2id(mj_model, t, n)
     self._block_body = name2id(mujoco.mjtObj.mjOBJ_BODY, "block")
     self._block_geom = name2id(mujoco.mjtObj.mjOBJ_GEOM, "block")
     jnt = name2id(mujoco.mjtObj.mjOBJ_JOINT, "block")
     self._block_qpos = int(mj_model.jnt_qposadr[jnt])
     self._block_dof = int(mj_model.jnt_dofadr[jnt])
-    self._fixture_mocap = np.array([
-        mj_model.body_mocapid[name2id(mujoco.mjtObj.mjOBJ_BODY, f"{c}_fixture")]
-        for c in COLOURS])
+    self._fixture_mocap = np.array(
+      [mj_model.body_mocapid[name2id(mujoco.mjtObj.mjOBJ_BODY, f"{c}_fixture")] for c in COLOURS]
+    )
     # Every contact pair touches the block; friction DR scales all of them.
-    self._block_pairs = np.array([
-        i for i in range(mj_model.npair)
-        if self._block_geom in (mj_model.pair_geom1[i], mj_model.pair_geom2[i])])
-    self._instructions = np.stack([
-        common.tokenize(f"insert the block into the {c} fixture") for c in COLOURS])
-    self._pad_half = float(mj_model.geom_size[name2id(mujoco.mjtObj.mjOBJ_GEOM, "pad_left"),
-                                               2])
+    self._block_pairs = np.array(
+      [
+        i
+        for i in range(mj_model.npair)
+        if self._block_geom in (mj_model.pair_geom1[i], mj_model.pair_geom2[i])
+      ]
+    )
+    self._instructions = np.stack(
+      [common.tokenize(f"insert the block into the {c} fixture") for c in COLOURS]
+    )
+    self._pad_half = float(mj_model.geom_size[name2id(mujoco.mjtObj.mjOBJ_GEOM, "pad_left"), 2])
 
   @property
   def observation_size(self) -> int:
@@ -243,8 +283,9 @@ class ArmInsert(common.ArmEnv):
     if cfg.block_size_jitter > 0:
       size = info["block_half_size"]
       mx = mx.replace(
-          geom_size=mx.geom_size.at[self._block_geom].set(size),
-          geom_rbound=mx.geom_rbound.at[self._block_geom].set(jnp.linalg.norm(size)))
+        geom_size=mx.geom_size.at[self._block_geom].set(size),
+        geom_rbound=mx.geom_rbound.at[self._block_geom].set(jnp.linalg.norm(size)),
+      )
     if cfg.friction_jitter > 0:
       pairs = jnp.asarray(self._block_pairs)
       mx = mx.replace(pair_friction=mx.pair_friction.at[pairs].multiply(info["friction_scale"]))
@@ -261,8 +302,9 @@ class ArmInsert(common.ArmEnv):
     idx = self._idx
     tcp = d.site_xpos[idx.tcp_site]
     pb, rb = d.xpos[self._block_body], d.xmat[self._block_body]
-    obs = jnp.concatenate([self._arm_obs(d), pb, rb[:, 0], rb[:, 1], pb - tcp,
-                           self._fixture_poses(d).reshape(-1)])
+    obs = jnp.concatenate(
+      [self._arm_obs(d), pb, rb[:, 0], rb[:, 1], pb - tcp, self._fixture_poses(d).reshape(-1)]
+    )
     if self.config.obs_noise > 0:
       obs = obs + self.config.obs_noise * jax.random.normal(key, obs.shape)
     return obs
@@ -285,42 +327,57 @@ class ArmInsert(common.ArmEnv):
     """rng [2] -> State: random arm pose, block pose, target fixture, DR and expert plan."""
     chex.assert_shape(rng, (2,))
     cfg, idx = self.config, self._idx
-    (k_q, k_xy, k_yaw, k_target, k_fpos, k_fyaw, k_size, k_fric, k_exp, k_obs,
-     k_next) = jax.random.split(rng, 11)
+    (k_q, k_xy, k_yaw, k_target, k_fpos, k_fyaw, k_size, k_fric, k_exp, k_obs, k_next) = (
+      jax.random.split(rng, 11)
+    )
     u = lambda k, shape, r: jax.random.uniform(k, shape, minval=-r, maxval=r)
     q0 = jnp.asarray(self._home_q) + u(k_q, (common.NUM_ARM_JOINTS,), cfg.init_qpos_noise)
     half = jnp.asarray(cfg.block_half_size) + u(k_size, (3,), cfg.block_size_jitter)
     half = half.at[1].set(half[0])  # keep the block square
-    block_xy = jax.random.uniform(k_xy, (2,), minval=jnp.asarray(cfg.block_region_low),
-                                  maxval=jnp.asarray(cfg.block_region_high))
+    block_xy = jax.random.uniform(
+      k_xy,
+      (2,),
+      minval=jnp.asarray(cfg.block_region_low),
+      maxval=jnp.asarray(cfg.block_region_high),
+    )
     block_yaw = u(k_yaw, (), cfg.block_yaw_range)
     target = jax.random.randint(k_target, (), 0, NUM_FIXTURES)
     f_xy = jnp.asarray(cfg.fixture_xy) + u(k_fpos, (NUM_FIXTURES, 2), cfg.fixture_pos_jitter)
     f_yaw = jnp.asarray(cfg.fixture_yaw) + u(k_fyaw, (NUM_FIXTURES,), cfg.fixture_yaw_jitter)
     f_pos = jnp.concatenate([f_xy, jnp.zeros((NUM_FIXTURES, 1))], -1)
-    f_quat = jnp.stack([jnp.cos(f_yaw / 2), jnp.zeros_like(f_yaw), jnp.zeros_like(f_yaw),
-                        jnp.sin(f_yaw / 2)], -1)
+    f_quat = jnp.stack(
+      [jnp.cos(f_yaw / 2), jnp.zeros_like(f_yaw), jnp.zeros_like(f_yaw), jnp.sin(f_yaw / 2)], -1
+    )
 
     d = mjx.make_data(self._mjx_model)
     block_quat = jnp.array([jnp.cos(block_yaw / 2), 0.0, 0.0, jnp.sin(block_yaw / 2)])
     block_qpos = jnp.concatenate([block_xy, half[2:3], block_quat])
-    qpos = (d.qpos.at[idx.arm_qpos].set(q0).at[idx.finger_qpos].set(common.FINGER_OPEN)
-            .at[self._block_qpos:self._block_qpos + 7].set(block_qpos))
+    qpos = (
+      d.qpos.at[idx.arm_qpos]
+      .set(q0)
+      .at[idx.finger_qpos]
+      .set(common.FINGER_OPEN)
+      .at[self._block_qpos : self._block_qpos + 7]
+      .set(block_qpos)
+    )
     ctrl = common.action_to_ctrl(idx, self._mj_model.nu, self._q_to_action(q0, -1.0))
-    d = d.replace(qpos=qpos, ctrl=ctrl,
-                  mocap_pos=d.mocap_pos.at[self._fixture_mocap].set(f_pos),
-                  mocap_quat=d.mocap_quat.at[self._fixture_mocap].set(f_quat))
+    d = d.replace(
+      qpos=qpos,
+      ctrl=ctrl,
+      mocap_pos=d.mocap_pos.at[self._fixture_mocap].set(f_pos),
+      mocap_quat=d.mocap_quat.at[self._fixture_mocap].set(f_quat),
+    )
     d = mjx.kinematics(self._mjx_model, d)  # positions for the observation; step does the rest
 
     info = {
-        "instruction": jnp.asarray(self._instructions)[target],
-        "target_fixture": target,
-        "success": jnp.zeros(()),
-        "failed": jnp.zeros(()),
-        "step": jnp.zeros((), jnp.int32),
-        "block_half_size": half,
-        "friction_scale": 1.0 + u(k_fric, (), cfg.friction_jitter),
-        "rng": k_next,
+      "instruction": jnp.asarray(self._instructions)[target],
+      "target_fixture": target,
+      "success": jnp.zeros(()),
+      "failed": jnp.zeros(()),
+      "step": jnp.zeros((), jnp.int32),
+      "block_half_size": half,
+      "friction_scale": 1.0 + u(k_fric, (), cfg.friction_jitter),
+      "rng": k_next,
     }
     _, dist = self._task(d, info)
     info["block_to_target"] = dist
@@ -329,11 +386,18 @@ class ArmInsert(common.ArmEnv):
       # Only with a push (so the default env's compiled reset is unchanged), from a key of
       # its own (fold_in), so the other reset draws stay as they were.
       push_angle = jax.random.uniform(jax.random.fold_in(rng, 0x9054), (), maxval=2 * math.pi)
-      info["push_offset"] = cfg.push_distance * jnp.stack([jnp.cos(push_angle),
-                                                           jnp.sin(push_angle)])
+      info["push_offset"] = cfg.push_distance * jnp.stack(
+        [jnp.cos(push_angle), jnp.sin(push_angle)]
+      )
     metrics = {"success": jnp.zeros(()), "block_to_target": dist}
-    return State(pipeline_state=d, obs=self._obs(d, k_obs), reward=jnp.zeros(()),
-                 done=jnp.zeros(()), metrics=metrics, info=info)
+    return State(
+      pipeline_state=d,
+      obs=self._obs(d, k_obs),
+      reward=jnp.zeros(()),
+      done=jnp.zeros(()),
+      metrics=metrics,
+      info=info,
+    )
 
   def step(self, state: State, action: jax.Array) -> State:
     """State, action [7] -> State after one control step (``n_substeps`` physics steps)."""
@@ -355,15 +419,21 @@ class ArmInsert(common.ArmEnv):
     done = common.step_done(step, cfg.horizon, success, failed, cfg.terminate_on_success)
     info.update(success=success, failed=failed, step=step, block_to_target=dist, rng=k_next)
     metrics = {"success": success, "block_to_target": dist}
-    return state.replace(pipeline_state=d, obs=self._obs(d, k_obs), reward=reward, done=done,
-                         metrics=metrics, info=info)
+    return state.replace(
+      pipeline_state=d,
+      obs=self._obs(d, k_obs),
+      reward=reward,
+      done=done,
+      metrics=metrics,
+      info=info,
+    )
 
   def _push(self, d, info):
     """Displaces the block by ``info["push_offset"]`` (and stops it) at ``push_step``."""
     at = (info["step"] == self.config.push_step).astype(d.qpos.dtype)
     i, v = self._block_qpos, self._block_dof
-    qpos = d.qpos.at[i:i + 2].add(at * info["push_offset"])
-    qvel = d.qvel.at[v:v + 6].multiply(1.0 - at)
+    qpos = d.qpos.at[i : i + 2].add(at * info["push_offset"])
+    qvel = d.qvel.at[v : v + 6].multiply(1.0 - at)
     return d.replace(qpos=qpos, qvel=qvel)
 
   # --------------------------------------------------------------------------- expert
@@ -373,23 +443,25 @@ class ArmInsert(common.ArmEnv):
     cfg = self.config
     k_dur, k_pre, k_lift, k_align, k_grasp, k_dx, k_b1, k_b2 = jax.random.split(key, 8)
     steps = jnp.asarray(PHASE_STEPS) * jax.random.uniform(
-        k_dur, (len(PHASES),), minval=0.8, maxval=1.2)
-    bulge = lambda k: cfg.expert_path_scale * jnp.array([0.03, 0.03, 0.02]) * (
-        jax.random.normal(k, (3,)))
+      k_dur, (len(PHASES),), minval=0.8, maxval=1.2
+    )
+    bulge = lambda k: (
+      cfg.expert_path_scale * jnp.array([0.03, 0.03, 0.02]) * (jax.random.normal(k, (3,)))
+    )
     return {
-        "tcp0": d.site_xpos[self._idx.tcp_site],
-        "rot0": d.site_xmat[self._idx.tcp_site],
-        "block_xy": block_xy,
-        "block_yaw": block_yaw,
-        "block_half_z": half[2],
-        "phase_end": jnp.cumsum(steps),                      # [8] control steps
-        "pre_height": jax.random.uniform(k_pre, (), minval=0.06, maxval=0.10),
-        "lift_height": jax.random.uniform(k_lift, (), minval=0.07, maxval=0.11),
-        "align_height": jax.random.uniform(k_align, (), minval=0.01, maxval=0.025),
-        "grasp_depth": jax.random.uniform(k_grasp, (), minval=0.003, maxval=0.006),
-        "grasp_dx": jax.random.uniform(k_dx, (), minval=-0.004, maxval=0.004),
-        "bulge_approach": bulge(k_b1) + jnp.array([0.0, 0.0, 0.02]),
-        "bulge_carry": bulge(k_b2) + jnp.array([0.0, 0.0, 0.02]),
+      "tcp0": d.site_xpos[self._idx.tcp_site],
+      "rot0": d.site_xmat[self._idx.tcp_site],
+      "block_xy": block_xy,
+      "block_yaw": block_yaw,
+      "block_half_z": half[2],
+      "phase_end": jnp.cumsum(steps),  # [8] control steps
+      "pre_height": jax.random.uniform(k_pre, (), minval=0.06, maxval=0.10),
+      "lift_height": jax.random.uniform(k_lift, (), minval=0.07, maxval=0.11),
+      "align_height": jax.random.uniform(k_align, (), minval=0.01, maxval=0.025),
+      "grasp_depth": jax.random.uniform(k_grasp, (), minval=0.003, maxval=0.006),
+      "grasp_dx": jax.random.uniform(k_dx, (), minval=-0.004, maxval=0.004),
+      "bulge_approach": bulge(k_b1) + jnp.array([0.0, 0.0, 0.02]),
+      "bulge_carry": bulge(k_b2) + jnp.array([0.0, 0.0, 0.02]),
     }
 
   def expert(self, state: State, key: jax.Array) -> jax.Array:
@@ -433,13 +505,16 @@ class ArmInsert(common.ArmEnv):
     block_lift = jnp.concatenate([bxy, (hz + ex["lift_height"])[None]])
     p_lift, r_lift = tcp_for_block(block_lift, ex["block_yaw"])
     fixture = d.mocap_pos[self._fixture_mocap][info["target_fixture"]]
-    f_yaw = jnp.arctan2(self._fixture_poses(d)[info["target_fixture"], 3],
-                        self._fixture_poses(d)[info["target_fixture"], 2])
+    f_yaw = jnp.arctan2(
+      self._fixture_poses(d)[info["target_fixture"], 3],
+      self._fixture_poses(d)[info["target_fixture"], 2],
+    )
     block_yaw_now = common.yaw_of(rb)
     yaw_in = block_yaw_now + common.wrap_angle(f_yaw - block_yaw_now, math.pi / 2)
     z_align = cfg.wall_height + hz
     p_above, r_in = tcp_for_block(
-        jnp.concatenate([fixture[:2], (z_align + ex["align_height"])[None]]), yaw_in)
+      jnp.concatenate([fixture[:2], (z_align + ex["align_height"])[None]]), yaw_in
+    )
     p_entry, _ = tcp_for_block(jnp.concatenate([fixture[:2], (z_align + 0.003)[None]]), yaw_in)
     p_seat, _ = tcp_for_block(jnp.concatenate([fixture[:2], (hz - 0.002)[None]]), yaw_in)
     p_away = p_seat + jnp.array([0.0, 0.0, 0.08])
@@ -449,8 +524,9 @@ class ArmInsert(common.ArmEnv):
     p_end = jnp.stack([p_pre, p_grasp, p_grasp, p_lift, p_above, p_entry, p_seat, p_away])
     r_start = jnp.stack([ex["rot0"], rot_g, rot_g, rot_g, r_lift, r_in, r_in, r_in])
     r_end = jnp.stack([rot_g, rot_g, rot_g, r_lift, r_in, r_in, r_in, r_in])
-    bulges = jnp.zeros((len(PHASES), 3)).at[0].set(ex["bulge_approach"]).at[4].set(
-        ex["bulge_carry"])
+    bulges = (
+      jnp.zeros((len(PHASES), 3)).at[0].set(ex["bulge_approach"]).at[4].set(ex["bulge_carry"])
+    )
     pos, mat = common.interp_pose(p_start[phase], r_start[phase], p_end[phase], r_end[phase], s)
     pos = pos + bulges[phase] * jnp.sin(math.pi * s)
     free = (phase == 0) | (phase == 4)

@@ -48,6 +48,9 @@ class ArmReachConfig:
     max_joint_speed: rate limit (rad/s) of the arm's joint setpoints (the servo targets
       move toward the commanded joint targets no faster than this; 0 = off). pi rad/s is
       a typical industrial arm's joint speed and above every speed the scripted expert asks.
+    solver_iterations, ls_iterations, cone: MuJoCo's constraint solver (``opt.iterations``,
+      ``opt.ls_iterations``, ``opt.cone``: "pyramidal" or "elliptic"); the defaults are the
+      measured choice (docs/envs.md, "MJX configuration").
     home_tcp: tcp position of the home pose (pointing down, facing +x).
     init_qpos_noise: uniform +- noise (rad) on the home joint angles at reset.
     target_low, target_high: box the target is drawn from (m).
@@ -65,6 +68,9 @@ class ArmReachConfig:
   control_hz: float = 10.0
   timestep: float = 0.01
   max_joint_speed: float = math.pi
+  solver_iterations: int = 4
+  ls_iterations: int = 8
+  cone: str = "pyramidal"
   home_tcp: tuple = (0.30, 0.0, 0.25)
   init_qpos_noise: float = 0.02
   target_low: tuple = (0.25, -0.25, 0.08)
@@ -83,15 +89,21 @@ class ArmReachConfig:
     common.check_positive("control_hz", self.control_hz)
     common.check_positive("timestep", self.timestep)
     common.check_positive("max_joint_speed", self.max_joint_speed, allow_zero=True)
+    common.check_solver(self)
     common.substeps_for(self.timestep, self.control_hz)
     common.check_vec("home_tcp", self.home_tcp, 3)
     common.check_vec("target_low", self.target_low, 3)
     common.check_vec("target_high", self.target_high, 3)
     if any(lo > hi for lo, hi in zip(self.target_low, self.target_high)):
-      raise ValueError(
-          f"target_low={self.target_low} must be <= target_high={self.target_high}")
-    for name in ("init_qpos_noise", "obs_noise", "action_noise", "dense_reward_scale",
-                 "expert_noise", "expert_path_scale"):
+      raise ValueError(f"target_low={self.target_low} must be <= target_high={self.target_high}")
+    for name in (
+      "init_qpos_noise",
+      "obs_noise",
+      "action_noise",
+      "dense_reward_scale",
+      "expert_noise",
+      "expert_path_scale",
+    ):
       common.check_positive(name, getattr(self, name), allow_zero=True)
     common.check_positive("success_radius", self.success_radius)
     for name in ("dense_reward", "terminate_on_success"):
@@ -112,15 +124,22 @@ class ArmReach(common.ArmEnv):
     config = common.replace_config(config or default_config(), overrides)
     self.config = config
     mj_model = mujoco.MjModel.from_xml_path(f"{common.ASSET_DIR}/{XML}")
-    self._init_model(mj_model, config.timestep, config.control_hz, config.horizon,
-                     config.max_joint_speed)
+    common.set_solver(mj_model, config)
+    self._init_model(
+      mj_model, config.timestep, config.control_hz, config.horizon, config.max_joint_speed
+    )
     idx = self._idx
     heading = math.atan2(config.home_tcp[1], config.home_tcp[0])
     self._home_q = common.ik_numpy(
-        mj_model, idx, np.asarray(config.home_tcp), np.asarray(common.top_down(heading)),
-        np.array([heading, 0.3, 1.2, 0.0, 1.5, 0.0]))
-    self._target_mocap = int(mj_model.body_mocapid[
-        mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "target")])
+      mj_model,
+      idx,
+      np.asarray(config.home_tcp),
+      np.asarray(common.top_down(heading)),
+      np.array([heading, 0.3, 1.2, 0.0, 1.5, 0.0]),
+    )
+    self._target_mocap = int(
+      mj_model.body_mocapid[mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "target")]
+    )
     self._instruction = common.tokenize(INSTRUCTION)
 
   @property
@@ -140,37 +159,44 @@ class ArmReach(common.ArmEnv):
     cfg, idx = self.config, self._idx
     k_q, k_target, k_exp, k_obs, k_next = jax.random.split(rng, 5)
     q0 = jnp.asarray(self._home_q) + jax.random.uniform(
-        k_q, (common.NUM_ARM_JOINTS,), minval=-cfg.init_qpos_noise, maxval=cfg.init_qpos_noise)
-    target = jax.random.uniform(k_target, (3,), minval=jnp.asarray(cfg.target_low),
-                                maxval=jnp.asarray(cfg.target_high))
+      k_q, (common.NUM_ARM_JOINTS,), minval=-cfg.init_qpos_noise, maxval=cfg.init_qpos_noise
+    )
+    target = jax.random.uniform(
+      k_target, (3,), minval=jnp.asarray(cfg.target_low), maxval=jnp.asarray(cfg.target_high)
+    )
     d = mjx.make_data(self._mjx_model)
     qpos = d.qpos.at[idx.arm_qpos].set(q0).at[idx.finger_qpos].set(common.FINGER_OPEN)
     ctrl = common.action_to_ctrl(idx, self._mj_model.nu, self._q_to_action(q0, -1.0))
-    d = d.replace(qpos=qpos, ctrl=ctrl,
-                  mocap_pos=d.mocap_pos.at[self._target_mocap].set(target))
+    d = d.replace(qpos=qpos, ctrl=ctrl, mocap_pos=d.mocap_pos.at[self._target_mocap].set(target))
     d = mjx.kinematics(self._mjx_model, d)  # positions for the observation; step does the rest
     tcp = d.site_xpos[idx.tcp_site]
     dist = jnp.linalg.norm(tcp - target)
     k_dur, k_start, k_bulge = jax.random.split(k_exp, 3)
     expert = {
-        "tcp0": tcp,
-        "t_start": jax.random.uniform(k_start, (), minval=0.0, maxval=3.0),
-        "t_move": jax.random.uniform(k_dur, (), minval=12.0, maxval=22.0),
-        "bulge": cfg.expert_path_scale * 0.05 * jax.random.normal(k_bulge, (3,)),
+      "tcp0": tcp,
+      "t_start": jax.random.uniform(k_start, (), minval=0.0, maxval=3.0),
+      "t_move": jax.random.uniform(k_dur, (), minval=12.0, maxval=22.0),
+      "bulge": cfg.expert_path_scale * 0.05 * jax.random.normal(k_bulge, (3,)),
     }
     info = {
-        "instruction": jnp.asarray(self._instruction),
-        "success": jnp.zeros(()),
-        "failed": jnp.zeros(()),
-        "step": jnp.zeros((), jnp.int32),
-        "target": target,
-        "tcp_to_target": dist,
-        "expert": expert,
-        "rng": k_next,
+      "instruction": jnp.asarray(self._instruction),
+      "success": jnp.zeros(()),
+      "failed": jnp.zeros(()),
+      "step": jnp.zeros((), jnp.int32),
+      "target": target,
+      "tcp_to_target": dist,
+      "expert": expert,
+      "rng": k_next,
     }
     metrics = {"success": jnp.zeros(()), "tcp_to_target": dist}
-    return State(pipeline_state=d, obs=self._obs(d, target, k_obs), reward=jnp.zeros(()),
-                 done=jnp.zeros(()), metrics=metrics, info=info)
+    return State(
+      pipeline_state=d,
+      obs=self._obs(d, target, k_obs),
+      reward=jnp.zeros(()),
+      done=jnp.zeros(()),
+      metrics=metrics,
+      info=info,
+    )
 
   def step(self, state: State, action: jax.Array) -> State:
     """State, action [7] -> State after one control step (``n_substeps`` physics steps)."""
@@ -178,8 +204,9 @@ class ArmReach(common.ArmEnv):
     cfg, idx = self.config, self._idx
     info = dict(state.info)
     k_next, k_act, k_obs = jax.random.split(info["rng"], 3)
-    d, _, ok = self._guarded_step(self._mjx_model, state.pipeline_state, action, k_act,
-                                  cfg.action_noise)
+    d, _, ok = self._guarded_step(
+      self._mjx_model, state.pipeline_state, action, k_act, cfg.action_noise
+    )
     failed = jnp.maximum(info["failed"], 1.0 - ok.astype(jnp.float32))
     target = info["target"]
     dist = jnp.linalg.norm(d.site_xpos[idx.tcp_site] - target)
@@ -192,8 +219,14 @@ class ArmReach(common.ArmEnv):
     done = common.step_done(step, cfg.horizon, success, failed, cfg.terminate_on_success)
     info.update(success=success, failed=failed, step=step, tcp_to_target=dist, rng=k_next)
     metrics = {"success": success, "tcp_to_target": dist}
-    return state.replace(pipeline_state=d, obs=self._obs(d, target, k_obs), reward=reward,
-                         done=done, metrics=metrics, info=info)
+    return state.replace(
+      pipeline_state=d,
+      obs=self._obs(d, target, k_obs),
+      reward=reward,
+      done=done,
+      metrics=metrics,
+      info=info,
+    )
 
   def expert(self, state: State, key: jax.Array) -> jax.Array:
     """Scripted expert: min-jerk tcp path home -> target with a random bulge, solved by IK.
@@ -214,4 +247,3 @@ class ArmReach(common.ArmEnv):
     mat = common.top_down(jnp.arctan2(pos[1], pos[0]))
     q = self._ik(d.ctrl[idx.arm_ctrl], pos, mat)
     return self._q_to_action(q, -1.0)
-

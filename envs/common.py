@@ -36,8 +36,17 @@ ASSET_DIR = os.path.dirname(os.path.abspath(__file__))
 
 # One vocabulary shared by every cfjax env, so that token ids mean the same thing everywhere.
 VOCAB: tuple[str, ...] = (
-    "<pad>", "insert", "the", "block", "into", "red", "green", "blue", "fixture", "reach",
-    "target",
+  "<pad>",
+  "insert",
+  "the",
+  "block",
+  "into",
+  "red",
+  "green",
+  "blue",
+  "fixture",
+  "reach",
+  "target",
 )
 INSTRUCTION_LENGTH = 8
 PAD_ID = 0
@@ -76,8 +85,9 @@ def detokenize(ids: Sequence[int]) -> str:
 
 def check_positive(name: str, value: float, allow_zero: bool = False):
   ok = value >= 0 if allow_zero else value > 0
-  if not (isinstance(value, (int, float)) and not isinstance(value, bool) and ok
-          and math.isfinite(value)):
+  if not (
+    isinstance(value, (int, float)) and not isinstance(value, bool) and ok and math.isfinite(value)
+  ):
     bound = ">= 0" if allow_zero else "> 0"
     raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
 
@@ -97,9 +107,29 @@ def substeps_for(timestep: float, control_hz: float) -> int:
   n = 1.0 / (control_hz * timestep)
   if abs(n - round(n)) > 1e-6 or round(n) < 1:
     raise ValueError(
-        f"timestep={timestep} must divide the control period 1/control_hz={1 / control_hz} "
-        "into a whole number of substeps")
+      f"timestep={timestep} must divide the control period 1/control_hz={1 / control_hz} "
+      "into a whole number of substeps"
+    )
   return int(round(n))
+
+
+CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
+
+
+def check_solver(config) -> None:
+  """The solver fields every arm env config has: ``solver_iterations`` and ``ls_iterations``
+  (ints >= 1) and ``cone`` (a key of :data:`CONES`)."""
+  check_int("solver_iterations", config.solver_iterations, 1)
+  check_int("ls_iterations", config.ls_iterations, 1)
+  if config.cone not in CONES:
+    raise ValueError(f"cone must be one of {sorted(CONES)}, got {config.cone!r}")
+
+
+def set_solver(mj_model: mujoco.MjModel, config) -> None:
+  """Writes the config's solver settings into ``mj_model.opt`` (before ``mjx.put_model``)."""
+  mj_model.opt.iterations = int(config.solver_iterations)
+  mj_model.opt.ls_iterations = int(config.ls_iterations)
+  mj_model.opt.cone = CONES[config.cone]
 
 
 def replace_config(config, overrides: dict):
@@ -107,8 +137,7 @@ def replace_config(config, overrides: dict):
   names = [f.name for f in dataclasses.fields(config)]
   unknown = sorted(set(overrides) - set(names))
   if unknown:
-    raise ValueError(
-        f"unknown override(s) {unknown} for {type(config).__name__}; allowed: {names}")
+    raise ValueError(f"unknown override(s) {unknown} for {type(config).__name__}; allowed: {names}")
   return dataclasses.replace(config, **overrides)
 
 
@@ -141,15 +170,20 @@ def mat_to_quat(r: jax.Array) -> jax.Array:
   """[3, 3] rotation -> unit quaternion [4] (w, x, y, z), w >= 0; branch-free (jit-safe)."""
   chex.assert_shape(r, (3, 3))
   tr = jnp.trace(r)
-  cands = jnp.stack([
+  cands = jnp.stack(
+    [
       jnp.array([1.0 + tr, r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]),
-      jnp.array([r[2, 1] - r[1, 2], 1.0 + r[0, 0] - r[1, 1] - r[2, 2], r[0, 1] + r[1, 0],
-                 r[0, 2] + r[2, 0]]),
-      jnp.array([r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1.0 - r[0, 0] + r[1, 1] - r[2, 2],
-                 r[1, 2] + r[2, 1]]),
-      jnp.array([r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1],
-                 1.0 - r[0, 0] - r[1, 1] + r[2, 2]]),
-  ])
+      jnp.array(
+        [r[2, 1] - r[1, 2], 1.0 + r[0, 0] - r[1, 1] - r[2, 2], r[0, 1] + r[1, 0], r[0, 2] + r[2, 0]]
+      ),
+      jnp.array(
+        [r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], 1.0 - r[0, 0] + r[1, 1] - r[2, 2], r[1, 2] + r[2, 1]]
+      ),
+      jnp.array(
+        [r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], 1.0 - r[0, 0] - r[1, 1] + r[2, 2]]
+      ),
+    ]
+  )
   diag = jnp.array([tr, r[0, 0], r[1, 1], r[2, 2]])
   q = cands[jnp.argmax(diag)]
   q = q / jnp.linalg.norm(q)
@@ -159,11 +193,13 @@ def mat_to_quat(r: jax.Array) -> jax.Array:
 def quat_to_mat(q: jax.Array) -> jax.Array:
   """Unit quaternion [4] (w, x, y, z) -> [3, 3] rotation."""
   w, x, y, z = q[0], q[1], q[2], q[3]
-  return jnp.array([
+  return jnp.array(
+    [
       [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
       [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
       [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-  ])
+    ]
+  )
 
 
 def slerp(q0: jax.Array, q1: jax.Array, s: jax.Array) -> jax.Array:
@@ -203,13 +239,14 @@ def yaw_of(r: jax.Array) -> jax.Array:
 @dataclasses.dataclass(frozen=True)
 class ArmIndex:
   """Static indices of the arm inside a compiled model."""
-  arm_qpos: np.ndarray      # [6]
-  arm_dof: np.ndarray       # [6]
-  finger_qpos: np.ndarray   # [2]
-  arm_ctrl: np.ndarray      # [6]
-  finger_ctrl: np.ndarray   # [2]
-  joint_low: np.ndarray     # [6] joint (and arm ctrl) lower limits
-  joint_high: np.ndarray    # [6]
+
+  arm_qpos: np.ndarray  # [6]
+  arm_dof: np.ndarray  # [6]
+  finger_qpos: np.ndarray  # [2]
+  arm_ctrl: np.ndarray  # [6]
+  finger_ctrl: np.ndarray  # [2]
+  joint_low: np.ndarray  # [6] joint (and arm ctrl) lower limits
+  joint_high: np.ndarray  # [6]
   tcp_site: int
 
 
@@ -221,14 +258,21 @@ def arm_index(m: mujoco.MjModel) -> ArmIndex:
   if min(jid + fid + aid + gid) < 0:
     raise ValueError("model is missing arm joints/actuators from arm.xml")
   low, high = m.jnt_range[jid, 0].copy(), m.jnt_range[jid, 1].copy()
-  if not (np.allclose(m.actuator_ctrlrange[aid, 0], low)
-          and np.allclose(m.actuator_ctrlrange[aid, 1], high)):
+  if not (
+    np.allclose(m.actuator_ctrlrange[aid, 0], low)
+    and np.allclose(m.actuator_ctrlrange[aid, 1], high)
+  ):
     raise ValueError("arm actuator ctrlrange must equal the joint ranges")
   return ArmIndex(
-      arm_qpos=m.jnt_qposadr[jid].copy(), arm_dof=m.jnt_dofadr[jid].copy(),
-      finger_qpos=m.jnt_qposadr[fid].copy(), arm_ctrl=np.asarray(aid),
-      finger_ctrl=np.asarray(gid), joint_low=low, joint_high=high,
-      tcp_site=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, TCP_SITE))
+    arm_qpos=m.jnt_qposadr[jid].copy(),
+    arm_dof=m.jnt_dofadr[jid].copy(),
+    finger_qpos=m.jnt_qposadr[fid].copy(),
+    arm_ctrl=np.asarray(aid),
+    finger_ctrl=np.asarray(gid),
+    joint_low=low,
+    joint_high=high,
+    tcp_site=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, TCP_SITE),
+  )
 
 
 def normalise_q(idx: ArmIndex, q: jax.Array) -> jax.Array:
@@ -253,8 +297,9 @@ def action_to_ctrl(idx: ArmIndex, nu: int, action: jax.Array) -> jax.Array:
   return ctrl.at[idx.finger_ctrl].set(finger)
 
 
-def ik_numpy(m: mujoco.MjModel, idx: ArmIndex, pos, mat, q0, iters: int = 200,
-             damping: float = 1e-3) -> np.ndarray:
+def ik_numpy(
+  m: mujoco.MjModel, idx: ArmIndex, pos, mat, q0, iters: int = 200, damping: float = 1e-3
+) -> np.ndarray:
   """Damped least-squares IK in C MuJoCo (construction-time use: home poses).
 
   Returns:
@@ -282,8 +327,7 @@ def ik_numpy(m: mujoco.MjModel, idx: ArmIndex, pos, mat, q0, iters: int = 200,
   return q
 
 
-def make_ik(mx, idx: ArmIndex, iterations: int = 6, damping: float = 1e-2,
-            rot_weight: float = 0.2):
+def make_ik(mx, idx: ArmIndex, iterations: int = 6, damping: float = 1e-2, rot_weight: float = 0.2):
   """Returns ``(ik, tcp_pose, tcp_jacobian)``: damped least-squares IK on MJX kinematics.
 
   ``ik(q_init [6], pos [3], mat [3, 3]) -> q [6]`` runs ``iterations`` steps of
@@ -327,8 +371,11 @@ def make_ik(mx, idx: ArmIndex, iterations: int = 6, damping: float = 1e-2,
 
     def body(_, q):
       p, r, jac = tcp_jacobian(q)
-      rot = 0.5 * (jnp.cross(r[:, 0], mat[:, 0]) + jnp.cross(r[:, 1], mat[:, 1])
-                   + jnp.cross(r[:, 2], mat[:, 2]))
+      rot = 0.5 * (
+        jnp.cross(r[:, 0], mat[:, 0])
+        + jnp.cross(r[:, 1], mat[:, 1])
+        + jnp.cross(r[:, 2], mat[:, 2])
+      )
       e = jnp.concatenate([pos - p, rot]) * weight
       jac = jac * weight[:, None]
       dq = jac.T @ jnp.linalg.solve(jac @ jac.T + damping**2 * jnp.eye(6), e)
@@ -351,8 +398,14 @@ class ArmEnv(brax_base.Env):
 
   name: str = "arm"
 
-  def _init_model(self, mj_model: mujoco.MjModel, timestep: float, control_hz: float,
-                  horizon: int, max_joint_speed: float = math.pi):
+  def _init_model(
+    self,
+    mj_model: mujoco.MjModel,
+    timestep: float,
+    control_hz: float,
+    horizon: int,
+    max_joint_speed: float = math.pi,
+  ):
     mj_model.opt.timestep = timestep
     self._max_joint_speed = float(max_joint_speed)
     self._mj_model = mj_model
@@ -363,8 +416,10 @@ class ArmEnv(brax_base.Env):
     self._horizon = int(horizon)
     arm = mujoco.MjModel.from_xml_path(f"{ASSET_DIR}/arm.xml")
     arm_idx = arm_index(arm)
-    if not (np.array_equal(arm_idx.arm_qpos, self._idx.arm_qpos)
-            and np.array_equal(arm_idx.arm_qpos, np.arange(NUM_ARM_JOINTS))):
+    if not (
+      np.array_equal(arm_idx.arm_qpos, self._idx.arm_qpos)
+      and np.array_equal(arm_idx.arm_qpos, np.arange(NUM_ARM_JOINTS))
+    ):
       raise ValueError("the task model must keep the arm's joints first (qpos[0:6])")
     self._ik_model, self._ik_index = mjx.put_model(arm, impl="jax"), arm_idx
     self._ik, self._tcp_pose, _ = make_ik(self._ik_model, arm_idx)
@@ -451,8 +506,7 @@ class ArmEnv(brax_base.Env):
 
     return jax.lax.fori_loop(0, self._n_substeps, substep, d)
 
-  def _guarded_step(self, mx, d, action: jax.Array, key_noise: jax.Array,
-                    action_noise: float):
+  def _guarded_step(self, mx, d, action: jax.Array, key_noise: jax.Array, action_noise: float):
     """One control step with the non-finite policy.
 
     A non-finite action is replaced by the previous controls (the arm holds its last
@@ -480,15 +534,17 @@ class ArmEnv(brax_base.Env):
     qd = d.qvel[idx.arm_dof]
     opening = jnp.sum(d.qpos[idx.finger_qpos])[None] / (2 * FINGER_OPEN)
     r = d.site_xmat[idx.tcp_site]
-    return jnp.concatenate([normalise_q(idx, q), 0.1 * qd, opening, d.site_xpos[idx.tcp_site],
-                            r[:, 0], r[:, 1]])
+    return jnp.concatenate(
+      [normalise_q(idx, q), 0.1 * qd, opening, d.site_xpos[idx.tcp_site], r[:, 0], r[:, 1]]
+    )
 
   def _q_to_action(self, q: jax.Array, gripper: jax.Array) -> jax.Array:
     return jnp.concatenate([normalise_q(self._idx, q), jnp.reshape(gripper, (1,))])
 
 
-def step_done(step: jax.Array, horizon: int, success: jax.Array, failed: jax.Array,
-              terminate_on_success: bool) -> jax.Array:
+def step_done(
+  step: jax.Array, horizon: int, success: jax.Array, failed: jax.Array, terminate_on_success: bool
+) -> jax.Array:
   """1.0 at the horizon, after a non-finite failure, and (optionally) after success."""
   done = (step >= horizon) | (failed > 0)
   if terminate_on_success:

@@ -11,7 +11,6 @@ binomial standard error, the mean final distance metric and the mean time to suc
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import math
 import time
@@ -32,8 +31,11 @@ def make_expert_rollout(env):
   env's distance metric at the horizon), ``steps_to_success`` (first step with success; the
   horizon when never).
   """
-  dist_key = "block_to_target" if "block_to_target" in env.reset(
-      jax.random.PRNGKey(0)).metrics else "tcp_to_target"
+  dist_key = (
+    "block_to_target"
+    if "block_to_target" in env.reset(jax.random.PRNGKey(0)).metrics
+    else "tcp_to_target"
+  )
 
   def one(key):
     k_reset, k_expert = jax.random.split(key)
@@ -47,8 +49,12 @@ def make_expert_rollout(env):
 
     keys = jax.random.split(k_expert, env.horizon)
     (state, first), _ = jax.lax.scan(body, (state, jnp.int32(env.horizon)), keys)
-    return {"success": state.info["success"], "failed": state.info["failed"],
-            "final_distance": state.metrics[dist_key], "steps_to_success": first}
+    return {
+      "success": state.info["success"],
+      "failed": state.info["failed"],
+      "final_distance": state.metrics[dist_key],
+      "steps_to_success": first,
+    }
 
   return jax.jit(jax.vmap(one))
 
@@ -59,8 +65,7 @@ def evaluate(name: str, episodes: int, batch: int, seed: int = 0, **overrides) -
   rollout = make_expert_rollout(env)
   batch = min(batch, episodes)
   n_batches = math.ceil(episodes / batch)
-  keys = jax.random.split(jax.random.PRNGKey(seed), n_batches * batch).reshape(
-      n_batches, batch, 2)
+  keys = jax.random.split(jax.random.PRNGKey(seed), n_batches * batch).reshape(n_batches, batch, 2)
   t0 = time.perf_counter()
   jax.block_until_ready(rollout(keys[0]))
   compile_s = time.perf_counter() - t0
@@ -73,27 +78,28 @@ def evaluate(name: str, episodes: int, batch: int, seed: int = 0, **overrides) -
   rate = float(out["success"].mean())
   ok = out["success"] > 0
   return {
-      "env": name, "episodes": episodes, "seed": seed, "overrides": overrides,
-      "success_rate": rate,
-      "success_stderr": math.sqrt(max(rate * (1 - rate), 1e-12) / episodes),
-      "failed_rate": float(out["failed"].mean()),
-      "mean_final_distance": float(out["final_distance"].mean()),
-      "mean_steps_to_success": float(out["steps_to_success"][ok].mean()) if ok.any() else None,
-      "horizon": env.horizon, "compile_plus_first_batch_s": compile_s, "run_s": run_s,
-      "failed_seeds": [int(i) for i in np.nonzero(~ok)[0][:50]],
-      "device": str(jax.devices()[0].device_kind),
+    "env": name,
+    "episodes": episodes,
+    "seed": seed,
+    "overrides": overrides,
+    "success_rate": rate,
+    "success_stderr": math.sqrt(max(rate * (1 - rate), 1e-12) / episodes),
+    "failed_rate": float(out["failed"].mean()),
+    "mean_final_distance": float(out["final_distance"].mean()),
+    "mean_steps_to_success": float(out["steps_to_success"][ok].mean()) if ok.any() else None,
+    "horizon": env.horizon,
+    "compile_plus_first_batch_s": compile_s,
+    "run_s": run_s,
+    "failed_seeds": [int(i) for i in np.nonzero(~ok)[0][:50]],
+    "device": str(jax.devices()[0].device_kind),
   }
 
 
 def _parse_override(text: str):
-  if "=" not in text:
-    raise argparse.ArgumentTypeError(f"--override needs NAME=VALUE, got {text!r}")
-  k, v = text.split("=", 1)
   try:
-    value = ast.literal_eval(v)
-  except (ValueError, SyntaxError):
-    value = v
-  return k, value
+    return next(iter(envs.parse_options([text]).items()))
+  except ValueError as e:
+    raise argparse.ArgumentTypeError(f"--override: {e}") from None
 
 
 def main(argv=None):
@@ -102,17 +108,24 @@ def main(argv=None):
   p.add_argument("--episodes", type=int, default=1000)
   p.add_argument("--batch", type=int, default=250)
   p.add_argument("--seed", type=int, default=0)
-  p.add_argument("--override", type=_parse_override, action="append", default=[],
-                 help="config override NAME=VALUE (repeatable)")
+  p.add_argument(
+    "--override",
+    type=_parse_override,
+    action="append",
+    default=[],
+    help="config override NAME=VALUE (repeatable)",
+  )
   p.add_argument("--out", default=None, help="write the summary as JSON here")
   args = p.parse_args(argv)
   res = evaluate(args.env, args.episodes, args.batch, args.seed, **dict(args.override))
-  print(f"{res['env']}: expert success {res['success_rate']:.3f} +- "
-        f"{res['success_stderr']:.3f} over {res['episodes']} episodes (seed {res['seed']}); "
-        f"failed {res['failed_rate']:.3f}; mean final distance "
-        f"{res['mean_final_distance']:.4f} m; mean steps to success "
-        f"{res['mean_steps_to_success']}; compile+first batch "
-        f"{res['compile_plus_first_batch_s']:.1f} s, run {res['run_s']:.1f} s on {res['device']}")
+  print(
+    f"{res['env']}: expert success {res['success_rate']:.3f} +- "
+    f"{res['success_stderr']:.3f} over {res['episodes']} episodes (seed {res['seed']}); "
+    f"failed {res['failed_rate']:.3f}; mean final distance "
+    f"{res['mean_final_distance']:.4f} m; mean steps to success "
+    f"{res['mean_steps_to_success']}; compile+first batch "
+    f"{res['compile_plus_first_batch_s']:.1f} s, run {res['run_s']:.1f} s on {res['device']}"
+  )
   if args.out:
     with open(args.out, "w") as f:
       json.dump(res, f, indent=2)

@@ -1,9 +1,10 @@
 """BC variants side by side: success and distance of each over several seeds, same demos.
 
 Every variant is a set of ``cfjax.train`` flags applied on top of a base configuration (a
-preset plus ``--base`` flags); each is trained by the pipeline's own pieces
-(``pipeline.build_networks``, ``train._bc_config``, ``bc.make_bc_update``) on one set of expert
-demonstrations and evaluated with ChunkFlow's executor on the same held-out resets. This is
+preset plus ``--base`` flags); each is trained by the pipeline's own BC stage
+(``pipeline.run_bc``, no checkpoints) on one set of expert demonstrations and evaluated by its
+evaluation stage (``pipeline.evaluate_run``) with ChunkFlow's executor on the same held-out
+resets. This is
 how the training recipe's choices (normalisation, network size, history, log-std floor, ...)
 were measured; the same script runs the ablations over O, L, p and the λs.
 
@@ -11,109 +12,104 @@ were measured; the same script runs the ablations over O, L, p and the λs.
       --variant "base:" --variant "p0:history-len=0" --variant "dart:demo-action-noise=0.03"
 
 Variant syntax: ``name:flag=value flag=value`` (flags without the leading ``--`` work too).
-Prints a Markdown table (mean ± s.e.m. over seeds of the success rate, the final
-block/tcp-to-target distance and the BC fit) and writes JSON (``--out``) naming the machine.
+Prints a Markdown table (mean ± 95% CI over seeds of the success rate, the final
+block/tcp-to-target distance and the BC fit) and writes ``OUT.md`` and ``OUT.json`` (``--out``)
+naming the machine.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
-import shlex
+import dataclasses
 import sys
 import time
 
+import cfjax  # noqa: F401  (XLA flags before jax)
 
-import cfjax  # noqa: E402,F401  (XLA flags before jax)
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
+from cfjax import config as config_lib
+from cfjax import data as data_lib
+from cfjax import pipeline
+from experiments import common
 
-import envs  # noqa: E402
-from cfjax import bc as bc_lib  # noqa: E402
-from cfjax import data as data_lib  # noqa: E402
-from cfjax import evaluation, pipeline, train  # noqa: E402
-
-
-def parse_variant(text: str) -> tuple[str, list[str]]:
-  """``"name:flag=v flag2=w"`` -> ``("name", ["--flag=v", "--flag2=w"])``."""
-  if ":" not in text:
-    raise ValueError(f"--variant must look like 'name:flag=value ...', got {text!r}")
-  name, flags = text.split(":", 1)
-  if not name:
-    raise ValueError(f"--variant needs a name before ':', got {text!r}")
-  return name, ["--" + f.lstrip("-") for f in shlex.split(flags)]
+COLUMNS = ("success", "final_distance", "bc_mean_abs_err", "msd2", "bjump", "bc_s")
 
 
-def train_and_eval(config: train.TrainConfig, env, demos, seed: int, eval_envs: int,
-                   eval_seed: int) -> dict:
-  """BC on ``demos`` with ``config`` and ``seed``; ChunkFlow evaluation on held-out resets."""
+def train_and_eval(config: config_lib.TrainConfig, env, demos, eval_envs: int) -> dict:
+  """The pipeline's BC stage on ``demos`` with ``config`` (its seed); its evaluation stage with
+  the chunkflow executor on ``eval_envs`` held-out resets."""
   policy, _ = pipeline.build_networks(config, env, demos)
-  bc_config = train._bc_config(config)  # pylint: disable=protected-access
-  state = bc_lib.init_bc_state(policy, jax.random.fold_in(jax.random.PRNGKey(seed), 2),
-                               bc_config)
-  update = bc_lib.make_bc_update(policy, config.spec, bc_config)
-  demos_jax = demos.as_jax()
-  key = jax.random.fold_in(jax.random.PRNGKey(seed), 3)
+  last: dict = {}
   start = time.time()
-  while int(state.step) < config.bc_steps:
-    state, metrics = update(state, demos_jax, jax.random.fold_in(key, int(state.step)))
+  params = pipeline.run_bc(
+    config, env, policy, demos, progress_fn=lambda stage, step, metrics: last.update(metrics)
+  )
   bc_s = time.time() - start
-  fit = float(metrics["bc/mean_abs_err"])
   start = time.time()
-  result = evaluation.evaluate(env, policy, state.params,
-                               executors={"chunkflow": train.executors(config)["chunkflow"]},
-                               num_envs=eval_envs, seed=eval_seed, loop=train.rollout_loop(config))
+  result = pipeline.evaluate_run(
+    config, env, policy, params, executors=["chunkflow"], num_envs=eval_envs
+  )
   row = result.table["chunkflow"]
-  distance = next((v for k, v in row.items() if k.startswith("final/") and k.endswith(
-      "_to_target")), float("nan"))
-  return {"seed": seed, "success": row["success"], "final_distance": distance,
-          "bc_mean_abs_err": fit, "msd2": row["msd2"], "bjump": row["bjump"],
-          "bc_s": bc_s, "eval_s": time.time() - start}
-
-
-def _mean_sem(values):
-  values = np.asarray(values, float)
-  sem = values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else float("nan")
-  return float(values.mean()), float(sem)
+  distance = next(
+    (v for k, v in row.items() if k.startswith("final/") and k.endswith("_to_target")), float("nan")
+  )
+  return {
+    "seed": config.seed,
+    "success": row["success"],
+    "final_distance": distance,
+    "bc_mean_abs_err": last["bc/mean_abs_err"],
+    "msd2": row["msd2"],
+    "bjump": row["bjump"],
+    "bc_s": bc_s,
+    "eval_s": time.time() - start,
+  }
 
 
 def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  parser = argparse.ArgumentParser(
+    prog="python -m experiments.bc_sweep", description=__doc__.split("\n")[0]
+  )
   parser.add_argument("--env", default="arm_insert")
-  parser.add_argument("--preset", default="cpu", choices=train.PRESETS_ORDER)
+  parser.add_argument("--preset", default="cpu", choices=config_lib.PRESETS_ORDER)
   parser.add_argument("--base", default="", help="train flags shared by every variant")
-  parser.add_argument("--variant", action="append", default=[],
-                      help="name:flag=value ... (repeatable; default one 'base:' variant)")
-  parser.add_argument("--demos", default="", help="load demonstrations instead of the expert "
-                      "(default: the expert per variant's --num-demos/--demo-action-noise)")
+  parser.add_argument(
+    "--variant",
+    action="append",
+    default=[],
+    help="name:flag=value ... (repeatable; default one 'base:' variant)",
+  )
+  parser.add_argument(
+    "--demos",
+    default="",
+    help="load demonstrations instead of the expert "
+    "(default: the expert per variant's --num-demos/--demo-action-noise)",
+  )
   parser.add_argument("--seeds", default="0")
   parser.add_argument("--eval-envs", type=int, default=100)
-  parser.add_argument("--out", default="bc_sweep.json")
+  parser.add_argument("--out", default="bc_sweep", help="writes OUT.md and OUT.json")
   args = parser.parse_args(argv)
-
-  seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-  variants = [parse_variant(v) for v in (args.variant or ["base:"])]
-  base_flags = [f"--env={args.env}", f"--preset={args.preset}"] + [
-      "--" + f.lstrip("-") for f in shlex.split(args.base)]
-  configs = {name: train.config_from_args(base_flags + flags) for name, flags in variants}
-  env = envs.make(args.env)
-  demo_sets = {}
+  try:
+    seeds = common.parse_seeds(args.seeds)
+    variants = dict(common.parse_variant(v) for v in (args.variant or ["base:"]))
+    base_flags = [f"--env={args.env}", f"--preset={args.preset}", *common.as_flags(args.base)]
+    configs = {name: common.train_config(base_flags + flags) for name, flags in variants.items()}
+  except ValueError as e:
+    parser.error(str(e))
+  env = config_lib.make_env(next(iter(configs.values())))
+  demo_sets: dict = {}
 
   def demos_for(config):
-    token = (config.num_demos, config.demo_batch, config.demo_action_noise)
-    if args.demos:
-      token = ()
+    # One demo set per expert setting, drawn from seed 0's stream for every variant and seed.
+    token = () if args.demos else (config.num_demos, config.demo_batch, config.demo_action_noise)
     if token not in demo_sets:
       start = time.time()
       if args.demos:
         demo_sets[token] = data_lib.load_demos(args.demos, env_name=args.env)
       else:
-        demo_sets[token] = pipeline.generate(
-            config, env, jax.random.fold_in(jax.random.PRNGKey(0), 1))
-      print(f"demos {token}: {demo_sets[token].num_episodes} episodes in "
-            f"{time.time() - start:.0f}s", flush=True)
+        demo_sets[token] = pipeline.generate(config, env, config_lib.stream_key(0, "demos"))
+      print(
+        f"demos {token}: {demo_sets[token].num_episodes} episodes in {time.time() - start:.0f}s",
+        flush=True,
+      )
     return demo_sets[token]
 
   rows = {}
@@ -121,29 +117,52 @@ def main(argv=None) -> int:
     demos = demos_for(config)
     runs = []
     for seed in seeds:
-      run = train_and_eval(config, env, demos, seed, args.eval_envs,
-                           seed + train.EVAL_SEED_OFFSET)
-      print(f"{name} seed {seed}: " + ", ".join(f"{k}={v:.4g}" for k, v in run.items()
-                                                if k != "seed"), flush=True)
+      run = train_and_eval(dataclasses.replace(config, seed=seed), env, demos, args.eval_envs)
+      print(
+        f"{name} seed {seed}: " + ", ".join(f"{k}={v:.4g}" for k, v in run.items() if k != "seed"),
+        flush=True,
+      )
       runs.append(run)
-    rows[name] = {"flags": dict(variants)[name], "runs": runs,
-                  "num_demos": demos.num_episodes}
+    rows[name] = {
+      "flags": variants[name],
+      "runs": runs,
+      "num_demos": demos.num_episodes,
+      **{key: common.summary([r[key] for r in runs]) for key in COLUMNS},
+    }
 
-  lines = ["| variant | flags | success | final distance (m) | BC |err| | MSD-Δ²a | Bjump | "
-           "BC s |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+  lines = [
+    "| variant | flags | success | final distance (m) | BC |err| | MSD-Δ²a | Bjump | BC s |",
+    "|---|---|---:|---:|---:|---:|---:|---:|",
+  ]
   for name, row in rows.items():
-    cells = []
-    for key in ("success", "final_distance", "bc_mean_abs_err", "msd2", "bjump", "bc_s"):
-      mean, sem = _mean_sem([r[key] for r in row["runs"]])
-      cells.append(f"{mean:.3f}" + ("" if np.isnan(sem) else f" ± {sem:.3f}"))
+    cells = [common.format_ci(row[key]) for key in COLUMNS]
     lines.append(f"| {name} | `{' '.join(row['flags'])}` | " + " | ".join(cells) + " |")
-  table = "\n".join(lines)
+  command = common.command_line("experiments.bc_sweep", argv)
+  table = "\n".join(
+    lines
+    + [
+      "",
+      f"Mean ± 95% CI over seeds {seeds}; {args.eval_envs} held-out episodes each.",
+      "",
+      f"Command: `{command}`",
+      "",
+      f"Machine: {common.machine_line()}",
+      "",
+    ]
+  )
   print(table)
-  machine = {"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
-             "cpu_count": os.cpu_count(), "platform": platform.platform()}
-  with open(args.out, "w") as f:
-    json.dump({"machine": machine, "env": args.env, "seeds": seeds, "eval_envs": args.eval_envs,
-               "base": base_flags, "rows": rows, "table": table}, f, indent=2)
+  common.write_outputs(
+    args.out,
+    {
+      "env": args.env,
+      "seeds": seeds,
+      "eval_envs": args.eval_envs,
+      "base": base_flags,
+      "rows": rows,
+      "command": command,
+    },
+    table,
+  )
   return 0
 
 

@@ -2,7 +2,7 @@
 
   python -m experiments.bench_env_throughput [--envs arm_reach,arm_insert]
       [--batch-sizes 1,256,1024,4096] [--steps 20] [--repeats 2] [--mujoco-steps 300]
-      [--actions random|zero] [--out bench.json]
+      [--actions random|zero] [--out bench]    (writes bench.md and bench.json)
 
 For every env and batch size B: ``jit(vmap(reset))`` and one jitted ``lax.scan`` of ``--steps``
 control steps of ``vmap(step)`` (random actions drawn on the device inside the scan, nothing
@@ -18,37 +18,29 @@ table and writes JSON naming the machine.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import cfjax  # noqa: F401  (XLA flags before jax)
 
-import cfjax  # noqa: E402,F401  (XLA flags before jax)
+import jax
+import jax.numpy as jnp
+import mujoco
+import mujoco.rollout
+import numpy as np
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-import envs  # noqa: E402
-from envs import common  # noqa: E402
+import envs
+from envs import common as env_common
+from experiments import common
 
 
 def machine_info() -> dict:
-  dev = jax.devices()[0]
+  """``experiments.common.machine_info`` plus what this benchmark depends on."""
   return {
-      "platform": platform.platform(),
-      "processor": platform.processor() or platform.machine(),
-      "cpu_count": os.cpu_count(),
-      "jax_backend": jax.default_backend(),
-      "device_kind": dev.device_kind,
-      "device_count": jax.device_count(),
-      "jax_version": jax.__version__,
-      "mujoco_version": mujoco.__version__,
-      "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    **common.machine_info(),
+    "jax_backend": jax.default_backend(),
+    "device_count": jax.device_count(),
+    "xla_flags": os.environ.get("XLA_FLAGS", ""),
   }
 
 
@@ -66,8 +58,7 @@ def make_rollout(env, batch: int, steps: int, actions: str, donate: bool):
       s = step(s, a)
       return (s, total + s.reward), None
 
-    (state, total), _ = jax.lax.scan(body, (state, jnp.zeros(batch)),
-                                     jax.random.split(key, steps))
+    (state, total), _ = jax.lax.scan(body, (state, jnp.zeros(batch)), jax.random.split(key, steps))
     return state, total
 
   return jax.jit(rollout, donate_argnums=(0,) if donate else ())
@@ -92,37 +83,56 @@ def bench_mjx(env, batch: int, steps: int, repeats: int, actions: str, donate: b
   finite = bool(jnp.all(jnp.isfinite(state.obs)))
   best = min(times)
   return {
-      "env": env.name, "engine": "mjx", "batch": batch, "steps": steps,
-      "env_steps_per_s": batch * steps / best,
-      "physics_steps_per_s": batch * steps * env.n_substeps / best,
-      "ms_per_batched_step": 1e3 * best / steps,
-      "reset_compile_s": reset_compile, "step_compile_s": step_compile,
-      "times_s": times, "obs_finite": finite, "donated": donate,
+    "env": env.name,
+    "engine": "mjx",
+    "batch": batch,
+    "steps": steps,
+    "env_steps_per_s": batch * steps / best,
+    "physics_steps_per_s": batch * steps * env.n_substeps / best,
+    "ms_per_batched_step": 1e3 * best / steps,
+    "reset_compile_s": reset_compile,
+    "step_compile_s": step_compile,
+    "times_s": times,
+    "obs_finite": finite,
+    "donated": donate,
   }
 
 
-def bench_mujoco_c(env, control_steps: int, actions: str) -> dict:
-  """Single-thread C MuJoCo on the env's MjModel from the env's reset state."""
+def _reset_data(env) -> mujoco.MjData:
+  """C MuJoCo data at the env's reset state (seed 0)."""
   m = env.mj_model
   d = mujoco.MjData(m)
-  s = jax.jit(env.reset)(jax.random.PRNGKey(0))
-  ps = s.pipeline_state
+  ps = jax.jit(env.reset)(jax.random.PRNGKey(0)).pipeline_state
   d.qpos[:] = np.asarray(ps.qpos)
   d.ctrl[:] = np.asarray(ps.ctrl)
   if m.nmocap:
     d.mocap_pos[:] = np.asarray(ps.mocap_pos)
     d.mocap_quat[:] = np.asarray(ps.mocap_quat)
   mujoco.mj_forward(m, d)
+  return d
+
+
+def _controls(env, shape: tuple[int, ...], actions: str, seed: int = 0) -> np.ndarray:
+  """``[*shape, nu]`` actuator controls of random (or zero) env actions, mapped as the env
+  maps them (joint targets across the joint range, the gripper open to closed)."""
   idx = env._idx  # pylint: disable=protected-access
-  rng = np.random.default_rng(0)
-  if actions == "random":
-    acts = rng.uniform(-1, 1, (control_steps, env.action_size))
-  else:
-    acts = np.zeros((control_steps, env.action_size))
+  acts = (
+    np.random.default_rng(seed).uniform(-1, 1, (*shape, env.action_size))
+    if actions == "random"
+    else np.zeros((*shape, env.action_size))
+  )
   low, high = idx.joint_low, idx.joint_high
-  ctrls = np.zeros((control_steps, m.nu))
-  ctrls[:, idx.arm_ctrl] = low + (acts[:, :6] + 1) * 0.5 * (high - low)
-  ctrls[:, idx.finger_ctrl] = (common.FINGER_OPEN * 0.5 * (1 - acts[:, 6]))[:, None]
+  ctrls = np.zeros((*shape, env.mj_model.nu))
+  ctrls[..., idx.arm_ctrl] = low + (acts[..., :6] + 1) * 0.5 * (high - low)
+  ctrls[..., idx.finger_ctrl] = (env_common.FINGER_OPEN * 0.5 * (1 - acts[..., 6]))[..., None]
+  return ctrls
+
+
+def bench_mujoco_c(env, control_steps: int, actions: str) -> dict:
+  """Single-thread C MuJoCo on the env's MjModel from the env's reset state."""
+  m = env.mj_model
+  d = _reset_data(env)
+  ctrls = _controls(env, (control_steps,), actions)
   ncon = 0
   t0 = time.perf_counter()
   for i in range(control_steps):
@@ -132,29 +142,60 @@ def bench_mujoco_c(env, control_steps: int, actions: str) -> dict:
     ncon += d.ncon
   dt = time.perf_counter() - t0
   return {
-      "env": env.name, "engine": "mujoco_c_1thread", "batch": 1, "steps": control_steps,
-      "env_steps_per_s": control_steps / dt,
-      "physics_steps_per_s": control_steps * env.n_substeps / dt,
-      "ms_per_batched_step": 1e3 * dt / control_steps,
-      "mean_ncon": ncon / control_steps, "obs_finite": bool(np.all(np.isfinite(d.qpos))),
+    "env": env.name,
+    "engine": "mujoco_c_1thread",
+    "batch": 1,
+    "steps": control_steps,
+    "env_steps_per_s": control_steps / dt,
+    "physics_steps_per_s": control_steps * env.n_substeps / dt,
+    "ms_per_batched_step": 1e3 * dt / control_steps,
+    "mean_ncon": ncon / control_steps,
+    "obs_finite": bool(np.all(np.isfinite(d.qpos))),
+  }
+
+
+def bench_mujoco_threads(env, batch: int, control_steps: int, actions: str, nthread: int) -> dict:
+  """C MuJoCo on ``nthread`` threads (``mujoco.rollout``): ``batch`` episodes from the env's
+  reset state, ``control_steps`` control steps each (controls held for the substeps)."""
+  m = env.mj_model
+  spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+  state0 = np.empty(mujoco.mj_stateSize(m, spec))
+  mujoco.mj_getState(m, _reset_data(env), state0, spec)
+  initial = np.tile(state0, (batch, 1))
+  ctrl = np.repeat(_controls(env, (batch, control_steps), actions), env.n_substeps, axis=1)
+  datas = [mujoco.MjData(m) for _ in range(nthread)]
+  with mujoco.rollout.Rollout(nthread=nthread) as pool:
+    pool.rollout(m, datas, initial[:nthread], ctrl[:nthread, : env.n_substeps])  # warm-up
+    t0 = time.perf_counter()
+    states, _ = pool.rollout(m, datas, initial, ctrl)
+    dt = time.perf_counter() - t0
+  return {
+    "env": env.name,
+    "engine": f"mujoco_c_{nthread}threads",
+    "batch": batch,
+    "steps": control_steps,
+    "env_steps_per_s": batch * control_steps / dt,
+    "physics_steps_per_s": batch * control_steps * env.n_substeps / dt,
+    "ms_per_batched_step": 1e3 * dt / control_steps,
+    "obs_finite": bool(np.all(np.isfinite(states[:, -1]))),
   }
 
 
 def markdown(rows: list[dict], info: dict) -> str:
   lines = [
-      f"Machine: {info['processor']}, {info['cpu_count']} CPUs, JAX backend "
-      f"{info['jax_backend']} ({info['device_kind']}), {info['platform']}",
-      "",
-      "| env | engine | batch | env steps/s | physics steps/s | ms / batched step "
-      "| compile s (step) | compile s (reset) |",
-      "|---|---|---:|---:|---:|---:|---:|---:|",
+    f"Machine: {info['device']}; {info['platform']}",
+    "",
+    "| env | engine | batch | env steps/s | physics steps/s | ms / batched step "
+    "| compile s (step) | compile s (reset) |",
+    "|---|---|---:|---:|---:|---:|---:|---:|",
   ]
   for r in rows:
     comp = f"{r['step_compile_s']:.1f}" if "step_compile_s" in r else "-"
     rcomp = f"{r['reset_compile_s']:.1f}" if "reset_compile_s" in r else "-"
     lines.append(
-        f"| {r['env']} | {r['engine']} | {r['batch']} | {r['env_steps_per_s']:,.0f} | "
-        f"{r['physics_steps_per_s']:,.0f} | {r['ms_per_batched_step']:.2f} | {comp} | {rcomp} |")
+      f"| {r['env']} | {r['engine']} | {r['batch']} | {r['env_steps_per_s']:,.0f} | "
+      f"{r['physics_steps_per_s']:,.0f} | {r['ms_per_batched_step']:.2f} | {comp} | {rcomp} |"
+    )
   return "\n".join(lines)
 
 
@@ -164,44 +205,81 @@ def main(argv=None):
   p.add_argument("--batch-sizes", default="1,256,1024,4096")
   p.add_argument("--steps", type=int, default=20, help="control steps per timed run")
   p.add_argument("--repeats", type=int, default=2)
-  p.add_argument("--mujoco-steps", type=int, default=300,
-                 help="control steps of the C MuJoCo baseline (0 to skip)")
+  p.add_argument(
+    "--mujoco-steps",
+    type=int,
+    default=300,
+    help="control steps of the C MuJoCo baseline (0 to skip)",
+  )
+  p.add_argument(
+    "--threads",
+    type=int,
+    default=0,
+    help="threads of the multi-threaded C MuJoCo baseline (mujoco.rollout, "
+    "--mujoco-batch episodes of --steps control steps; default: every core, "
+    "-1 to skip)",
+  )
+  p.add_argument("--mujoco-batch", type=int, default=256)
   p.add_argument("--actions", choices=("random", "zero"), default="random")
-  p.add_argument("--donate", choices=("auto", "yes", "no"), default="auto",
-                 help="donate the env state to the jitted rollout; auto = not on CPU (on the "
-                 "2-core CPU with jax 0.10.2 a donated B=4096 arm_reach rollout hung in a "
-                 "futex wait, 0%% CPU, while the undonated one ran)")
-  p.add_argument("--out", default=None, help="write results + machine info as JSON")
+  p.add_argument(
+    "--donate",
+    choices=("auto", "yes", "no"),
+    default="auto",
+    help="donate the env state to the jitted rollout; auto = not on CPU (on the "
+    "2-core CPU with jax 0.10.2 a donated B=4096 arm_reach rollout hung in a "
+    "futex wait, 0%% CPU, while the undonated one ran)",
+  )
+  p.add_argument("--out", default=None, help="write OUT.md and OUT.json (results + machine)")
   args = p.parse_args(argv)
   names = [n for n in args.envs.split(",") if n]
   batches = [int(b) for b in args.batch_sizes.split(",") if b]
   if any(b < 1 for b in batches) or args.steps < 1 or args.repeats < 1:
-    raise ValueError("batch sizes, --steps and --repeats must be >= 1, got "
-                     f"{batches}, {args.steps}, {args.repeats}")
+    raise ValueError(
+      "batch sizes, --steps and --repeats must be >= 1, got "
+      f"{batches}, {args.steps}, {args.repeats}"
+    )
   info = machine_info()
   donate = args.donate == "yes" or (args.donate == "auto" and jax.default_backend() != "cpu")
   rows = []
   for name in names:
     env = envs.make(name)
-    meta = {"env": name, "timestep": float(env.mj_model.opt.timestep),
-            "n_substeps": env.n_substeps, "control_hz": env.control_hz}
-    print(f"# {name}: timestep {meta['timestep']} s x {meta['n_substeps']} substeps "
-          f"= {1 / env.control_hz} s control step", flush=True)
+    meta = {
+      "env": name,
+      "timestep": float(env.mj_model.opt.timestep),
+      "n_substeps": env.n_substeps,
+      "control_hz": env.control_hz,
+    }
+    print(
+      f"# {name}: timestep {meta['timestep']} s x {meta['n_substeps']} substeps "
+      f"= {1 / env.control_hz} s control step",
+      flush=True,
+    )
     if args.mujoco_steps > 0:
       r = bench_mujoco_c(env, args.mujoco_steps, args.actions)
       rows.append({**meta, **r})
       print(f"  C mj_step: {r['env_steps_per_s']:,.0f} env steps/s", flush=True)
+    if args.threads >= 0:
+      r = bench_mujoco_threads(
+        env, args.mujoco_batch, args.steps, args.actions, args.threads or os.cpu_count()
+      )
+      rows.append({**meta, **r})
+      print(f"  C {r['engine']}: {r['env_steps_per_s']:,.0f} env steps/s", flush=True)
     for b in batches:
       r = bench_mjx(env, b, args.steps, args.repeats, args.actions, donate)
       rows.append({**meta, **r})
-      print(f"  MJX B={b}: {r['env_steps_per_s']:,.0f} env steps/s (compile "
-            f"{r['step_compile_s']:.1f} s)", flush=True)
+      print(
+        f"  MJX B={b}: {r['env_steps_per_s']:,.0f} env steps/s (compile "
+        f"{r['step_compile_s']:.1f} s)",
+        flush=True,
+      )
   table = markdown(rows, info)
   print(table)
   if args.out:
-    with open(args.out, "w") as f:
-      json.dump({"machine": info, "args": vars(args), "results": rows, "markdown": table},
-                f, indent=2)
+    common.write_outputs(
+      args.out,
+      {"machine": info, "args": vars(args), "results": rows, "markdown": table},
+      table + "\n",
+    )
   return rows
 
 

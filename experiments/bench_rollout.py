@@ -6,9 +6,14 @@ For each batch size B it measures, in one run on one machine:
   (``cfjax.rollouts.raw_env_rollout``), env steps/s = B * T / wall. The fixed sequence is the
   one the (first) rollout applied, replayed from the same reset keys, so that both runs
   integrate the same trajectory (MJX's solver cost depends on the state);
-* the full rollout (policy + executor + env; ``cfjax.make_rollout``) for each loop structure
-  asked for, env steps/s and the ratio rollout / raw (1.0 = the policy and executor are free);
-* ARL (``cfjax.metrics.arl``): wall time of the jitted policy call per executed action, at
+* the full rollout (policy + executor + env) for each loop structure asked for, env steps/s and
+  the ratio rollout / raw (1.0 = the policy and executor are free): the library's loops
+  (``cfjax.rollouts.LOOPS``: ``flat``, ``host``; ``cfjax.make_rollout``) and two kept here for
+  profiling, built from ``cfjax.rollouts.RolloutFn``'s step pieces (:func:`make_period_rollout`):
+  ``unrolled``, a ``lax.scan`` over query periods with the period's steps unrolled in Python,
+  and ``nested``, a scan over periods with a nested ``lax.scan`` over the steps (the structure
+  DESIGN.md §5 warns about on GPUs; measurements in docs/rollout.md);
+* ARL (``cfjax.timing.arl``): wall time of the jitted policy call per executed action, at
   batch 1 (deployment latency) and at batch B (the latency every stream sees in the batched
   rollout; divide by B for the amortised compute).
 
@@ -28,16 +33,17 @@ import platform
 import time
 
 
-import cfjax  # noqa: E402,F401  (XLA flags before jax)
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-from flax import struct  # noqa: E402
+import cfjax  # noqa: F401  (XLA flags before jax)
+import chex
+import jax
+import jax.numpy as jnp
+from flax import struct
 
-from cfjax import chunking, evaluation, metrics, networks, rollouts  # noqa: E402
+from cfjax import chunking, evaluation, networks, rollouts, timing
+from experiments import common
 
-
-def _parse_ints(text):
-  return tuple(int(x) for x in text.split(",") if x.strip())
+PERIOD_LOOPS = ("unrolled", "nested")  # profiling only: built here, not in the library
+LOOPS = rollouts.LOOPS + PERIOD_LOOPS
 
 
 def _timed(fn, *args, repeats):
@@ -53,14 +59,96 @@ def _timed(fn, *args, repeats):
   return first, best, out
 
 
+def period_loop(rollout: rollouts.RolloutFn, params, carry, key, nested: bool):
+  """Scan over query periods; the period's steps unrolled in Python or a nested scan.
+
+  Same contract as the library's flat loop: ``-> (carry, queries, outs)``, time-major records
+  for :meth:`cfjax.rollouts.RolloutFn.trajectory`. A horizon that is not a multiple of the
+  query period ends with one more query and the remaining steps.
+  """
+  P = rollout.query_period
+  num_full, rest = divmod(rollout.horizon, P)
+
+  def steps(carry, t0, n):
+    if nested:
+      return jax.lax.scan(
+        lambda c, i: rollout.act_and_step(c, t0 + i, key), carry, jnp.arange(n, dtype=jnp.int32)
+      )
+    outs = []
+    for i in range(n):
+      carry, out = rollout.act_and_step(carry, t0 + i, key)
+      outs.append(out)
+    return carry, jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
+
+  def period(carry, k):
+    t0 = k * P
+    carry, q = rollout.query(params, carry, t0, key)
+    carry, s = steps(carry, t0, P)
+    return carry, (q, s)
+
+  queries, step_outs = [], []
+  if num_full:
+    carry, (q, s) = jax.lax.scan(period, carry, jnp.arange(num_full, dtype=jnp.int32))
+    queries.append(q)
+    step_outs.append(jax.tree.map(lambda x: x.reshape((num_full * P,) + x.shape[2:]), s))
+  if rest:
+    t0 = jnp.asarray(num_full * P, jnp.int32)
+    carry, q = rollout.query(params, carry, t0, key)
+    queries.append(jax.tree.map(lambda x: x[None], q))
+    carry, s = steps(carry, t0, rest)
+    step_outs.append(s)
+  cat = lambda *xs: jnp.concatenate(xs, axis=0)  # noqa: E731
+  return carry, jax.tree.map(cat, *queries), jax.tree.map(cat, *step_outs)
+
+
+def make_period_rollout(env, policy, executor, *, horizon, history_len, nested, **kwargs):
+  """A jitted rollout over query periods: ``fn(params, key, reset_keys=[B, 2]) -> Trajectory``.
+
+  ``nested=False`` is the ``unrolled`` loop (no cond; the env step is traced ``query_period``
+  times, so compile time grows with the stride), ``nested=True`` the ``nested`` one. Both give
+  the trajectories of the library's loops; ``kwargs`` as :func:`cfjax.rollouts.make_rollout`.
+  """
+  base = rollouts.make_rollout(
+    env, policy, executor, horizon=horizon, history_len=history_len, **kwargs
+  )
+
+  @jax.jit
+  def run(params, reset_keys, key):
+    chex.assert_rank(reset_keys, 2)
+    env_state = jax.vmap(env.reset)(reset_keys)
+    carry = base.init_carry(env_state, reset_keys.shape[0])
+    carry, queries, outs = period_loop(base, params, carry, key, nested)
+    return base.trajectory(carry, queries, outs, env_state.info["instruction"], carry.env_state.obs)
+
+  def fn(params, key, *, reset_keys):
+    return run(
+      params, rollouts.raw_key(reset_keys, "reset_keys", batched=True), rollouts.raw_key(key, "key")
+    )
+
+  return fn
+
+
+def make_loop_rollout(env, policy, executor, *, loop, **kwargs):
+  """The rollout of one of :data:`LOOPS`, called as ``fn(params, key, reset_keys=[B, 2])``."""
+  if loop in rollouts.LOOPS:
+    return rollouts.make_rollout(env, policy, executor, loop=loop, **kwargs)
+  if loop in PERIOD_LOOPS:
+    return make_period_rollout(env, policy, executor, nested=loop == "nested", **kwargs)
+  raise ValueError(f"loop must be one of {LOOPS}, got {loop!r}")
+
+
 def machine_info():
+  """``experiments.common.machine_info`` plus the fields this benchmark's table names."""
   dev = jax.devices()[0]
-  return {"node": platform.node(), "platform": dev.platform,
-          "device_kind": getattr(dev, "device_kind", str(dev)),
-          "num_devices": jax.device_count(), "cpu_count": os.cpu_count(),
-          "processor": platform.processor() or platform.machine(),
-          "jax": jax.__version__, "python": platform.python_version(),
-          "xla_flags": os.environ.get("XLA_FLAGS", "")}
+  return {
+    **common.machine_info(),
+    "node": platform.node(),
+    "platform": dev.platform,
+    "device_kind": getattr(dev, "device_kind", str(dev)),
+    "num_devices": jax.device_count(),
+    "cpu_count": os.cpu_count(),
+    "xla_flags": os.environ.get("XLA_FLAGS", ""),
+  }
 
 
 @struct.dataclass
@@ -87,11 +175,20 @@ class PointMass:
   def reset(self, rng):
     target = jax.random.uniform(rng, (self.action_size,), minval=-1.0, maxval=1.0)
     x = jnp.zeros((2, self.action_size))
-    info = {"instruction": jnp.asarray([1, 0, 0, 0], jnp.int32), "success": jnp.zeros(()),
-            "step": jnp.zeros((), jnp.int32), "target": target}
-    return _PMState(pipeline_state=x, obs=self._obs(x, target), reward=jnp.zeros(()),
-                    done=jnp.zeros(()), metrics={"dist": jnp.linalg.norm(target)},
-                    info=info)
+    info = {
+      "instruction": jnp.asarray([1, 0, 0, 0], jnp.int32),
+      "success": jnp.zeros(()),
+      "step": jnp.zeros((), jnp.int32),
+      "target": target,
+    }
+    return _PMState(
+      pipeline_state=x,
+      obs=self._obs(x, target),
+      reward=jnp.zeros(()),
+      done=jnp.zeros(()),
+      metrics={"dist": jnp.linalg.norm(target)},
+      info=info,
+    )
 
   @staticmethod
   def _obs(x, target):
@@ -107,15 +204,21 @@ class PointMass:
     step = state.info["step"] + 1
     info = dict(state.info, success=success, step=step)
     x = jnp.stack([pos, vel])
-    return _PMState(pipeline_state=x, obs=self._obs(x, target), reward=-dist,
-                    done=(step >= self.horizon).astype(jnp.float32), metrics={"dist": dist},
-                    info=info)
+    return _PMState(
+      pipeline_state=x,
+      obs=self._obs(x, target),
+      reward=-dist,
+      done=(step >= self.horizon).astype(jnp.float32),
+      metrics={"dist": dist},
+      info=info,
+    )
 
 
 def make_env(name):
   if name == "pointmass":
     return PointMass()
   import envs  # pylint: disable=import-outside-toplevel
+
   return envs.make(name)
 
 
@@ -124,14 +227,17 @@ def run(args):
   horizon = args.horizon or env.horizon
   spec = chunking.ChunkSpec(L=args.L, O=args.O, d=args.d)
   executor = chunking.make_executor(args.executor, spec)
-  config = networks.NetworkConfig(L=args.L, p=args.p, hidden_sizes=_parse_ints(args.hidden),
-                                  trunk=args.trunk)
+  config = networks.NetworkConfig(
+    L=args.L, p=args.p, hidden_sizes=common.parse_ints(args.hidden), trunk=args.trunk
+  )
   policy = networks.make_policy(config, env.observation_size, env.action_size, env.vocab)
   params = policy.init(jax.random.PRNGKey(0))
   raw_fn = rollouts.raw_env_rollout(env, horizon)
   loops = tuple(x for x in args.loops.split(",") if x)
-  rollout_fns = {loop: rollouts.make_rollout(env, policy, executor, horizon=horizon,
-                                             history_len=args.p, loop=loop) for loop in loops}
+  rollout_fns = {
+    loop: make_loop_rollout(env, policy, executor, horizon=horizon, history_len=args.p, loop=loop)
+    for loop in loops
+  }
   arl_spec = evaluation.metrics_spec(executor)
   policy_call = jax.jit(policy.apply)
 
@@ -140,20 +246,22 @@ def run(args):
     hist = jnp.zeros((batch, args.p, env.action_size))
     mask = jnp.ones((batch, args.p))
     tokens = jnp.ones((batch, env.instruction_length), jnp.int32)
-    times = metrics.time_policy_calls(policy_call, (params, obs, hist, mask, tokens),
-                                      n=args.arl_calls, warmup=2)
-    return metrics.arl(times, arl_spec)
+    times = timing.time_policy_calls(
+      policy_call, (params, obs, hist, mask, tokens), n=args.arl_calls, warmup=2
+    )
+    return timing.arl(times, arl_spec)
 
   arl_batch1 = arl_at(1)
   rows = []
-  for batch in _parse_ints(args.batch_sizes):
+  for batch in common.parse_ints(args.batch_sizes):
     reset_keys = jax.random.split(jax.random.PRNGKey(1), batch)
     key = jax.random.PRNGKey(2)
     row = {"batch": batch, "horizon": horizon}
     applied = None
     for loop, fn in rollout_fns.items():
-      compile_s, wall, traj = _timed(lambda p, k, r, fn=fn: fn(p, k, reset_keys=r), params, key,
-                                     reset_keys, repeats=args.repeats)
+      compile_s, wall, traj = _timed(
+        lambda p, k, r, fn=fn: fn(p, k, reset_keys=r), params, key, reset_keys, repeats=args.repeats
+      )
       row[f"{loop}_steps_per_s"] = batch * horizon / wall
       row[f"{loop}_compile_s"] = compile_s
       row[f"{loop}_wall_s"] = wall
@@ -171,14 +279,24 @@ def run(args):
     row["arl_batch1_ms"] = 1e3 * arl_batch1
     row["arl_batchB_ms"] = 1e3 * (arl_batch1 if batch == 1 else arl_at(batch))
     rows.append(row)
-    print(f"B={batch}: " + ", ".join(f"{k}={v:.4g}" for k, v in row.items()
-                                     if isinstance(v, float)), flush=True)
-  return {"machine": machine_info(),
-          "setup": {"env": args.env, "executor": executor.config(), "horizon": horizon,
-                    "policy": config.to_dict(),
-                    "param_count": networks.param_count(params),
-                    "repeats": args.repeats, "arl_calls": args.arl_calls, "loops": loops},
-          "rows": rows}
+    print(
+      f"B={batch}: " + ", ".join(f"{k}={v:.4g}" for k, v in row.items() if isinstance(v, float)),
+      flush=True,
+    )
+  return {
+    "machine": machine_info(),
+    "setup": {
+      "env": args.env,
+      "executor": executor.config(),
+      "horizon": horizon,
+      "policy": config.to_dict(),
+      "param_count": networks.param_count(params),
+      "repeats": args.repeats,
+      "arl_calls": args.arl_calls,
+      "loops": loops,
+    },
+    "rows": rows,
+  }
 
 
 def to_markdown(result):
@@ -191,24 +309,32 @@ def to_markdown(result):
   for r in result["rows"]:
     cells = [str(r["batch"]), f"{r['raw_steps_per_s']:.4g}"]
     for loop in loops:
-      cells += [f"{r[f'{loop}_steps_per_s']:.4g}", f"{r[f'{loop}_ratio']:.3f}",
-                f"{r[f'{loop}_compile_s']:.1f}"]
+      cells += [
+        f"{r[f'{loop}_steps_per_s']:.4g}",
+        f"{r[f'{loop}_ratio']:.3f}",
+        f"{r[f'{loop}_compile_s']:.1f}",
+      ]
     cells += [f"{r['arl_batch1_ms']:.4f}", f"{r['arl_batchB_ms']:.4f}"]
     lines.append("| " + " | ".join(cells) + " |")
   m = result["machine"]
   s = result["setup"]
   lines.append("")
-  lines.append(f"Machine: {m['device_kind']} ({m['platform']}, {m['cpu_count']} CPUs, "
-               f"node {m['node']}); env {s['env']}, executor {s['executor']}, T={s['horizon']}, "
-               f"policy {s['policy']['trunk']} {s['policy']['hidden_sizes']} "
-               f"({s['param_count']} params).")
+  lines.append(
+    f"Machine: {m['device_kind']} ({m['platform']}, {m['cpu_count']} CPUs, "
+    f"node {m['node']}); env {s['env']}, executor {s['executor']}, T={s['horizon']}, "
+    f"policy {s['policy']['trunk']} {s['policy']['hidden_sizes']} "
+    f"({s['param_count']} params)."
+  )
   return "\n".join(lines)
 
 
 def main(argv=None):
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument("--env", default="arm_reach",
-                      help="an envs.make name, or 'pointmass' (analytic, loop overhead only)")
+  parser.add_argument(
+    "--env",
+    default="arm_reach",
+    help="an envs.make name, or 'pointmass' (analytic, loop overhead only)",
+  )
   parser.add_argument("--executor", default="blend", choices=chunking.EXECUTOR_NAMES)
   parser.add_argument("--L", type=int, default=10)
   parser.add_argument("--O", type=int, default=8)
@@ -218,17 +344,23 @@ def main(argv=None):
   parser.add_argument("--trunk", default="mlp", choices=("mlp", "transformer"))
   parser.add_argument("--horizon", type=int, default=0, help="control steps (0: env.horizon)")
   parser.add_argument("--batch-sizes", default="1,1024,4096")
-  parser.add_argument("--loops", default="flat", help=f"comma list of {rollouts.LOOPS}")
+  parser.add_argument("--loops", default="flat", help=f"comma list of {LOOPS}")
   parser.add_argument("--repeats", type=int, default=2)
   parser.add_argument("--arl-calls", type=int, default=50)
-  parser.add_argument("--out", default="", help="JSON path (default: experiments/results/"
-                      "bench_rollout_<platform>.json)")
+  parser.add_argument(
+    "--out",
+    default="",
+    help="JSON path (default: experiments/results/bench_rollout_<platform>.json)",
+  )
   args = parser.parse_args(argv)
   result = run(args)
   md = to_markdown(result)
   print(md)
-  out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
-                                 f"bench_rollout_{result['machine']['platform']}.json")
+  out = args.out or os.path.join(
+    os.path.dirname(os.path.abspath(__file__)),
+    "results",
+    f"bench_rollout_{result['machine']['platform']}.json",
+  )
   os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
   result["markdown"] = md
   with open(out, "w", encoding="utf-8") as f:

@@ -35,21 +35,17 @@ import functools
 import json
 import os
 import platform
-import sys
 import time
+
+from experiments import common  # (imports no jax: --host-devices sets XLA flags first)
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 
 ROLLOUT_PARTITIONS = ("auto", "shard_map")
-CPU_NOTE = ("CPU host devices (--xla_force_host_platform_device_count) share the same cores: "
-            "these numbers measure the overhead of partitioning, not a speed-up.")
-
-
-def _parse_ints(text):
-  values = tuple(int(x) for x in text.split(",") if x.strip())
-  if not values or any(v < 1 for v in values):
-    raise argparse.ArgumentTypeError(f"expected comma-separated ints >= 1, got {text!r}")
-  return values
+CPU_NOTE = (
+  "CPU host devices (--xla_force_host_platform_device_count) share the same cores: "
+  "these numbers measure the overhead of partitioning, not a speed-up."
+)
 
 
 def _parse_modes(text):
@@ -62,42 +58,66 @@ def _parse_modes(text):
 
 def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(
-      description="Rollout and BC throughput on 1, 2, 4, 8 devices (data parallel).",
-      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    description="Rollout and BC throughput on 1, 2, 4, 8 devices (data parallel).",
+    formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+  )
   parser.add_argument("--env", default="arm_reach", help="environment (envs.make)")
-  parser.add_argument("--devices", type=_parse_ints, default=(1, 2, 4, 8),
-                      help="device counts to measure (those above jax.device_count() are "
-                      "skipped)")
-  parser.add_argument("--host-devices", type=int, default=0,
-                      help="on CPU, expose this many host devices (sets XLA_FLAGS before jax "
-                      "starts); 0 leaves XLA_FLAGS alone")
+  parser.add_argument(
+    "--devices",
+    type=common.parse_ints,
+    default=(1, 2, 4, 8),
+    help="device counts to measure (those above jax.device_count() are skipped)",
+  )
+  parser.add_argument(
+    "--host-devices",
+    type=int,
+    default=0,
+    help="on CPU, expose this many host devices (sets XLA_FLAGS before jax "
+    "starts); 0 leaves XLA_FLAGS alone",
+  )
   batch = parser.add_mutually_exclusive_group()
-  batch.add_argument("--batch-per-device", type=int, default=None,
-                     help="rollout envs per device (weak scaling; default 32)")
-  batch.add_argument("--global-batch", type=int, default=None,
-                     help="rollout envs in total (strong scaling)")
+  batch.add_argument(
+    "--batch-per-device",
+    type=int,
+    default=None,
+    help="rollout envs per device (weak scaling; default 32)",
+  )
+  batch.add_argument(
+    "--global-batch", type=int, default=None, help="rollout envs in total (strong scaling)"
+  )
   bc_batch = parser.add_mutually_exclusive_group()
-  bc_batch.add_argument("--bc-batch-per-device", type=int, default=None,
-                        help="BC window pairs per device (weak scaling; default 32)")
-  bc_batch.add_argument("--bc-global-batch", type=int, default=None,
-                        help="BC window pairs in total (strong scaling)")
+  bc_batch.add_argument(
+    "--bc-batch-per-device",
+    type=int,
+    default=None,
+    help="BC window pairs per device (weak scaling; default 32)",
+  )
+  bc_batch.add_argument(
+    "--bc-global-batch", type=int, default=None, help="BC window pairs in total (strong scaling)"
+  )
   parser.add_argument("--horizon", type=int, default=20, help="rollout control steps T")
   parser.add_argument("--hidden", default="256,256", help="policy MLP widths")
   parser.add_argument("--chunk-len", type=int, default=10, help="L")
   parser.add_argument("--overlap", type=int, default=8, help="O")
   parser.add_argument("--history", type=int, default=4, help="p")
-  parser.add_argument("--bc-updates", type=int, default=20,
-                      help="BC updates fused in one jitted call")
+  parser.add_argument(
+    "--bc-updates", type=int, default=20, help="BC updates fused in one jitted call"
+  )
   parser.add_argument("--repeats", type=int, default=3, help="timed calls (best is reported)")
-  parser.add_argument("--partition", type=_parse_modes, default=("auto",),
-                      help="rollout partitioning, comma separated: auto (jit's SPMD "
-                      "partitioning, cfjax.distributed.sharded_rollout) and/or shard_map (a "
-                      "per-device rollout body: the proposed RolloutFn option)")
+  parser.add_argument(
+    "--partition",
+    type=_parse_modes,
+    default=("auto",),
+    help="rollout partitioning, comma separated: auto (jit's SPMD "
+    "partitioning, cfjax.distributed.sharded_rollout) and/or shard_map (a "
+    "per-device rollout body: the proposed RolloutFn option)",
+  )
   parser.add_argument("--skip-rollout", action="store_true")
   parser.add_argument("--skip-bc", action="store_true")
   parser.add_argument("--seed", type=int, default=0)
-  parser.add_argument("--out", default="",
-                      help="JSON path (default experiments/results/scaling-<platform>.json)")
+  parser.add_argument(
+    "--out", default="", help="JSON path (default experiments/results/scaling-<platform>.json)"
+  )
   return parser
 
 
@@ -107,14 +127,16 @@ def configure_host_devices(count: int) -> None:
     return
   flags = os.environ.get("XLA_FLAGS", "")
   if "xla_force_host_platform_device_count" in flags:
-    raise SystemExit(f"XLA_FLAGS already sets the host device count ({flags!r}); drop "
-                     f"--host-devices or that flag")
+    raise SystemExit(
+      f"XLA_FLAGS already sets the host device count ({flags!r}); drop --host-devices or that flag"
+    )
   os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
 
 
 def _timed(fn, repeats):
   """(first call seconds, best of ``repeats`` seconds); ``fn()`` returns what to wait on."""
   import jax  # pylint: disable=import-outside-toplevel
+
   start = time.perf_counter()
   jax.block_until_ready(fn())
   first = time.perf_counter() - start
@@ -130,6 +152,7 @@ def _timed_interleaved(fns: dict, repeats):
   """``{name: (first call s, best of repeats s)}``; the timed calls alternate between the
   functions, so that load from other processes hits them alike."""
   import jax  # pylint: disable=import-outside-toplevel
+
   out = {}
   for name, fn in fns.items():
     start = time.perf_counter()
@@ -144,13 +167,16 @@ def _timed_interleaved(fns: dict, repeats):
 
 
 def machine_info() -> dict:
-  import jax  # pylint: disable=import-outside-toplevel
+  """``experiments.common.machine_info`` plus the device summary and XLA flags."""
   from cfjax import distributed  # pylint: disable=import-outside-toplevel
-  info = distributed.device_summary()
-  info.update(node=platform.node(), cpu_count=os.cpu_count(),
-              processor=platform.processor() or platform.machine(), jax=jax.__version__,
-              python=platform.python_version(), xla_flags=os.environ.get("XLA_FLAGS", ""))
-  return info
+
+  return {
+    **common.machine_info(),
+    **distributed.device_summary(),
+    "node": platform.node(),
+    "cpu_count": os.cpu_count(),
+    "xla_flags": os.environ.get("XLA_FLAGS", ""),
+  }
 
 
 def _global(per_device, total, default_per_device, n):
@@ -164,8 +190,14 @@ def bench_rollout(args, counts, policy, params, env, spec):
   import jax  # pylint: disable=import-outside-toplevel
   from jax.sharding import PartitionSpec as P  # pylint: disable=import-outside-toplevel
   from cfjax import chunking, distributed, rollouts  # pylint: disable=import-outside-toplevel
-  fn = rollouts.make_rollout(env, policy, chunking.make_executor("blend", spec),
-                             horizon=args.horizon, history_len=args.history)
+
+  fn = rollouts.make_rollout(
+    env,
+    policy,
+    chunking.make_executor("blend", spec),
+    horizon=args.horizon,
+    history_len=args.history,
+  )
   rows = {}
   for n in counts:
     mesh = distributed.make_mesh(n)
@@ -181,52 +213,77 @@ def bench_rollout(args, counts, policy, params, env, spec):
         # rollout body on its own envs (no cross-device while-loop predicate). Exact only for
         # deterministic rollouts without jitter (the sampling keys are split per batch).
         axis = distributed.data_axis(mesh)
-        local = jax.jit(jax.shard_map(fn._run, mesh=mesh,  # pylint: disable=protected-access
-                                      in_specs=(P(), P(axis), P()), out_specs=P(axis),
-                                      check_vma=False))
+        local = jax.jit(
+          jax.shard_map(
+            fn._run,
+            mesh=mesh,  # pylint: disable=protected-access
+            in_specs=(P(), P(axis), P()),
+            out_specs=P(axis),
+            check_vma=False,
+          )
+        )
         key_rest, reset_keys = distributed.sharded_reset_keys(key, batch, mesh)
-        calls[mode] = functools.partial(local, distributed.replicate(params, mesh), reset_keys,
-                                        key_rest)
-    timings = _timed_interleaved({m: (lambda c=c: c().actions) for m, c in calls.items()},
-                                 args.repeats)
+        calls[mode] = functools.partial(
+          local, distributed.replicate(params, mesh), reset_keys, key_rest
+        )
+    timings = _timed_interleaved(
+      {m: (lambda c=c: c().actions) for m, c in calls.items()}, args.repeats
+    )
     rows[n] = {"rollout_batch": batch}
     for mode, (first, best) in timings.items():
       suffix = "" if mode == "auto" else f"_{mode}"
-      rows[n].update({f"rollout_first_s{suffix}": first, f"rollout_wall_s{suffix}": best,
-                      f"env_steps_per_s{suffix}": batch * args.horizon / best,
-                      f"rollout_batch_sharded{suffix}":
-                          bool(distributed.is_batch_sharded(calls[mode]().actions, mesh))})
-      print(f"  rollout ({mode}) N={n} B={batch}: {batch * args.horizon / best:,.0f} env "
-            f"steps/s (first call {first:.1f} s)", flush=True)
+      rows[n].update(
+        {
+          f"rollout_first_s{suffix}": first,
+          f"rollout_wall_s{suffix}": best,
+          f"env_steps_per_s{suffix}": batch * args.horizon / best,
+          f"rollout_batch_sharded{suffix}": bool(
+            distributed.is_batch_sharded(calls[mode]().actions, mesh)
+          ),
+        }
+      )
+      print(
+        f"  rollout ({mode}) N={n} B={batch}: {batch * args.horizon / best:,.0f} env "
+        f"steps/s (first call {first:.1f} s)",
+        flush=True,
+      )
   return rows
 
 
 def synthetic_demos(env, num_episodes, steps, seed):
   import numpy as np  # pylint: disable=import-outside-toplevel
   from cfjax import data  # pylint: disable=import-outside-toplevel
+
   rng = np.random.default_rng(seed)
   vocab = len(getattr(env, "vocab", ())) or 8
   return data.make_demo_set(
-      rng.normal(size=(num_episodes, steps, env.observation_size)).astype(np.float32),
-      rng.uniform(-1, 1, size=(num_episodes, steps, env.action_size)).astype(np.float32),
-      rng.integers(1, vocab, size=(num_episodes, env.instruction_length)).astype(np.int32),
-      np.full((num_episodes,), steps, np.int32), np.ones((num_episodes,), bool),
-      env_name=f"synthetic-{getattr(env, 'name', 'env')}")
+    rng.normal(size=(num_episodes, steps, env.observation_size)).astype(np.float32),
+    rng.uniform(-1, 1, size=(num_episodes, steps, env.action_size)).astype(np.float32),
+    rng.integers(1, vocab, size=(num_episodes, env.instruction_length)).astype(np.int32),
+    np.full((num_episodes,), steps, np.int32),
+    np.ones((num_episodes,), bool),
+    env_name=f"synthetic-{getattr(env, 'name', 'env')}",
+  )
 
 
 def bench_bc(args, counts, policy, env, spec):
   import jax  # pylint: disable=import-outside-toplevel
   from cfjax import bc, distributed  # pylint: disable=import-outside-toplevel
-  demos = synthetic_demos(env, 64, max(int(getattr(env, "horizon", 50)), spec.L + spec.S + 1),
-                          args.seed).as_jax()
+
+  demos = synthetic_demos(
+    env, 64, max(int(getattr(env, "horizon", 50)), spec.L + spec.S + 1), args.seed
+  ).as_jax()
   rows = {}
   for n in counts:
     mesh = distributed.make_mesh(n)
     batch = _global(args.bc_batch_per_device, args.bc_global_batch, 32, n)
     config = bc.BCConfig(batch_size=batch, updates_per_call=args.bc_updates)
     update = bc.make_bc_update(policy, spec, config, mesh=mesh)
-    holder = {"state": distributed.replicate(
-        bc.init_bc_state(policy, jax.random.PRNGKey(args.seed), config), mesh)}
+    holder = {
+      "state": distributed.replicate(
+        bc.init_bc_state(policy, jax.random.PRNGKey(args.seed), config), mesh
+      )
+    }
     demos_m = distributed.replicate(demos, mesh)
     key = distributed.replicate(jax.random.PRNGKey(args.seed + 1), mesh)
 
@@ -235,11 +292,18 @@ def bench_bc(args, counts, policy, env, spec):
       return metrics["bc/loss"]
 
     first, best = _timed(call, args.repeats)
-    rows[n] = {"bc_batch": batch, "bc_first_s": first, "bc_wall_s": best,
-               "bc_updates_per_s": args.bc_updates / best,
-               "bc_samples_per_s": args.bc_updates * batch / best}
-    print(f"  bc N={n} B={batch}: {rows[n]['bc_updates_per_s']:.1f} updates/s "
-          f"(first call {first:.1f} s)", flush=True)
+    rows[n] = {
+      "bc_batch": batch,
+      "bc_first_s": first,
+      "bc_wall_s": best,
+      "bc_updates_per_s": args.bc_updates / best,
+      "bc_samples_per_s": args.bc_updates * batch / best,
+    }
+    print(
+      f"  bc N={n} B={batch}: {rows[n]['bc_updates_per_s']:.1f} updates/s "
+      f"(first call {first:.1f} s)",
+      flush=True,
+    )
   return rows
 
 
@@ -255,15 +319,21 @@ def markdown(rows: dict, note: str) -> str:
   """The table; a shard_map column pair appears when that mode was measured."""
   shard_map = any("env_steps_per_s_shard_map" in row for row in rows.values())
   head = ["devices", "rollout B", "env steps/s", "eff."]
-  keys = [("rollout_batch", "d"), ("env_steps_per_s", ",.0f"),
-          ("env_steps_per_s_efficiency", ".2f")]
+  keys = [
+    ("rollout_batch", "d"),
+    ("env_steps_per_s", ",.0f"),
+    ("env_steps_per_s_efficiency", ".2f"),
+  ]
   if shard_map:
     head += ["env steps/s (shard_map)", "eff."]
-    keys += [("env_steps_per_s_shard_map", ",.0f"),
-             ("env_steps_per_s_shard_map_efficiency", ".2f")]
+    keys += [("env_steps_per_s_shard_map", ",.0f"), ("env_steps_per_s_shard_map_efficiency", ".2f")]
   head += ["BC B", "BC updates/s", "BC samples/s", "eff."]
-  keys += [("bc_batch", "d"), ("bc_updates_per_s", ",.1f"), ("bc_samples_per_s", ",.0f"),
-           ("bc_samples_per_s_efficiency", ".2f")]
+  keys += [
+    ("bc_batch", "d"),
+    ("bc_updates_per_s", ",.1f"),
+    ("bc_samples_per_s", ",.0f"),
+    ("bc_samples_per_s_efficiency", ".2f"),
+  ]
   lines = ["| " + " | ".join(head) + " |", "|" + "---:|" * len(head)]
   for n in sorted(rows):
     row = rows[n]
@@ -277,7 +347,6 @@ def markdown(rows: dict, note: str) -> str:
 def main(argv=None) -> dict:
   args = build_parser().parse_args(argv)
   configure_host_devices(args.host_devices)
-  sys.path.insert(0, ROOT)
   import cfjax  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import
   import jax  # pylint: disable=import-outside-toplevel
   import envs  # pylint: disable=import-outside-toplevel
@@ -286,13 +355,18 @@ def main(argv=None) -> dict:
   counts = [n for n in args.devices if n <= jax.device_count()]
   skipped = [n for n in args.devices if n > jax.device_count()]
   if not counts:
-    raise SystemExit(f"none of --devices {args.devices} fit the {jax.device_count()} "
-                     f"device(s) here")
+    raise SystemExit(
+      f"none of --devices {args.devices} fit the {jax.device_count()} device(s) here"
+    )
   machine = machine_info()
   on_cpu = machine["platform"] == "cpu"
   note = CPU_NOTE if on_cpu and max(counts) > 1 else ""
-  print(f"devices: {machine['devices']} (measuring N = {counts}"
-        + (f"; skipped {skipped}: not enough devices" if skipped else "") + ")", flush=True)
+  print(
+    f"devices: {machine['devices']} (measuring N = {counts}"
+    + (f"; skipped {skipped}: not enough devices" if skipped else "")
+    + ")",
+    flush=True,
+  )
   if note:
     print(f"note: {note}", flush=True)
 
@@ -316,21 +390,31 @@ def main(argv=None) -> dict:
 
   table = markdown(rows, note)
   print()
-  print(f"{args.env}, T={args.horizon}, L={spec.L}, O={spec.O}, p={args.history}, "
-        f"hidden={hidden}, {machine['device_kind']} x{machine['device_count']} "
-        f"({machine['node']}, {machine['cpu_count']} CPUs)")
+  print(
+    f"{args.env}, T={args.horizon}, L={spec.L}, O={spec.O}, p={args.history}, "
+    f"hidden={hidden}, {machine['device_kind']} x{machine['device_count']} "
+    f"({machine['node']}, {machine['cpu_count']} CPUs)"
+  )
   print(table)
-  result = {"machine": machine, "note": note,
-            "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()},
-            "scaling": {
-                "rollout": "strong (fixed global batch)" if args.global_batch else
-                           "weak (fixed per-device batch)",
-                "bc": "strong (fixed global batch)" if args.bc_global_batch else
-                      "weak (fixed per-device batch)"},
-            "rows": [rows[n] for n in sorted(rows)], "skipped_device_counts": skipped,
-            "markdown": table}
-  out = args.out or os.path.join(ROOT, "experiments", "results",
-                                 f"scaling-{machine['platform']}.json")
+  result = {
+    "machine": machine,
+    "note": note,
+    "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()},
+    "scaling": {
+      "rollout": "strong (fixed global batch)"
+      if args.global_batch
+      else "weak (fixed per-device batch)",
+      "bc": "strong (fixed global batch)"
+      if args.bc_global_batch
+      else "weak (fixed per-device batch)",
+    },
+    "rows": [rows[n] for n in sorted(rows)],
+    "skipped_device_counts": skipped,
+    "markdown": table,
+  }
+  out = args.out or os.path.join(
+    ROOT, "experiments", "results", f"scaling-{machine['platform']}.json"
+  )
   os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
   with open(out, "w") as f:
     json.dump(result, f, indent=2)

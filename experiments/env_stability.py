@@ -14,7 +14,6 @@ free block, the block's largest linear and angular speeds. ``--override`` passes
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import sys
 import time
@@ -24,17 +23,7 @@ import jax
 import numpy as np
 
 import envs
-from cfjax import provenance
-
-
-def parse_overrides(items) -> dict:
-  out = {}
-  for item in items:
-    if "=" not in item:
-      raise ValueError(f"--override must look like name=value, got {item!r}")
-    name, value = item.split("=", 1)
-    out[name] = ast.literal_eval(value)
-  return out
+from experiments import common
 
 
 def measure(env, num_envs: int, steps: int, seed: int) -> dict:
@@ -57,44 +46,63 @@ def measure(env, num_envs: int, steps: int, seed: int) -> dict:
     qvel = np.nan_to_num(np.asarray(state.pipeline_state.qvel), nan=np.inf)
     link = np.maximum(link, np.abs(qvel[:, arm_dof]).max(1))
     if block_dof is not None:
-      speed = np.maximum(speed, np.linalg.norm(qvel[:, block_dof:block_dof + 3], axis=1))
-      spin = np.maximum(spin, np.linalg.norm(qvel[:, block_dof + 3:block_dof + 6], axis=1))
+      speed = np.maximum(speed, np.linalg.norm(qvel[:, block_dof : block_dof + 3], axis=1))
+      spin = np.maximum(spin, np.linalg.norm(qvel[:, block_dof + 3 : block_dof + 6], axis=1))
     failed = np.asarray(state.info["failed"]) > 0
     first_failure[(first_failure < 0) & failed] = t
-  out = {"episodes": num_envs, "steps": steps, "seed": seed,
-         "diverged": int((first_failure >= 0).sum()),
-         "diverged_at_step": sorted(int(t) for t in first_failure if t >= 0),
-         "max_joint_speed_limit": float(env.max_joint_speed),
-         "max_link_speed": float(link.max()), "seconds": time.time() - start}
+  out = {
+    "episodes": num_envs,
+    "steps": steps,
+    "seed": seed,
+    "diverged": int((first_failure >= 0).sum()),
+    "diverged_at_step": sorted(int(t) for t in first_failure if t >= 0),
+    "max_joint_speed_limit": float(env.max_joint_speed),
+    "max_link_speed": float(link.max()),
+    "seconds": time.time() - start,
+  }
   if block_dof is not None:
-    out.update(max_block_speed=float(speed.max()), max_block_spin=float(spin.max()),
-               episodes_block_spin_over_50=int((spin > 50).sum()),
-               episodes_block_spin_over_100=int((spin > 100).sum()))
+    out.update(
+      max_block_speed=float(speed.max()),
+      max_block_spin=float(spin.max()),
+      episodes_block_spin_over_50=int((spin > 50).sum()),
+      episodes_block_spin_over_100=int((spin > 100).sum()),
+    )
   return out
 
 
 def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(prog="python -m experiments.env_stability",
-                                   description=__doc__.split("\n")[0])
+  parser = argparse.ArgumentParser(
+    prog="python -m experiments.env_stability", description=__doc__.split("\n")[0]
+  )
   parser.add_argument("--env", default="arm_insert", choices=envs.registered())
   parser.add_argument("--envs", type=int, default=64)
   parser.add_argument("--steps", type=int, default=1000)
   parser.add_argument("--seed", type=int, default=7)
-  parser.add_argument("--override", nargs="*", default=[])
-  parser.add_argument("--out", default="")
+  parser.add_argument(
+    "--override", nargs="*", default=[], help="env config overrides NAME=VALUE (envs.parse_options)"
+  )
+  parser.add_argument("--out", default="", help="writes OUT.md and OUT.json")
   args = parser.parse_args(argv)
   try:
-    overrides = parse_overrides(args.override)
+    overrides = envs.parse_options(args.override)
     env = envs.make(args.env, **overrides)
   except (ValueError, SyntaxError) as e:
     parser.error(str(e))
-  result = {"env": args.env, "overrides": overrides, **measure(env, args.envs, args.steps,
-                                                              args.seed),
-            "machine": provenance.device_description()}
-  print(json.dumps(result, indent=2))
+  result = {
+    "env": args.env,
+    "overrides": overrides,
+    **measure(env, args.envs, args.steps, args.seed),
+    "machine": common.machine_line(),
+  }
+  text = json.dumps(result, indent=2)
+  print(text)
   if args.out:
-    with open(args.out, "w", encoding="utf-8") as f:
-      json.dump(result, f, indent=2)
+    command = common.command_line("experiments.env_stability", argv)
+    common.write_outputs(
+      args.out,
+      {**result, "command": command},
+      f"# Stability of {args.env}\n\n```json\n{text}\n```\n\nCommand: `{command}`\n",
+    )
   return 0
 
 

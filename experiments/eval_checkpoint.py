@@ -10,20 +10,19 @@ named executors on the run's held-out resets, side by side:
 
 Executor syntax: ``name:kind key=value ...`` with ``kind`` a ``cfjax.chunking`` executor and
 optional ``O=``, ``L=``, ``d=`` (chunk geometry; default the run's), ``against=`` (blend
-source), ``alpha=``, ``m=``. Prints a Markdown table and writes JSON (``--out``).
+source), ``alpha=``, ``m=``. Prints a Markdown table and writes ``OUT.md`` and ``OUT.json``
+(``--out``).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
+import cfjax  # noqa: F401  (XLA flags before jax)
 
-import cfjax  # noqa: E402,F401  (XLA flags before jax)
-import jax  # noqa: E402
-
-from cfjax import chunking, evaluation, pipeline, train  # noqa: E402
+from cfjax import chunking, pipeline
+from experiments import common
 
 
 def parse_executor(text: str, base: chunking.ChunkSpec) -> tuple[str, chunking.Executor]:
@@ -48,25 +47,40 @@ def parse_executor(text: str, base: chunking.ChunkSpec) -> tuple[str, chunking.E
 
 
 def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  parser = argparse.ArgumentParser(
+    prog="python -m experiments.eval_checkpoint", description=__doc__.split("\n")[0]
+  )
   parser.add_argument("--run", required=True, help="run folder of python -m cfjax.train")
   parser.add_argument("--stage", default="bc_final", choices=("bc_final", "awac_final"))
   parser.add_argument("--executors", nargs="+", required=True)
   parser.add_argument("--eval-envs", type=int, default=0, help="default: the run's")
-  parser.add_argument("--out", default="eval_checkpoint.json")
+  parser.add_argument("--out", default="eval_checkpoint", help="writes OUT.md and OUT.json")
   args = parser.parse_args(argv)
 
   config, env, _, policy, _, params = pipeline.restore_finished(args.run, args.stage)
-  executors = dict(parse_executor(text, config.spec) for text in args.executors)
-  result = evaluation.evaluate(env, policy, params, executors=executors,
-                               num_envs=args.eval_envs or config.eval_envs,
-                               seed=config.seed + train.EVAL_SEED_OFFSET,
-                               loop=train.rollout_loop(config))
-  print(result.markdown)
-  with open(args.out, "w") as f:
-    json.dump({"run": args.run, "stage": args.stage, "table": result.table,
-               "config": result.config, "machine": jax.default_backend()}, f, indent=2,
-              default=str)
+  try:
+    executors = dict(parse_executor(text, config.spec) for text in args.executors)
+  except ValueError as e:
+    parser.error(str(e))
+  result = pipeline.evaluate_run(
+    config, env, policy, params, executors=executors, num_envs=args.eval_envs or config.eval_envs
+  )
+  command = common.command_line("experiments.eval_checkpoint", argv)
+  text = "\n".join(
+    [result.markdown, "", f"Command: `{command}`", "", f"Machine: {common.machine_line()}", ""]
+  )
+  print(text)
+  common.write_outputs(
+    args.out,
+    {
+      "run": args.run,
+      "stage": args.stage,
+      "table": result.table,
+      "config": result.config,
+      "command": command,
+    },
+    text,
+  )
   return 0
 
 

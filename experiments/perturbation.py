@@ -25,9 +25,9 @@ import sys
 import cfjax  # noqa: F401  (XLA flags before jax)
 import numpy as np
 
-import envs
-from cfjax import evaluation, pipeline, provenance, train
-from cfjax import metrics as metrics_lib
+from cfjax import config as config_lib
+from cfjax import evaluation, fileio, pipeline
+from experiments import common
 
 TCP_TO_BLOCK = slice(31, 34)  # arm_insert observation: block - tcp (docs/envs.md)
 REACQUIRED_M = 0.01
@@ -46,15 +46,14 @@ def reaim_steps(traj, push_step: int) -> np.ndarray:
   return (first - push_step).astype(np.float64)
 
 
-def evaluate_run(run_dir: str, stage: str, push_step: int, push_distance: float,
-                 names: list[str] | None) -> dict:
+def evaluate_run(
+  run_dir: str, stage: str, push_step: int, push_distance: float, names: list[str] | None
+) -> dict:
   """``{executor: {"success", "success_pushed", "reaim_steps", ...}}`` of one run."""
   config, env, _, policy, _, params = pipeline.restore_finished(run_dir, stage)
   if config.env != "arm_insert":
     raise ValueError(f"the push exists on arm_insert only; {run_dir} trained {config.env!r}")
-  executors = train.executors(config, names)
-  kw = dict(num_envs=config.eval_envs, horizon=env.horizon,
-            seed=config.seed + train.EVAL_SEED_OFFSET, loop=train.rollout_loop(config))
+  executors = config_lib.executors(config, names)
   # The run's own evaluation (same checkpoint, resets and code path) gives the unpushed
   # success when it is there; only the executors it lacks are evaluated again.
   stored = {}
@@ -63,18 +62,27 @@ def evaluate_run(run_dir: str, stage: str, push_step: int, push_distance: float,
     stored = json.loads(results.read_text(encoding="utf-8"))["final"]
   missing = {n: ex for n, ex in executors.items() if n not in stored}
   if missing:
-    plain = evaluation.evaluate(env, policy, params, executors=missing, **kw)
+    plain = pipeline.evaluate_run(config, env, policy, params, executors=missing)
     stored = {**stored, **plain.table}
-  pushed_env = envs.make(config.env, push_step=push_step, push_distance=push_distance)
-  pushed = evaluation.evaluate(pushed_env, policy, params, executors=executors,
-                               return_trajectories=True, record_obs=True, **kw)
+  pushed_env = config_lib.make_env(config, push_step=push_step, push_distance=push_distance)
+  pushed = pipeline.evaluate_run(
+    config,
+    pushed_env,
+    policy,
+    params,
+    executors=executors,
+    return_trajectories=True,
+    record_obs=True,
+  )
   out = {}
   for name, ex in executors.items():
     reaim = reaim_steps(pushed.trajectories[name], push_step)
-    out[name] = {"success": stored[name]["success"],
-                 "success_pushed": pushed.table[name]["success"],
-                 "reaim_steps": float(reaim.mean()),
-                 "prediction_age": evaluation.mean_prediction_age(ex, env.horizon)}
+    out[name] = {
+      "success": stored[name]["success"],
+      "success_pushed": pushed.table[name]["success"],
+      "reaim_steps": float(reaim.mean()),
+      "prediction_age": evaluation.mean_prediction_age(ex, env.horizon),
+    }
   return out
 
 
@@ -82,41 +90,69 @@ def aggregate(per_run: dict[str, dict]) -> dict:
   """Mean ± 95% CI across runs per executor and key, and the paired difference to chunkflow."""
   names = next(iter(per_run.values())).keys()
   keys = ("success", "success_pushed", "reaim_steps", "prediction_age")
+  senses = {"success": +1, "success_pushed": +1, "reaim_steps": -1, "prediction_age": -1}
   table, paired = {}, {}
   for name in names:
-    values = {k: [r[name][k] for r in per_run.values()] for k in keys}
-    table[name] = metrics_lib.summarize(values)
+    table[name] = {k: common.summary([r[name][k] for r in per_run.values()]) for k in keys}
     if name != "chunkflow" and "chunkflow" in names:
-      diffs = {k: [r["chunkflow"][k] - r[name][k] for r in per_run.values()] for k in keys}
-      paired[name] = metrics_lib.summarize(diffs)
+      paired[name] = {
+        k: common.paired_difference(
+          {run: r["chunkflow"][k] for run, r in per_run.items()},
+          {run: r[name][k] for run, r in per_run.items()},
+          senses[k],
+        )
+        for k in keys
+      }
   return {"table": table, "chunkflow_minus": paired}
 
 
 def markdown(agg: dict, runs: list[str], args) -> str:
   def cell(s):
-    return f"{s['mean']:.3f} ± {s['ci95']:.3f}" if s["n"] >= 2 else f"{s['mean']:.3f}"
-  lines = [f"# Push test: block moved {args.push_distance * 100:.1f} cm at step {args.push_step}",
-           "", f"{len(runs)} runs ({args.stage}); mean ± 95% CI across runs (Student t).", "",
-           "| executor | success | success, pushed | re-aim steps after the push | "
-           "prediction age (steps) |", "|---|---:|---:|---:|---:|"]
+    if "diff_mean" in s:
+      s = {"mean": s["diff_mean"], "ci95": s["diff_ci95"]}
+    return common.format_ci(s)
+
+  lines = [
+    f"# Push test: block moved {args.push_distance * 100:.1f} cm at step {args.push_step}",
+    "",
+    f"{len(runs)} runs ({args.stage}); mean ± 95% CI across runs (Student t).",
+    "",
+    "| executor | success | success, pushed | re-aim steps after the push | "
+    "prediction age (steps) |",
+    "|---|---:|---:|---:|---:|",
+  ]
   for name, row in agg["table"].items():
-    lines.append(f"| {name} | {cell(row['success'])} | {cell(row['success_pushed'])} | "
-                 f"{cell(row['reaim_steps'])} | {cell(row['prediction_age'])} |")
+    lines.append(
+      f"| {name} | {cell(row['success'])} | {cell(row['success_pushed'])} | "
+      f"{cell(row['reaim_steps'])} | {cell(row['prediction_age'])} |"
+    )
   if agg["chunkflow_minus"]:
-    lines += ["", "Paired over runs, chunkflow minus the executor (95% CI):", "",
-              "| executor | Δ success | Δ success, pushed | Δ re-aim steps |",
-              "|---|---:|---:|---:|"]
+    lines += [
+      "",
+      "Paired over runs, chunkflow minus the executor (95% CI):",
+      "",
+      "| executor | Δ success | Δ success, pushed | Δ re-aim steps |",
+      "|---|---:|---:|---:|",
+    ]
     for name, row in agg["chunkflow_minus"].items():
-      lines.append(f"| {name} | {cell(row['success'])} | {cell(row['success_pushed'])} | "
-                   f"{cell(row['reaim_steps'])} |")
-  lines += ["", "Command: `python -m experiments.perturbation " + " ".join(sys.argv[1:]) + "`",
-            "", f"Machine: {provenance.device_description()}", ""]
+      lines.append(
+        f"| {name} | {cell(row['success'])} | {cell(row['success_pushed'])} | "
+        f"{cell(row['reaim_steps'])} |"
+      )
+  lines += [
+    "",
+    f"Command: `{common.command_line('experiments.perturbation')}`",
+    "",
+    f"Machine: {common.machine_line()}",
+    "",
+  ]
   return "\n".join(lines)
 
 
 def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(prog="python -m experiments.perturbation",
-                                   description=__doc__.split("\n")[0])
+  parser = argparse.ArgumentParser(
+    prog="python -m experiments.perturbation", description=__doc__.split("\n")[0]
+  )
   parser.add_argument("--runs", nargs="+", required=True)
   parser.add_argument("--stage", default="awac_final", choices=("bc_final", "awac_final"))
   parser.add_argument("--push-step", type=int, default=8)
@@ -129,21 +165,20 @@ def main(argv=None) -> int:
   for run in args.runs:
     # Each run's result is kept in its folder, so that a table over more runs (or a killed
     # sweep) reuses the evaluations already made.
-    cache = (pathlib.Path(run) / f"perturbation-{args.stage}-step{args.push_step}-"
-             f"{args.push_distance:g}m.json")
+    cache = (
+      pathlib.Path(run) / f"perturbation-{args.stage}-step{args.push_step}-"
+      f"{args.push_distance:g}m.json"
+    )
     cached = json.loads(cache.read_text()) if cache.is_file() else None
     if cached is not None and (names is None or set(names) <= set(cached)):
       per_run[run] = {n: cached[n] for n in (names or cached)}
     else:
       per_run[run] = evaluate_run(run, args.stage, args.push_step, args.push_distance, names)
-      cache.write_text(json.dumps(per_run[run], indent=2))
+      fileio.write_json_atomic(cache, per_run[run])
     print(f"{run}: {json.dumps(per_run[run])}", flush=True)
   agg = aggregate(per_run)
   text = markdown(agg, args.runs, args)
-  out = pathlib.Path(args.out)
-  out.with_suffix(".md").write_text(text, encoding="utf-8")
-  out.with_suffix(".json").write_text(json.dumps({"per_run": per_run, **agg,
-                                                  "args": vars(args)}, indent=2))
+  common.write_outputs(args.out, {"per_run": per_run, **agg, "args": vars(args)}, text)
   print(text)
   return 0
 

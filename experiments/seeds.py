@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import pathlib
 import shlex
 import shutil
@@ -29,35 +28,28 @@ import sys
 import time
 
 
-from cfjax import metrics as metrics_lib
+from cfjax import tables
+from experiments import common
 
 # (metric key, +1 higher is better / -1 lower is better) shown in the tables.
-METRICS = (("success", +1), ("msd1", -1), ("msd2", -1), ("msd3", -1), ("bjump", -1),
-           ("hf_ratio", -1), ("hf_ratio_delta", -1), ("tv_l1", -1), ("seam_step_ratio", -1))
+METRICS = (
+  ("success", +1),
+  ("msd1", -1),
+  ("msd2", -1),
+  ("msd3", -1),
+  ("bjump", -1),
+  ("hf_ratio", -1),
+  ("hf_ratio_delta", -1),
+  ("tv_l1", -1),
+  ("seam_step_ratio", -1),
+)
 # Executor pairs compared within a configuration (paired over seeds).
-WITHIN = (("chunkflow", "temporal_ensemble"), ("chunkflow", "temporal_ensemble_stride"),
-          ("chunkflow", "none"), ("chunkflow", "latest"))
-
-
-def parse_config(text: str) -> tuple[str, list[str]]:
-  """``"name:flag=v flag2=w"`` -> ``("name", ["--flag=v", "--flag2=w"])``."""
-  if ":" not in text:
-    raise ValueError(f"--config must look like 'name:flag=value ...', got {text!r}")
-  name, flags = text.split(":", 1)
-  if not name or not name.replace("_", "").replace("-", "").isalnum():
-    raise ValueError(f"--config needs a name of letters, digits, '-' and '_' before ':', got "
-                     f"{text!r}")
-  return name, ["--" + f.lstrip("-") for f in shlex.split(flags)]
-
-
-def parse_seeds(text: str) -> list[int]:
-  try:
-    seeds = [int(s) for s in text.split(",") if s.strip()]
-  except ValueError:
-    raise ValueError(f"--seeds must be comma-separated ints, got {text!r}") from None
-  if not seeds or len(set(seeds)) != len(seeds):
-    raise ValueError(f"--seeds must name distinct seeds, got {text!r}")
-  return seeds
+WITHIN = (
+  ("chunkflow", "temporal_ensemble"),
+  ("chunkflow", "temporal_ensemble_stride"),
+  ("chunkflow", "none"),
+  ("chunkflow", "latest"),
+)
 
 
 def run_command(folder: pathlib.Path, seed: int, flags: list[str]) -> list[str]:
@@ -68,12 +60,22 @@ def run_command(folder: pathlib.Path, seed: int, flags: list[str]) -> list[str]:
   return cmd
 
 
-def run_all(out: pathlib.Path, configs: dict[str, list[str]], seeds: list[int],
-            base: list[str], jobs: int, cores_per_job: int) -> dict[tuple[str, int], int]:
+def run_all(
+  out: pathlib.Path,
+  configs: dict[str, list[str]],
+  seeds: list[int],
+  base: list[str],
+  jobs: int,
+  cores_per_job: int,
+) -> dict[tuple[str, int], int]:
   """Runs every unfinished (config, seed); returns ``{(config, seed): exit code}``."""
   # Seed-major order: a sweep cut short still has every configuration on its first seeds.
-  todo = [(name, seed) for seed in seeds for name in configs
-          if not (out / name / f"s{seed}" / "results.json").is_file()]
+  todo = [
+    (name, seed)
+    for seed in seeds
+    for name in configs
+    if not (out / name / f"s{seed}" / "results.json").is_file()
+  ]
   codes: dict[tuple[str, int], int] = {}
   running: list[tuple[tuple[str, int], subprocess.Popen, object, int]] = []
   free_slots = list(range(jobs))
@@ -107,10 +109,6 @@ def run_all(out: pathlib.Path, configs: dict[str, list[str]], seeds: list[int],
   return codes
 
 
-def _stats(values: list[float]) -> dict[str, float]:
-  return metrics_lib.summarize({"x": values})["x"]
-
-
 def load_results(out: pathlib.Path, configs, seeds) -> dict:
   """``{config: {seed: results.json}}`` of the finished runs."""
   found = {}
@@ -139,35 +137,22 @@ def aggregate(results: dict) -> dict:
         for key, _ in METRICS:
           if key in metrics:
             per_row.setdefault(row, {}).setdefault(key, {})[seed] = float(metrics[key])
-    table[name] = {row: {key: {"per_seed": vals, **_stats(list(vals.values()))}
-                         for key, vals in metrics.items()}
-                   for row, metrics in per_row.items()}
+    table[name] = {
+      row: {
+        key: {"per_seed": vals, **common.summary(list(vals.values()))}
+        for key, vals in metrics.items()
+      }
+      for row, metrics in per_row.items()
+    }
     table[name]["_elapsed_s"] = {s: r.get("elapsed_s") for s, r in sorted(by_seed.items())}
   return table
-
-
-def paired(a: dict[int, float], b: dict[int, float], sense: int) -> dict:
-  """Paired difference ``a - b`` over the seeds both have, its 95% CI and a verdict."""
-  seeds = sorted(set(a) & set(b))
-  diffs = [a[s] - b[s] for s in seeds if not (math.isnan(a[s]) or math.isnan(b[s]))]
-  stats = _stats(diffs)
-  mean, half = stats["mean"], stats["ci95"]
-  if not diffs or math.isnan(half):
-    verdict = "undetermined"
-  elif mean - half > 0:
-    verdict = "first" if sense > 0 else "second"
-  elif mean + half < 0:
-    verdict = "second" if sense > 0 else "first"
-  else:
-    verdict = "no clear difference"
-  return {"diff_mean": mean, "diff_ci95": half, "n": stats["n"], "better": verdict}
 
 
 def comparisons(table: dict, configs: list[str]) -> dict:
   """Configuration pairs per row, and executor pairs (:data:`WITHIN`) per configuration."""
   out: dict = {"configs": {}, "executors": {}}
   for i, first in enumerate(configs):
-    for second in configs[i + 1:]:
+    for second in configs[i + 1 :]:
       if first not in table or second not in table:
         continue
       for row in table[first]:
@@ -175,91 +160,116 @@ def comparisons(table: dict, configs: list[str]) -> dict:
           continue
         for key, sense in METRICS:
           if key in table[first][row] and key in table[second][row]:
-            out["configs"].setdefault(f"{first} vs {second}", {}).setdefault(row, {})[key] = \
-                paired(table[first][row][key]["per_seed"], table[second][row][key]["per_seed"],
-                       sense)
+            out["configs"].setdefault(f"{first} vs {second}", {}).setdefault(row, {})[key] = (
+              common.paired_difference(
+                table[first][row][key]["per_seed"], table[second][row][key]["per_seed"], sense
+              )
+            )
   for name, rows in table.items():
     for left, right in WITHIN:
       a, b = rows.get(f"AWAC, {left}"), rows.get(f"AWAC, {right}")
       if a is None or b is None:
         continue
       out["executors"].setdefault(name, {})[f"{left} vs {right}"] = {
-          key: paired(a[key]["per_seed"], b[key]["per_seed"], sense)
-          for key, sense in METRICS if key in a and key in b}
+        key: common.paired_difference(a[key]["per_seed"], b[key]["per_seed"], sense)
+        for key, sense in METRICS
+        if key in a and key in b
+      }
   return out
-
-
-def _fmt(stats: dict, precision: int = 3) -> str:
-  mean, half = stats.get("mean", float("nan")), stats.get("ci95", float("nan"))
-  if math.isnan(mean):
-    return "n/a"
-  return f"{mean:.{precision}f}" + ("" if math.isnan(half) else f" ± {half:.{precision}f}")
 
 
 def markdown(table: dict, comp: dict, seeds: list[int], command: str, machines: set) -> str:
   """The seeds table: per configuration mean ± 95% CI, each seed's success, comparisons."""
-  lines = [f"# Seeds: {', '.join(map(str, seeds))}", "",
-           "Each cell: mean ± half-width of the 95% confidence interval across seeds "
-           "(Student t, n - 1 degrees of freedom); each seed's own number is the mean over "
-           "its held-out episodes (report.md of its run folder gives those CIs).", ""]
+  lines = [
+    f"# Seeds: {', '.join(map(str, seeds))}",
+    "",
+    "Each cell: mean ± half-width of the 95% confidence interval across seeds "
+    "(Student t, n - 1 degrees of freedom); each seed's own number is the mean over "
+    "its held-out episodes (report.md of its run folder gives those CIs).",
+    "",
+  ]
   for name, rows in table.items():
     lines += [f"## {name}", ""]
-    means = {row: {k: v["mean"] for k, v in metrics.items()}
-             for row, metrics in rows.items() if not row.startswith("_")}
-    spread = {row: {k: v["ci95"] for k, v in metrics.items()}
-              for row, metrics in rows.items() if not row.startswith("_")}
-    lines += [metrics_lib.to_markdown(means, spread=spread), ""]
-    lines += ["Success per seed: " + "; ".join(
+    means = {
+      row: {k: v["mean"] for k, v in metrics.items()}
+      for row, metrics in rows.items()
+      if not row.startswith("_")
+    }
+    spread = {
+      row: {k: v["ci95"] for k, v in metrics.items()}
+      for row, metrics in rows.items()
+      if not row.startswith("_")
+    }
+    lines += [tables.to_markdown(means, spread=spread), ""]
+    lines += [
+      "Success per seed: "
+      + "; ".join(
         f"{row} " + ", ".join(f"s{s} {v:.0%}" for s, v in metrics["success"]["per_seed"].items())
-        for row, metrics in rows.items() if not row.startswith("_") and "success" in metrics),
-        ""]
+        for row, metrics in rows.items()
+        if not row.startswith("_") and "success" in metrics
+      ),
+      "",
+    ]
     elapsed = rows.get("_elapsed_s", {})
     if elapsed:
-      lines += ["Wall time per seed: " + ", ".join(
-          f"s{s} {v / 60:.1f} min" for s, v in elapsed.items() if v is not None), ""]
-  for title, section in (("Configurations compared (paired over seeds: first - second)",
-                          comp["configs"]),
-                         ("Executors compared within a configuration (paired over seeds)",
-                          comp["executors"])):
+      lines += [
+        "Wall time per seed: "
+        + ", ".join(f"s{s} {v / 60:.1f} min" for s, v in elapsed.items() if v is not None),
+        "",
+      ]
+  for title, section in (
+    ("Configurations compared (paired over seeds: first - second)", comp["configs"]),
+    ("Executors compared within a configuration (paired over seeds)", comp["executors"]),
+  ):
     if not section:
       continue
-    lines += [f"## {title}", "", "| pair | row | metric | difference (95% CI) | better |",
-              "|---|---|---|---:|---|"]
+    lines += [
+      f"## {title}",
+      "",
+      "| pair | row | metric | difference (95% CI) | better |",
+      "|---|---|---|---:|---|",
+    ]
     for pair, rows in section.items():
       for row, metrics in rows.items():
         for key, res in metrics.items():
           names = pair.split(" vs ")
           better = {"first": names[0], "second": names[-1]}.get(res["better"], res["better"])
-          lines.append(f"| {pair} | {row} | {key} | "
-                       f"{_fmt({'mean': res['diff_mean'], 'ci95': res['diff_ci95']})} | "
-                       f"{better} |")
+          diff = common.format_ci({"mean": res["diff_mean"], "ci95": res["diff_ci95"]})
+          lines.append(f"| {pair} | {row} | {key} | {diff} | {better} |")
     lines.append("")
   lines += [f"Command: `{command}`", "", "Machines: " + "; ".join(sorted(machines)), ""]
   return "\n".join(lines)
 
 
 def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(prog="python -m experiments.seeds",
-                                   description=__doc__.split("\n")[0])
+  parser = argparse.ArgumentParser(
+    prog="python -m experiments.seeds", description=__doc__.split("\n")[0]
+  )
   parser.add_argument("--seeds", default="0,1,2")
-  parser.add_argument("--config", action="append", default=[],
-                      help="name:flag=value ... (repeat; default one 'default:' config)")
+  parser.add_argument(
+    "--config",
+    action="append",
+    default=[],
+    help="name:flag=value ... (repeat; default one 'default:' config)",
+  )
   parser.add_argument("--flags", default="", help="cfjax.train flags for every configuration")
   parser.add_argument("--out", default="runs/seeds")
   parser.add_argument("--jobs", type=int, default=1)
   parser.add_argument("--cores-per-job", type=int, default=0)
-  parser.add_argument("--aggregate-only", action="store_true",
-                      help="only write the table from the finished runs")
+  parser.add_argument(
+    "--aggregate-only", action="store_true", help="only write the table from the finished runs"
+  )
   args = parser.parse_args(argv)
   try:
-    seeds = parse_seeds(args.seeds)
-    configs = dict(parse_config(c) for c in (args.config or ["default:"]))
+    seeds = common.parse_seeds(args.seeds)
+    configs = dict(common.parse_variant(c, "--config") for c in (args.config or ["default:"]))
   except ValueError as e:
     parser.error(str(e))
   if args.jobs < 1 or args.cores_per_job < 0:
-    parser.error(f"--jobs must be >= 1 and --cores-per-job >= 0, got {args.jobs}, "
-                 f"{args.cores_per_job}")
-  base = ["--" + f.lstrip("-") for f in shlex.split(args.flags)]
+    parser.error(
+      f"--jobs must be >= 1 and --cores-per-job >= 0, got {args.jobs}, {args.cores_per_job}"
+    )
+  base = common.as_flags(args.flags)
   out = pathlib.Path(args.out).absolute()
   out.mkdir(parents=True, exist_ok=True)
   failed = {}
@@ -272,18 +282,30 @@ def main(argv=None) -> int:
     return 1
   table = aggregate(results)
   comp = comparisons(table, list(configs))
-  machines = {r.get("machine") or "unknown" for by_seed in results.values()
-              for r in by_seed.values()}
-  command = "python -m experiments.seeds " + shlex.join(argv if argv is not None
-                                                        else sys.argv[1:])
+  machines = {
+    r.get("machine") or "unknown" for by_seed in results.values() for r in by_seed.values()
+  }
+  command = common.command_line("experiments.seeds", argv)
   text = markdown(table, comp, seeds, command, machines)
-  (out / "seeds.md").write_text(text, encoding="utf-8")
-  provenance = {f"{name}/s{seed}": r.get("provenance") for name, by_seed in results.items()
-                for seed, r in by_seed.items()}
-  (out / "seeds.json").write_text(json.dumps(
-      {"seeds": seeds, "configs": configs, "flags": base, "table": table, "comparisons": comp,
-       "command": command, "machines": sorted(machines), "provenance": provenance},
-      indent=2, default=str), encoding="utf-8")
+  provenance = {
+    f"{name}/s{seed}": r.get("provenance")
+    for name, by_seed in results.items()
+    for seed, r in by_seed.items()
+  }
+  common.write_outputs(
+    out / "seeds",
+    {
+      "seeds": seeds,
+      "configs": configs,
+      "flags": base,
+      "table": table,
+      "comparisons": comp,
+      "command": command,
+      "machines": sorted(machines),
+      "provenance": provenance,
+    },
+    text,
+  )
   print(text)
   if failed:
     print(f"[seeds] failed runs: {failed} (their logs are in {out})", file=sys.stderr)

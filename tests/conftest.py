@@ -7,13 +7,15 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # Four host devices let the sharding tests run on CPU; everything else uses device 0.
 if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = (
-      os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
+    os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+  ).strip()
 
 import cfjax  # noqa: E402,F401  (appends the CPU fusion-emitter flag)
 import jax  # noqa: E402
 
-_CACHE = os.environ.get("CFJAX_TEST_JAX_CACHE",
-                        os.path.join(tempfile.gettempdir(), "cfjax-test-jax-cache"))
+_CACHE = os.environ.get(
+  "CFJAX_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "cfjax-test-jax-cache")
+)
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

@@ -6,8 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cfjax import awac, data, losses, networks
+from cfjax import awac, data, networks, rl_losses
 from cfjax.chunking import ChunkSpec
+from cfjax.data import replay as replay_lib
 
 SPEC = ChunkSpec(4, 2)  # S = 2
 T, OBS, A = 8, 3, 2
@@ -22,10 +23,16 @@ def _episodes(num=3, lengths=(8, 5, 3), success=(True, False, True)):
   length = np.asarray(lengths, np.int32)
   valid = (np.arange(T)[None] < length[:, None])[..., None]
   final = np.stack([length.astype(np.float32), n, 0 * n], -1)
-  demos = data.make_demo_set((obs * valid).astype(np.float32), (actions * valid).astype(np.float32),
-                             np.ones((num, 1), np.int32), length, np.asarray(success),
-                             final_obs=final.astype(np.float32), env_name="toy")
-  return awac.episodes_from_demos(demos)
+  demos = data.make_demo_set(
+    (obs * valid).astype(np.float32),
+    (actions * valid).astype(np.float32),
+    np.ones((num, 1), np.int32),
+    length,
+    np.asarray(success),
+    final_obs=final.astype(np.float32),
+    env_name="toy",
+  )
+  return replay_lib.episodes_from_demos(demos)
 
 
 def test_episodes_from_demos_rewards_and_final_obs():
@@ -42,7 +49,7 @@ def test_episodes_from_demos_rewards_and_final_obs():
 
 def test_chunk_history_by_hand():
   actions = jnp.arange(1.0, 9.0)[:, None]  # a_t = t + 1
-  hist, mask = awac.chunk_history(actions, jnp.asarray(2), 4)
+  hist, mask = replay_lib.chunk_history(actions, jnp.asarray(2), 4)
   # times -2, -1 (padding), 0, 1 -> values 0, 0, 1, 2
   np.testing.assert_array_equal(hist[:, 0], [0, 0, 1, 2])
   np.testing.assert_array_equal(mask, [0, 0, 1, 1])
@@ -50,7 +57,7 @@ def test_chunk_history_by_hand():
 
 def test_transition_decision_states():
   ep = _episodes()
-  tr = jax.jit(awac._transition, static_argnums=(3, 4))(ep, 0, 5, SPEC, 3)  # pylint: disable=protected-access
+  tr = jax.jit(replay_lib._transition, static_argnums=(3, 4))(ep, 0, 5, SPEC, 3)  # pylint: disable=protected-access
   # t = 5 belongs to chunk t_k = 4 (position 1); its history is a_1..a_3.
   assert int(tr.position) == 1
   np.testing.assert_array_equal(tr.history[:, 0], [1, 2, 3])
@@ -63,17 +70,19 @@ def test_transition_decision_states():
 
 def test_samplers_stay_inside_valid_steps():
   ep = _episodes()
-  tr = jax.jit(awac.sample_transitions, static_argnums=(3, 4, 5))(
-      jax.random.PRNGKey(0), ep, 3, 256, SPEC, 2)
+  tr = jax.jit(replay_lib.sample_transitions, static_argnums=(3, 4, 5))(
+    jax.random.PRNGKey(0), ep, 3, 256, SPEC, 2
+  )
   n = np.asarray(tr.obs[:, 1]).astype(int)
   t = np.asarray(tr.obs[:, 0]).astype(int)
   assert np.all(t < np.asarray(ep.length)[n])
   assert np.all(np.asarray(tr.mask) == 1)
   # Only the first `count` episodes are drawn.
-  tr2 = awac.sample_transitions(jax.random.PRNGKey(1), ep, 1, 64, SPEC, 2)
+  tr2 = replay_lib.sample_transitions(jax.random.PRNGKey(1), ep, 1, 64, SPEC, 2)
   assert np.all(np.asarray(tr2.obs[:, 1]) == 0)
-  batch, steps = jax.jit(awac.sample_chunk_windows, static_argnums=(3, 4, 5))(
-      jax.random.PRNGKey(2), ep, 3, 256, SPEC, 2)
+  batch, steps = jax.jit(replay_lib.sample_chunk_windows, static_argnums=(3, 4, 5))(
+    jax.random.PRNGKey(2), ep, 3, 256, SPEC, 2
+  )
   t_k = np.asarray(batch.obs[:, 1, 0]).astype(int)
   n = np.asarray(batch.obs[:, 1, 1]).astype(int)
   assert np.all(t_k % SPEC.S == 0) and np.all(t_k >= SPEC.S)
@@ -92,9 +101,9 @@ def test_window_transitions_are_the_critics_transitions():
   # Every step of window k is the transition critic_loss trains on: same decision state
   # (o_t, the history of the chunk that committed t, its position there), same action.
   ep = _episodes()
-  steps = awac.window_transitions(ep, 0, 2, SPEC, 3)
+  steps = replay_lib.window_transitions(ep, 0, 2, SPEC, 3)
   for j in range(SPEC.L):
-    one = awac._transition(ep, 0, jnp.asarray(2 + j), SPEC, 3)  # pylint: disable=protected-access
+    one = replay_lib._transition(ep, 0, jnp.asarray(2 + j), SPEC, 3)  # pylint: disable=protected-access
     for name in ("obs", "history", "history_mask", "position", "action", "next_obs", "mask"):
       np.testing.assert_array_equal(getattr(steps, name)[j], getattr(one, name), err_msg=name)
 
@@ -124,7 +133,9 @@ def test_actor_advantages_are_read_at_the_critics_inputs():
   net = networks.NetworkConfig(L=SPEC.L, p=2, hidden_sizes=(16,))
   policy = networks.make_policy(net, OBS, A, 2)
   params = policy.init(jax.random.PRNGKey(0))
-  batch, steps = awac.sample_chunk_windows(jax.random.PRNGKey(3), ep, ep.capacity, 64, SPEC, 2)
+  batch, steps = replay_lib.sample_chunk_windows(
+    jax.random.PRNGKey(3), ep, ep.capacity, 64, SPEC, 2
+  )
   adv = awac.advantages({"v": None}, None, steps, critics=_ProbeCritics)
   t_k = np.asarray(batch.obs[:, 1, 0]).astype(int)
   t = t_k[:, None] + np.arange(SPEC.L)[None]
@@ -134,23 +145,33 @@ def test_actor_advantages_are_read_at_the_critics_inputs():
   np.testing.assert_allclose(np.asarray(adv)[mask], expected[mask])
   # Through the actor loss: its adv_mean is the masked mean of those values.
   config = awac.AWACConfig(lambda_prior=0.0)
-  _, metrics = jax.jit(lambda b, st: awac.actor_loss(
-      params, params, {"v": None}, None, b, st, policy=policy, critics=_ProbeCritics, spec=SPEC,
-      config=config))(batch, steps)
+  _, metrics = jax.jit(
+    lambda b, st: awac.actor_loss(
+      params,
+      params,
+      {"v": None},
+      None,
+      b,
+      st,
+      policy=policy,
+      critics=_ProbeCritics,
+      spec=SPEC,
+      config=config,
+    )
+  )(batch, steps)
   exec_mask = np.asarray(batch.target_mask[:, 1]) > 0
-  np.testing.assert_allclose(float(metrics["awac/adv_mean"]), expected[exec_mask].mean(),
-                             rtol=1e-5)
+  np.testing.assert_allclose(float(metrics["awac/adv_mean"]), expected[exec_mask].mean(), rtol=1e-5)
 
 
 def test_replay_ring_wraps():
   ep = _episodes()
-  replay = awac.init_replay(4, ep)
-  replay = awac.add_episodes(replay, ep)  # slots 0, 1, 2
-  replay = awac.add_episodes(replay, ep)  # slots 3, 0, 1
+  replay = replay_lib.init_replay(4, ep)
+  replay = replay_lib.add_episodes(replay, ep)  # slots 0, 1, 2
+  replay = replay_lib.add_episodes(replay, ep)  # slots 3, 0, 1
   assert int(replay.count) == 4 and int(replay.cursor) == 2
   np.testing.assert_array_equal(replay.episodes.length, [5, 3, 3, 8])
   with pytest.raises(ValueError, match="capacity"):
-    awac.init_replay(0, ep)
+    replay_lib.init_replay(0, ep)
 
 
 def test_awac_update_runs_and_improves_critic():
@@ -159,9 +180,10 @@ def test_awac_update_runs_and_improves_critic():
   policy = networks.make_policy(config_net, OBS, A, 2)
   critics = networks.make_critics(config_net, OBS, A, 2)
   config = awac.AWACConfig(batch_size=32, updates_per_call=30, critic_lr=3e-3)
-  state = awac.init_awac_state(critics, policy.init(jax.random.PRNGKey(0)),
-                               jax.random.PRNGKey(1), config)
-  replay = awac.add_episodes(awac.init_replay(8, ep), ep)
+  state = awac.init_awac_state(
+    critics, policy.init(jax.random.PRNGKey(0)), jax.random.PRNGKey(1), config
+  )
+  replay = replay_lib.add_episodes(replay_lib.init_replay(8, ep), ep)
   update = awac.make_awac_update(policy, critics, SPEC, config)
   q_losses = []
   for i in range(4):
@@ -173,8 +195,9 @@ def test_awac_update_runs_and_improves_critic():
   assert q_losses[-1] < q_losses[0], q_losses
 
 
-@pytest.mark.parametrize("bad", [dict(batch_size=0), dict(polyak=0.0), dict(demo_fraction=1.5),
-                                 dict(actor_lr=-1.0)])
+@pytest.mark.parametrize(
+  "bad", [dict(batch_size=0), dict(polyak=0.0), dict(demo_fraction=1.5), dict(actor_lr=-1.0)]
+)
 def test_awac_config_rejects_bad_values(bad):
   with pytest.raises(ValueError, match=next(iter(bad))):
     awac.AWACConfig(**bad)
@@ -184,13 +207,14 @@ def test_log_std_floor_is_the_clamped_policy():
   # With log_std_floor = f and an action normaliser of scale s, the actor loss equals the
   # plain loss of a policy whose log-std is max(log_std, f + log s) per action dim.
   ep = _episodes()
-  net = networks.NetworkConfig(L=SPEC.L, p=2, hidden_sizes=(16,), action_shift=(0.0, 1.0),
-                               action_scale=(0.5, 2.0))
+  net = networks.NetworkConfig(
+    L=SPEC.L, p=2, hidden_sizes=(16,), action_shift=(0.0, 1.0), action_scale=(0.5, 2.0)
+  )
   policy = networks.make_policy(net, OBS, A, 2)
   critics = networks.make_critics(net, OBS, A, 2)
   params = policy.init(jax.random.PRNGKey(0))
   cparams = critics.init(jax.random.PRNGKey(1))
-  batch, steps = awac.sample_chunk_windows(jax.random.PRNGKey(2), ep, ep.capacity, 8, SPEC, 2)
+  batch, steps = replay_lib.sample_chunk_windows(jax.random.PRNGKey(2), ep, ep.capacity, 8, SPEC, 2)
   floor = -1.0 + np.log(np.array([0.5, 2.0], np.float32))
 
   class Clamped:
@@ -202,15 +226,41 @@ def test_log_std_floor_is_the_clamped_policy():
       return mean, jnp.maximum(log_std, floor)
 
   kw = dict(critics=critics, spec=SPEC)
-  floored, m_floored = awac.actor_loss(params, params, cparams, cparams["q"], batch, steps,
-                                       policy=policy,
-                                       config=awac.AWACConfig(log_std_floor=-1.0), **kw)
-  clamped, _ = awac.actor_loss(params, params, cparams, cparams["q"], batch, steps,
-                               policy=Clamped(), config=awac.AWACConfig(), **kw)
+  floored, m_floored = awac.actor_loss(
+    params,
+    params,
+    cparams,
+    cparams["q"],
+    batch,
+    steps,
+    policy=policy,
+    config=awac.AWACConfig(log_std_floor=-1.0),
+    **kw,
+  )
+  clamped, _ = awac.actor_loss(
+    params,
+    params,
+    cparams,
+    cparams["q"],
+    batch,
+    steps,
+    policy=Clamped(),
+    config=awac.AWACConfig(),
+    **kw,
+  )
   np.testing.assert_allclose(floored, clamped, rtol=1e-5)
   # The raw policy's log-std sits below the floor somewhere, so the floor changes the loss.
-  raw, _ = awac.actor_loss(params, params, cparams, cparams["q"], batch, steps,
-                           policy=policy, config=awac.AWACConfig(), **kw)
+  raw, _ = awac.actor_loss(
+    params,
+    params,
+    cparams,
+    cparams["q"],
+    batch,
+    steps,
+    policy=policy,
+    config=awac.AWACConfig(),
+    **kw,
+  )
   assert np.isfinite(float(m_floored["awac/loss"]))
   assert not np.isclose(float(raw), float(floored))
 
@@ -224,23 +274,38 @@ def test_likelihood_positions_chunk_adds_the_later_positions():
   critics = networks.make_critics(net, OBS, A, 2)
   params = policy.init(jax.random.PRNGKey(0))
   cparams = critics.init(jax.random.PRNGKey(1))
-  batch, steps = awac.sample_chunk_windows(jax.random.PRNGKey(2), ep, ep.capacity, 8, SPEC, 2)
-  loss_cfg = losses.AWACLossConfig(temperature=1e9, lambda_tv=0.0, lambda_d2=0.0,
-                                   lambda_b=0.0, beta_kl=0.0, lambda_h=0.0)
+  batch, steps = replay_lib.sample_chunk_windows(jax.random.PRNGKey(2), ep, ep.capacity, 8, SPEC, 2)
+  loss_cfg = rl_losses.AWACLossConfig(
+    temperature=1e9, lambda_tv=0.0, lambda_d2=0.0, lambda_b=0.0, beta_kl=0.0, lambda_h=0.0
+  )
 
   def loss(positions):
     config = awac.AWACConfig(likelihood_positions=positions, lambda_prior=0.0, loss=loss_cfg)
-    return float(awac.actor_loss(params, params, cparams, cparams["q"], batch, steps,
-                                 policy=policy, critics=critics, spec=SPEC, config=config)[0])
+    return float(
+      awac.actor_loss(
+        params,
+        params,
+        cparams,
+        cparams["q"],
+        batch,
+        steps,
+        policy=policy,
+        critics=critics,
+        spec=SPEC,
+        config=config,
+      )[0]
+    )
 
-  mean, log_std = policy.apply(params, batch.obs[:, 1], batch.history[:, 1],
-                               batch.history_mask[:, 1], batch.instruction)
+  mean, log_std = policy.apply(
+    params, batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1], batch.instruction
+  )
   z = (np.asarray(batch.target[:, 1]) - np.asarray(mean)) / np.exp(np.asarray(log_std))
-  nll = np.sum(0.5 * z ** 2 + np.asarray(log_std) + 0.5 * np.log(2 * np.pi), axis=-1)  # [B, L]
+  nll = np.sum(0.5 * z**2 + np.asarray(log_std) + 0.5 * np.log(2 * np.pi), axis=-1)  # [B, L]
   later = np.asarray(batch.target_mask[:, 1]) * (np.arange(SPEC.L) >= SPEC.S)[None]
   assert later.sum() > 0
-  np.testing.assert_allclose(loss("chunk") - loss("committed"), np.mean(np.sum(nll * later, 1)),
-                             rtol=1e-4)
+  np.testing.assert_allclose(
+    loss("chunk") - loss("committed"), np.mean(np.sum(nll * later, 1)), rtol=1e-4
+  )
   with pytest.raises(ValueError, match="likelihood_positions"):
     awac.AWACConfig(likelihood_positions="first")
 
@@ -250,7 +315,7 @@ def test_advantages_without_history():
   ep = _episodes()
   net = networks.NetworkConfig(L=SPEC.L, p=0, hidden_sizes=(8,))
   critics = networks.make_critics(net, OBS, A, 2)
-  _, steps = awac.sample_chunk_windows(jax.random.PRNGKey(0), ep, ep.capacity, 5, SPEC, 0)
+  _, steps = replay_lib.sample_chunk_windows(jax.random.PRNGKey(0), ep, ep.capacity, 5, SPEC, 0)
   cparams = critics.init(jax.random.PRNGKey(1))
   adv = awac.advantages(cparams, cparams["q"], steps, critics=critics)
   assert adv.shape == (5, SPEC.L) and np.all(np.isfinite(np.asarray(adv)))

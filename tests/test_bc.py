@@ -20,18 +20,24 @@ def _toy_demos():
   rng = np.random.default_rng(0)
   z = rng.normal(size=(N, 1, OBS - 1)).astype(np.float32)
   t = np.arange(T, dtype=np.float32)[None, :, None]
-  obs = np.concatenate([np.broadcast_to(z, (N, T, OBS - 1)), np.broadcast_to(t / T, (N, T, 1))],
-                       -1).astype(np.float32)
+  obs = np.concatenate(
+    [np.broadcast_to(z, (N, T, OBS - 1)), np.broadcast_to(t / T, (N, T, 1))], -1
+  ).astype(np.float32)
   phase = z[..., :A]
   actions = np.sin(phase + 0.3 * t).astype(np.float32)
-  return data.make_demo_set(obs, actions, np.ones((N, W), np.int32), np.full((N,), T, np.int32),
-                            np.ones((N,), bool), env_name="toy")
+  return data.make_demo_set(
+    obs,
+    actions,
+    np.ones((N, W), np.int32),
+    np.full((N,), T, np.int32),
+    np.ones((N,), bool),
+    env_name="toy",
+  )
 
 
 @pytest.fixture(scope="module")
 def policy():
-  return networks.make_policy(networks.NetworkConfig(L=10, p=4, hidden_sizes=(32, 32)), OBS, A,
-                              4)
+  return networks.make_policy(networks.NetworkConfig(L=10, p=4, hidden_sizes=(32, 32)), OBS, A, 4)
 
 
 def test_covering_positions_by_hand():
@@ -53,7 +59,8 @@ def test_corrupted_histories_mix_towards_prev_prediction(alpha):
   prev_pred = jnp.full((5, SPEC.L, A), 7.0)
   clean = history.HistoryConfig(q=0.0, sigma=0.0, alpha_max=1.0, warmup_steps=0, ramp_steps=0)
   out = jax.jit(bc.corrupted_histories, static_argnums=(3, 5))(
-      jax.random.PRNGKey(1), batch, prev_pred, SPEC, alpha, clean)
+    jax.random.PRNGKey(1), batch, prev_pred, SPEC, alpha, clean
+  )
   chex.assert_shape(out, (5, 2, 4, A))
   valid = np.asarray(batch.history_mask)[..., None]
   # Window k-1: never covered, stays the clean (masked) history.
@@ -83,9 +90,17 @@ def test_bc_update_learns_and_compiles_once(policy):
   assert not np.allclose(ema_leaf, leaf)
 
 
-@pytest.mark.parametrize("bad", [dict(batch_size=0), dict(learning_rate=0.0),
-                                 dict(ema_decay=1.0), dict(lambda_prior=-1.0),
-                                 dict(updates_per_call=0), dict(grad_clip=0.0)])
+@pytest.mark.parametrize(
+  "bad",
+  [
+    dict(batch_size=0),
+    dict(learning_rate=0.0),
+    dict(ema_decay=1.0),
+    dict(lambda_prior=-1.0),
+    dict(updates_per_call=0),
+    dict(grad_clip=0.0),
+  ],
+)
 def test_bc_config_rejects_bad_values(bad):
   name = next(iter(bad))
   with pytest.raises(ValueError, match=name):

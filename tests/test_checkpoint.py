@@ -1,8 +1,7 @@
-"""Tests for cfjax.checkpoint: round trips, keep policy, atomicity, refusals, JSON helper."""
+"""Tests for cfjax.checkpoint: round trips, keep policy, atomicity, refusals."""
 
 import functools
 import glob
-import json
 import logging
 import os
 import pathlib
@@ -43,23 +42,28 @@ def _state(action_size=2, seed=0):
   """A tiny train state: flax params, adam state, keys, python and numpy scalars."""
   params, opt_state = _arrays(action_size, jnp.int32(seed))
   return {
-      "params": params,
-      "opt_state": opt_state,
-      "key": jax.random.key(seed + 1),              # typed key
-      "raw_key": jax.random.PRNGKey(seed + 2),      # uint32[2] key data
-      "step": 7,                                    # python int
-      "alpha": 0.25,                                # python float
-      "ema_decay": jnp.float32(0.99),               # 0-d jax array
-      "count": np.int32(3),                         # numpy scalar
+    "params": params,
+    "opt_state": opt_state,
+    "key": jax.random.key(seed + 1),  # typed key
+    "raw_key": jax.random.PRNGKey(seed + 2),  # uint32[2] key data
+    "step": 7,  # python int
+    "alpha": 0.25,  # python float
+    "ema_decay": jnp.float32(0.99),  # 0-d jax array
+    "count": np.int32(3),  # numpy scalar
   }
 
 
 def _meta(env="arm_reach", action_size=2, spec=None, hidden=(8, 8)):
   spec = ChunkSpec(10, 8) if spec is None else spec
   return ck.make_meta(
-      env=env, observation_size=5, action_size=action_size, spec=spec, history_length=4,
-      network={"hidden": hidden, "head": "gaussian"},
-      run_config={"seed": 0, "lr": 1e-3, "stages": ["bc", "awac"]})
+    env=env,
+    observation_size=5,
+    action_size=action_size,
+    spec=spec,
+    history_length=4,
+    network={"hidden": hidden, "head": "gaussian"},
+    run_config={"seed": 0, "lr": 1e-3, "stages": ["bc", "awac"]},
+  )
 
 
 def _assert_trees_equal(a, b):
@@ -97,8 +101,11 @@ def test_round_trip_across_restart(tmp_path, state):
   assert stored == {**meta, "stage": "bc", "step": 100, "cfjax_version": cfjax.__version__}
   # Restore into zeros of the same structure: every value must come from disk.
   zeros = jax.tree.map(
-      lambda x: x if jax.dtypes.issubdtype(getattr(x, "dtype", np.float32),
-                                           jax.dtypes.prng_key) else x * 0, state)
+    lambda x: (
+      x if jax.dtypes.issubdtype(getattr(x, "dtype", np.float32), jax.dtypes.prng_key) else x * 0
+    ),
+    state,
+  )
   zeros["key"] = jax.random.key(123)
   restored, restored_meta = ck.restore(manager, 100, zeros, expect=ck.expect_from(meta))
   assert restored_meta == stored
@@ -114,10 +121,12 @@ def test_round_trip_across_restart(tmp_path, state):
   # An abstract target (jax.eval_shape) works too.
   abstract = jax.eval_shape(lambda: state)
   restored_abs, _ = ck.restore(manager, 100, abstract, stage="bc")
-  np.testing.assert_array_equal(restored_abs["params"]["params"]["kernel"],
-                                state["params"]["params"]["kernel"])
-  np.testing.assert_array_equal(jax.random.key_data(restored_abs["key"]),
-                                jax.random.key_data(state["key"]))
+  np.testing.assert_array_equal(
+    restored_abs["params"]["params"]["kernel"], state["params"]["params"]["kernel"]
+  )
+  np.testing.assert_array_equal(
+    jax.random.key_data(restored_abs["key"]), jax.random.key_data(state["key"])
+  )
   ck.close(manager)
 
 
@@ -129,11 +138,11 @@ def test_max_to_keep_and_final_stage_never_deleted(run, state):
   ck.save(run, 40, stage="bc", state_pytree=state, meta=meta)  # BC goes on: final must stay
   for step in (0, 1, 2):  # AWAC counts its own steps from 0.
     ck.save(run, step, stage="awac", state_pytree=state, meta=meta)
-  assert ck.good_steps(run, "bc") == [30, 40]           # max_to_keep=2
+  assert ck.good_steps(run, "bc") == [30, 40]  # max_to_keep=2
   assert sorted(p for p in os.listdir(run.stage_dir("bc")) if p.isdigit()) == ["30", "40"]
   assert ck.good_steps(run, "bc_final") == [30]
   assert ck.good_steps(run, "awac") == [1, 2]
-  assert not os.listdir(run.directory / "_trash")       # deleted, not just moved
+  assert not os.listdir(run.directory / "_trash")  # deleted, not just moved
   # The kept final checkpoint restores.
   restored, meta_final = ck.restore(run, 30, state, stage="bc_final")
   assert meta_final["stage"] == "bc_final"
@@ -163,6 +172,7 @@ def test_latest_picks_newest_step_of_latest_stage(run, state):
 def _half_written(src: pathlib.Path, dst: pathlib.Path, drop: str):
   """Copies a good step folder and removes ``drop`` from the copy."""
   import shutil  # pylint: disable=import-outside-toplevel
+
   shutil.copytree(src, dst)
   target = dst / drop
   if target.is_dir():
@@ -174,6 +184,7 @@ def _half_written(src: pathlib.Path, dst: pathlib.Path, drop: str):
 def test_interrupted_save_inside_orbax_keeps_previous(tmp_path, state, monkeypatch):
   """A save killed between writing and orbax's commit rename leaves the previous one usable."""
   from orbax.checkpoint._src.path import atomicity  # pylint: disable=import-outside-toplevel
+
   meta = _meta()
   manager = ck.open_run_checkpoints(tmp_path, max_to_keep=2)
   ck.save(manager, 1, stage="bc", state_pytree=state, meta=meta)
@@ -209,8 +220,10 @@ def test_incomplete_step_folder_is_ignored_and_replaced(run, state, drop):
   # A leftover orbax tmp folder and a half-written step folder (as after a crash or power loss).
   _half_written(good, run.stage_dir("bc") / "3.orbax-checkpoint-tmp", "commit_success.txt")
   _half_written(good, run.step_dir("bc", 2), drop)
-  assert ck.latest(run) == (1, {**meta, "stage": "bc", "step": 1,
-                                "cfjax_version": cfjax.__version__})
+  assert ck.latest(run) == (
+    1,
+    {**meta, "stage": "bc", "step": 1, "cfjax_version": cfjax.__version__},
+  )
   assert ck.good_steps(run, "bc") == [1]
   with pytest.raises(ck.CheckpointCorruptError, match=str(run.step_dir("bc", 2))):
     ck.restore(run, 2, state, stage="bc")
@@ -244,8 +257,13 @@ def test_sigkilled_trainer_leaves_last_returned_save_loadable(tmp_path):
   script = tmp_path / "child.py"
   script.write_text(_KILLED_CHILD)
   env = dict(os.environ, PYTHONPATH=str(REPO), JAX_PLATFORMS="cpu")
-  proc = subprocess.Popen([sys.executable, str(script), str(tmp_path / "run")], env=env,
-                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+  proc = subprocess.Popen(
+    [sys.executable, str(script), str(tmp_path / "run")],
+    env=env,
+    stdout=subprocess.PIPE,
+    stderr=subprocess.DEVNULL,
+    text=True,
+  )
   returned = 0
   try:
     deadline = time.time() + 60
@@ -283,23 +301,35 @@ def test_mismatch_refusal_names_each_field(run, state):
   assert err.path == run.step_dir("bc", 4)
   # Stored chunk {L: 10, O: 8, d: 0} vs expected {L: 10, O: 6, d: 2}: O and d differ, L agrees.
   assert err.differences == (
-      "checkpoint was written for env='arm_reach', this run is env='arm_insert'",
-      "checkpoint was written for action_size=2, this run is action_size=3",
-      "checkpoint was written for chunk.O=8, this run is chunk.O=6",
-      "checkpoint was written for chunk.d=0, this run is chunk.d=2",
+    "checkpoint was written for env='arm_reach', this run is env='arm_insert'",
+    "checkpoint was written for action_size=2, this run is action_size=3",
+    "checkpoint was written for chunk.O=8, this run is chunk.O=6",
+    "checkpoint was written for chunk.d=0, this run is chunk.d=2",
   )
   assert "checkpoint was written for env='arm_reach', this run is env='arm_insert'" in str(err)
   # Nested network config, a ChunkSpec given directly, fields absent from the checkpoint.
-  with pytest.raises(ck.CheckpointMismatchError, match=re.escape(
-      "checkpoint was written for network.hidden=[8, 8], this run is network.hidden=[16, 16]")):
+  with pytest.raises(
+    ck.CheckpointMismatchError,
+    match=re.escape(
+      "checkpoint was written for network.hidden=[8, 8], this run is network.hidden=[16, 16]"
+    ),
+  ):
     ck.restore(run, 4, state, expect={"network": {"hidden": (16, 16), "head": "gaussian"}})
   with pytest.raises(ck.CheckpointMismatchError, match="checkpoint has no reward_shaping"):
     ck.restore(run, 4, state, expect={"reward_shaping": True})
   with pytest.raises(ck.CheckpointMismatchError, match="history_length=4, this run is "):
     ck.restore(run, 4, state, expect={"history_length": 5})
   # Matching expectations (ChunkSpec and tuples normalised like the stored JSON) pass.
-  ck.restore(run, 4, state, expect={"chunk": ChunkSpec(10, 8, 0), "env": "arm_reach",
-                                    "network": {"hidden": (8, 8), "head": "gaussian"}})
+  ck.restore(
+    run,
+    4,
+    state,
+    expect={
+      "chunk": ChunkSpec(10, 8, 0),
+      "env": "arm_reach",
+      "network": {"hidden": (8, 8), "head": "gaussian"},
+    },
+  )
 
 
 def test_shape_mismatch_names_leaf_and_shapes(run, state):
@@ -308,21 +338,27 @@ def test_shape_mismatch_names_leaf_and_shapes(run, state):
   with pytest.raises(ck.CheckpointMismatchError) as info:
     ck.restore(run, 1, other)
   text = str(info.value)
-  assert ("leaf ['params']['params']['kernel']: checkpoint has shape (3, 2) (float32), target "
-          "has shape (3, 3) (float32)") in text
+  assert (
+    "leaf ['params']['params']['kernel']: checkpoint has shape (3, 2) (float32), target "
+    "has shape (3, 3) (float32)"
+  ) in text
   assert "leaf ['opt_state'][0].mu['params']['bias']: checkpoint has shape (2,)" in text
   # Structure differences are named too.
   missing = dict(state)
   del missing["alpha"]
-  with pytest.raises(ck.CheckpointMismatchError,
-                     match=re.escape("leaf ['alpha'] (float64[]) is in the checkpoint but not "
-                                     "in the target")):
+  with pytest.raises(
+    ck.CheckpointMismatchError,
+    match=re.escape("leaf ['alpha'] (float64[]) is in the checkpoint but not in the target"),
+  ):
     ck.restore(run, 1, missing)
   # A typed key does not restore into raw key data.
   swapped = dict(state, key=jax.random.PRNGKey(0))
-  with pytest.raises(ck.CheckpointMismatchError,
-                     match=re.escape("leaf ['key']: checkpoint has shape () (key<fry>), target "
-                                     "has shape (2,) (uint32)")):
+  with pytest.raises(
+    ck.CheckpointMismatchError,
+    match=re.escape(
+      "leaf ['key']: checkpoint has shape () (key<fry>), target has shape (2,) (uint32)"
+    ),
+  ):
     ck.restore(run, 1, swapped)
 
 
@@ -348,9 +384,10 @@ def test_corrupt_files_raise_corrupt_error_naming_path(tmp_path, state):
   assert isinstance(info.value, ValueError)
   assert str(run.step_dir("bc", 3)) in str(info.value)
   assert "state unreadable" in str(info.value)
-  with pytest.raises(ck.CheckpointCorruptError,
-                     match=re.escape(f"{run.step_dir('bc', 2)} is corrupt or incomplete: "
-                                     "meta/layout unreadable")):
+  with pytest.raises(
+    ck.CheckpointCorruptError,
+    match=re.escape(f"{run.step_dir('bc', 2)} is corrupt or incomplete: meta/layout unreadable"),
+  ):
     ck.restore(run, 2, state)
   assert ck.good_steps(run, "bc") == [1, 3]
   # restore_latest walks back past both to step 1.
@@ -360,46 +397,14 @@ def test_corrupt_files_raise_corrupt_error_naming_path(tmp_path, state):
   # The run resumed from step 1 saves step 3 again: the garbled step 3 was moved aside (it
   # used to be refused as "already has a good checkpoint at step 3", on every resume).
   assert ck.good_steps(run, "bc") == [1]
-  assert any(p.name.startswith("bc-3-") for p in (tmp_path / "checkpoints" / "_quarantine")
-             .iterdir())
+  assert any(
+    p.name.startswith("bc-3-") for p in (tmp_path / "checkpoints" / "_quarantine").iterdir()
+  )
   ck.save(run, 3, stage="bc", state_pytree=_state(seed=5), meta=meta)
   step, restored, _ = ck.restore_latest(run, state, expect=ck.expect_from(meta))
   assert step == 3
   _assert_trees_equal(restored, _state(seed=5))
   ck.close(run)
-
-
-def test_write_json_atomic(tmp_path):
-  path = tmp_path / "sub" / "config.json"
-  obj = {"env": "arm_insert", "spec": ChunkSpec(10, 8, 1), "sizes": (64, 64),
-         "lr": np.float32(0.5), "out": pathlib.Path("/x/y")}
-  assert ck.write_json_atomic(path, obj) == path
-  assert ck.read_json(path) == {"env": "arm_insert", "spec": {"L": 10, "O": 8, "d": 1},
-                                "sizes": [64, 64], "lr": 0.5, "out": "/x/y"}
-  ck.write_json_atomic(path, {"v": 2})
-  assert json.loads(path.read_text()) == {"v": 2}
-  # A value that is not JSON-able fails before anything is written: the old file survives.
-  with pytest.raises(ValueError, match=r"config.json.fn holds a function"):
-    ck.write_json_atomic(path, {"fn": lambda x: x})
-  assert ck.read_json(path) == {"v": 2}
-  assert sorted(os.listdir(path.parent)) == ["config.json"]  # no temp files left
-  # An interrupted replace leaves the old file and no temp file.
-  original_replace = os.replace
-
-  def failing_replace(src, dst):
-    raise OSError("disk full")
-
-  os.replace = failing_replace
-  try:
-    with pytest.raises(OSError, match="disk full"):
-      ck.write_json_atomic(path, {"v": 3})
-  finally:
-    os.replace = original_replace
-  assert ck.read_json(path) == {"v": 2}
-  assert sorted(os.listdir(path.parent)) == ["config.json"]
-  path.write_text("{not json")
-  with pytest.raises(ValueError, match=re.escape(f"{path} is not valid JSON")):
-    ck.read_json(path)
 
 
 def test_orbax_info_logging_is_filtered(tmp_path, state, caplog):
@@ -431,8 +436,9 @@ def test_bad_input_is_refused(run, state):
   with pytest.raises(ValueError, match=r"stage must be one of \('bc', 'bc_final', 'awac'"):
     ck.save(run, 1, stage="ppo", state_pytree=state, meta=meta)
   with pytest.raises(ValueError, match=r"meta lacks required fields \['chunk'"):
-    ck.save(run, 1, stage="bc", state_pytree=state,
-            meta={k: v for k, v in meta.items() if k != "chunk"})
+    ck.save(
+      run, 1, stage="bc", state_pytree=state, meta={k: v for k, v in meta.items() if k != "chunk"}
+    )
   with pytest.raises(ValueError, match=r"leaf \['apply_fn'\] is a function"):
     ck.save(run, 1, stage="bc", state_pytree={**state, "apply_fn": lambda x: x}, meta=meta)
   with pytest.raises(ValueError, match=r"contradicts the saved stage='bc'"):
@@ -449,5 +455,12 @@ def test_bad_input_is_refused(run, state):
   with pytest.raises(FileNotFoundError):
     ck.open_run_checkpoints(run.run_dir / "nope", create=False)
   with pytest.raises(ValueError, match=r"spec must be a ChunkSpec or a mapping"):
-    ck.make_meta(env="arm_reach", observation_size=5, action_size=2, spec=(10, 8),
-                 history_length=4, network={}, run_config={})
+    ck.make_meta(
+      env="arm_reach",
+      observation_size=5,
+      action_size=2,
+      spec=(10, 8),
+      history_length=4,
+      network={},
+      run_config={},
+    )

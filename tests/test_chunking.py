@@ -23,20 +23,23 @@ def _ramp_chunks(num_chunks, length):
 # --------------------------------------------------------------------------- ChunkSpec
 
 
-@pytest.mark.parametrize("kwargs", [
-    dict(L=5, O=5),          # O >= L
-    dict(L=5, O=7),          # O > L
-    dict(L=0, O=0),          # L < 1
-    dict(L=-3, O=0),         # negative L
-    dict(L=5, O=-1),         # negative O
-    dict(L=5, O=2, d=-1),    # negative d
-    dict(L=10, O=9, d=2),    # d > S = 1
-    dict(L=10, O=1, d=2),    # d > O = 1 (S = 9)
-    dict(L=10.0, O=8),       # non-int L
-    dict(L=10, O="8"),       # non-int O
+@pytest.mark.parametrize(
+  "kwargs",
+  [
+    dict(L=5, O=5),  # O >= L
+    dict(L=5, O=7),  # O > L
+    dict(L=0, O=0),  # L < 1
+    dict(L=-3, O=0),  # negative L
+    dict(L=5, O=-1),  # negative O
+    dict(L=5, O=2, d=-1),  # negative d
+    dict(L=10, O=9, d=2),  # d > S = 1
+    dict(L=10, O=1, d=2),  # d > O = 1 (S = 9)
+    dict(L=10.0, O=8),  # non-int L
+    dict(L=10, O="8"),  # non-int O
     dict(L=10, O=8, d=1.0),  # non-int d
-    dict(L=10, O=True),      # bool is not an int here
-])
+    dict(L=10, O=True),  # bool is not an int here
+  ],
+)
 def test_chunk_spec_rejects_invalid(kwargs):
   with pytest.raises(ValueError, match="ChunkSpec"):
     ChunkSpec(**kwargs)
@@ -47,8 +50,8 @@ def test_chunk_spec_valid_and_hashable():
   assert (spec.L, spec.O, spec.d, spec.S) == (10, 8, 2, 2)
   assert hash(spec) == hash(ChunkSpec(10, 8, 2)) and spec == ChunkSpec(L=10, O=8, d=2)
   assert ChunkSpec(10, 8, 2) != ChunkSpec(10, 8, 1)
-  ChunkSpec(4, 2, 2)   # d = S = O is allowed
-  ChunkSpec(3, 0)      # O = 0 (no overlap)
+  ChunkSpec(4, 2, 2)  # d = S = O is allowed
+  ChunkSpec(3, 0)  # O = 0 (no overlap)
 
 
 # --------------------------------------------------------------------------- zones and weights
@@ -56,8 +59,11 @@ def test_chunk_spec_valid_and_hashable():
 
 def test_zone_masks_partition_the_chunk():
   spec = ChunkSpec(10, 8, 2)
-  frozen, editable, future = (chunking.frozen_mask(spec), chunking.editable_mask(spec),
-                              chunking.future_mask(spec))
+  frozen, editable, future = (
+    chunking.frozen_mask(spec),
+    chunking.editable_mask(spec),
+    chunking.future_mask(spec),
+  )
   assert frozen.dtype == bool and frozen.shape == (10,)
   np.testing.assert_array_equal(np.flatnonzero(frozen), [0, 1])
   np.testing.assert_array_equal(np.flatnonzero(editable), [2, 3, 4, 5, 6, 7])
@@ -75,21 +81,23 @@ def test_blend_weights_paper_default():
   # Paper Eq. overlap_weight: w_j = j / (O - 1) = j / 7.
   np.testing.assert_allclose(w, [0, 1 / 7, 2 / 7, 3 / 7, 4 / 7, 5 / 7, 6 / 7, 1], atol=1e-7)
   # Full-chunk view: the future zone [8, 10) takes the new chunk, weight 1.
-  np.testing.assert_allclose(chunking.chunk_weights(spec),
-                             [0, 1 / 7, 2 / 7, 3 / 7, 4 / 7, 5 / 7, 6 / 7, 1, 1, 1], atol=1e-7)
+  np.testing.assert_allclose(
+    chunking.chunk_weights(spec), [0, 1 / 7, 2 / 7, 3 / 7, 4 / 7, 5 / 7, 6 / 7, 1, 1, 1], atol=1e-7
+  )
 
 
 def test_blend_weights_edge_cases():
   np.testing.assert_array_equal(chunking.blend_weights(ChunkSpec(5, 1)), [0.0])  # O = 1: w_0 = 0
-  assert chunking.blend_weights(ChunkSpec(5, 0)).shape == (0,)                # O = 0: empty
+  assert chunking.blend_weights(ChunkSpec(5, 0)).shape == (0,)  # O = 0: empty
   np.testing.assert_array_equal(chunking.chunk_weights(ChunkSpec(3, 0)), [1, 1, 1])
   np.testing.assert_allclose(chunking.blend_weights(ChunkSpec(3, 2)), [0, 1])
 
 
 def test_blend_weights_with_delay():
   # L=10, O=8, d=2: 0 on frozen [0, 2); (j - 2) / (8 - 1 - 2) = (j - 2) / 5 on [2, 8).
-  np.testing.assert_allclose(chunking.blend_weights(ChunkSpec(10, 8, 2)),
-                             [0, 0, 0, 0.2, 0.4, 0.6, 0.8, 1.0], atol=1e-7)
+  np.testing.assert_allclose(
+    chunking.blend_weights(ChunkSpec(10, 8, 2)), [0, 0, 0, 0.2, 0.4, 0.6, 0.8, 1.0], atol=1e-7
+  )
   # One editable entry (O - 1 - d = 0): its weight is 0, as the paper's O = 1 case.
   np.testing.assert_array_equal(chunking.blend_weights(ChunkSpec(10, 2, 1)), [0, 0])
   # d = O: the whole overlap is frozen.
@@ -118,7 +126,6 @@ def test_unknown_schedule_lists_allowed():
 
 
 class BlendTest(chex.TestCase):
-
   @chex.variants(with_jit=True, without_jit=True)
   def test_seam_discrepancy_by_hand(self):
     spec = ChunkSpec(4, 3)  # S = 1
@@ -137,11 +144,13 @@ class BlendTest(chex.TestCase):
     fn = self.variant(chunking.blend, static_argnums=(2, 3))
     # j=0: 0*10 + 1*prev[1] = 2; j=1: .5*20 + .5*prev[2] = 11.5; j=2: 30; j=3 (future): 40.
     # Second column: prev[j+1] weighted by (1, 1/2, 0): -2, -1.5, 0, 0.
-    np.testing.assert_allclose(fn(prev, new, spec, "linear"),
-                               [[2.0, -2.0], [11.5, -1.5], [30.0, 0.0], [40.0, 0.0]])
+    np.testing.assert_allclose(
+      fn(prev, new, spec, "linear"), [[2.0, -2.0], [11.5, -1.5], [30.0, 0.0], [40.0, 0.0]]
+    )
     # Cosine with O = 3: r = (0, 1/2, 1) -> w = (0, 1/2, 1), the same values here.
-    np.testing.assert_allclose(fn(prev, new, spec, "cosine"), fn(prev, new, spec, "linear"),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+      fn(prev, new, spec, "cosine"), fn(prev, new, spec, "linear"), atol=1e-6
+    )
 
   @chex.variants(with_jit=True, without_jit=True)
   def test_blend_no_overlap_is_raw(self):
@@ -175,12 +184,15 @@ class BlendTest(chex.TestCase):
     np.testing.assert_allclose(out, w * new + (1 - w) * shifted, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("prev_shape,new_shape", [
-    ((4, 1), (4, 2)),   # action sizes differ
-    ((5, 1), (5, 1)),   # wrong L
-    ((4,), (4,)),       # rank 1
-    ((4, 1), (3, 1)),   # L differs
-])
+@pytest.mark.parametrize(
+  "prev_shape,new_shape",
+  [
+    ((4, 1), (4, 2)),  # action sizes differ
+    ((5, 1), (5, 1)),  # wrong L
+    ((4,), (4,)),  # rank 1
+    ((4, 1), (3, 1)),  # L differs
+  ],
+)
 def test_blend_shape_errors_name_the_shapes(prev_shape, new_shape):
   spec = ChunkSpec(4, 3)
   with pytest.raises(ValueError, match=r"\("):
@@ -239,8 +251,9 @@ def _ref_ensemble_stream(chunks, spec, m, num_steps):
   """ACT temporal ensemble from its definition: chunk queried at t' (one per step)."""
   out = []
   for t in range(num_steps):
-    sources = [tq for tq in range(t + 1)
-               if t - tq < spec.L and (tq == 0 or tq + spec.d <= t)]  # oldest first
+    sources = [
+      tq for tq in range(t + 1) if t - tq < spec.L and (tq == 0 or tq + spec.d <= t)
+    ]  # oldest first
     w = np.exp(-m * np.arange(len(sources)))
     w = w / w.sum()
     out.append(sum(wi * chunks[tq][t - tq] for wi, tq in zip(w, sources)))
@@ -259,41 +272,58 @@ def _reference(name, options, chunks, spec, num_steps):
   if name in ("none", "latest"):
     return _ref_plan_stream(chunks, spec, "latest", num_steps)
   if name == "blend":
-    return _ref_plan_stream(chunks, spec, "blend", num_steps, options.get("blend_against", "raw"),
-                            options.get("schedule", "linear"))
+    return _ref_plan_stream(
+      chunks,
+      spec,
+      "blend",
+      num_steps,
+      options.get("blend_against", "raw"),
+      options.get("schedule", "linear"),
+    )
   if name == "temporal_ensemble":
     return _ref_ensemble_stream(chunks, spec, options.get("m", 0.01), num_steps)
   if name == "ema":
     return _ref_ema(_ref_plan_stream(chunks, spec, "latest", num_steps), options["alpha"])
   if name == "blend_ema":
-    return _ref_ema(_ref_plan_stream(chunks, spec, "blend", num_steps,
-                                     options.get("blend_against", "raw"),
-                                     options.get("schedule", "linear")), options["alpha"])
+    return _ref_ema(
+      _ref_plan_stream(
+        chunks,
+        spec,
+        "blend",
+        num_steps,
+        options.get("blend_against", "raw"),
+        options.get("schedule", "linear"),
+      ),
+      options["alpha"],
+    )
   raise AssertionError(name)
 
 
-_EXECUTE = jax.jit(jax.vmap(chunking.execute_chunks, in_axes=(None, 0, None)),
-                   static_argnums=(0, 2))
+_EXECUTE = jax.jit(
+  jax.vmap(chunking.execute_chunks, in_axes=(None, 0, None)), static_argnums=(0, 2)
+)
 
 _REFERENCE_CASES = [
-    ("none", {}, ChunkSpec(3, 0)),
-    ("latest", {}, ChunkSpec(6, 4)),
-    ("latest", {}, ChunkSpec(6, 4, 2)),
-    ("blend", {}, ChunkSpec(6, 4)),
-    ("blend", {}, ChunkSpec(6, 4, 2)),
-    ("blend", {"blend_against": "plan", "schedule": "cosine"}, ChunkSpec(6, 4)),
-    ("blend", {"blend_against": "plan"}, ChunkSpec(7, 5, 1)),
-    ("temporal_ensemble", {"m": 0.3}, ChunkSpec(5, 3)),
-    ("temporal_ensemble", {"m": 0.3}, ChunkSpec(5, 3, 2)),
-    ("ema", {"alpha": 0.4}, ChunkSpec(6, 4, 1)),
-    ("blend_ema", {"alpha": 0.4}, ChunkSpec(6, 4)),
-    ("blend_ema", {"alpha": 0.4, "blend_against": "plan"}, ChunkSpec(6, 4, 2)),
+  ("none", {}, ChunkSpec(3, 0)),
+  ("latest", {}, ChunkSpec(6, 4)),
+  ("latest", {}, ChunkSpec(6, 4, 2)),
+  ("blend", {}, ChunkSpec(6, 4)),
+  ("blend", {}, ChunkSpec(6, 4, 2)),
+  ("blend", {"blend_against": "plan", "schedule": "cosine"}, ChunkSpec(6, 4)),
+  ("blend", {"blend_against": "plan"}, ChunkSpec(7, 5, 1)),
+  ("temporal_ensemble", {"m": 0.3}, ChunkSpec(5, 3)),
+  ("temporal_ensemble", {"m": 0.3}, ChunkSpec(5, 3, 2)),
+  ("ema", {"alpha": 0.4}, ChunkSpec(6, 4, 1)),
+  ("blend_ema", {"alpha": 0.4}, ChunkSpec(6, 4)),
+  ("blend_ema", {"alpha": 0.4, "blend_against": "plan"}, ChunkSpec(6, 4, 2)),
 ]
 
 
-@pytest.mark.parametrize("name,options,spec", _REFERENCE_CASES,
-                         ids=[f"{n}-{'-'.join(map(str, o.values()))}-L{s.L}O{s.O}d{s.d}"
-                              for n, o, s in _REFERENCE_CASES])
+@pytest.mark.parametrize(
+  "name,options,spec",
+  _REFERENCE_CASES,
+  ids=[f"{n}-{'-'.join(map(str, o.values()))}-L{s.L}O{s.O}d{s.d}" for n, o, s in _REFERENCE_CASES],
+)
 def test_executor_matches_numpy_loop(name, options, spec):
   ex = chunking.make_executor(name, spec, **options)
   num_steps = 13  # not a multiple of S: the last chunk is cut short
@@ -302,15 +332,15 @@ def test_executor_matches_numpy_loop(name, options, spec):
   got = _EXECUTE(ex, chunks, num_steps)  # vmapped over 3 streams
   assert got.shape == (3, num_steps, 2)
   for b in range(3):
-    np.testing.assert_allclose(got[b], _reference(name, options, chunks[b], spec, num_steps),
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+      got[b], _reference(name, options, chunks[b], spec, num_steps), rtol=1e-5, atol=1e-5
+    )
 
 
 # --------------------------------------------------------------------------- executors by hand
 
 
 class ExecutorTest(chex.TestCase):
-
   def _run(self, ex, chunks, num_steps):
     fn = self.variant(chunking.execute_chunks, static_argnums=(0, 2))
     return np.asarray(fn(ex, jnp.asarray(chunks), num_steps))
@@ -348,7 +378,8 @@ class ExecutorTest(chex.TestCase):
     raw_stream = chunks.reshape(12, 2)[:11]
     for name in ("none", "latest", "blend"):
       np.testing.assert_array_equal(
-          self._run(chunking.make_executor(name, spec), chunks, 11), raw_stream)
+        self._run(chunking.make_executor(name, spec), chunks, 11), raw_stream
+      )
 
   @chex.variants(with_jit=True, without_jit=True)
   def test_temporal_ensemble_by_hand(self):
@@ -374,8 +405,7 @@ class ExecutorTest(chex.TestCase):
   def test_temporal_ensemble_every_stride_by_hand(self):
     # query_every="stride": a chunk every S = 2 steps (the plan executors' query rate).
     spec = ChunkSpec(4, 2)
-    chunks = np.array([[1, 2, 3, 4], [10, 20, 30, 40], [100, 200, 300, 400]],
-                      np.float32)[..., None]
+    chunks = np.array([[1, 2, 3, 4], [10, 20, 30, 40], [100, 200, 300, 400]], np.float32)[..., None]
     ex = chunking.make_executor("temporal_ensemble", spec, m=0.0, query_every="stride")
     assert ex.query_period == 2
     # m = 0: plain averages. t=0,1: c_0[0], c_0[1] = 1, 2. t=2: (c_0[2] + c_1[0]) / 2 = 6.5;
@@ -401,18 +431,22 @@ class ExecutorTest(chex.TestCase):
     # Blend stream of test_blend_raw_vs_plan_by_hand: x = (0, 1, 11, 21); alpha = 0.5:
     # y = 0, .5, .5*.5 + .5*11 = 5.75, .5*5.75 + .5*21 = 13.375.
     ex = chunking.make_executor("blend_ema", ChunkSpec(4, 3), alpha=0.5)
-    np.testing.assert_allclose(self._run(ex, _ramp_chunks(4, 4), 4)[:, 0],
-                               [0, 0.5, 5.75, 13.375])
+    np.testing.assert_allclose(self._run(ex, _ramp_chunks(4, 4), 4)[:, 0], [0, 0.5, 5.75, 13.375])
 
   @chex.variants(with_jit=True, without_jit=True)
   def test_update_act_vmapped_over_streams(self):
     spec = ChunkSpec(6, 4, 2)
     num_streams, num_steps = 2, 5  # 3 blend queries (2 seams), 5 ensemble queries
-    for ex in (chunking.make_executor("blend_ema", spec, alpha=0.6),
-               chunking.make_executor("temporal_ensemble", spec, m=0.2)):
+    for ex in (
+      chunking.make_executor("blend_ema", spec, alpha=0.6),
+      chunking.make_executor("temporal_ensemble", spec, m=0.2),
+    ):
       num_chunks = chunking.num_queries(ex, num_steps)
-      chunks = np.random.default_rng(2).normal(
-          size=(num_streams, num_chunks, spec.L, 2)).astype(np.float32)
+      chunks = (
+        np.random.default_rng(2)
+        .normal(size=(num_streams, num_chunks, spec.L, 2))
+        .astype(np.float32)
+      )
       update = self.variant(jax.vmap(ex.update))
       act = self.variant(jax.vmap(ex.act))
       state = jax.vmap(lambda _, ex=ex: ex.init(2))(jnp.arange(num_streams))
@@ -426,28 +460,46 @@ class ExecutorTest(chex.TestCase):
       actions = np.stack(actions, axis=1)
       for b in range(num_streams):
         np.testing.assert_allclose(
-            actions[b], _reference(ex.name, ex.config(), chunks[b], spec, num_steps),
-            rtol=1e-5, atol=1e-5)
+          actions[b],
+          _reference(ex.name, ex.config(), chunks[b], spec, num_steps),
+          rtol=1e-5,
+          atol=1e-5,
+        )
 
 
 def test_executor_metadata():
   spec = ChunkSpec(10, 8, 2)
   ex = chunking.make_executor("blend", spec)
   assert (ex.name, ex.spec, ex.query_period) == ("blend", spec, 2)
-  assert ex.config() == {"name": "blend", "L": 10, "O": 8, "d": 2, "query_period": 2,
-                         "blend_against": "raw", "schedule": "linear"}
-  assert chunking.make_executor("temporal_ensemble", spec).m == 0.01      # ACT's default
+  assert ex.config() == {
+    "name": "blend",
+    "L": 10,
+    "O": 8,
+    "d": 2,
+    "query_period": 2,
+    "blend_against": "raw",
+    "schedule": "linear",
+  }
+  assert chunking.make_executor("temporal_ensemble", spec).m == 0.01  # ACT's default
   assert chunking.make_executor("ema", spec).alpha == chunking.DEFAULT_EMA_ALPHA
-  assert hash(ex) == hash(chunking.make_executor("blend", spec))           # static-arg friendly
-  assert set(chunking.EXECUTOR_NAMES) == {"none", "latest", "blend", "temporal_ensemble", "ema",
-                                          "blend_ema"}
+  assert hash(ex) == hash(chunking.make_executor("blend", spec))  # static-arg friendly
+  assert set(chunking.EXECUTOR_NAMES) == {
+    "none",
+    "latest",
+    "blend",
+    "temporal_ensemble",
+    "ema",
+    "blend_ema",
+  }
   state = ex.init(3)
   assert state.chunks.shape == (1, 10, 3) and state.raw.shape == (10, 3)
   assert chunking.make_executor("temporal_ensemble", spec).init(3).chunks.shape == (10, 10, 3)
 
 
-@pytest.mark.parametrize("name,options,match", [
-    ("bogus", {}, "temporal_ensemble"),                   # unknown name lists the names
+@pytest.mark.parametrize(
+  "name,options,match",
+  [
+    ("bogus", {}, "temporal_ensemble"),  # unknown name lists the names
     ("ema", {"alpha": 0.0}, r"alpha.*\(0, 1\]"),
     ("ema", {"alpha": 1.5}, r"alpha.*\(0, 1\]"),
     ("blend_ema", {"alpha": -0.1}, r"alpha.*\(0, 1\]"),
@@ -460,7 +512,8 @@ def test_executor_metadata():
     ("blend_ema", {"schedule": "step"}, "linear.*cosine"),
     ("latest", {"alpha": 0.3}, "unknown options"),
     ("blend", {"m": 0.1}, "unknown options"),
-])
+  ],
+)
 def test_make_executor_rejects_bad_options(name, options, match):
   with pytest.raises(ValueError, match=match):
     chunking.make_executor(name, ChunkSpec(10, 8), **options)

@@ -44,9 +44,16 @@ def _hand_demos(with_final=True):
       actions[i, t] = _action(i, t)
   final = np.array([[i, n, 2, -2] for i, n in enumerate(LENGTHS)], np.float32)
   return data.make_demo_set(
-      obs, actions, instruction=[[3, 1], [4, 1], [5, 9]], length=LENGTHS,
-      success=[True, False, True], final_obs=final if with_final else None,
-      env_name="toy", control_hz=10.0, attrs={"seed": [0, 42], "note": "hand"})
+    obs,
+    actions,
+    instruction=[[3, 1], [4, 1], [5, 9]],
+    length=LENGTHS,
+    success=[True, False, True],
+    final_obs=final if with_final else None,
+    env_name="toy",
+    control_hz=10.0,
+    attrs={"seed": [0, 42], "note": "hand"},
+  )
 
 
 @pytest.fixture(scope="module")
@@ -57,11 +64,13 @@ def hand_demos():
 def _ref_window(i, s):
   """Reference window at start s of episode i, straight from the definitions."""
   n = LENGTHS[i]
-  hist = np.stack([_action(i, s - P + j) if s - P + j >= 0 else np.zeros(A, np.float32)
-                   for j in range(P)])
+  hist = np.stack(
+    [_action(i, s - P + j) if s - P + j >= 0 else np.zeros(A, np.float32) for j in range(P)]
+  )
   hist_mask = np.array([1.0 if s - P + j >= 0 else 0.0 for j in range(P)], np.float32)
-  tgt = np.stack([_action(i, s + j) if s + j < n else np.zeros(A, np.float32)
-                  for j in range(SPEC.L)])
+  tgt = np.stack(
+    [_action(i, s + j) if s + j < n else np.zeros(A, np.float32) for j in range(SPEC.L)]
+  )
   tgt_mask = np.array([1.0 if s + j < n else 0.0 for j in range(SPEC.L)], np.float32)
   return np.array([i, s, 1, -1], np.float32), hist, hist_mask, tgt, tgt_mask
 
@@ -83,12 +92,12 @@ def _assert_matches_reference(batch, episodes, times):
 
 
 class SlicerTest(chex.TestCase):
-
   @chex.variants(with_jit=True, without_jit=True)
   def test_hand_windows(self):
     demos = _hand_demos().as_jax()
-    slicer = self.variant(jax.vmap(
-        lambda d, e, t: data.slice_chunk_pair(d, e, t, SPEC, P), (None, 0, 0)))
+    slicer = self.variant(
+      jax.vmap(lambda d, e, t: data.slice_chunk_pair(d, e, t, SPEC, P), (None, 0, 0))
+    )
     episodes = jnp.array([0, 0, 1], jnp.int32)
     times = jnp.array([2, 8, 2], jnp.int32)
     b = slicer(demos, episodes, times)
@@ -129,7 +138,6 @@ class SlicerTest(chex.TestCase):
 
 
 class SamplerTest(chex.TestCase):
-
   # Eager op-by-op dispatch is covered by the slicer test; the sampler is used jitted.
   @chex.variants(with_jit=True)
   def test_samples_valid_pairs_uniformly(self):
@@ -154,7 +162,8 @@ class SamplerTest(chex.TestCase):
     demos = _hand_demos()
     key = jax.random.key(7)
     jitted = jax.jit(data.sample_chunk_pairs, static_argnums=(2, 3, 4))(
-        key, demos.as_jax(), SPEC, P, 16)
+      key, demos.as_jax(), SPEC, P, 16
+    )
     sampler = data.make_chunk_pair_sampler(demos, SPEC, P, 16)  # numpy demos in
     factory = sampler(key)
     chex.assert_trees_all_equal(jitted, factory)
@@ -174,16 +183,17 @@ class SamplerTest(chex.TestCase):
       data.make_chunk_pair_sampler(demos, SPEC, P, 4)
     # Traced (nothing concrete to check): masks are all zero and indices are -1.
     b = jax.jit(data.sample_chunk_pairs, static_argnums=(2, 3, 4))(
-        jax.random.key(0), demos.as_jax(), SPEC, P, 4)
+      jax.random.key(0), demos.as_jax(), SPEC, P, 4
+    )
     np.testing.assert_array_equal(b.target_mask, 0)
     np.testing.assert_array_equal(b.history_mask, 0)
     np.testing.assert_array_equal(b.episode, -1)
     np.testing.assert_array_equal(b.t, -1)
 
   @parameterized.parameters(
-      dict(spec=(4, 2), p=-1, batch_size=4, match=r"p \(history length\).*-1"),
-      dict(spec=(4, 2), p=3, batch_size=0, match=r"batch_size must be an int >= 1, got 0"),
-      dict(spec=None, p=3, batch_size=4, match=r"spec must be a cfjax.chunking.ChunkSpec"),
+    dict(spec=(4, 2), p=-1, batch_size=4, match=r"p \(history length\).*-1"),
+    dict(spec=(4, 2), p=3, batch_size=0, match=r"batch_size must be an int >= 1, got 0"),
+    dict(spec=None, p=3, batch_size=4, match=r"spec must be a cfjax.chunking.ChunkSpec"),
   )
   def test_bad_arguments(self, spec, p, batch_size, match):
     spec = ChunkSpec(*spec) if spec is not None else (4, 2)
@@ -208,11 +218,11 @@ def test_make_demo_set_rejects_bad_arrays():
   with pytest.raises(ValueError, match=r"actions\[0, 1\] is not finite"):
     data.make_demo_set(good.obs, actions, good.instruction, good.length, good.success)
   with pytest.raises(ValueError, match=r"actions shape \(3, 9, 2\) disagrees"):
-    data.make_demo_set(good.obs, good.actions[:, :9], good.instruction, good.length,
-                       good.success)
+    data.make_demo_set(good.obs, good.actions[:, :9], good.instruction, good.length, good.success)
   with pytest.raises(ValueError, match=r"attrs must be JSON-serialisable"):
-    data.make_demo_set(good.obs, good.actions, good.instruction, good.length, good.success,
-                       attrs={"f": object()})
+    data.make_demo_set(
+      good.obs, good.actions, good.instruction, good.length, good.success, attrs={"f": object()}
+    )
   # save_demos validates too, so no unloadable file is ever written.
   bad = good.replace(actions=actions)
   with pytest.raises(ValueError, match=r"not finite"):
@@ -305,51 +315,76 @@ def _reshape_obs(p):
   def fn(f):
     del f["data/demo_1/obs"]
     f["data/demo_1"].create_dataset("obs", data=np.zeros((3, 5), np.float32))
+
   _edit(p, fn)
 
 
 def _nan_obs(p):
   def fn(f):
     f["data/demo_0/obs"][2, 1] = np.nan
+
   _edit(p, fn)
 
 
 CORRUPTIONS = {
-    "truncated": (_truncate, r"not a readable HDF5 .*truncated, corrupt or not HDF5"),
-    "not_hdf5": (lambda p: p.write_text("obs,actions\n1,2\n"),
-                 r"good.h5: not a readable HDF5"),
-    "deleted_dataset": (_del("data/demo_1/actions"),
-                        r"/data/demo_1 has no dataset 'actions'"),
-    "deleted_data_group": (_del("data"), r"has no /data group"),
-    "wrong_version": (_set_attr("data", "cfjax_format_version", 2),
-                      r"cfjax_format_version=2, this cfjax reads version 1"),
-    "missing_version": (lambda p: _edit(p, lambda f: f["data"].attrs.__delitem__(
-        "cfjax_format_version")), r"no 'cfjax_format_version' attribute; expected "
-                                  r"cfjax_format_version=1"),
-    "shapes_disagree": (_reshape_obs,
-                        r"/data/demo_1/obs has shape \(3, 5\), expected \(3, 4\)"),
-    "num_samples_disagree": (_set_attr("data/demo_1", "num_samples", 2),
-                             r"/data/demo_1/obs has 3 steps, but /data/demo_1.num_samples=2"),
-    "num_samples_too_big": (_set_attr("data/demo_1", "num_samples", 12),
-                            r"num_samples=12 is outside \[0, max_steps=10\]"),
-    "total_disagrees": (_set_attr("data", "total", 13),
-                        r"/data.total=13, but the episodes' num_samples sum to 14"),
-    "missing_success": (lambda p: _edit(p, lambda f: f["data/demo_2"].attrs.__delitem__(
-        "success")), r"/data/demo_2 has no attribute 'success'"),
-    "nan": (_nan_obs, r"/data/demo_0/obs has 1 non-finite value\(s\), first at index \(2, 1\)"),
-    "final_obs_some": (_del("data/demo_1/final_obs"),
-                       r"/data/demo_1 lacks final_obs, but the earlier episodes have it"),
-    "missing_demo": (_del("data/demo_2"), r"has 2 demo_<i> groups, but num_demos=3"),
-    # Finite values that are wrong: a changed entry breaks the episode's digest; without a
-    # digest (a file from before it), an absurd magnitude is still refused.
-    "edited_value": (lambda p: _edit(p, lambda f: f["data/demo_1/actions"].__setitem__(
-        (0, 0), 1e30)), r"/data/demo_1 does not match its sha256 digest"),
-    "small_edit": (lambda p: _edit(p, lambda f: f["data/demo_0/obs"].__setitem__(
-        (1, 1), f["data/demo_0/obs"][1, 1] + 1e-3)), r"/data/demo_0 does not match its sha256"),
-    "absurd_without_digest": (lambda p: _edit(p, lambda f: (
+  "truncated": (_truncate, r"not a readable HDF5 .*truncated, corrupt or not HDF5"),
+  "not_hdf5": (lambda p: p.write_text("obs,actions\n1,2\n"), r"good.h5: not a readable HDF5"),
+  "deleted_dataset": (_del("data/demo_1/actions"), r"/data/demo_1 has no dataset 'actions'"),
+  "deleted_data_group": (_del("data"), r"has no /data group"),
+  "wrong_version": (
+    _set_attr("data", "cfjax_format_version", 2),
+    r"cfjax_format_version=2, this cfjax reads version 1",
+  ),
+  "missing_version": (
+    lambda p: _edit(p, lambda f: f["data"].attrs.__delitem__("cfjax_format_version")),
+    r"no 'cfjax_format_version' attribute; expected "
+    r"cfjax_format_version=1",
+  ),
+  "shapes_disagree": (_reshape_obs, r"/data/demo_1/obs has shape \(3, 5\), expected \(3, 4\)"),
+  "num_samples_disagree": (
+    _set_attr("data/demo_1", "num_samples", 2),
+    r"/data/demo_1/obs has 3 steps, but /data/demo_1.num_samples=2",
+  ),
+  "num_samples_too_big": (
+    _set_attr("data/demo_1", "num_samples", 12),
+    r"num_samples=12 is outside \[0, max_steps=10\]",
+  ),
+  "total_disagrees": (
+    _set_attr("data", "total", 13),
+    r"/data.total=13, but the episodes' num_samples sum to 14",
+  ),
+  "missing_success": (
+    lambda p: _edit(p, lambda f: f["data/demo_2"].attrs.__delitem__("success")),
+    r"/data/demo_2 has no attribute 'success'",
+  ),
+  "nan": (_nan_obs, r"/data/demo_0/obs has 1 non-finite value\(s\), first at index \(2, 1\)"),
+  "final_obs_some": (
+    _del("data/demo_1/final_obs"),
+    r"/data/demo_1 lacks final_obs, but the earlier episodes have it",
+  ),
+  "missing_demo": (_del("data/demo_2"), r"has 2 demo_<i> groups, but num_demos=3"),
+  # Finite values that are wrong: a changed entry breaks the episode's digest; without a
+  # digest (a file from before it), an absurd magnitude is still refused.
+  "edited_value": (
+    lambda p: _edit(p, lambda f: f["data/demo_1/actions"].__setitem__((0, 0), 1e30)),
+    r"/data/demo_1 does not match its sha256 digest",
+  ),
+  "small_edit": (
+    lambda p: _edit(
+      p, lambda f: f["data/demo_0/obs"].__setitem__((1, 1), f["data/demo_0/obs"][1, 1] + 1e-3)
+    ),
+    r"/data/demo_0 does not match its sha256",
+  ),
+  "absurd_without_digest": (
+    lambda p: _edit(
+      p,
+      lambda f: (
         f["data/demo_1"].attrs.__delitem__("sha256"),
-        f["data/demo_1/actions"].__setitem__((0, 0), 1e30))),
-        r"/data/demo_1/actions holds 1e\+30, beyond the ±10000"),
+        f["data/demo_1/actions"].__setitem__((0, 0), 1e30),
+      ),
+    ),
+    r"/data/demo_1/actions holds 1e\+30, beyond the ±10000",
+  ),
 }
 
 
@@ -365,11 +400,14 @@ def test_load_rejects_corrupt_file(name, good_file, tmp_path):
   assert isinstance(info.value, ValueError)
 
 
-@pytest.mark.parametrize("kwargs, match", [
+@pytest.mark.parametrize(
+  "kwargs, match",
+  [
     (dict(env_name="other"), r"env_name='toy', expected env_name='other'"),
     (dict(action_size=3), r"action_size=2, expected action_size=3"),
     (dict(obs_size=7), r"obs_size=4, expected obs_size=7"),
-])
+  ],
+)
 def test_load_rejects_unexpected_env(kwargs, match, good_file):
   with pytest.raises(data.DemoFormatError, match=match):
     data.load_demos(good_file, **kwargs)
@@ -409,11 +447,13 @@ class PointLineEnv(Env):
   def reset(self, rng):
     self.reset_traces += 1  # Python side effect: counts traces, not calls
     goal = jax.random.randint(rng, (), 1, 2 * self.horizon).astype(jnp.float32)  # 1..11
-    info = dict(instruction=jnp.array([goal.astype(jnp.int32) % 3, 7], jnp.int32),
-                success=jnp.zeros(()), step=jnp.zeros((), jnp.int32))
+    info = dict(
+      instruction=jnp.array([goal.astype(jnp.int32) % 3, 7], jnp.int32),
+      success=jnp.zeros(()),
+      step=jnp.zeros((), jnp.int32),
+    )
     obs = jnp.array([0.0, goal, 0.0, 0.0])
-    return State(pipeline_state=None, obs=obs, reward=jnp.zeros(()), done=jnp.zeros(()),
-                 info=info)
+    return State(pipeline_state=None, obs=obs, reward=jnp.zeros(()), done=jnp.zeros(()), info=info)
 
   def step(self, state, action):
     pos, goal, _, cum = state.obs
@@ -515,20 +555,28 @@ def test_generate_compiles_once_and_ignores_batch_size(all_demos):
 
 def test_host_loop_generates_the_same_demos(all_demos):
   # loop="host" steps the env from Python through its shared jitted batched step.
-  host = data.generate_demos(PointLineEnv(), jax.random.key(11), 10, batch_size=4,
-                             keep="all", loop="host")
+  host = data.generate_demos(
+    PointLineEnv(), jax.random.key(11), 10, batch_size=4, keep="all", loop="host"
+  )
   for field in ("obs", "actions", "instruction", "length", "success", "final_obs"):
     np.testing.assert_array_equal(getattr(host, field), getattr(all_demos, field))
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(num_episodes=4, batch_size=4, loop="while"),
-     r"loop must be one of \('scan', 'host'\), got 'while'"),
+@pytest.mark.parametrize(
+  "kwargs, match",
+  [
+    (
+      dict(num_episodes=4, batch_size=4, loop="while"),
+      r"loop must be one of \('scan', 'host'\), got 'while'",
+    ),
     (dict(num_episodes=0, batch_size=4), r"num_episodes must be an int >= 1, got 0"),
     (dict(num_episodes=4, batch_size=0), r"batch_size must be an int >= 1, got 0"),
-    (dict(num_episodes=4, batch_size=4, keep="best"),
-     r"keep must be one of \('success', 'all'\), got 'best'"),
-])
+    (
+      dict(num_episodes=4, batch_size=4, keep="best"),
+      r"keep must be one of \('success', 'all'\), got 'best'",
+    ),
+  ],
+)
 def test_generate_bad_arguments(toy_env, kwargs, match):
   with pytest.raises(ValueError, match=match):
     data.generate_demos(toy_env, jax.random.key(0), **kwargs)

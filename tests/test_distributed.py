@@ -23,15 +23,17 @@ import numpy as np
 import pytest
 
 from cfjax import awac, bc, chunking, data, distributed, networks
+from cfjax.data import replay as replay_lib
 from cfjax.chunking import ChunkSpec
 
 NUM_DEVICES = 4
 # A string condition: evaluated when the test runs, not on import (the 2-process worker below
 # imports this file and must not start JAX's backend before jax.distributed.initialize).
 needs_4 = pytest.mark.skipif(
-    "jax.device_count() != 4",
-    reason="needs exactly 4 devices (tests/conftest.py forces 4 host devices with "
-    "--xla_force_host_platform_device_count=4)")
+  "jax.device_count() != 4",
+  reason="needs exactly 4 devices (tests/conftest.py forces 4 host devices with "
+  "--xla_force_host_platform_device_count=4)",
+)
 
 A, W, VOCAB, T_ENV, B = 2, 2, 5, 8, 8
 SPEC = ChunkSpec(4, 2)  # S = 2
@@ -66,11 +68,20 @@ class PointEnv:
     key_pos, key_target, key_instr = jax.random.split(rng, 3)
     pos = jax.random.uniform(key_pos, (A,), minval=-1.0, maxval=1.0)
     target = jax.random.uniform(key_target, (A,), minval=-1.0, maxval=1.0)
-    info = {"instruction": jax.random.randint(key_instr, (W,), 1, VOCAB),
-            "success": jnp.zeros(()), "step": jnp.zeros((), jnp.int32), "target": target}
-    return PointState(pipeline_state=pos, obs=self._obs(pos, target, 0), reward=jnp.zeros(()),
-                      done=jnp.zeros(()), metrics={"dist": jnp.linalg.norm(pos - target)},
-                      info=info)
+    info = {
+      "instruction": jax.random.randint(key_instr, (W,), 1, VOCAB),
+      "success": jnp.zeros(()),
+      "step": jnp.zeros((), jnp.int32),
+      "target": target,
+    }
+    return PointState(
+      pipeline_state=pos,
+      obs=self._obs(pos, target, 0),
+      reward=jnp.zeros(()),
+      done=jnp.zeros(()),
+      metrics={"dist": jnp.linalg.norm(pos - target)},
+      info=info,
+    )
 
   def step(self, state, action):
     target, t = state.info["target"], state.info["step"] + 1
@@ -79,9 +90,14 @@ class PointEnv:
     success = jnp.maximum(state.info["success"], (dist < 0.4).astype(jnp.float32))
     done = jnp.maximum(success, (t >= self.horizon).astype(jnp.float32))
     info = dict(state.info, step=t, success=success)
-    return PointState(pipeline_state=pos, obs=self._obs(pos, target, t),
-                      reward=success - state.info["success"], done=done,
-                      metrics={"dist": dist}, info=info)
+    return PointState(
+      pipeline_state=pos,
+      obs=self._obs(pos, target, t),
+      reward=success - state.info["success"],
+      done=done,
+      metrics={"dist": dist},
+      info=info,
+    )
 
 
 def _policy():
@@ -91,8 +107,14 @@ def _policy():
 
 def _rollout_fn():
   # Stochastic chunks and control jitter, so the sampling keys matter too.
-  return cfjax.rollouts.make_rollout(PointEnv(), _policy(), chunking.make_executor("blend", SPEC),
-                                     horizon=T_ENV, deterministic=False, jitter=40.0)
+  return cfjax.rollouts.make_rollout(
+    PointEnv(),
+    _policy(),
+    chunking.make_executor("blend", SPEC),
+    horizon=T_ENV,
+    deterministic=False,
+    jitter=40.0,
+  )
 
 
 def _assert_trees_close(got, want, rtol=1e-5, atol=1e-6):
@@ -100,8 +122,9 @@ def _assert_trees_close(got, want, rtol=1e-5, atol=1e-6):
   flat_want = jax.tree_util.tree_leaves(want)
   assert len(flat_got) == len(flat_want)
   for (path, g), w in zip(flat_got, flat_want):
-    np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=rtol, atol=atol,
-                               err_msg=jax.tree_util.keystr(path))
+    np.testing.assert_allclose(
+      np.asarray(g), np.asarray(w), rtol=rtol, atol=atol, err_msg=jax.tree_util.keystr(path)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -120,8 +143,11 @@ def test_make_mesh_sizes_and_errors():
   mesh2 = distributed.make_mesh(2, axis_name="batch")
   assert mesh2.axis_names == ("batch",)
   assert list(mesh2.devices) == jax.devices()[:2]
-  with pytest.raises(ValueError, match=r"num_devices=5 requested but only 4 device\(s\) exist: "
-                     r"cpu:0, cpu:1, cpu:2, cpu:3"):
+  with pytest.raises(
+    ValueError,
+    match=r"num_devices=5 requested but only 4 device\(s\) exist: "
+    r"cpu:0, cpu:1, cpu:2, cpu:3",
+  ):
     distributed.make_mesh(5)
   for bad in (-1, 1.5, True, "2"):
     with pytest.raises(ValueError, match="num_devices must be"):
@@ -139,7 +165,7 @@ def test_shard_batch_puts_consecutive_rows_on_each_device(mesh):
     shards = sorted(leaf.addressable_shards, key=lambda s: s.device.id)
     assert [s.device.id for s in shards] == [0, 1, 2, 3]
     for i, shard in enumerate(shards):
-      np.testing.assert_array_equal(shard.data, host[2 * i:2 * i + 2])
+      np.testing.assert_array_equal(shard.data, host[2 * i : 2 * i + 2])
   rep = distributed.replicate(tree, mesh)
   assert rep["x"].sharding.is_fully_replicated
   for shard in rep["x"].addressable_shards:
@@ -172,7 +198,8 @@ def test_initialize_distributed_single_process_and_bad_arguments():
     distributed.initialize_distributed(num_processes=2, environ={})
   with pytest.raises(ValueError, match="missing: process_id"):
     distributed.initialize_distributed(
-        environ={"JAX_COORDINATOR_ADDRESS": "127.0.0.1:1", "JAX_NUM_PROCESSES": "2"})
+      environ={"JAX_COORDINATOR_ADDRESS": "127.0.0.1:1", "JAX_NUM_PROCESSES": "2"}
+    )
   with pytest.raises(ValueError, match=r"process_id must be in \[0, num_processes=2\), got 2"):
     distributed.initialize_distributed("127.0.0.1:1", 2, 2, environ={})
   with pytest.raises(ValueError, match="num_processes must be an int >= 1"):
@@ -201,8 +228,14 @@ def rollouts_1_and_4(mesh):
   sharded = distributed.sharded_rollout(fn, params, key, B, mesh)
   traces_sharded = fn.trace_count
   again = distributed.sharded_rollout(fn, params, jax.random.PRNGKey(8), B, mesh)
-  return dict(fn=fn, params=params, single=single, sharded=sharded, again=again,
-              traces=(traces_single, traces_sharded, fn.trace_count))
+  return dict(
+    fn=fn,
+    params=params,
+    single=single,
+    sharded=sharded,
+    again=again,
+    traces=(traces_single, traces_sharded, fn.trace_count),
+  )
 
 
 @needs_4
@@ -250,8 +283,9 @@ def test_sharded_rollout_with_explicit_reset_keys(rollouts_1_and_4, mesh):
   r = rollouts_1_and_4
   key_reset, key_rest = jax.random.split(jax.random.PRNGKey(7))
   reset_keys = jax.random.split(key_reset, B)
-  traj = distributed.sharded_rollout(r["fn"], r["params"], key_rest, mesh=mesh,
-                                     reset_keys=reset_keys)
+  traj = distributed.sharded_rollout(
+    r["fn"], r["params"], key_rest, mesh=mesh, reset_keys=reset_keys
+  )
   _assert_trees_close(traj, r["single"])
   assert r["fn"].trace_count == 2
 
@@ -262,11 +296,22 @@ def test_sharded_rollout_rejects_bad_batches(rollouts_1_and_4, mesh):
   with pytest.raises(ValueError, match="num_envs size 6 does not divide by the device count 4"):
     distributed.sharded_rollout(fn, params, jax.random.PRNGKey(0), 6, mesh)
   with pytest.raises(ValueError, match="batch size 6 does not divide"):
-    distributed.sharded_rollout(fn, params, jax.random.PRNGKey(0), mesh=mesh,
-                                reset_keys=jax.random.split(jax.random.PRNGKey(0), 6))
+    distributed.sharded_rollout(
+      fn,
+      params,
+      jax.random.PRNGKey(0),
+      mesh=mesh,
+      reset_keys=jax.random.split(jax.random.PRNGKey(0), 6),
+    )
   with pytest.raises(ValueError, match="num_envs=4 disagrees with reset_keys of shape"):
-    distributed.sharded_rollout(fn, params, jax.random.PRNGKey(0), 4, mesh,
-                                reset_keys=jax.random.split(jax.random.PRNGKey(0), 8))
+    distributed.sharded_rollout(
+      fn,
+      params,
+      jax.random.PRNGKey(0),
+      4,
+      mesh,
+      reset_keys=jax.random.split(jax.random.PRNGKey(0), 8),
+    )
   with pytest.raises(ValueError, match="needs num_envs or reset_keys"):
     distributed.sharded_rollout(fn, params, jax.random.PRNGKey(0), mesh=mesh)
 
@@ -281,20 +326,32 @@ def _toy_demos():
   rng = np.random.default_rng(0)
   z = rng.normal(size=(N_DEMO, 1, OBS_DEMO - 1)).astype(np.float32)
   t = np.arange(T_DEMO, dtype=np.float32)[None, :, None]
-  obs = np.concatenate([np.broadcast_to(z, (N_DEMO, T_DEMO, OBS_DEMO - 1)),
-                        np.broadcast_to(t / T_DEMO, (N_DEMO, T_DEMO, 1))], -1)
+  obs = np.concatenate(
+    [
+      np.broadcast_to(z, (N_DEMO, T_DEMO, OBS_DEMO - 1)),
+      np.broadcast_to(t / T_DEMO, (N_DEMO, T_DEMO, 1)),
+    ],
+    -1,
+  )
   actions = np.sin(z[..., :A] + 0.3 * t).astype(np.float32)
   length = np.array([12, 12, 10, 9, 12, 7], np.int32)
   valid = (np.arange(T_DEMO)[None] < length[:, None])[..., None]
   final = np.concatenate([z[:, 0], (length / T_DEMO)[:, None]], -1).astype(np.float32)
-  return data.make_demo_set((obs * valid).astype(np.float32), (actions * valid).astype(np.float32),
-                            rng.integers(1, VOCAB, size=(N_DEMO, W)).astype(np.int32), length,
-                            np.array([1, 0, 1, 1, 0, 1], bool), final_obs=final, env_name="toy")
+  return data.make_demo_set(
+    (obs * valid).astype(np.float32),
+    (actions * valid).astype(np.float32),
+    rng.integers(1, VOCAB, size=(N_DEMO, W)).astype(np.int32),
+    length,
+    np.array([1, 0, 1, 1, 0, 1], bool),
+    final_obs=final,
+    env_name="toy",
+  )
 
 
 def _demo_policy():
-  return networks.make_policy(networks.NetworkConfig(L=SPEC.L, p=2, hidden_sizes=(16,)),
-                              OBS_DEMO, A, VOCAB)
+  return networks.make_policy(
+    networks.NetworkConfig(L=SPEC.L, p=2, hidden_sizes=(16,)), OBS_DEMO, A, VOCAB
+  )
 
 
 @pytest.fixture(scope="module")
@@ -317,7 +374,8 @@ def bc_runs(mesh):
       history.append(metrics)
     out[name] = dict(state=state, metrics=history, update=update)
   lowered = out["sharded"]["update"].lower(
-      out["sharded"]["state"], distributed.replicate(demos, mesh), jax.random.PRNGKey(0))
+    out["sharded"]["state"], distributed.replicate(demos, mesh), jax.random.PRNGKey(0)
+  )
   out["lowered"] = lowered.as_text()
   out["compiled"] = lowered.compile().as_text()  # the same program: a compilation cache hit
   return out
@@ -331,8 +389,9 @@ def test_bc_updates_on_4_devices_equal_1_device(bc_runs):
   _assert_trees_close(sharded["state"], single["state"], rtol=1e-4, atol=1e-5)
   # The updates moved the parameters (the comparison is not vacuous).
   init = bc.init_bc_state(_demo_policy(), jax.random.PRNGKey(0), bc.BCConfig())
-  moved = jax.tree_util.tree_map(lambda a, b: float(jnp.max(jnp.abs(a - b))),
-                                 single["state"].params, init.params)
+  moved = jax.tree_util.tree_map(
+    lambda a, b: float(jnp.max(jnp.abs(a - b))), single["state"].params, init.params
+  )
   assert max(jax.tree_util.tree_leaves(moved)) > 1e-3
 
 
@@ -346,8 +405,13 @@ def test_bc_update_keeps_state_replicated_and_pins_the_batch(bc_runs, mesh):
   # history mask [8, 2, p], target [8, 2, L, A], target mask [8, 2, L], instruction [8, W]
   # (episode and t feed no loss and are dropped before lowering); the partitioned program
   # sums the gradients across devices.
-  pinned = set(re.findall(r'sdy.sharding_constraint %\S+ <@mesh, \[\{"data"\}[^>]*\]> : '
-                          r'tensor<(8x[0-9x]+)[a-z]', bc_runs["lowered"]))
+  pinned = set(
+    re.findall(
+      r'sdy.sharding_constraint %\S+ <@mesh, \[\{"data"\}[^>]*\]> : '
+      r"tensor<(8x[0-9x]+)[a-z]",
+      bc_runs["lowered"],
+    )
+  )
   assert {"8x2x4x", "8x2x2x2x", "8x2x2x", "8x2x4x2x", "8x2x"} <= pinned, pinned
   assert re.search(r"\ball-reduce(-start)?\(", bc_runs["compiled"])
 
@@ -355,8 +419,9 @@ def test_bc_update_keeps_state_replicated_and_pins_the_batch(bc_runs, mesh):
 @needs_4
 def test_bc_and_awac_reject_indivisible_batch(mesh):
   policy = _demo_policy()
-  with pytest.raises(ValueError, match="BCConfig.batch_size size 6 does not divide by the "
-                     "device count 4"):
+  with pytest.raises(
+    ValueError, match="BCConfig.batch_size size 6 does not divide by the device count 4"
+  ):
     bc.make_bc_update(policy, SPEC, bc.BCConfig(batch_size=6), mesh=mesh)
   critics = networks.make_critics(policy.config, OBS_DEMO, A, VOCAB)
   with pytest.raises(ValueError, match="AWACConfig.batch_size size 10 does not divide"):
@@ -367,13 +432,14 @@ def test_bc_and_awac_reject_indivisible_batch(mesh):
 def test_awac_update_on_4_devices_equals_1_device(mesh):
   policy = _demo_policy()
   critics = networks.make_critics(policy.config, OBS_DEMO, A, VOCAB)
-  episodes = awac.episodes_from_demos(_toy_demos())
-  replay = awac.add_episodes(awac.init_replay(8, episodes), episodes)
+  episodes = replay_lib.episodes_from_demos(_toy_demos())
+  replay = replay_lib.add_episodes(replay_lib.init_replay(8, episodes), episodes)
   config = awac.AWACConfig(batch_size=8, updates_per_call=2, critic_lr=3e-3, actor_lr=1e-3)
   results = {}
   for name, m in (("single", None), ("sharded", mesh)):
-    state = awac.init_awac_state(critics, policy.init(jax.random.PRNGKey(0)),
-                                 jax.random.PRNGKey(1), config)
+    state = awac.init_awac_state(
+      critics, policy.init(jax.random.PRNGKey(0)), jax.random.PRNGKey(1), config
+    )
     args = (episodes, replay)
     if m is not None:
       state, args = distributed.replicate((state, args), m)
@@ -401,8 +467,9 @@ def _worker(process_id: int, port: int, out_path: str) -> None:
   if process_id == 0:
     joined = distributed.initialize_distributed(f"127.0.0.1:{port}", 2, 0)
   else:  # the environment-variable path
-    os.environ.update(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
-                      JAX_PROCESS_ID="1")
+    os.environ.update(
+      JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2", JAX_PROCESS_ID="1"
+    )
     joined = distributed.initialize_distributed()
   mesh = distributed.make_mesh()
   # Each process feeds its own rows: process i holds rows 4i .. 4i+3 of the global batch.
@@ -411,16 +478,25 @@ def _worker(process_id: int, port: int, out_path: str) -> None:
   fn = _rollout_fn()
   params = fn.policy.init(jax.random.PRNGKey(0))
   traj = distributed.sharded_rollout(fn, params, jax.random.PRNGKey(7), B, mesh)
-  host = distributed.to_host({"actions": traj.actions, "success": traj.success,
-                              "mean_success": jnp.mean(traj.success)})  # replicated scalar
+  host = distributed.to_host(
+    {"actions": traj.actions, "success": traj.success, "mean_success": jnp.mean(traj.success)}
+  )  # replicated scalar
   if jax.process_index() == 0:
     with open(out_path, "w") as f:
-      json.dump({"joined": joined, "process_count": jax.process_count(),
-                 "device_count": jax.device_count(), "local_devices": jax.local_device_count(),
-                 "fully_addressable": bool(traj.actions.is_fully_addressable),
-                 "global_rows": global_rows.tolist(), "actions": host["actions"].tolist(),
-                 "success": host["success"].tolist(),
-                 "mean_success": float(host["mean_success"])}, f)
+      json.dump(
+        {
+          "joined": joined,
+          "process_count": jax.process_count(),
+          "device_count": jax.device_count(),
+          "local_devices": jax.local_device_count(),
+          "fully_addressable": bool(traj.actions.is_fully_addressable),
+          "global_rows": global_rows.tolist(),
+          "actions": host["actions"].tolist(),
+          "success": host["success"].tolist(),
+          "mean_success": float(host["mean_success"]),
+        },
+        f,
+      )
 
 
 @needs_4
@@ -428,13 +504,24 @@ def test_two_processes_match_one_process(rollouts_1_and_4, tmp_path):
   port = _free_port()
   out = tmp_path / "worker0.json"
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-  env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=root,
-             XLA_FLAGS="--xla_force_host_platform_device_count=2")
+  env = dict(
+    os.environ,
+    JAX_PLATFORMS="cpu",
+    PYTHONPATH=root,
+    XLA_FLAGS="--xla_force_host_platform_device_count=2",
+  )
   for name in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
     env.pop(name, None)
-  procs = [subprocess.Popen([sys.executable, os.path.abspath(__file__), "--worker", str(i),
-                             str(port), str(out)], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True) for i in range(2)]
+  procs = [
+    subprocess.Popen(
+      [sys.executable, os.path.abspath(__file__), "--worker", str(i), str(port), str(out)],
+      env=env,
+      stdout=subprocess.PIPE,
+      stderr=subprocess.STDOUT,
+      text=True,
+    )
+    for i in range(2)
+  ]
   logs = []
   for proc in procs:
     try:

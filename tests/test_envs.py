@@ -59,8 +59,11 @@ def reach():
 
 
 def _finite(tree):
-  return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(tree)
-             if jnp.issubdtype(x.dtype, jnp.floating))
+  return all(
+    bool(jnp.all(jnp.isfinite(x)))
+    for x in jax.tree.leaves(tree)
+    if jnp.issubdtype(x.dtype, jnp.floating)
+  )
 
 
 # ----------------------------------------------------------------------------- registry
@@ -68,9 +71,14 @@ def _finite(tree):
 
 def test_import_is_silent_and_sets_the_cpu_flag():
   code = "import envs, os; assert 'xla_cpu_use_fusion_emitters' in os.environ['XLA_FLAGS']"
-  out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
-                       env={k: v for k, v in os.environ.items() if k != "XLA_FLAGS"},
-                       check=True)
+  out = subprocess.run(
+    [sys.executable, "-c", code],
+    cwd=ROOT,
+    capture_output=True,
+    text=True,
+    env={k: v for k, v in os.environ.items() if k != "XLA_FLAGS"},
+    check=True,
+  )
   assert out.stdout == "" and out.stderr == "", (out.stdout, out.stderr)
 
 
@@ -88,12 +96,15 @@ def test_registry_unknown_override_lists_fields():
     envs.make("arm_reach", colour="red")
 
 
-@pytest.mark.parametrize("overrides, match", [
+@pytest.mark.parametrize(
+  "overrides, match",
+  [
     ({"horizon": 0}, "horizon must be an int >= 1"),
     ({"timestep": 0.03}, "whole number of substeps"),
     ({"obs_noise": -0.1}, "obs_noise must be a finite number >= 0"),
     ({"target_low": (0.6, 0.0, 0.1)}, "target_low"),
-])
+  ],
+)
 def test_registry_invalid_values(overrides, match):
   with pytest.raises(ValueError, match=match):
     envs.make("arm_reach", **overrides)
@@ -119,7 +130,6 @@ def test_tokenize_roundtrip_and_errors():
 
 
 class ActionMappingTest(chex.TestCase):
-
   @chex.variants(with_jit=True, without_jit=True)
   def test_action_to_ctrl_hand_values(self):
     env = envs.make("arm_reach")
@@ -216,8 +226,9 @@ def test_random_actions_stay_physical_for_1000_steps(compiled):
     qvel = np.asarray(s.pipeline_state.qvel)
     link_speed = np.maximum(link_speed, np.abs(qvel[:, arm_dof]).max(1))
     if block_dof is not None:
-      block_spin = np.maximum(block_spin,
-                              np.linalg.norm(qvel[:, block_dof + 3:block_dof + 6], axis=1))
+      block_spin = np.maximum(
+        block_spin, np.linalg.norm(qvel[:, block_dof + 3 : block_dof + 6], axis=1)
+      )
   diverged = np.asarray(s.info["failed"]) > 0
   assert not diverged.any(), f"{int(diverged.sum())} of {B} episodes diverged"
   assert _finite(s.obs) and _finite(s.pipeline_state.qvel)
@@ -277,8 +288,9 @@ def test_reach_observation_layout(reach):
   np.testing.assert_allclose(s.obs[:, 13:16], tcp, atol=1e-6)
   np.testing.assert_allclose(s.obs[:, 22:25], s.info["target"], atol=1e-6)
   np.testing.assert_allclose(s.obs[:, 25:28], s.info["target"] - tcp, atol=1e-6)
-  np.testing.assert_allclose(s.metrics["tcp_to_target"],
-                             np.linalg.norm(s.info["target"] - tcp, axis=-1), rtol=1e-5)
+  np.testing.assert_allclose(
+    s.metrics["tcp_to_target"], np.linalg.norm(s.info["target"] - tcp, axis=-1), rtol=1e-5
+  )
   assert envs.detokenize(s.info["instruction"][0]) == "reach the target"
 
 
@@ -288,12 +300,13 @@ def test_reach_success_latches_with_one_reward(reach):
   # Move the target onto the tcp and hold the arm at its current target: distance ~0 < 2 cm.
   tcp = s.pipeline_state.site_xpos[:, idx.tcp_site]
   s = s.replace(info={**s.info, "target": tcp})
-  hold = jax.vmap(lambda c: jnp.concatenate([common.normalise_q(idx, c[:6]), jnp.array([-1.])]))(
-      s.pipeline_state.ctrl)
+  hold = jax.vmap(lambda c: jnp.concatenate([common.normalise_q(idx, c[:6]), jnp.array([-1.0])]))(
+    s.pipeline_state.ctrl
+  )
   s1 = reach.step(s, hold)
   np.testing.assert_array_equal(s1.info["success"], 1.0)
-  np.testing.assert_array_equal(s1.reward, 1.0)      # 1 on the step success first latches
-  np.testing.assert_array_equal(s1.done, 1.0)        # terminate_on_success (default)
+  np.testing.assert_array_equal(s1.reward, 1.0)  # 1 on the step success first latches
+  np.testing.assert_array_equal(s1.done, 1.0)  # terminate_on_success (default)
   np.testing.assert_array_equal(s1.metrics["success"], 1.0)
   # Drive the arm far away: success stays latched, reward is 0 from now on.
   away = hold.at[:, 1].set(-1.0)
@@ -312,8 +325,7 @@ def test_reach_brax_training_wrap(reach):
   # The wrapped step traces through Vmap/Episode/AutoReset wrappers (shape-checked only:
   # compiling it again would cost as much as the env's own step).
   out = jax.eval_shape(wrapped.step, s, jnp.zeros((B, env.action_size)))
-  chex.assert_shape([out.obs, out.done, out.info["steps"]],
-                    [(B, env.observation_size), (B,), (B,)])
+  chex.assert_shape([out.obs, out.done, out.info["steps"]], [(B, env.observation_size), (B,), (B,)])
   assert "success" in out.info["episode_metrics"]
 
 
@@ -336,8 +348,9 @@ def test_insert_observation_hides_target_and_lists_fixtures(compiled):
   # for every episode whatever the instruction (defaults: no fixture jitter).
   fixtures = np.asarray(s.obs[:, 34:46]).reshape(B, 3, 4)
   cfg = env.config
-  expected = [[x, y, np.cos(yaw), np.sin(yaw)] for (x, y), yaw in zip(cfg.fixture_xy,
-                                                                       cfg.fixture_yaw)]
+  expected = [
+    [x, y, np.cos(yaw), np.sin(yaw)] for (x, y), yaw in zip(cfg.fixture_xy, cfg.fixture_yaw)
+  ]
   np.testing.assert_allclose(fixtures, np.broadcast_to(expected, (B, 3, 4)), atol=1e-5)
   # The instruction names the target colour; different targets, same fixture observation.
   words = [envs.detokenize(i) for i in np.asarray(s.info["instruction"])]
@@ -347,13 +360,19 @@ def test_insert_observation_hides_target_and_lists_fixtures(compiled):
   # block_to_target at reset: block centre (resting on the floor) to the seated pose.
   pb = s.pipeline_state.xpos[:, env._block_body]  # pylint: disable=protected-access
   seat = np.asarray(cfg.fixture_xy)[np.asarray(s.info["target_fixture"])]
-  np.testing.assert_allclose(s.info["block_to_target"],
-                             np.linalg.norm(pb[:, :2] - seat, axis=-1), rtol=1e-4, atol=1e-5)
+  np.testing.assert_allclose(
+    s.info["block_to_target"], np.linalg.norm(pb[:, :2] - seat, axis=-1), rtol=1e-4, atol=1e-5
+  )
 
 
 def test_insert_domain_randomisation_reset_and_trace():
-  env = envs.make("arm_insert", block_size_jitter=0.001, friction_jitter=0.2,
-                  fixture_pos_jitter=0.01, fixture_yaw_jitter=0.1)
+  env = envs.make(
+    "arm_insert",
+    block_size_jitter=0.001,
+    friction_jitter=0.2,
+    fixture_pos_jitter=0.01,
+    fixture_yaw_jitter=0.1,
+  )
   keys = jax.random.split(jax.random.PRNGKey(2), 4)
   s = jax.jit(jax.vmap(env.reset))(keys)
   half = np.asarray(s.info["block_half_size"])

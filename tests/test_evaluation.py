@@ -24,12 +24,23 @@ def env():
 
 @pytest.fixture(scope="module")
 def result(env):
-  executors = {"blend": chunking.make_executor("blend", SPEC),
-               "latest": chunking.make_executor("latest", SPEC),
-               "ensemble": chunking.make_executor("temporal_ensemble", SPEC)}
-  return evaluation.evaluate(env, ToyPolicy(SPEC.L), PARAMS, executors=executors,
-                             num_envs=N, seed=4, history_len=P_HIST,
-                             return_trajectories=True, measure_arl=True, arl_calls=4)
+  executors = {
+    "blend": chunking.make_executor("blend", SPEC),
+    "latest": chunking.make_executor("latest", SPEC),
+    "ensemble": chunking.make_executor("temporal_ensemble", SPEC),
+  }
+  return evaluation.evaluate(
+    env,
+    ToyPolicy(SPEC.L),
+    PARAMS,
+    executors=executors,
+    num_envs=N,
+    seed=4,
+    history_len=P_HIST,
+    return_trajectories=True,
+    measure_arl=True,
+    arl_calls=4,
+  )
 
 
 def test_table_matches_metrics_on_the_trajectories(result, env):
@@ -37,9 +48,11 @@ def test_table_matches_metrics_on_the_trajectories(result, env):
   for name, row in result.table.items():
     traj = result.trajectories[name]
     ex_spec = evaluation.metrics_spec(
-        chunking.make_executor("temporal_ensemble" if name == "ensemble" else name, SPEC))
-    expected = metrics.compute(traj.actions, traj.chunks, ex_spec, traj.valid,
-                               traj.chunk_valid, env.control_hz)
+      chunking.make_executor("temporal_ensemble" if name == "ensemble" else name, SPEC)
+    )
+    expected = metrics.compute(
+      traj.actions, traj.chunks, ex_spec, traj.valid, traj.chunk_valid, env.control_hz
+    )
     for key in metrics.METRIC_KEYS:
       np.testing.assert_allclose(row[key], float(expected[key]), rtol=1e-6, equal_nan=True)
     assert row["num_episodes"] == N
@@ -77,15 +90,20 @@ def test_arl_and_markdown(result):
 
 
 def test_list_of_executors_and_errors(env):
-  exs = [chunking.make_executor("blend", SPEC), chunking.make_executor("blend", SPEC,
-                                                                       blend_against="plan")]
-  res = evaluation.evaluate(env, ToyPolicy(SPEC.L), PARAMS, executors=exs, num_envs=2,
-                            seed=0, history_len=P_HIST)
+  exs = [
+    chunking.make_executor("blend", SPEC),
+    chunking.make_executor("blend", SPEC, blend_against="plan"),
+  ]
+  res = evaluation.evaluate(
+    env, ToyPolicy(SPEC.L), PARAMS, executors=exs, num_envs=2, seed=0, history_len=P_HIST
+  )
   assert list(res.table) == ["blend", "blend#1"] and res.trajectories is None
   assert res.config["executors"]["blend#1"]["blend_against"] == "plan"
   with pytest.raises(ValueError, match="executors"):
-    evaluation.evaluate(env, ToyPolicy(SPEC.L), PARAMS, executors="blend", num_envs=2,
-                        seed=0, history_len=P_HIST)
+    evaluation.evaluate(
+      env, ToyPolicy(SPEC.L), PARAMS, executors="blend", num_envs=2, seed=0, history_len=P_HIST
+    )
   with pytest.raises(ValueError, match="num_envs"):
-    evaluation.evaluate(env, ToyPolicy(SPEC.L), PARAMS, executors=exs, num_envs=0, seed=0,
-                        history_len=P_HIST)
+    evaluation.evaluate(
+      env, ToyPolicy(SPEC.L), PARAMS, executors=exs, num_envs=0, seed=0, history_len=P_HIST
+    )

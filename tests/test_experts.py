@@ -23,14 +23,16 @@ B = 8
 
 
 class HelpersTest(chex.TestCase):
-
   @chex.variants(with_jit=True, without_jit=True)
   def test_min_jerk_hand_values(self):
     fn = self.variant(common.min_jerk)
     # 10 s^3 - 15 s^4 + 6 s^5: s = 0.25 -> 0.15625 - 0.05859375 + 0.005859375 = 0.103515625;
     # s = 0.5 -> 1.25 - 0.9375 + 0.1875 = 0.5; clipped outside [0, 1].
-    np.testing.assert_allclose(fn(jnp.array([-1.0, 0.0, 0.25, 0.5, 1.0, 2.0])),
-                               [0.0, 0.0, 0.103515625, 0.5, 1.0, 1.0], atol=1e-7)
+    np.testing.assert_allclose(
+      fn(jnp.array([-1.0, 0.0, 0.25, 0.5, 1.0, 2.0])),
+      [0.0, 0.0, 0.103515625, 0.5, 1.0, 1.0],
+      atol=1e-7,
+    )
 
   @chex.variants(with_jit=True, without_jit=True)
   def test_quaternion_roundtrip_and_slerp(self):
@@ -41,12 +43,12 @@ class HelpersTest(chex.TestCase):
     np.testing.assert_allclose(common.quat_to_mat(q), rot, atol=1e-6)
     # Half way from identity to 90 deg about z is 45 deg about z: (cos 22.5, 0, 0, sin 22.5).
     mid = self.variant(common.slerp)(jnp.array([1.0, 0, 0, 0]), q, 0.5)
-    np.testing.assert_allclose(mid, [math.cos(math.pi / 8), 0, 0, math.sin(math.pi / 8)],
-                               atol=1e-6)
+    np.testing.assert_allclose(mid, [math.cos(math.pi / 8), 0, 0, math.sin(math.pi / 8)], atol=1e-6)
     # A 180 deg rotation (trace = -1) takes the other branch of mat_to_quat.
     flip = common.top_down(jnp.float32(0.0))  # diag(-1, 1, -1) = 180 deg about y
-    np.testing.assert_allclose(jnp.abs(self.variant(common.mat_to_quat)(flip)), [0, 0, 1, 0],
-                               atol=1e-6)
+    np.testing.assert_allclose(
+      jnp.abs(self.variant(common.mat_to_quat)(flip)), [0, 0, 1, 0], atol=1e-6
+    )
 
   def test_top_down_frame(self):
     r = np.asarray(common.top_down(jnp.float32(0.3)))
@@ -59,8 +61,10 @@ class HelpersTest(chex.TestCase):
   def test_wrap_angle(self):
     # 100 deg modulo 90 deg -> 10 deg; -50 deg -> 40 deg.
     np.testing.assert_allclose(
-        common.wrap_angle(jnp.radians(jnp.array([100.0, -50.0])), math.pi / 2),
-        np.radians([10.0, 40.0]), atol=1e-6)
+      common.wrap_angle(jnp.radians(jnp.array([100.0, -50.0])), math.pi / 2),
+      np.radians([10.0, 40.0]),
+      atol=1e-6,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -72,8 +76,9 @@ def test_ik_on_mjx_kinematics_converges(reach):
   ik, tcp_pose, _ = common.make_ik(reach._ik_model, reach._ik_index, iterations=10)  # pylint: disable=protected-access
   q_home = jnp.asarray(reach._home_q, jnp.float32)  # pylint: disable=protected-access
   # Targets 3-8 cm from the home tcp (0.30, 0, 0.25), pointing down, headings up to 0.3 rad.
-  targets = jnp.array([[0.33, 0.0, 0.25], [0.30, 0.05, 0.22], [0.36, -0.04, 0.28],
-                       [0.27, 0.02, 0.20]])
+  targets = jnp.array(
+    [[0.33, 0.0, 0.25], [0.30, 0.05, 0.22], [0.36, -0.04, 0.28], [0.27, 0.02, 0.20]]
+  )
   yaws = jnp.array([0.0, 0.2, -0.3, 0.1])
 
   def solve(p, y):

@@ -21,10 +21,18 @@ SMOKE = ["--env=arm_reach", "--preset=smoke"]
 
 
 def _cli(cwd, *argv):
-  env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [ROOT,
-                                                                   os.environ.get("PYTHONPATH")])))
-  return subprocess.run([sys.executable, "-m", "cfjax.train", *argv], cwd=cwd, env=env,
-                        capture_output=True, text=True, timeout=300, check=False)
+  env = dict(
+    os.environ, PYTHONPATH=os.pathsep.join(filter(None, [ROOT, os.environ.get("PYTHONPATH")]))
+  )
+  return subprocess.run(
+    [sys.executable, "-m", "cfjax.train", *argv],
+    cwd=cwd,
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=300,
+    check=False,
+  )
 
 
 def _one_line_error(done, message):
@@ -33,8 +41,9 @@ def _one_line_error(done, message):
   assert f"error: {message}" in done.stderr, done.stderr[-2000:]
 
 
-@pytest.mark.parametrize("case", ["unknown_env", "missing_demos", "out_is_a_file",
-                                  "out_in_proc", "garbled_config"])
+@pytest.mark.parametrize(
+  "case", ["unknown_env", "missing_demos", "out_is_a_file", "out_in_proc", "garbled_config"]
+)
 def test_cli_reports_bad_runs_in_one_line(case, tmp_path):
   # Each of these was a traceback with exit 1 when `python -m cfjax.train` ran as __main__.
   out = tmp_path / "run"
@@ -76,8 +85,11 @@ def test_resume_refuses_conflicting_flags_and_records_allowed_ones(tmp_path):
   base = [*SMOKE, f"--out={out}"]
   pipeline.prepare_run_dir(train.config_from_args(base))
   config, given = train.parse_args([*base, "--resume", "--chunk-len=12", "--hidden=64,64"])
-  with pytest.raises(errors.RunConfigError, match=r"--chunk-len=12 \(the run has 10\).*"
-                                                   r"--hidden=64,64 \(the run has '128,128'\)"):
+  with pytest.raises(
+    errors.RunConfigError,
+    match=r"--chunk-len=12 \(the run has 10\).*"
+    r"--hidden=64,64 \(the run has '128,128'\)",
+  ):
     pipeline.prepare_run_dir(config, given)
   # Flags that may change on resume are applied and stored; the rest stays as stored.
   config, given = train.parse_args([*base, "--resume", "--eval-envs=8", "--log-every=25"])
@@ -101,11 +113,19 @@ def test_run_lock_names_its_holder(tmp_path):
 
 def test_a_second_process_cannot_take_a_held_lock(tmp_path):
   with pipeline.run_lock(tmp_path):
-    code = ("import sys, pathlib; from cfjax import pipeline, errors\n"
-            "try:\n  pipeline.run_lock(pathlib.Path(sys.argv[1])).__enter__()\n"
-            "except errors.RunLockedError as e:\n  print(e); sys.exit(3)\n")
-    done = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True,
-                          text=True, timeout=120, cwd=ROOT, check=False)
+    code = (
+      "import sys, pathlib; from cfjax import pipeline, errors\n"
+      "try:\n  pipeline.run_lock(pathlib.Path(sys.argv[1])).__enter__()\n"
+      "except errors.RunLockedError as e:\n  print(e); sys.exit(3)\n"
+    )
+    done = subprocess.run(
+      [sys.executable, "-c", code, str(tmp_path)],
+      capture_output=True,
+      text=True,
+      timeout=120,
+      cwd=ROOT,
+      check=False,
+    )
     assert done.returncode == 3 and f"PID {os.getpid()}" in done.stdout, done.stderr[-1000:]
 
 

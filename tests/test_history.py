@@ -13,32 +13,38 @@ from cfjax import history
 P, A = 4, 3
 # Clean history with the first entry padding (episode start); padding carries garbage that
 # must never come out.
-HIST = np.array([[9., 9., 9.], [1., 2., 3.], [4., 5., 6.], [7., 8., 9.]], np.float32)
-VALID = np.array([0., 1., 1., 1.], np.float32)
-PRED = np.array([[5., 5., 5.], [-1., -2., -3.], [-4., -5., -6.], [0.5, 0.5, 0.5]], np.float32)
-PRED_VALID = np.array([1., 1., 0., 1.], np.float32)  # step 2 not covered by the last chunk
+HIST = np.array([[9.0, 9.0, 9.0], [1.0, 2.0, 3.0], [4.0, 5.0, 6.0], [7.0, 8.0, 9.0]], np.float32)
+VALID = np.array([0.0, 1.0, 1.0, 1.0], np.float32)
+PRED = np.array(
+  [[5.0, 5.0, 5.0], [-1.0, -2.0, -3.0], [-4.0, -5.0, -6.0], [0.5, 0.5, 0.5]], np.float32
+)
+PRED_VALID = np.array([1.0, 1.0, 0.0, 1.0], np.float32)  # step 2 not covered by the last chunk
 CLEAN = HIST * VALID[:, None]
 
 
 # One compiled batch function shared by the batch tests (rates traced, so it compiles once).
-_BATCH = jax.jit(lambda k, h, v, q, sigma, alpha: history.corrupt_history_batch(
-    k, h, v, q=q, sigma=sigma, alpha=alpha))
+_BATCH = jax.jit(
+  lambda k, h, v, q, sigma, alpha: history.corrupt_history_batch(
+    k, h, v, q=q, sigma=sigma, alpha=alpha
+  )
+)
 B_BIG = 4096
 
 
 def _corrupt(q, sigma, alpha):
-  return lambda k, h, v, p, pv: history.corrupt_history(k, h, v, p, pv, q=q, sigma=sigma,
-                                                        alpha=alpha)
+  return lambda k, h, v, p, pv: history.corrupt_history(
+    k, h, v, p, pv, q=q, sigma=sigma, alpha=alpha
+  )
 
 
 class CorruptHistoryTest(chex.TestCase):
-
   @chex.variants(with_jit=True, without_jit=True)
   def test_identity_when_no_corruption(self):
     out = self.variant(_corrupt(0.0, 0.0, 0.0))(jax.random.key(0), HIST, VALID, PRED, PRED_VALID)
     np.testing.assert_array_equal(out, CLEAN)
-    out = self.variant(lambda k, h, v: history.corrupt_history(k, h, v, q=0., sigma=0., alpha=1.))(
-        jax.random.key(0), HIST, VALID)  # no prediction: α has nothing to mix in
+    out = self.variant(
+      lambda k, h, v: history.corrupt_history(k, h, v, q=0.0, sigma=0.0, alpha=1.0)
+    )(jax.random.key(0), HIST, VALID)  # no prediction: α has nothing to mix in
     np.testing.assert_array_equal(out, CLEAN)
 
   @chex.variants(with_jit=True, without_jit=True)
@@ -61,20 +67,28 @@ class CorruptHistoryTest(chex.TestCase):
 
   @chex.variants(with_jit=True, without_jit=True)
   def test_padding_stays_exactly_zero(self):
-    valid = np.array([0., 0., 1., 0.], np.float32)
+    valid = np.array([0.0, 0.0, 1.0, 0.0], np.float32)
     fn = self.variant(_corrupt(0.3, 0.5, 0.6))
     for seed in range(3):
       out = fn(jax.random.key(seed), HIST, valid, PRED, PRED_VALID)
       np.testing.assert_array_equal(np.asarray(out)[valid == 0], 0.0)
 
   def test_prediction_is_stop_gradiented(self):
-    g = jax.jit(jax.grad(lambda p: jnp.sum(history.corrupt_history(
-        jax.random.key(0), HIST, VALID, p, PRED_VALID, q=0.0, sigma=0.0, alpha=0.5))))(PRED)
+    g = jax.jit(
+      jax.grad(
+        lambda p: jnp.sum(
+          history.corrupt_history(
+            jax.random.key(0), HIST, VALID, p, PRED_VALID, q=0.0, sigma=0.0, alpha=0.5
+          )
+        )
+      )
+    )(PRED)
     np.testing.assert_array_equal(g, 0.0)
 
   def test_traced_rates(self):
-    fn = jax.jit(lambda k, a: history.corrupt_history(k, HIST, VALID, PRED, None, q=0.0,
-                                                      sigma=0.0, alpha=a))
+    fn = jax.jit(
+      lambda k, a: history.corrupt_history(k, HIST, VALID, PRED, None, q=0.0, sigma=0.0, alpha=a)
+    )
     # prediction_valid None with a prediction: every step covered.
     out = fn(jax.random.key(0), jnp.float32(1.0))
     np.testing.assert_array_equal(out, PRED * VALID[:, None])
@@ -96,8 +110,9 @@ class CorruptHistoryTest(chex.TestCase):
     # Big batch: drop rate ≈ q, surviving entries ≈ N(ā, σ²); whole action vectors drop.
     q, sigma = 0.3, 0.5
     hist = np.ones((B_BIG, P, A), np.float32)
-    out = np.asarray(_BATCH(jax.random.key(3), hist, np.ones((B_BIG, P), np.float32), q, sigma,
-                            0.0))
+    out = np.asarray(
+      _BATCH(jax.random.key(3), hist, np.ones((B_BIG, P), np.float32), q, sigma, 0.0)
+    )
     dropped = np.all(out == 0.0, axis=-1)  # [B, P]
     assert np.array_equal(np.any(out == 0.0, axis=-1), dropped)  # all dims drop together
     # std of the drop-rate estimate: sqrt(0.3·0.7 / 16384) ≈ 0.0036; tolerance 0.02
@@ -115,8 +130,7 @@ class CorruptHistoryTest(chex.TestCase):
     with pytest.raises(ValueError, match="prediction must be"):
       history.corrupt_history(key, HIST, VALID, PRED[:, :2], q=0.1, sigma=0.1, alpha=0.0)
     with pytest.raises(ValueError, match="prediction_valid must be"):
-      history.corrupt_history(key, HIST, VALID, PRED, PRED_VALID[:2], q=0.1, sigma=0.1,
-                              alpha=0.0)
+      history.corrupt_history(key, HIST, VALID, PRED, PRED_VALID[:2], q=0.1, sigma=0.1, alpha=0.0)
     with pytest.raises(ValueError, match="without prediction"):
       history.corrupt_history(key, HIST, VALID, None, PRED_VALID, q=0.1, sigma=0.1, alpha=0.0)
     with pytest.raises(ValueError, match="history must be"):
@@ -130,27 +144,35 @@ class CorruptHistoryTest(chex.TestCase):
 
 
 class AlphaScheduleTest(chex.TestCase):
-
   @chex.variants(with_jit=True, without_jit=True)
   @parameterized.parameters(
-      # warm-up 10, ramp 20, α_max 0.5: α = 0.5 · clip((step - 10) / 20, 0, 1)
-      (0, 0.0), (9, 0.0), (10, 0.0), (15, 0.125), (20, 0.25), (30, 0.5), (1000, 0.5))
+    # warm-up 10, ramp 20, α_max 0.5: α = 0.5 · clip((step - 10) / 20, 0, 1)
+    (0, 0.0),
+    (9, 0.0),
+    (10, 0.0),
+    (15, 0.125),
+    (20, 0.25),
+    (30, 0.5),
+    (1000, 0.5),
+  )
   def test_values(self, step, expected):
-    fn = self.variant(lambda s: history.alpha_schedule(s, warmup_steps=10, ramp_steps=20,
-                                                       alpha_max=0.5))
+    fn = self.variant(
+      lambda s: history.alpha_schedule(s, warmup_steps=10, ramp_steps=20, alpha_max=0.5)
+    )
     np.testing.assert_allclose(fn(jnp.int32(step)), expected, rtol=1e-6)
 
   def test_no_ramp_jumps_at_end_of_warmup(self):
-    fn = jax.jit(jax.vmap(lambda s: history.alpha_schedule(s, warmup_steps=10, ramp_steps=0,
-                                                           alpha_max=0.3)))
+    fn = jax.jit(
+      jax.vmap(lambda s: history.alpha_schedule(s, warmup_steps=10, ramp_steps=0, alpha_max=0.3))
+    )
     np.testing.assert_allclose(fn(jnp.array([0, 9, 10, 11])), [0.0, 0.0, 0.3, 0.3], rtol=1e-6)
     # No warm-up and no ramp: α_max from step 0.
     np.testing.assert_allclose(
-        history.alpha_schedule(0, warmup_steps=0, ramp_steps=0, alpha_max=0.3), 0.3, rtol=1e-6)
+      history.alpha_schedule(0, warmup_steps=0, ramp_steps=0, alpha_max=0.3), 0.3, rtol=1e-6
+    )
 
   def test_config(self):
-    cfg = history.HistoryConfig(q=0.2, sigma=0.1, alpha_max=0.4, warmup_steps=100,
-                                ramp_steps=100)
+    cfg = history.HistoryConfig(q=0.2, sigma=0.1, alpha_max=0.4, warmup_steps=100, ramp_steps=100)
     hash(cfg)  # frozen and hashable: a static jit argument
     # step 150: 0.4 · (150 - 100) / 100 = 0.2
     np.testing.assert_allclose(jax.jit(cfg.alpha)(150), 0.2, rtol=1e-6)
@@ -159,9 +181,18 @@ class AlphaScheduleTest(chex.TestCase):
     np.testing.assert_array_equal(np.asarray(out)[0, 0], 0.0)
 
   @parameterized.parameters(
-      dict(q=-0.1), dict(q=1.5), dict(sigma=-1.0), dict(alpha_max=1.2), dict(alpha_max=-0.1),
-      dict(warmup_steps=-1), dict(ramp_steps=-5), dict(ramp_steps=1.5), dict(warmup_steps=True),
-      dict(q="0.1"), dict(sigma=float("nan")))
+    dict(q=-0.1),
+    dict(q=1.5),
+    dict(sigma=-1.0),
+    dict(alpha_max=1.2),
+    dict(alpha_max=-0.1),
+    dict(warmup_steps=-1),
+    dict(ramp_steps=-5),
+    dict(ramp_steps=1.5),
+    dict(warmup_steps=True),
+    dict(q="0.1"),
+    dict(sigma=float("nan")),
+  )
   def test_bad_config_raises(self, **kwargs):
     with pytest.raises(ValueError, match=next(iter(kwargs))):
       history.HistoryConfig(**kwargs)

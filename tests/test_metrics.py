@@ -1,7 +1,5 @@
 """Tests of cfjax.metrics (metric definition version 1) against hand-derived values."""
 
-import time
-
 import chex
 import jax
 import jax.numpy as jnp
@@ -21,13 +19,13 @@ K = 6  # ceil(12 / 2)
 
 def _chunks_from(signal, spec, num_chunks):
   """Chunks that agree with ``signal [B, T', A]`` at their absolute times: c_k[j] = x[kS + j]."""
-  idx = np.arange(num_chunks)[:, None] * spec.S + np.arange(spec.L)[None]   # [K, L]
-  return signal[:, idx]                                                      # [B, K, L, A]
+  idx = np.arange(num_chunks)[:, None] * spec.S + np.arange(spec.L)[None]  # [K, L]
+  return signal[:, idx]  # [B, K, L, A]
 
 
 def _line(num_steps, slope, offset):
   t = np.arange(num_steps, dtype=np.float32)[:, None]
-  return offset + slope * t                                                  # [T', A]
+  return offset + slope * t  # [T', A]
 
 
 SLOPE = np.array([0.5, -1.0, 2.0], np.float32)
@@ -54,7 +52,7 @@ def _np_hf_ratio(x, hf_cutoff=0.5):
 
 
 def _line_batch():
-  line = _line(T + 2, SLOPE, OFFSET)                            # chunks reach to t = 13
+  line = _line(T + 2, SLOPE, OFFSET)  # chunks reach to t = 13
   return np.stack([line[:T]] * B), _chunks_from(np.stack([line] * B), SPEC, K)
 
 
@@ -98,21 +96,21 @@ def test_bjump_constant_offset():
 def test_chunk_mask_drops_seams():
   executed, chunks = _line_batch()
   chunks = chunks.copy()
-  chunks[:, 3] += np.array([0.0, 0.0, 1.0], np.float32)     # chunk 3 off by 1 in dim 2
+  chunks[:, 3] += np.array([0.0, 0.0, 1.0], np.float32)  # chunk 3 off by 1 in dim 2
   # Seams 3 and 4 each touch chunk 3: 2 seams x 2 positions with ||δ|| = 1 among 5 x 2.
   np.testing.assert_allclose(COMPUTE(executed, chunks, SPEC)["bjump"], 4 / 10, rtol=1e-6)
   chunk_mask = np.ones((B, K), bool)
-  chunk_mask[0, 3] = False                                   # leaves seams 1, 2, 5: all 0
+  chunk_mask[0, 3] = False  # leaves seams 1, 2, 5: all 0
   out = PER_EPISODE(executed, chunks, SPEC, chunk_mask=chunk_mask)
   np.testing.assert_allclose(out["bjump"], [0.0, 0.4], atol=1e-6)
 
 
 def test_bratio_and_bratio_step_by_hand():
   spec = ChunkSpec(L=3, O=2)  # S = 1, T = 3 -> K = 3
-  chunks = np.array([[[0.], [1.], [2.]],
-                     [[1.], [3.], [5.]],
-                     [[4.], [8.], [9.]]], np.float32)[None]
-  executed = np.array([[1.], [-2.], [3.]], np.float32)[None]
+  chunks = np.array(
+    [[[0.0], [1.0], [2.0]], [[1.0], [3.0], [5.0]], [[4.0], [8.0], [9.0]]], np.float32
+  )[None]
+  executed = np.array([[1.0], [-2.0], [3.0]], np.float32)[None]
   out = COMPUTE(executed, chunks, spec)
   # Seam 1: δ = c1[0:2] - c0[1:3] = [1-1, 3-2] = [0, 1]; overlap step |c1[1]-c1[0]| = 2.
   # Seam 2: δ = c2[0:2] - c1[1:3] = [4-3, 8-5] = [1, 3]; overlap step |8-4| = 4.
@@ -135,7 +133,7 @@ def test_seam_step_by_hand_with_no_overlap():
   # |3-1| = 2 -> 1.5; all steps (0, 1, 0, 2, 0) -> mean 0.6 -> ratio 2.5. With the last step
   # masked, both seams stay valid and the mean step is (0 + 1 + 0 + 2) / 4 = 0.75 -> ratio 2.
   spec = ChunkSpec(L=2, O=0)
-  executed = np.array([0., 0., 1., 1., 3., 3.], np.float32)[None, :, None]
+  executed = np.array([0.0, 0.0, 1.0, 1.0, 3.0, 3.0], np.float32)[None, :, None]
   chunks = executed.reshape(1, 3, 2, 1)
   out = COMPUTE(executed, chunks, spec)
   np.testing.assert_allclose(out["seam_step"], 1.5, rtol=1e-6)
@@ -166,7 +164,7 @@ def masked_batch():
   chunks = rng.normal(size=(3, K, 4, A)).astype(np.float32)
   mask = np.arange(T)[None] < np.array(LENGTHS)[:, None]
   garbage = executed.copy()
-  garbage[~mask] = 1e3                 # the padded tail must not matter
+  garbage[~mask] = 1e3  # the padded tail must not matter
   per = PER_EPISODE(garbage, chunks, SPEC, mask=mask)
   return executed, chunks, mask, garbage, per
 
@@ -174,30 +172,32 @@ def masked_batch():
 def test_masked_equals_valid_prefix(masked_batch):
   executed, chunks, mask, garbage, per = masked_batch
   for i, n in enumerate(LENGTHS[:2]):
-    xp, cp = executed[i, :n], chunks[i, :-(-n // SPEC.S)]
+    xp, cp = executed[i, :n], chunks[i, : -(-n // SPEC.S)]
     # Unmasked metrics of the prefix alone (tiled to B = 2 to reuse a compiled shape).
     ref = PER_EPISODE(np.stack([xp, xp]), np.stack([cp, cp]), SPEC)
     for key in metrics.METRIC_KEYS:
-      np.testing.assert_allclose(per[key][i], ref[key][0], rtol=1e-4, atol=1e-5,
-                                 err_msg=f"{key} episode {i}")
+      np.testing.assert_allclose(
+        per[key][i], ref[key][0], rtol=1e-4, atol=1e-5, err_msg=f"{key} episode {i}"
+      )
     # Masked HF ratios are the exact DFT ratios of the prefix (and of its differences).
     np.testing.assert_allclose(per["hf_ratio"][i], _np_hf_ratio(xp), rtol=1e-4)
-    np.testing.assert_allclose(per["hf_ratio_delta"][i], _np_hf_ratio(np.diff(xp, axis=0)),
-                               rtol=1e-4)
+    np.testing.assert_allclose(
+      per["hf_ratio_delta"][i], _np_hf_ratio(np.diff(xp, axis=0)), rtol=1e-4
+    )
   # The empty episode is undefined everywhere and left out of the batch average.
   assert all(np.isnan(per[key][2]) for key in metrics.METRIC_KEYS)
   np.testing.assert_array_equal(per["num_valid_steps"], LENGTHS)
   out = COMPUTE(garbage, chunks, SPEC, mask=mask)
   for key in metrics.METRIC_KEYS:
-    np.testing.assert_allclose(out[key], np.nanmean(np.asarray(per[key])), rtol=1e-5,
-                               err_msg=key)
+    np.testing.assert_allclose(out[key], np.nanmean(np.asarray(per[key])), rtol=1e-5, err_msg=key)
   assert int(out["num_episodes"]) == 2
 
 
 def test_vmapped_episode_metrics_match_batch(masked_batch):
   _, chunks, mask, garbage, per = masked_batch
   vm = jax.jit(jax.vmap(lambda x, c, m: metrics.episode_metrics(x, c, SPEC, mask=m)))(
-      garbage, chunks, mask)
+    garbage, chunks, mask
+  )
   for key in metrics.METRIC_KEYS:
     np.testing.assert_allclose(vm[key], per[key], rtol=1e-5, err_msg=key)
 
@@ -205,6 +205,7 @@ def test_vmapped_episode_metrics_match_batch(masked_batch):
 @struct.dataclass
 class _Trajectory:
   """The fields of cfjax.rollouts.Trajectory that compute_trajectory reads."""
+
   actions: jax.Array
   chunks: jax.Array
   valid: jax.Array
@@ -214,8 +215,13 @@ class _Trajectory:
 
 def test_compute_trajectory(masked_batch):
   _, chunks, mask, garbage, per = masked_batch
-  traj = _Trajectory(actions=garbage, chunks=chunks, valid=mask.astype(np.float32),
-                     chunk_valid=mask[:, ::SPEC.S].astype(np.float32), query_period=2)
+  traj = _Trajectory(
+    actions=garbage,
+    chunks=chunks,
+    valid=mask.astype(np.float32),
+    chunk_valid=mask[:, :: SPEC.S].astype(np.float32),
+    query_period=2,
+  )
   got = jax.jit(lambda tr: metrics.compute_trajectory(tr, SPEC, per_episode=True))(traj)
   for key in metrics.METRIC_KEYS:
     np.testing.assert_allclose(got[key], per[key], rtol=1e-6, err_msg=key)
@@ -227,23 +233,33 @@ def test_compute_trajectory(masked_batch):
 
 
 class ShapeErrorTest(parameterized.TestCase):
-
   @parameterized.named_parameters(
-      ("executed_rank", (B, T), (B, K, 4, A), None, None, "executed must be"),
-      ("batch", (B, T, A), (B + 1, K, 4, A), None, None, "disagree on B or A"),
-      ("action", (B, T, A), (B, K, 4, A + 1), None, None, r"\(2, 6, 4, 4\)"),
-      ("length_vs_spec", (B, T, A), (B, K, 5, A), None, None, "spec has L=4"),
-      ("chunks_vs_time", (B, T, A), (B, K + 1, 4, A), None, None, r"K = ceil\(T/S\) = 6"),
-      ("mask", (B, T, A), (B, K, 4, A), (B, T + 1), None, r"mask must be \[B, T\] = \(2, 12\)"),
-      ("chunk_mask", (B, T, A), (B, K, 4, A), None, (B, K - 1),
-       r"chunk_mask must be \[B, K\] = \(2, 6\)"),
+    ("executed_rank", (B, T), (B, K, 4, A), None, None, "executed must be"),
+    ("batch", (B, T, A), (B + 1, K, 4, A), None, None, "disagree on B or A"),
+    ("action", (B, T, A), (B, K, 4, A + 1), None, None, r"\(2, 6, 4, 4\)"),
+    ("length_vs_spec", (B, T, A), (B, K, 5, A), None, None, "spec has L=4"),
+    ("chunks_vs_time", (B, T, A), (B, K + 1, 4, A), None, None, r"K = ceil\(T/S\) = 6"),
+    ("mask", (B, T, A), (B, K, 4, A), (B, T + 1), None, r"mask must be \[B, T\] = \(2, 12\)"),
+    (
+      "chunk_mask",
+      (B, T, A),
+      (B, K, 4, A),
+      None,
+      (B, K - 1),
+      r"chunk_mask must be \[B, K\] = \(2, 6\)",
+    ),
   )
   def test_mismatched_shapes(self, ex_shape, ch_shape, mask_shape, cmask_shape, match):
     mask = None if mask_shape is None else np.ones(mask_shape, bool)
     cmask = None if cmask_shape is None else np.ones(cmask_shape, bool)
     with pytest.raises(ValueError, match=match):
-      metrics.compute(np.zeros(ex_shape, np.float32), np.zeros(ch_shape, np.float32), SPEC,
-                      mask=mask, chunk_mask=cmask)
+      metrics.compute(
+        np.zeros(ex_shape, np.float32),
+        np.zeros(ch_shape, np.float32),
+        SPEC,
+        mask=mask,
+        chunk_mask=cmask,
+      )
 
   def test_bad_parameters(self):
     x, c = np.zeros((B, T, A), np.float32), np.zeros((B, K, 4, A), np.float32)
@@ -260,7 +276,6 @@ class ShapeErrorTest(parameterized.TestCase):
 
 
 class HFRatioTest(chex.TestCase):
-
   @chex.variants(with_jit=True, without_jit=True)
   def test_two_tones(self):
     # T = 40 at 10 Hz: bin m is 0.25 m Hz; Nyquist 5 Hz. Dim 0: a1 = 1 at bin 3 (0.75 Hz),
@@ -270,8 +285,13 @@ class HFRatioTest(chex.TestCase):
     # cutoff 0.2 -> f_c = 1 Hz (bin 4): bin 5 is high too: (0.25 + 0.25 + 4) / 5.5 = 4.5 / 5.5.
     t = np.arange(40)
     w = 2 * np.pi * t / 40
-    x = np.stack([1.0 * np.cos(3 * w) + 0.5 * np.sin(14 * w) + 7.0,
-                  0.5 * np.sin(5 * w + 0.3) + 2.0 * np.cos(18 * w) - 1.0], -1).astype(np.float32)
+    x = np.stack(
+      [
+        1.0 * np.cos(3 * w) + 0.5 * np.sin(14 * w) + 7.0,
+        0.5 * np.sin(5 * w + 0.3) + 2.0 * np.cos(18 * w) - 1.0,
+      ],
+      -1,
+    ).astype(np.float32)
     fn = self.variant(metrics.hf_ratio, static_argnames=("hf_cutoff",))
     np.testing.assert_allclose(fn(x), 4.25 / 5.5, rtol=1e-5)
     np.testing.assert_allclose(fn(x, hf_cutoff=0.2), 4.5 / 5.5, rtol=1e-5)
@@ -292,126 +312,22 @@ class HFRatioTest(chex.TestCase):
     rng = np.random.default_rng(2)
     x = rng.normal(size=(24, 2)).astype(np.float32)
     lengths = np.array([1, 2, 3, 10, 17, 24])
-    got = np.asarray(jax.jit(jax.vmap(lambda m: metrics.hf_ratio(x, 0.4, mask=m)))(
-        np.arange(24)[None] < lengths[:, None]))
-    assert np.isnan(got[0])                                   # one step: no non-DC bin
+    got = np.asarray(
+      jax.jit(jax.vmap(lambda m: metrics.hf_ratio(x, 0.4, mask=m)))(
+        np.arange(24)[None] < lengths[:, None]
+      )
+    )
+    assert np.isnan(got[0])  # one step: no non-DC bin
     for n, g in zip(lengths[1:], got[1:]):
       np.testing.assert_allclose(g, _np_hf_ratio(x[:n], 0.4), rtol=1e-4, err_msg=f"n={n}")
 
 
-class SuccessAndLatencyTest(chex.TestCase):
-
+class SuccessRateTest(chex.TestCase):
   @chex.variants(with_jit=True, without_jit=True)
   def test_success_rate(self):
     fn = self.variant(metrics.success_rate)
-    np.testing.assert_allclose(fn(jnp.array([1.0, 0.0, 1.0, 1.0])), 0.75)   # 3 / 4
-    np.testing.assert_allclose(fn(jnp.array([1.0, 0.0, 1.0, 1.0]), jnp.array([1, 1, 0, 1])),
-                               2 / 3)                                           # (1+0+1) / 3
+    np.testing.assert_allclose(fn(jnp.array([1.0, 0.0, 1.0, 1.0])), 0.75)  # 3 / 4
+    np.testing.assert_allclose(
+      fn(jnp.array([1.0, 0.0, 1.0, 1.0]), jnp.array([1, 1, 0, 1])), 2 / 3
+    )  # (1+0+1) / 3
     assert np.isnan(fn(jnp.array([1.0]), jnp.array([0])))
-
-  def test_arl_by_hand(self):
-    spec = ChunkSpec(L=10, O=8)
-    # Σ T = 0.05 + 0.01 + 0.01 + 0.02 = 0.09 s over 10 + 3·2 = 16 actions -> 5.625 ms.
-    assert metrics.arl([0.05, 0.01, 0.01, 0.02], spec) == pytest.approx(0.09 / 16)
-    # Two episodes of two calls: 0.10 s over 2·(10 + 2) = 24 actions.
-    assert metrics.arl([[0.05, 0.01], [0.03, 0.01]], spec) == pytest.approx(0.10 / 24)
-    with pytest.raises(ValueError, match="call_times_s"):
-      metrics.arl([], spec)
-    with pytest.raises(ValueError, match=">= 0"):
-      metrics.arl([0.1, -0.01], spec)
-
-  def test_time_policy_calls(self):
-    def slow(x):
-      time.sleep(0.01)
-      return x + 1
-
-    times = metrics.time_policy_calls(slow, (jnp.ones(3),), n=3)
-    assert times.shape == (3,)
-    assert np.all(times >= 0.01)
-    with pytest.raises(ValueError, match="n must be"):
-      metrics.time_policy_calls(slow, (jnp.ones(3),), n=0)
-
-
-def _noisy(batch=2, num_steps=50, seed=0):
-  rng = np.random.default_rng(seed)
-  t = np.arange(num_steps) / 10.0
-  clean = np.stack([np.sin(2 * np.pi * 0.5 * t), np.cos(2 * np.pi * 0.3 * t)], -1)
-  return clean[None] + 0.2 * rng.normal(size=(batch, num_steps, 2))
-
-
-def _msd2(x):
-  return float(np.mean(np.sum(np.diff(x, n=2, axis=-2) ** 2, -1)))
-
-
-class FilterTest(parameterized.TestCase):
-
-  @parameterized.parameters(
-      ("savgol", {"window_length": 7, "polyorder": 2}),
-      ("butterworth", {"cutoff_hz": 1.5, "order": 2}),
-      ("smoothing_spline", {}),
-      ("knot_spline", {"knot_every": 4}),
-  )
-  def test_reduces_msd2_and_keeps_length(self, name, params):
-    x = _noisy()
-    y = metrics.apply_filter(name, x, **params)
-    assert y.shape == x.shape
-    assert _msd2(y) < 0.5 * _msd2(x), (name, _msd2(y), _msd2(x))
-    # Per-episode valid lengths: the prefix is filtered alone, the tail left unchanged.
-    mask = np.arange(50)[None] < np.array([[50], [30]])
-    ym = metrics.apply_filter(name, x, mask=mask, **params)
-    np.testing.assert_allclose(ym[0], y[0])
-    np.testing.assert_allclose(ym[1, :30], metrics.apply_filter(name, x[1, :30], **params))
-    np.testing.assert_array_equal(ym[1, 30:], x[1, 30:])
-
-  @parameterized.parameters(
-      ("savgol", {"window_length": 61}, "window_length=61"),
-      ("savgol", {"window_length": 5, "polyorder": 5}, "polyorder=5"),
-      ("butterworth", {"cutoff_hz": 5.0}, "cutoff_hz=5.0"),
-      ("butterworth", {"cutoff_hz": 1.0, "order": 20}, "order=20"),
-      ("smoothing_spline", {"lam": -1.0}, "lam"),
-      ("knot_spline", {"knot_every": 50}, "knot_every=50"),
-      ("savgol", {"window": 5}, "unknown parameters"),
-      ("median", {}, "unknown filter"),
-  )
-  def test_bad_parameters(self, name, params, match):
-    with pytest.raises(ValueError, match=match):
-      metrics.apply_filter(name, _noisy(), **params)
-
-
-class PSDTest(chex.TestCase):
-
-  def test_sine_peak_and_parseval(self):
-    # A unit sine at 2 Hz sampled at 10 Hz for T = 50 steps sits on bin 10 (0.2 Hz bins);
-    # the Hann window keeps its energy within bins 9..11, and ∫ PSD df = variance = 1/2.
-    t = np.arange(50) / 10.0
-    x = np.stack([np.sin(2 * np.pi * 2.0 * t)] * 2, -1)
-    freqs, power = metrics.psd(x, control_hz=10.0)
-    assert freqs[np.argmax(power)] == pytest.approx(2.0)
-    np.testing.assert_allclose(np.sum(power) * (freqs[1] - freqs[0]), 0.5, rtol=1e-6)
-    # Δ of a sine at f is a sine of amplitude 2 sin(π f / fs): power scales by 4 sin²(π/5).
-    f1, p1, sem = metrics.psd(x[None], control_hz=10.0, order=1, nperseg=40, return_sem=True)
-    _, p0 = metrics.psd(x[None, 1:], control_hz=10.0, nperseg=40)
-    np.testing.assert_allclose(p1.sum(), 4 * np.sin(np.pi / 5) ** 2 * p0.sum(), rtol=0.05)
-    assert sem.shape == f1.shape
-
-  def test_bad_order(self):
-    with pytest.raises(ValueError, match="order"):
-      metrics.psd(np.zeros((10, 1)), order=4)
-
-
-class MarkdownTest(chex.TestCase):
-
-  def test_column_order_and_formatting(self):
-    table = {
-        "blend": {"arl": 0.0045, "hf_ratio": 0.4312, "msd1": 0.075, "success": 0.9,
-                  "bjump": float("nan")},
-        "latest": {"msd1": 0.1, "Success": 0.8, "extra": 2.0, "num_episodes": 8},
-    }
-    text = metrics.to_markdown(table, spread={"blend": {"msd1": 0.01}}, bold_best=True)
-    lines = text.split("\n")
-    assert lines[0] == ("| Executor | Success | MSD-Δa | Bjump | HF_ratio | ARL (ms) | extra |")
-    assert lines[1] == "|---|---:|---:|---:|---:|---:|---:|"
-    # ARL is given in seconds and printed in ms; NaN -> n/a; missing -> —; best bold.
-    assert lines[2] == ("| blend | **0.900** | **0.075 ± 0.010** | n/a | **0.431** | **4.500** "
-                        "| — |")
-    assert lines[3] == "| latest | 0.800 | 0.100 | — | — | — | 2.000 |"

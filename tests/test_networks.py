@@ -14,8 +14,16 @@ OBS, A, P, L, VOCAB, W, B = 7, 2, 3, 5, 6, 4, 3
 
 
 def _config(trunk="mlp", **kw):
-  base = dict(L=L, p=P, hidden_sizes=(32, 32), embed_size=8, trunk=trunk,
-              transformer_dim=16, transformer_layers=1, transformer_heads=2)
+  base = dict(
+    L=L,
+    p=P,
+    hidden_sizes=(32, 32),
+    embed_size=8,
+    trunk=trunk,
+    transformer_dim=16,
+    transformer_layers=1,
+    transformer_heads=2,
+  )
   base.update(kw)
   return networks.NetworkConfig(**base)
 
@@ -36,7 +44,6 @@ def _inputs(seed=0):
 
 
 class TestPolicy:
-
   def test_shapes_and_log_std_bounds(self, policy_and_params):
     policy, params = policy_and_params
     obs, hist, mask, tokens = _inputs()
@@ -57,7 +64,8 @@ class TestPolicy:
     jitted = jax.jit(policy.apply)(params, obs, hist, mask, tokens)
     # vmap over single examples (each with a batch of 1) equals the batched call.
     one = lambda o, h, m, t: jax.tree.map(  # noqa: E731
-        lambda x: x[0], policy.apply(params, o[None], h[None], m[None], t[None]))
+      lambda x: x[0], policy.apply(params, o[None], h[None], m[None], t[None])
+    )
     mapped = jax.vmap(one)(obs, hist, mask, tokens)
     for got in (jitted, mapped):
       np.testing.assert_allclose(got[0], eager[0], rtol=1e-5, atol=1e-5)
@@ -136,7 +144,6 @@ def test_factories_are_hashable_and_validate():
 
 
 class RunningStatsTest(chex.TestCase):
-
   @chex.variants(with_jit=True, without_jit=True)
   def test_running_stats_by_hand(self):
     update = self.variant(networks.update_running_stats)
@@ -145,13 +152,12 @@ class RunningStatsTest(chex.TestCase):
     stats = update(stats, jnp.asarray([[5.0], [100.0]]), jnp.asarray([1.0, 0.0]))
     # Seen 1, 3, 5 (100 masked out): mean 3, population var (4 + 0 + 4) / 3 = 8/3.
     np.testing.assert_allclose(stats.mean, [3.0], rtol=1e-6)
-    np.testing.assert_allclose(stats.std ** 2, [8.0 / 3.0], rtol=1e-6)
+    np.testing.assert_allclose(stats.std**2, [8.0 / 3.0], rtol=1e-6)
     np.testing.assert_allclose(stats.count, 3.0)
     z = self.variant(networks.normalize)(stats, jnp.asarray([[3.0 + np.sqrt(8.0 / 3.0)]]))
     np.testing.assert_allclose(z, [[1.0]], rtol=1e-5)
     fresh = networks.init_running_stats(2)
-    np.testing.assert_allclose(networks.normalize(fresh, jnp.asarray([2.0, -3.0])),
-                               [2.0, -3.0])
+    np.testing.assert_allclose(networks.normalize(fresh, jnp.asarray([2.0, -3.0])), [2.0, -3.0])
 
 
 def test_residual_obs_index_offsets_the_chunk_mean():
@@ -198,8 +204,15 @@ def test_obs_and_action_normalisation_in_the_policy():
   plain = networks.NetworkConfig(L=3, p=2, hidden_sizes=(8,))
   shift, scale = (0.5, -1.0, 2.0, 0.0), (2.0, 0.5, 1.0, 4.0)
   a_shift, a_scale = (1.0, -2.0), (0.1, 3.0)
-  normed = networks.NetworkConfig(L=3, p=2, hidden_sizes=(8,), obs_shift=shift,
-                                  obs_scale=scale, action_shift=a_shift, action_scale=a_scale)
+  normed = networks.NetworkConfig(
+    L=3,
+    p=2,
+    hidden_sizes=(8,),
+    obs_shift=shift,
+    obs_scale=scale,
+    action_shift=a_shift,
+    action_scale=a_scale,
+  )
   pol_p, pol_n = networks.make_policy(plain, 4, 2, 5), networks.make_policy(normed, 4, 2, 5)
   params = pol_p.init(jax.random.PRNGKey(0))
   # obs[3] = 40 normalises to 10, beyond obs_clip = 5: the network sees 5.
@@ -208,16 +221,16 @@ def test_obs_and_action_normalisation_in_the_policy():
   rest = (jnp.zeros((1, 2, 2)), jnp.ones((1, 2)), jnp.ones((1, 3), jnp.int32))
   mean_p, log_std_p = pol_p.apply(params, z, *rest)
   mean_n, log_std_n = jax.jit(pol_n.apply)(params, obs, *rest)
-  np.testing.assert_allclose(mean_n, jnp.array(a_shift) + jnp.array(a_scale) * mean_p,
-                             rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(
+    mean_n, jnp.array(a_shift) + jnp.array(a_scale) * mean_p, rtol=1e-5, atol=1e-6
+  )
   np.testing.assert_allclose(log_std_n, log_std_p + jnp.log(jnp.array(a_scale)), rtol=1e-5)
   # The critics read the same normalised observation.
   crit_p, crit_n = networks.make_critics(plain, 4, 2, 5), networks.make_critics(normed, 4, 2, 5)
   cparams = crit_p.init(jax.random.PRNGKey(1))
   np.testing.assert_allclose(
-      crit_n.v.apply(cparams["v"], obs, *rest),
-      crit_p.v.apply(cparams["v"], z, *rest),
-      rtol=1e-5)
+    crit_n.v.apply(cparams["v"], obs, *rest), crit_p.v.apply(cparams["v"], z, *rest), rtol=1e-5
+  )
   assert networks.NetworkConfig.from_dict(normed.to_dict()) == normed
   with pytest.raises(ValueError, match="observation has 5"):
     networks.make_policy(normed, 5, 2, 5)

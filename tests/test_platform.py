@@ -33,6 +33,7 @@ def test_cpu_cholesky_is_lapack_free_and_correct():
   import jax.numpy as jnp
   import jaxlib
   import numpy as np
+
   a = jax.random.normal(jax.random.PRNGKey(0), (64, 5, 5))
   spd = a @ jnp.swapaxes(a, -1, -2) + 5 * jnp.eye(5)
   fn = jax.jit(jax.vmap(jnp.linalg.cholesky))
@@ -43,12 +44,19 @@ def test_cpu_cholesky_is_lapack_free_and_correct():
 
 
 def test_import_is_silent_and_sets_flags_before_jax():
-  code = ("import os, cfjax, envs, jax; "
-          "assert 'xla_cpu_use_fusion_emitters=false' in os.environ['XLA_FLAGS']; "
-          "import mujoco.mjx")
+  code = (
+    "import os, cfjax, envs, jax; "
+    "assert 'xla_cpu_use_fusion_emitters=false' in os.environ['XLA_FLAGS']; "
+    "import mujoco.mjx"
+  )
   env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                       check=True)
+  out = subprocess.run(
+    [sys.executable, "-c", code],
+    capture_output=True,
+    text=True,
+    env=env,
+    cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+    check=True,
+  )
   assert out.stdout == ""
   assert "warp" not in out.stderr.lower()

@@ -20,6 +20,7 @@ import pytest
 
 from cfjax import chunking
 from cfjax import rollouts
+from experiments import bench_rollout
 
 T, B, P_HIST, A = 11, 3, 3, 2
 
@@ -54,12 +55,22 @@ class ToyEnv:
     key_phase, key_stop = jax.random.split(rng)
     phase = jax.random.uniform(key_phase)
     stop_at = jax.random.randint(key_stop, (), 4, 2 * self.horizon)
-    info = {"instruction": jnp.stack([1 + (phase > 0.5).astype(jnp.int32), jnp.int32(0)]),
-            "success": jnp.zeros(()), "step": jnp.zeros((), jnp.int32), "stop_at": stop_at,
-            "phase": phase}
+    info = {
+      "instruction": jnp.stack([1 + (phase > 0.5).astype(jnp.int32), jnp.int32(0)]),
+      "success": jnp.zeros(()),
+      "step": jnp.zeros((), jnp.int32),
+      "stop_at": stop_at,
+      "phase": phase,
+    }
     metrics = {"action_sum": jnp.zeros(()), "t": jnp.zeros(())}
-    return ToyState(pipeline_state=jnp.zeros((A,)), obs=self._obs(0, phase),
-                    reward=jnp.zeros(()), done=jnp.zeros(()), metrics=metrics, info=info)
+    return ToyState(
+      pipeline_state=jnp.zeros((A,)),
+      obs=self._obs(0, phase),
+      reward=jnp.zeros(()),
+      done=jnp.zeros(()),
+      metrics=metrics,
+      info=info,
+    )
 
   def step(self, state, action):
     t = state.info["step"] + 1
@@ -68,9 +79,14 @@ class ToyEnv:
     info = dict(state.info, step=t, success=jnp.maximum(state.info["success"], reached))
     done = jnp.maximum(reached, (t >= self.horizon).astype(jnp.float32))
     metrics = {"action_sum": cum.sum(), "t": t.astype(jnp.float32)}
-    return ToyState(pipeline_state=cum, obs=self._obs(t, info["phase"]),
-                    reward=reached * (1.0 - state.info["success"]), done=done,
-                    metrics=metrics, info=info)
+    return ToyState(
+      pipeline_state=cum,
+      obs=self._obs(t, info["phase"]),
+      reward=reached * (1.0 - state.info["success"]),
+      done=done,
+      metrics=metrics,
+      info=info,
+    )
 
 
 def toy_chunk_np(obs, hist, hmask, instr, L, scale, seamy):
@@ -80,8 +96,12 @@ def toy_chunk_np(obs, hist, hmask, instr, L, scale, seamy):
   a = np.arange(A)[None, :]
   c = scale * np.sin(0.3 * (t + j) + a + phase)
   if seamy:
-    c = c + 0.5 * np.cos(1.7 * t + 0.9 * j + a) + 0.1 * np.sum(hist * hmask[:, None]) \
-        + 0.05 * float(instr[0])
+    c = (
+      c
+      + 0.5 * np.cos(1.7 * t + 0.9 * j + a)
+      + 0.1 * np.sum(hist * hmask[:, None])
+      + 0.05 * float(instr[0])
+    )
   return c
 
 
@@ -101,8 +121,12 @@ class ToyPolicy:
     c = params["scale"] * jnp.sin(0.3 * (t + j) + a + phase)
     if self.seamy:
       hsum = jnp.sum(history * history_mask[..., None], axis=(1, 2))[:, None, None]
-      c = c + 0.5 * jnp.cos(1.7 * t + 0.9 * j + a) + 0.1 * hsum \
-          + 0.05 * instruction[:, 0, None, None].astype(c.dtype)
+      c = (
+        c
+        + 0.5 * jnp.cos(1.7 * t + 0.9 * j + a)
+        + 0.1 * hsum
+        + 0.05 * instruction[:, 0, None, None].astype(c.dtype)
+      )
     return c, jnp.full_like(c, self.log_std)
 
 
@@ -118,11 +142,17 @@ def python_replay(env, executor, reset_key, params, p, seamy=True):
       hist = np.zeros((p, A), np.float32)
       mask = np.zeros((p,), np.float32)
       if past:
-        hist[p - len(past):] = np.stack(past)
-        mask[p - len(past):] = 1.0
-      chunk = toy_chunk_np(np.asarray(state.obs), hist, mask,
-                           np.asarray(state.info["instruction"]), executor.spec.L,
-                           float(params["scale"]), seamy)
+        hist[p - len(past) :] = np.stack(past)
+        mask[p - len(past) :] = 1.0
+      chunk = toy_chunk_np(
+        np.asarray(state.obs),
+        hist,
+        mask,
+        np.asarray(state.info["instruction"]),
+        executor.spec.L,
+        float(params["scale"]),
+        seamy,
+      )
       chunks.append(chunk)
       hists.append(hist)
       masks.append(mask)
@@ -137,13 +167,18 @@ SPEC_D0 = chunking.ChunkSpec(L=5, O=3, d=0)
 SPEC_D1 = chunking.ChunkSpec(L=5, O=3, d=1)
 SPEC_O0 = chunking.ChunkSpec(L=3, O=0, d=0)
 CASES = [
-    ("none", SPEC_O0, {}),
-    ("latest", SPEC_D0, {}), ("latest", SPEC_D1, {}),
-    ("blend", SPEC_D0, {}), ("blend", SPEC_D1, {}),
-    ("blend", SPEC_D1, {"blend_against": "plan"}),
-    ("temporal_ensemble", SPEC_D0, {}), ("temporal_ensemble", SPEC_D1, {}),
-    ("ema", SPEC_D0, {}), ("ema", SPEC_D1, {}),
-    ("blend_ema", SPEC_D0, {}), ("blend_ema", SPEC_D1, {"blend_against": "plan"}),
+  ("none", SPEC_O0, {}),
+  ("latest", SPEC_D0, {}),
+  ("latest", SPEC_D1, {}),
+  ("blend", SPEC_D0, {}),
+  ("blend", SPEC_D1, {}),
+  ("blend", SPEC_D1, {"blend_against": "plan"}),
+  ("temporal_ensemble", SPEC_D0, {}),
+  ("temporal_ensemble", SPEC_D1, {}),
+  ("ema", SPEC_D0, {}),
+  ("ema", SPEC_D1, {}),
+  ("blend_ema", SPEC_D0, {}),
+  ("blend_ema", SPEC_D1, {"blend_against": "plan"}),
 ]
 PARAMS = {"scale": jnp.float32(1.0)}
 
@@ -159,14 +194,17 @@ def reset_keys():
 
 
 def _run(env, executor, reset_keys, *, seamy=True, loop="flat", **kw):
-  fn = rollouts.make_rollout(env, ToyPolicy(executor.spec.L, seamy), executor, horizon=T,
-                             history_len=P_HIST, loop=loop, **kw)
+  fn = rollouts.make_rollout(
+    env, ToyPolicy(executor.spec.L, seamy), executor, horizon=T, history_len=P_HIST, loop=loop, **kw
+  )
   return fn, fn(PARAMS, jax.random.PRNGKey(0), reset_keys=reset_keys)
 
 
-@pytest.mark.parametrize("name,spec,opts", CASES,
-                         ids=[f"{n}-O{s.O}-d{s.d}-{'-'.join(o.values()) or 'raw'}"
-                              for n, s, o in CASES])
+@pytest.mark.parametrize(
+  "name,spec,opts",
+  CASES,
+  ids=[f"{n}-O{s.O}-d{s.d}-{'-'.join(o.values()) or 'raw'}" for n, s, o in CASES],
+)
 def test_matches_python_loop(env, reset_keys, name, spec, opts):
   executor = chunking.make_executor(name, spec, **opts)
   _, traj = _run(env, executor, reset_keys)
@@ -176,8 +214,7 @@ def test_matches_python_loop(env, reset_keys, name, spec, opts):
   chex.assert_shape(traj.history, (B, K, P_HIST, A))
   chex.assert_shape([traj.valid, traj.done, traj.rewards], (B, T))
   for b in range(B):
-    actions, chunks, hists, masks = python_replay(env, executor, reset_keys[b], PARAMS,
-                                                  P_HIST)
+    actions, chunks, hists, masks = python_replay(env, executor, reset_keys[b], PARAMS, P_HIST)
     np.testing.assert_allclose(traj.actions[b], actions, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(traj.chunks[b], chunks, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(traj.history[b], hists, rtol=1e-5, atol=1e-5)
@@ -187,16 +224,24 @@ def test_matches_python_loop(env, reset_keys, name, spec, opts):
   np.testing.assert_allclose(traj.actions, replay, rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("name,spec", [("blend", SPEC_D1), ("temporal_ensemble", SPEC_D0),
-                                       ("none", SPEC_O0)])
+@pytest.mark.parametrize(
+  "name,spec", [("blend", SPEC_D1), ("temporal_ensemble", SPEC_D0), ("none", SPEC_O0)]
+)
 def test_loop_structures_agree(env, reset_keys, name, spec):
-  # T = 11 is not a multiple of S = 2 or 3: the period loops run their remainder path.
+  # The library's loops (flat, host) and the benchmark's profiling loops (unrolled, nested,
+  # built from RolloutFn's step pieces) give the same trajectories. T = 11 is not a multiple
+  # of S = 2 or 3: the period loops run their remainder path.
   executor = chunking.make_executor(name, spec)
-  _, flat = _run(env, executor, reset_keys, deterministic=False, jitter=50.0,
-                 record_obs=True)
-  for loop in ("unrolled", "nested", "host"):
-    _, other = _run(env, executor, reset_keys, loop=loop, deterministic=False, jitter=50.0,
-                    record_obs=True)
+  opts = dict(deterministic=False, jitter=50.0, record_obs=True)
+  _, flat = _run(env, executor, reset_keys, **opts)
+  _, host = _run(env, executor, reset_keys, loop="host", **opts)
+  chex.assert_trees_all_close(flat, host, rtol=1e-6, atol=1e-6)
+  assert rollouts.LOOPS == ("flat", "host") and bench_rollout.LOOPS[:2] == rollouts.LOOPS
+  for loop in bench_rollout.PERIOD_LOOPS:
+    fn = bench_rollout.make_loop_rollout(
+      env, ToyPolicy(executor.spec.L), executor, horizon=T, history_len=P_HIST, loop=loop, **opts
+    )
+    other = fn(PARAMS, jax.random.PRNGKey(0), reset_keys=reset_keys)
     chex.assert_trees_all_close(flat, other, rtol=1e-6, atol=1e-6)
 
 
@@ -240,8 +285,9 @@ def test_history_is_last_p_executed_actions(env, reset_keys):
     padded = np.concatenate([np.zeros((B, P_HIST, A), np.float32), actions[:, :t_k]], axis=1)
     np.testing.assert_array_equal(traj.history[:, k], padded[:, -P_HIST:])
     expected_mask = (np.arange(P_HIST) >= P_HIST - min(t_k, P_HIST)).astype(np.float32)
-    np.testing.assert_array_equal(traj.history_mask[:, k], np.broadcast_to(expected_mask,
-                                                                          (B, P_HIST)))
+    np.testing.assert_array_equal(
+      traj.history_mask[:, k], np.broadcast_to(expected_mask, (B, P_HIST))
+    )
   # k = 0: empty history; k = 1 (t = 2): two executed actions in the last two slots.
   np.testing.assert_array_equal(traj.history_mask[:, 1], [[0, 1, 1]] * B)
 
@@ -249,7 +295,8 @@ def test_history_is_last_p_executed_actions(env, reset_keys):
 def _bjump(chunks, spec):
   """Mean over seams k >= 1 and j < O of ||c_k[j] - c_{k-1}[j+S]||_2 (DESIGN.md §4)."""
   delta = jax.vmap(jax.vmap(lambda a, b: chunking.seam_discrepancy(a, b, spec)))(
-      chunks[:, :-1], chunks[:, 1:])
+    chunks[:, :-1], chunks[:, 1:]
+  )
   return float(jnp.linalg.norm(delta, axis=-1).mean())
 
 
@@ -272,8 +319,9 @@ def test_blend_with_no_overlap_executes_raw_chunks(env, reset_keys):
 
 def test_compiles_once_for_new_keys_and_params(env, reset_keys):
   executor = chunking.make_executor("blend", SPEC_D0)
-  fn = rollouts.make_rollout(env, ToyPolicy(SPEC_D0.L), executor, horizon=T,
-                             history_len=P_HIST, deterministic=False)
+  fn = rollouts.make_rollout(
+    env, ToyPolicy(SPEC_D0.L), executor, horizon=T, history_len=P_HIST, deterministic=False
+  )
   traj_a = fn(PARAMS, jax.random.PRNGKey(1), B)
   traj_b = fn({"scale": jnp.float32(2.0)}, jax.random.PRNGKey(2), B)
   traj_c = fn(PARAMS, jax.random.PRNGKey(5), reset_keys=reset_keys)
@@ -284,8 +332,15 @@ def test_compiles_once_for_new_keys_and_params(env, reset_keys):
   rollouts.clear_cache()
   policy = ToyPolicy(SPEC_D0.L)
   for seed in (0, 1):
-    rollouts.rollout(env, policy, PARAMS, jax.random.PRNGKey(seed), executor=executor,
-                     num_envs=B, history_len=P_HIST)
+    rollouts.rollout(
+      env,
+      policy,
+      PARAMS,
+      jax.random.PRNGKey(seed),
+      executor=executor,
+      num_envs=B,
+      history_len=P_HIST,
+    )
   (cached,) = rollouts._CACHE.values()  # pylint: disable=protected-access
   assert cached.trace_count == 1 and cached.horizon == env.horizon
 
@@ -317,9 +372,8 @@ def test_done_valid_success_and_final_metrics(env, reset_keys):
   np.testing.assert_array_equal(traj.rewards.sum(1), (stop_at <= T).astype(np.float32))
   np.testing.assert_array_equal(traj.final_metrics["t"], last[:, 0].astype(np.float32))
   valid_sum = (np.asarray(traj.applied_actions) * np.asarray(traj.valid)[..., None]).sum((1, 2))
-  np.testing.assert_allclose(traj.final_metrics["action_sum"], valid_sum, rtol=1e-5,
-                             atol=1e-5)
-  np.testing.assert_array_equal(traj.chunk_valid, traj.valid[:, ::SPEC_D0.S])
+  np.testing.assert_allclose(traj.final_metrics["action_sum"], valid_sum, rtol=1e-5, atol=1e-5)
+  np.testing.assert_array_equal(traj.chunk_valid, traj.valid[:, :: SPEC_D0.S])
   assert traj.observations is None
 
 
@@ -342,15 +396,14 @@ def test_jitter_holds_previous_command(env):
   rate = float(np.mean(held & ~same))
   assert 0.19 < rate < 0.31, rate
   valid_sum = (applied * np.asarray(jittered.valid)[..., None]).sum((1, 2))
-  np.testing.assert_allclose(jittered.final_metrics["action_sum"], valid_sum, rtol=1e-5,
-                             atol=1e-5)
+  np.testing.assert_allclose(jittered.final_metrics["action_sum"], valid_sum, rtol=1e-5, atol=1e-5)
 
 
 def test_rejects_bad_arguments(env, reset_keys):
   executor = chunking.make_executor("blend", SPEC_D0)
-  with pytest.raises(ValueError, match="loop"):
-    rollouts.make_rollout(env, ToyPolicy(5), executor, horizon=T, history_len=3,
-                          loop="while")
+  for loop in ("while", "unrolled", "nested"):  # the period loops live in the benchmark
+    with pytest.raises(ValueError, match="loop"):
+      rollouts.make_rollout(env, ToyPolicy(5), executor, horizon=T, history_len=3, loop=loop)
   with pytest.raises(ValueError, match="history_len"):
     rollouts.make_rollout(env, ToyPolicy(5), executor, horizon=T)
 
@@ -358,8 +411,7 @@ def test_rejects_bad_arguments(env, reset_keys):
     control_hz = None
 
   with pytest.raises(ValueError, match="control_hz"):
-    rollouts.make_rollout(NoClock(), ToyPolicy(5), executor, horizon=T, history_len=3,
-                          jitter=10.0)
+    rollouts.make_rollout(NoClock(), ToyPolicy(5), executor, horizon=T, history_len=3, jitter=10.0)
   fn = rollouts.make_rollout(env, ToyPolicy(4), executor, horizon=T, history_len=3)
   with pytest.raises(ValueError, match="L=5"):
     fn(PARAMS, jax.random.PRNGKey(0), reset_keys=reset_keys)
@@ -367,11 +419,15 @@ def test_rejects_bad_arguments(env, reset_keys):
 
 def test_keys_typed_or_raw_and_empty_batches(env, reset_keys):
   # Typed keys (jax.random.key) give the same trajectory as the raw uint32 keys they wrap.
-  fn = rollouts.make_rollout(env, ToyPolicy(5), chunking.make_executor("blend", SPEC_D0),
-                             horizon=T, history_len=3)
+  fn = rollouts.make_rollout(
+    env, ToyPolicy(5), chunking.make_executor("blend", SPEC_D0), horizon=T, history_len=3
+  )
   raw = fn(PARAMS, jax.random.PRNGKey(0), reset_keys=reset_keys)
-  typed = fn(PARAMS, jax.random.wrap_key_data(jax.random.PRNGKey(0)),
-             reset_keys=jax.random.wrap_key_data(reset_keys))
+  typed = fn(
+    PARAMS,
+    jax.random.wrap_key_data(jax.random.PRNGKey(0)),
+    reset_keys=jax.random.wrap_key_data(reset_keys),
+  )
   np.testing.assert_array_equal(typed.actions, raw.actions)
   np.testing.assert_array_equal(fn(PARAMS, jax.random.key(3), 2).actions.shape, (2, T, A))
   with pytest.raises(ValueError, match="reset_keys must hold at least one key"):
@@ -382,11 +438,16 @@ def test_keys_typed_or_raw_and_empty_batches(env, reset_keys):
 
 def test_history_len_must_match_the_policy(env):
   from cfjax import networks  # pylint: disable=import-outside-toplevel
+
   policy = networks.make_policy(networks.NetworkConfig(L=5, p=2, hidden_sizes=(8,)), 3, A, 2)
-  with pytest.raises(ValueError, match=r"history_len=4 differs from the policy's history "
-                                       r"length p=2"):
-    rollouts.make_rollout(env, policy, chunking.make_executor("blend", SPEC_D0), horizon=T,
-                          history_len=4)
+  with pytest.raises(
+    ValueError,
+    match=r"history_len=4 differs from the policy's history "
+    r"length p=2",
+  ):
+    rollouts.make_rollout(
+      env, policy, chunking.make_executor("blend", SPEC_D0), horizon=T, history_len=4
+    )
 
 
 def test_arm_reach_rollout_is_finite():
@@ -394,14 +455,23 @@ def test_arm_reach_rollout_is_finite():
   if not hasattr(envs, "make"):
     pytest.skip("envs.make not available yet")
   from cfjax import networks  # pylint: disable=import-outside-toplevel
+
   env = envs.make("arm_reach")
   spec = chunking.ChunkSpec(L=4, O=2, d=1)
   config = networks.NetworkConfig(L=spec.L, p=2, hidden_sizes=(16,), embed_size=4)
   policy = networks.make_policy(config, env.observation_size, env.action_size, env.vocab)
   params = policy.init(jax.random.PRNGKey(0))
-  traj = rollouts.rollout(env, policy, params, jax.random.PRNGKey(1),
-                          executor=chunking.make_executor("blend", spec), num_envs=2,
-                          horizon=6, deterministic=False, record_obs=True)
+  traj = rollouts.rollout(
+    env,
+    policy,
+    params,
+    jax.random.PRNGKey(1),
+    executor=chunking.make_executor("blend", spec),
+    num_envs=2,
+    horizon=6,
+    deterministic=False,
+    record_obs=True,
+  )
   chex.assert_shape(traj.actions, (2, 6, env.action_size))
   chex.assert_shape(traj.observations, (2, 6, env.observation_size))
   chex.assert_tree_all_finite(traj)

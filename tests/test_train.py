@@ -20,7 +20,8 @@ import pytest
 import envs
 from cfjax import bc as bc_lib
 from cfjax import checkpoint as ckpt
-from cfjax import data, evaluation, pipeline, train
+from cfjax import config as config_lib
+from cfjax import data, errors, evaluation, fileio, pipeline, train
 
 SMOKE = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none"]
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -33,11 +34,21 @@ def _config(out, *extra):
 def _cli(cwd, *argv, timeout=900):
   """``python -m cfjax.train ARGV`` in a fresh process with working directory ``cwd``, as a
   user runs it (the test's JAX compilation cache shared through the environment)."""
-  env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
-             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
-             PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
-  return subprocess.run([sys.executable, "-m", "cfjax.train", *argv], cwd=cwd, env=env,
-                        capture_output=True, text=True, timeout=timeout, check=False)
+  env = dict(
+    os.environ,
+    JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
+    PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
+  )
+  return subprocess.run(
+    [sys.executable, "-m", "cfjax.train", *argv],
+    cwd=cwd,
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=timeout,
+    check=False,
+  )
 
 
 @pytest.fixture(scope="module")
@@ -54,12 +65,16 @@ def smoke_cwd(tmp_path_factory):
 def smoke_run(smoke_cwd):
   """The smoke run's results, read back from its folder as ``train.train`` returns them."""
   run_dir = smoke_cwd[0] / "runs" / "arm_reach-smoke-s0"
-  stored = ckpt.read_json(run_dir / "config.json")
+  stored = fileio.read_json(run_dir / "config.json")
   stored.pop("out_given")
-  results = ckpt.read_json(run_dir / "results.json")
-  return {"run_dir": str(run_dir), "report": str(run_dir / "report.md"),
-          "config": train.TrainConfig(**stored), "results": results["final"],
-          "bc_results": results["bc"]}
+  results = fileio.read_json(run_dir / "results.json")
+  return {
+    "run_dir": str(run_dir),
+    "report": str(run_dir / "report.md"),
+    "config": config_lib.TrainConfig(**stored),
+    "results": results["final"],
+    "bc_results": results["bc"],
+  }
 
 
 def test_default_relative_run_folder_from_the_cli(smoke_cwd):
@@ -77,8 +92,18 @@ def test_default_relative_run_folder_from_the_cli(smoke_cwd):
   assert "bc: finished earlier" in again.stdout and "awac: finished earlier" in again.stdout
   origin = json.loads((run_dir / "provenance.json").read_text())
   assert [entry["resumed"] for entry in origin] == [False, True]
-  assert set(origin[0]["versions"]) >= {"jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax",
-                                        "optax", "orbax-checkpoint", "chex", "numpy"}
+  assert set(origin[0]["versions"]) >= {
+    "jax",
+    "jaxlib",
+    "mujoco",
+    "mujoco-mjx",
+    "brax",
+    "flax",
+    "optax",
+    "orbax-checkpoint",
+    "chex",
+    "numpy",
+  }
   report = (run_dir / "report.md").read_text()
   assert "git commit" in report and "jax " + origin[0]["versions"]["jax"] in report
 
@@ -106,7 +131,10 @@ def test_same_seed_gives_identical_metrics(smoke_run, tmp_path):
         if key == "arl":
           continue
         assert again[stage][name][key] == pytest.approx(value, rel=0, abs=0, nan_ok=True), (
-            stage, name, key)
+          stage,
+          name,
+          key,
+        )
 
 
 def test_smoke_run_beats_untrained_policy(smoke_run):
@@ -115,30 +143,55 @@ def test_smoke_run_beats_untrained_policy(smoke_run):
   demos = data.load_demos(pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5")
   policy, _ = pipeline.build_networks(config, env, demos)
   untrained = policy.init(jax.random.PRNGKey(123))
-  executors = train.executors(config, ["chunkflow"])
-  baseline = evaluation.evaluate(env, policy, untrained, executors=executors,
-                                 num_envs=config.eval_envs,
-                                 seed=config.seed + train.EVAL_SEED_OFFSET).table["chunkflow"]
+  executors = config_lib.executors(config, ["chunkflow"])
+  baseline = evaluation.evaluate(
+    env,
+    policy,
+    untrained,
+    executors=executors,
+    num_envs=config.eval_envs,
+    seed=config_lib.eval_seed(config.seed),
+  ).table["chunkflow"]
   trained = smoke_run["results"]["chunkflow"]
   # Final fingertip-to-target distance on the same held-out resets: the trained policy ends
   # closer (an untrained one wanders around the start pose).
-  assert trained["final/tcp_to_target"] < 0.8 * baseline["final/tcp_to_target"], (
-      trained, baseline)
+  assert trained["final/tcp_to_target"] < 0.8 * baseline["final/tcp_to_target"], (trained, baseline)
   for row in smoke_run["results"].values():
-    assert all(np.isfinite(v) for k, v in row.items() if k not in ("bjump", "bratio",
-                                                                     "bratio_step"))
+    assert all(
+      np.isfinite(v) for k, v in row.items() if k not in ("bjump", "bratio", "bratio_step")
+    )
     assert np.isfinite(row["seam_step"])  # defined for O = 0 too, unlike Bjump
 
 
 def test_smoke_run_folder(smoke_run):
   run_dir = pathlib.Path(smoke_run["run_dir"])
-  for name in ("config.json", "demos.hdf5", "metrics.jsonl", "report.md", "results.json",
-               "psd.png", "trace.png"):
+  for name in (
+    "config.json",
+    "demos.hdf5",
+    "metrics.jsonl",
+    "report.md",
+    "results.json",
+    "psd.png",
+    "trace.png",
+  ):
     assert (run_dir / name).is_file(), name
   assert any((run_dir / "tb").iterdir())
   report = (run_dir / "report.md").read_text()
-  for header in ("Success", "MSD-Δa", "MSD-Δ²a", "MSD-Δ³a", "Bjump", "Bratio", "HF_ratio",
-                 "TV-L1", "Seam step", "ARL (ms)", "chunkflow", "none (O=0)", "BC only"):
+  for header in (
+    "Success",
+    "MSD-Δa",
+    "MSD-Δ²a",
+    "MSD-Δ³a",
+    "Bjump",
+    "Bratio",
+    "HF_ratio",
+    "TV-L1",
+    "Seam step",
+    "ARL (ms)",
+    "chunkflow",
+    "none (O=0)",
+    "BC only",
+  ):
     assert header in report, header
   with ckpt.open_run_checkpoints(run_dir, create=False) as manager:
     assert ckpt.latest(manager, "bc_final")[0] == 1000
@@ -155,19 +208,19 @@ def test_network_config_normalisers_come_from_the_demos(smoke_run):
   demos = data.load_demos(pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5")
   valid = np.arange(demos.max_steps)[None] < demos.length[:, None]
   obs, actions = demos.obs[valid].astype(np.float64), demos.actions[valid].astype(np.float64)
-  plain = train.network_config(config, demos, env)
+  plain = config_lib.network_config(config, demos, env)
   np.testing.assert_allclose(plain.obs_shift, obs.mean(0), rtol=1e-5, atol=1e-6)
   np.testing.assert_allclose(plain.action_shift, actions.mean(0), rtol=1e-5, atol=1e-6)
   # --residual-actions: joint targets relative to obs[0:6]; the gripper stays absolute.
-  resid_config = train.TrainConfig(**{**config.to_dict(), "residual_actions": True})
-  resid = train.network_config(resid_config, demos, env)
+  resid_config = config_lib.TrainConfig(**{**config.to_dict(), "residual_actions": True})
+  resid = config_lib.network_config(resid_config, demos, env)
   assert resid.residual_obs_index == (0, 1, 2, 3, 4, 5, -1)
   relative = actions.copy()
   relative[:, :6] -= obs[:, :6]
   np.testing.assert_allclose(resid.action_shift, relative.mean(0), rtol=1e-5, atol=1e-6)
   np.testing.assert_allclose(resid.action_scale, np.maximum(relative.std(0), 1e-2), rtol=1e-5)
-  no_norm = train.TrainConfig(**{**config.to_dict(), "normalize": False})
-  assert train.network_config(no_norm, demos, env).obs_shift == ()
+  no_norm = config_lib.TrainConfig(**{**config.to_dict(), "normalize": False})
+  assert config_lib.network_config(no_norm, demos, env).obs_shift == ()
 
 
 def test_restore_finished_reopens_the_run(smoke_run):
@@ -178,8 +231,10 @@ def test_restore_finished_reopens_the_run(smoke_run):
     assert env.name == config.env and demos.num_episodes > 0
     fresh = policy.init(jax.random.PRNGKey(0))
     assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(fresh)
-    assert not all(np.allclose(a, b) for a, b in zip(jax.tree_util.tree_leaves(params),
-                                                     jax.tree_util.tree_leaves(fresh)))
+    assert not all(
+      np.allclose(a, b)
+      for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(fresh))
+    )
   with pytest.raises(ValueError, match="stage"):
     pipeline.restore_finished(run_dir, "bc")
 
@@ -192,9 +247,17 @@ def test_run_on_4_devices_equals_1_device(smoke_run, tmp_path):
   if jax.device_count() < 4:
     pytest.skip("needs 4 devices (tests/conftest.py forces 4 host devices)")
   demos = pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5"
-  extra = [f"--demos={demos}", "--bc-steps=50", "--log-every=25", "--ckpt-every=50",
-           "--awac-iters=1", "--awac-updates=5", "--eval-executors=chunkflow",
-           "--history-len=4", "--blend-against=raw"]
+  extra = [
+    f"--demos={demos}",
+    "--bc-steps=50",
+    "--log-every=25",
+    "--ckpt-every=50",
+    "--awac-iters=1",
+    "--awac-updates=5",
+    "--eval-executors=chunkflow",
+    "--history-len=4",
+    "--blend-against=raw",
+  ]
   one = train.train(_config(tmp_path / "one", *extra, "--devices=1"))
   four = train.train(_config(tmp_path / "four", *extra, "--devices=4"))
   for stage in ("bc_results", "results"):
@@ -212,8 +275,7 @@ def test_only_process_0_writes_the_run_folder(tmp_path, monkeypatch):
   run_dir, config = pipeline.prepare_run_dir(_config(tmp_path / "run"))
   assert config.out == str(run_dir) and not run_dir.exists()
   console = io.StringIO()
-  with pipeline.RunLogger(run_dir, write_files=pipeline.is_main_process(),
-                          stream=console) as log:
+  with pipeline.RunLogger(run_dir, write_files=pipeline.is_main_process(), stream=console) as log:
     log.scalars("bc", 1, {"bc/loss": 0.5})
   assert not run_dir.exists()
   assert "bc/loss=0.5000" in console.getvalue()
@@ -229,8 +291,12 @@ class _Killed(Exception):
 def test_killed_run_resumes_from_its_last_checkpoint(smoke_run, tmp_path, monkeypatch):
   out = tmp_path / "run"
   # Reuse the smoke run's demonstrations (the expert is tested elsewhere).
-  extra = [f"--demos={pathlib.Path(smoke_run['run_dir']) / 'demos.hdf5'}", "--awac-iters=0",
-           "--eval-executors=chunkflow", "--bc-steps=300"]
+  extra = [
+    f"--demos={pathlib.Path(smoke_run['run_dir']) / 'demos.hdf5'}",
+    "--awac-iters=0",
+    "--eval-executors=chunkflow",
+    "--bc-steps=300",
+  ]
   real_save = ckpt.save
 
   def save_then_die(manager, step, *, stage, **kw):
@@ -244,7 +310,7 @@ def test_killed_run_resumes_from_its_last_checkpoint(smoke_run, tmp_path, monkey
     train.train(_config(out, *extra))
   monkeypatch.setattr(pipeline.ckpt, "save", real_save)
   # Restarting without --resume refuses to overwrite the run.
-  with pytest.raises(train.RunFolderError, match="--resume"):
+  with pytest.raises(errors.RunFolderError, match="--resume"):
     train.train(_config(out, *extra))
   result = train.train(_config(out, *extra, "--resume"))
   records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
@@ -280,13 +346,15 @@ def test_non_finite_loss_stops_and_keeps_last_checkpoint(smoke_run, tmp_path, mo
 
   monkeypatch.setattr(pipeline.bc_lib, "make_bc_update", poisoned_make)
   demos = pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5"
-  with pytest.raises(train.NonFiniteLossError, match=r"stage bc at step 100.*bc step 50"):
+  with pytest.raises(errors.NonFiniteLossError, match=r"stage bc at step 100.*bc step 50"):
     train.train(_config(out, f"--demos={demos}", "--ckpt-every=50"))
   with ckpt.open_run_checkpoints(out, create=False) as manager:
     assert ckpt.latest(manager)[0] == 50
 
 
-@pytest.mark.parametrize("argv, message", [
+@pytest.mark.parametrize(
+  "argv, message",
+  [
     (["--overlap=10"], "O must satisfy 0 <= O < L=10"),
     (["--delay=3"], "d must satisfy"),
     (["--preset=huge"], "invalid choice: 'huge'"),
@@ -303,7 +371,8 @@ def test_non_finite_loss_stops_and_keeps_last_checkpoint(smoke_run, tmp_path, mo
     (["--rollout-loop=while"], "--rollout-loop must be one of"),
     (["--log-std-min=1.0"], "log_std_min must be < log_std_max"),
     (["--normalize=maybe"], "expected a boolean"),
-])
+  ],
+)
 def test_cli_rejects_bad_flags(argv, message, capsys):
   with pytest.raises(SystemExit) as exit_info:
     train.main(argv)
@@ -320,9 +389,24 @@ def test_help_documents_every_flag(capsys):
   with pytest.raises(SystemExit):
     train.main(["--help"])
   text = capsys.readouterr().out
-  for flag in ("--env", "--seed", "--num-envs", "--chunk-len", "--overlap", "--delay",
-               "--lambda-tv", "--lambda-d2", "--lambda-b", "--lambda-prior", "--history-len",
-               "--bc-steps", "--awac-iters", "--preset", "--resume", "--out"):
+  for flag in (
+    "--env",
+    "--seed",
+    "--num-envs",
+    "--chunk-len",
+    "--overlap",
+    "--delay",
+    "--lambda-tv",
+    "--lambda-d2",
+    "--lambda-b",
+    "--lambda-prior",
+    "--history-len",
+    "--bc-steps",
+    "--awac-iters",
+    "--preset",
+    "--resume",
+    "--out",
+  ):
     assert flag in text, flag
   assert "default:" in text
 
@@ -336,19 +420,24 @@ def test_sigkilled_run_resumes_to_the_same_metrics(smoke_run, tmp_path):
   # rest of the stage differs: docs/design.md §8.)
   import random  # pylint: disable=import-outside-toplevel
   import threading  # pylint: disable=import-outside-toplevel
+
   out = tmp_path / "killed"
-  env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
-             PYTHONUNBUFFERED="1",
-             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
-             PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+  env = dict(
+    os.environ,
+    JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+    PYTHONUNBUFFERED="1",
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
+    PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
+  )
   demos = pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5"
   argv = [sys.executable, "-m", "cfjax.train", *SMOKE, f"--out={out}", f"--demos={demos}"]
   rng = random.Random(11)
   kills = []
   for marker in ("bc step", "awac"):  # kill a random moment after this text appears
     cmd = argv + (["--resume"] if (out / "config.json").is_file() else [])
-    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+      cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
     for line in proc.stdout:
       if marker in line:
         break
@@ -361,16 +450,24 @@ def test_sigkilled_run_resumes_to_the_same_metrics(smoke_run, tmp_path):
       proc.kill()  # SIGKILL
     proc.wait()
     kills.append((marker, delay, proc.returncode))
-  done = subprocess.run(argv + ["--resume"], cwd=tmp_path, env=env, capture_output=True,
-                        text=True, timeout=900, check=False)
+  done = subprocess.run(
+    argv + ["--resume"],
+    cwd=tmp_path,
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=900,
+    check=False,
+  )
   assert done.returncode == 0, (kills, done.stdout[-2000:], done.stderr[-2000:])
   results = json.loads((out / "results.json").read_text())
   for stage, key in (("bc_results", "bc"), ("results", "final")):
     for name, row in smoke_run[stage].items():
       for metric, value in row.items():
         if metric != "arl":
-          assert results[key][name][metric] == pytest.approx(value, rel=1e-6, abs=1e-9,
-                                                             nan_ok=True), (kills, stage, metric)
+          assert results[key][name][metric] == pytest.approx(
+            value, rel=1e-6, abs=1e-9, nan_ok=True
+          ), (kills, stage, metric)
   records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
   bc_steps = [r["step"] for r in records if r["stage"] == "bc"]
   assert bc_steps == sorted(set(bc_steps)), (kills, bc_steps)  # no (stage, step) twice
@@ -379,12 +476,12 @@ def test_sigkilled_run_resumes_to_the_same_metrics(smoke_run, tmp_path):
 def test_rollout_loop_follows_the_backend():
   # auto: the host loop on CPU (one compiled env step for everything), the compiled flat scan
   # on an accelerator (no host round trip per step); a named loop wins either way.
-  auto = train.TrainConfig()
+  auto = config_lib.TrainConfig()
   assert auto.rollout_loop == "auto"
-  assert train.rollout_loop(auto, backend="cpu") == "host"
-  assert train.rollout_loop(auto, backend="gpu") == "flat"
-  assert train.rollout_loop(auto, backend="tpu") == "flat"
+  assert config_lib.rollout_loop(auto, backend="cpu") == "host"
+  assert config_lib.rollout_loop(auto, backend="gpu") == "flat"
+  assert config_lib.rollout_loop(auto, backend="tpu") == "flat"
   for loop in ("host", "flat"):
-    named = train.TrainConfig(rollout_loop=loop)
-    assert train.rollout_loop(named, backend="gpu") == loop
-    assert train.rollout_loop(named, backend="cpu") == loop
+    named = config_lib.TrainConfig(rollout_loop=loop)
+    assert config_lib.rollout_loop(named, backend="gpu") == loop
+    assert config_lib.rollout_loop(named, backend="cpu") == loop

@@ -1,0 +1,147 @@
+"""What every experiment shares: argument syntax, configs from flags, statistics, output.
+
+* ``parse_variant("name:flag=value ...")`` is the one syntax of a named configuration
+  (``cfjax.train`` flags, with or without ``--``); :func:`train_config` turns flags into a
+  :class:`cfjax.config.TrainConfig` (from the defaults and preset, or on top of a run's
+  stored config), typed and validated by the training CLI's own parser.
+* :func:`parse_seeds`, :func:`parse_ints`: comma-separated lists.
+* :func:`paired_difference`: the paired difference of two per-seed (or per-run) series with its
+  95% CI and which side is better.
+* :func:`machine_info` / :func:`machine_line`: the device and versions (``cfjax.provenance``);
+  :func:`write_outputs` writes ``OUT.md`` and ``OUT.json`` atomically, naming the command.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+import shlex
+import sys
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
+
+# cfjax is imported inside the functions that need it, so that a benchmark can parse its
+# arguments (and set XLA flags from them) before jax is imported.
+if TYPE_CHECKING:
+  from cfjax.config import TrainConfig
+
+
+def parse_variant(text: str, what: str = "--variant") -> tuple[str, list[str]]:
+  """``"name:flag=v flag2=w"`` -> ``("name", ["--flag=v", "--flag2=w"])``; the name is
+  letters, digits, ``-`` and ``_`` (it names a run folder)."""
+  if ":" not in text:
+    raise ValueError(f"{what} must look like 'name:flag=value ...', got {text!r}")
+  name, flags = text.split(":", 1)
+  if not name or not name.replace("_", "").replace("-", "").isalnum():
+    raise ValueError(
+      f"{what} needs a name of letters, digits, '-' and '_' before ':', got {text!r}"
+    )
+  return name, as_flags(flags)
+
+
+def as_flags(text: str) -> list[str]:
+  """``"a=1 --b=2"`` -> ``["--a=1", "--b=2"]`` (shell-style words)."""
+  return ["--" + f.lstrip("-") for f in shlex.split(text)]
+
+
+def train_config(flags: Sequence[str], base: TrainConfig | None = None) -> TrainConfig:
+  """The config of ``cfjax.train`` ``flags``: defaults <- preset <- flags, as the CLI builds
+  it; with ``base`` (a run's stored config), only the flags given replace its fields."""
+  from cfjax import train  # pylint: disable=import-outside-toplevel  (the CLI's parser)
+
+  config, given = train.parse_args(list(flags))
+  if base is None:
+    return config
+  return dataclasses.replace(base, **{name: getattr(config, name) for name in given})
+
+
+def parse_seeds(text: str) -> list[int]:
+  """``"0,1,2"`` -> ``[0, 1, 2]``; distinct ints."""
+  try:
+    seeds = [int(s) for s in text.split(",") if s.strip()]
+  except ValueError:
+    raise ValueError(f"--seeds must be comma-separated ints, got {text!r}") from None
+  if not seeds or len(set(seeds)) != len(seeds):
+    raise ValueError(f"--seeds must name distinct seeds, got {text!r}")
+  return seeds
+
+
+def parse_ints(text: str) -> tuple[int, ...]:
+  """``"1,256,1024"`` -> ``(1, 256, 1024)``; positive ints."""
+  try:
+    values = tuple(int(v) for v in str(text).split(",") if v.strip())
+  except ValueError:
+    raise ValueError(f"expected comma-separated ints, got {text!r}") from None
+  if not values or min(values) < 1:
+    raise ValueError(f"expected comma-separated positive ints, got {text!r}")
+  return values
+
+
+def summary(values: Sequence[float]) -> dict[str, float]:
+  """``{"mean", "std", "sem", "ci95", "n"}`` of ``values`` (NaNs dropped)."""
+  from cfjax import metrics as metrics_lib  # pylint: disable=import-outside-toplevel
+
+  return metrics_lib.summarize({"x": list(values)})["x"]
+
+
+def paired_difference(a: Mapping[Any, float], b: Mapping[Any, float], sense: int) -> dict:
+  """Paired difference ``a - b`` over the keys (seeds, runs) both have, its 95% CI and a
+  verdict: ``first`` / ``second`` is better (``sense`` +1: higher is better, -1: lower), ``no
+  clear difference`` (the CI holds 0) or ``undetermined`` (fewer than 2 pairs)."""
+  keys = [k for k in a if k in b]
+  diffs = [a[k] - b[k] for k in keys if not (math.isnan(a[k]) or math.isnan(b[k]))]
+  stats = summary(diffs)
+  mean, half = stats["mean"], stats["ci95"]
+  if not diffs or math.isnan(half):
+    verdict = "undetermined"
+  elif mean - half > 0:
+    verdict = "first" if sense > 0 else "second"
+  elif mean + half < 0:
+    verdict = "second" if sense > 0 else "first"
+  else:
+    verdict = "no clear difference"
+  return {"diff_mean": mean, "diff_ci95": half, "n": stats["n"], "better": verdict}
+
+
+def format_ci(stats: Mapping[str, float], precision: int = 3) -> str:
+  """``"mean ± ci95"`` (the mean alone where the CI is undefined; ``n/a`` without a mean)."""
+  mean, half = stats.get("mean", float("nan")), stats.get("ci95", float("nan"))
+  if mean is None or math.isnan(mean):
+    return "n/a"
+  return f"{mean:.{precision}f}" + (
+    "" if half is None or math.isnan(half) else f" ± {half:.{precision}f}"
+  )
+
+
+def machine_info() -> dict:
+  """The git state, device, Python, platform and package versions of this process."""
+  from cfjax import provenance  # pylint: disable=import-outside-toplevel
+
+  return provenance.describe()
+
+
+def machine_line() -> str:
+  """One line naming the device and host (for a table's footer)."""
+  from cfjax import provenance  # pylint: disable=import-outside-toplevel
+
+  return provenance.device_description()
+
+
+def command_line(module: str, argv: Sequence[str] | None = None) -> str:
+  """``python -m <module> <args>`` of this call (``argv`` default: ``sys.argv[1:]``)."""
+  args = list(sys.argv[1:] if argv is None else argv)
+  return " ".join(["python", "-m", module, shlex.join(args)]).strip()
+
+
+def write_outputs(out: pathlib.Path | str, payload: Mapping[str, Any], text: str) -> pathlib.Path:
+  """Writes ``OUT.md`` (``text``) and ``OUT.json`` (``payload`` plus ``machine``), each
+  atomically; ``out`` may end in ``.json`` or ``.md`` or neither. Returns the JSON path."""
+  from cfjax import fileio  # pylint: disable=import-outside-toplevel
+
+  stem = pathlib.Path(out)
+  if stem.suffix in (".json", ".md"):
+    stem = stem.with_suffix("")
+  stem.parent.mkdir(parents=True, exist_ok=True)
+  fileio.write_text_atomic(stem.with_suffix(".md"), text)
+  record = {**payload, "machine": payload.get("machine", machine_info())}
+  return fileio.write_json_atomic(stem.with_suffix(".json"), record)

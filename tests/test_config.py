@@ -1,0 +1,118 @@
+"""cfjax.config: presets, the builders, seed streams, env options and the defaults table."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import cfjax  # noqa: F401
+import jax
+import numpy as np
+import pytest
+
+import envs
+from cfjax import config as config_lib
+from cfjax import errors, pipeline, train
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_resolve_is_what_the_cli_builds():
+  flags = [
+    "--preset=smoke",
+    "--chunk-len=12",
+    "--overlap=4",
+    "--bc-steps=7",
+    "--env-options",
+    "obs_noise=0.01",
+  ]
+  cli, given = train.parse_args(flags)
+  api = config_lib.resolve(
+    "smoke", chunk_len=12, overlap=4, bc_steps=7, env_options="obs_noise=0.01"
+  )
+  assert api == cli
+  assert given == {"preset", "chunk_len", "overlap", "bc_steps", "env_options"}
+  # The preset's sizes apply unless given; defaults otherwise.
+  assert api.num_demos == config_lib.PRESETS["smoke"]["num_demos"]
+  assert api.history_len == config_lib.TrainConfig().history_len
+
+
+def test_resolve_refuses_unknown_fields_and_presets():
+  with pytest.raises(ValueError, match=r"unknown TrainConfig field\(s\) \['chunk_length'\]"):
+    config_lib.resolve("cpu", chunk_length=10)
+  with pytest.raises(ValueError, match="preset must be one of"):
+    config_lib.resolve("laptop")
+
+
+def test_seed_streams_are_the_fixed_fold_ins():
+  # The numbers are part of every run's identity: changing one changes every result.
+  for name, number in (("demos", 1), ("bc_init", 2), ("bc", 3), ("awac", 4)):
+    want = jax.random.fold_in(jax.random.PRNGKey(5), number)
+    np.testing.assert_array_equal(config_lib.stream_key(5, name), want)
+  assert config_lib.eval_seed(5) == 5 + 1_000_003
+  with pytest.raises(ValueError, match="unknown seed stream 'eval'"):
+    config_lib.stream_key(0, "eval")
+
+
+def test_builders_carry_the_run_config():
+  c = config_lib.resolve(
+    "smoke", bc_lr=2e-3, w_max=7.0, hist_drop=0.3, history_len=2, alpha_warmup=-1
+  )
+  assert config_lib.bc_config(c).learning_rate == 2e-3
+  assert config_lib.bc_config(c).history.q == 0.3
+  assert config_lib.bc_config(c).history.warmup_steps == c.bc_steps // 5  # -1: 20%
+  assert config_lib.awac_config(c).loss.w_max == 7.0
+  assert config_lib.network_config(c).p == 2
+  ex = config_lib.executors(c, ["chunkflow", "none"])
+  assert ex["chunkflow"].blend_against == c.blend_against
+  assert ex["none"].spec.O == 0
+
+
+def test_env_options_parse_and_reach_the_env():
+  assert envs.parse_options("obs_noise=0.01, home_tcp=(0.3,0,0.25),dense_reward=True") == {
+    "obs_noise": 0.01,
+    "home_tcp": (0.3, 0, 0.25),
+    "dense_reward": True,
+  }
+  assert envs.parse_options(["push_step=8", "push_distance=0.02"]) == {
+    "push_step": 8,
+    "push_distance": 0.02,
+  }
+  c = config_lib.resolve("smoke", env="arm_reach", env_options="obs_noise=0.02")
+  assert config_lib.env_options(c) == {"obs_noise": 0.02}
+  assert config_lib.make_env(c).config.obs_noise == 0.02
+  assert config_lib.make_env(c, obs_noise=0.0).config.obs_noise == 0.0  # extra wins
+
+
+def test_bad_env_options_are_refused_before_the_run_folder_is_written(tmp_path):
+  with pytest.raises(ValueError, match=r"env option 'obs_noise' must look like NAME=VALUE"):
+    config_lib.resolve("smoke", env_options="obs_noise")
+  for options, named in (("obs_nois=0.1", "obs_nois"), ("timestep=0.003", "timestep")):
+    c = config_lib.resolve("smoke", env="arm_reach", env_options=options, out=str(tmp_path / "run"))
+    with pytest.raises(errors.RunConfigError, match=named):
+      pipeline.prepare_run_dir(c)
+    assert not (tmp_path / "run").exists()
+
+
+def test_env_options_are_stored_and_restored_on_resume(tmp_path):
+  base = ["--preset=smoke", "--env=arm_reach", f"--out={tmp_path / 'run'}"]
+  config, given = train.parse_args([*base, "--env-options=obs_noise=0.01"])
+  run_dir, _ = pipeline.prepare_run_dir(config, given)
+  stored = json.loads((run_dir / "config.json").read_text())
+  assert stored["env_options"] == "obs_noise=0.01"
+  config, given = train.parse_args([*base, "--resume"])
+  _, resumed = pipeline.prepare_run_dir(config, given)
+  assert resumed.env_options == "obs_noise=0.01"
+  config, given = train.parse_args([*base, "--resume", "--env-options=obs_noise=0.05"])
+  with pytest.raises(errors.RunConfigError, match="--env_options=obs_noise=0.05|env-options"):
+    pipeline.prepare_run_dir(config, given)
+
+
+def test_docs_defaults_table_is_the_code_s():
+  text = (ROOT / "docs" / "design.md").read_text(encoding="utf-8")
+  assert config_lib.defaults_table() in text, (
+    "docs/design.md §9 is stale: paste the output of `python -m cfjax.config`"
+  )
+  # Every field has a row.
+  for field in config_lib.TrainConfig.__dataclass_fields__:
+    assert f"| `{config_lib.flag(field)}` |" in text

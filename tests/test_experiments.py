@@ -1,0 +1,102 @@
+"""experiments/: every script runs as ``python -m experiments.NAME`` from the repository root
+with no path set-up, and the shared helpers (experiments.common) do what they say."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+from cfjax import config as config_lib
+from experiments import common
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SCRIPTS = sorted(
+  p.stem for p in (ROOT / "experiments").glob("*.py") if p.stem not in ("__init__", "common")
+)
+
+
+def test_every_experiment_answers_help_from_the_repo_root():
+  env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+  # One interpreter for all (a subprocess each would spend a minute importing jax).
+  code = (
+    "import runpy, sys\n"
+    "for name in sys.argv[1:]:\n"
+    "  sys.argv = [name, '--help']\n"
+    "  try:\n"
+    "    runpy.run_module('experiments.' + name, run_name='__main__')\n"
+    "  except SystemExit as e:\n"
+    "    assert e.code in (0, None), (name, e.code)\n"
+    "  print('ok', name, flush=True)\n"
+  )
+  out = subprocess.run(
+    [sys.executable, "-c", code, *SCRIPTS],
+    cwd=ROOT,
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=600,
+  )
+  assert out.returncode == 0, out.stderr[-3000:]
+  for name in SCRIPTS:
+    assert f"ok {name}" in out.stdout
+  assert len(SCRIPTS) >= 9
+
+
+def test_parse_variant():
+  assert common.parse_variant("p4:history-len=4 --blend-against=raw") == (
+    "p4",
+    ["--history-len=4", "--blend-against=raw"],
+  )
+  assert common.parse_variant("base:") == ("base", [])
+  with pytest.raises(ValueError, match="must look like 'name:flag=value"):
+    common.parse_variant("history-len=4")
+  with pytest.raises(ValueError, match="needs a name of letters"):
+    common.parse_variant("a/b:history-len=4", "--config")
+
+
+def test_train_config_from_flags_and_on_top_of_a_base():
+  fresh = common.train_config(["--preset=smoke", "--overlap=4"])
+  assert fresh == config_lib.resolve("smoke", overlap=4)
+  base = config_lib.resolve("smoke", seed=3, bc_steps=11)
+  varied = common.train_config(["--beta-kl=1.0", "--normalize=false"], base=base)
+  # Only the given flags replace the base's fields (not the preset's or defaults).
+  assert (varied.beta_kl, varied.normalize, varied.seed, varied.bc_steps) == (1.0, False, 3, 11)
+
+
+def test_parse_seeds_and_ints():
+  assert common.parse_seeds("0, 1,2") == [0, 1, 2]
+  assert common.parse_ints("1,256") == (1, 256)
+  for bad in ("0,0", "", "a"):
+    with pytest.raises(ValueError):
+      common.parse_seeds(bad)
+  with pytest.raises(ValueError, match="positive"):
+    common.parse_ints("4,0")
+
+
+def test_paired_difference_by_hand():
+  # Diffs 1, 2, 3: mean 2, std 1, t_{0.975, 2} = 4.302653 -> half-width 4.302653 / sqrt(3).
+  a, b = {0: 3.0, 1: 5.0, 2: 7.0}, {0: 2.0, 1: 3.0, 2: 4.0}
+  res = common.paired_difference(a, b, +1)
+  assert res["diff_mean"] == pytest.approx(2.0)
+  assert res["diff_ci95"] == pytest.approx(4.302653 / math.sqrt(3), rel=1e-5)
+  assert res["better"] == "no clear difference"  # 2 - 2.48 < 0
+  tight = common.paired_difference({0: 3.0, 1: 3.1, 2: 2.9}, {0: 1.0, 1: 1.0, 2: 1.0}, -1)
+  assert tight["better"] == "second"  # a is higher, lower is better
+  assert common.paired_difference({0: 1.0}, {0: 0.0}, +1)["better"] == "undetermined"
+  assert common.paired_difference({0: 1.0, 5: 2.0}, {0: 0.0, 6: 1.0}, +1)["n"] == 1
+
+
+def test_write_outputs_writes_both_files(tmp_path):
+  path = common.write_outputs(tmp_path / "sub" / "table.json", {"rows": [1, 2]}, "# table\n")
+  assert path == tmp_path / "sub" / "table.json"
+  assert (tmp_path / "sub" / "table.md").read_text() == "# table\n"
+  record = json.loads(path.read_text())
+  assert record["rows"] == [1, 2] and "device" in record["machine"]
+  assert common.format_ci({"mean": 0.5, "ci95": float("nan")}) == "0.500"
+  assert common.format_ci({"mean": 0.5, "ci95": 0.25}, 2) == "0.50 ± 0.25"
