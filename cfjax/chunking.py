@@ -69,6 +69,35 @@ class ChunkSpec:
 SCHEDULES = ("linear", "cosine")
 BLEND_AGAINST = ("raw", "plan")
 EXECUTOR_NAMES = ("none", "latest", "blend", "temporal_ensemble", "ema", "blend_ema")
+
+
+@dataclasses.dataclass(frozen=True)
+class LinearFilter:
+  """A causal linear filter of the executed actions, run online inside the executor:
+  ``y_t = Σ_i b[i] x_{t-i} - Σ_j a[j] y_{t-1-j}`` (``a`` without the leading 1), started in
+  steady state at ``y_0 = x_0`` (the histories filled with ``x_0``). Designs:
+  :func:`cfjax.filters.causal_filter`.
+
+  Attributes:
+    name: what it is (``"savgol"``, ``"butterworth"``, ``"spline"``, ...), for tables.
+    b: feed-forward coefficients, newest input first (at least one).
+    a: feedback coefficients ``a_1, a_2, ...`` (empty for an FIR filter).
+  """
+
+  name: str
+  b: tuple[float, ...]
+  a: tuple[float, ...] = ()
+
+  def __post_init__(self):
+    if not self.b or not all(math.isfinite(v) for v in (*self.b, *self.a)):
+      raise ValueError(f"filter {self.name!r} needs finite coefficients, at least one b")
+
+  @property
+  def order(self) -> int:
+    """K, the past inputs and outputs the filter keeps."""
+    return max(len(self.b) - 1, len(self.a), 1)
+
+
 ENSEMBLE_QUERIES = ("step", "stride")
 
 # Paper Table A2's best combination uses EMA alpha = 0.3; ACT's temporal-ensemble default m.
@@ -258,6 +287,8 @@ class ExecState:
     num_acts: ``int32[]`` actions executed so far.
     last: ``[A]`` the last action before the post-filter (held when no prediction exists).
     filtered: ``[A]`` the last output of the EMA post-filter (``y_{t-1}``).
+    inputs: ``[K, A]`` the linear post-filter's past inputs, newest first (K = 0 without one).
+    outputs: ``[K, A]`` its past outputs, newest first.
   """
 
   chunks: jax.Array
@@ -269,6 +300,8 @@ class ExecState:
   num_acts: jax.Array
   last: jax.Array
   filtered: jax.Array
+  inputs: jax.Array
+  outputs: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -325,6 +358,8 @@ class Executor:
     schedule: blend schedule (blend executors), else None.
     alpha: EMA weight on the new action, or None (no post-filter).
     m: temporal-ensemble decay, or None.
+    post_filter: a causal :class:`LinearFilter` of the executed stream (``none``, ``latest``,
+      ``blend``; after the stream's action, instead of an EMA), or None.
   """
 
   name: str
@@ -335,6 +370,7 @@ class Executor:
   schedule: str | None = None
   alpha: float | None = None
   m: float | None = None
+  post_filter: LinearFilter | None = None
 
   @property
   def is_ensemble(self) -> bool:
@@ -357,6 +393,8 @@ class Executor:
     for key in ("blend_against", "schedule", "alpha", "m"):
       if getattr(self, key) is not None:
         out[key] = getattr(self, key)
+    if self.post_filter is not None:
+      out["post_filter"] = self.post_filter.name
     return out
 
   def init(self, action_size: int, dtype=jnp.float32) -> ExecState:
@@ -379,7 +417,13 @@ class Executor:
       num_acts=jnp.zeros((), jnp.int32),
       last=zeros_a,
       filtered=zeros_a,
+      inputs=jnp.zeros((self._filter_order, a), dtype),
+      outputs=jnp.zeros((self._filter_order, a), dtype),
     )
+
+  @property
+  def _filter_order(self) -> int:
+    return 0 if self.post_filter is None else self.post_filter.order
 
   def _check_state(self, state: ExecState) -> None:
     if not isinstance(state, ExecState):
@@ -446,7 +490,9 @@ class Executor:
       x = self._ensemble_action(state)
     else:
       x = state.chunks[0, jnp.clip(state.age[0], 0, self.spec.L - 1)]
-    if self.alpha is None:
+    if self.post_filter is not None:
+      state, y = self._linear_filter(state, x)
+    elif self.alpha is None:
       y = x
     else:
       # y_0 = x_0: the filter starts from the first executed action.
@@ -455,12 +501,28 @@ class Executor:
     new_state = state.replace(age=state.age + 1, num_acts=state.num_acts + 1, last=x, filtered=y)
     return new_state, y
 
+  def _linear_filter(self, state: ExecState, x: jax.Array) -> tuple[ExecState, jax.Array]:
+    """One step of :attr:`post_filter`; histories start at ``x_0`` (steady state)."""
+    filt, k = self.post_filter, self._filter_order
+    first = state.num_acts == 0
+    xs = jnp.where(first, jnp.broadcast_to(x, (k,) + x.shape), state.inputs)
+    ys = jnp.where(first, jnp.broadcast_to(x, (k,) + x.shape), state.outputs)
+    b = np.asarray(filt.b, np.float32)
+    y = b[0] * x + jnp.tensordot(b[1:], xs[: len(b) - 1], axes=1)
+    if filt.a:
+      y = y - jnp.tensordot(np.asarray(filt.a, np.float32), ys[: len(filt.a)], axes=1)
+    y = y.astype(x.dtype)
+    state = state.replace(
+      inputs=jnp.concatenate([x[None], xs[:-1]]), outputs=jnp.concatenate([y[None], ys[:-1]])
+    )
+    return state, y
+
 
 # Options each executor accepts, with their defaults.
 _EXECUTOR_OPTIONS: dict[str, dict[str, Any]] = {
-  "none": {},
-  "latest": {},
-  "blend": {"schedule": "linear", "blend_against": "raw"},
+  "none": {"post_filter": None},
+  "latest": {"post_filter": None},
+  "blend": {"schedule": "linear", "blend_against": "raw", "post_filter": None},
   "temporal_ensemble": {"m": DEFAULT_ENSEMBLE_M, "query_every": "step"},
   "ema": {"alpha": DEFAULT_EMA_ALPHA},
   "blend_ema": {"schedule": "linear", "blend_against": "raw", "alpha": DEFAULT_EMA_ALPHA},
@@ -494,7 +556,9 @@ def make_executor(name: str, spec: ChunkSpec, **options) -> Executor:
       blend_ema; default 0.3), ``m >= 0`` (temporal_ensemble; default 0.01, ACT's),
       ``query_every`` in ``ENSEMBLE_QUERIES`` (temporal_ensemble): ``"step"`` (default, ACT:
       a new chunk every control step) or ``"stride"`` (a new chunk every S steps, the plan
-      executors' query rate: the like-for-like ensemble at equal policy calls).
+      executors' query rate: the like-for-like ensemble at equal policy calls),
+      ``post_filter`` (none, latest, blend): a causal :class:`LinearFilter` run online on the
+      executed stream (``cfjax.filters.causal_filter``: the paper's filter table, closed loop).
 
   Returns:
     A frozen, hashable :class:`Executor`.
@@ -517,6 +581,13 @@ def make_executor(name: str, spec: ChunkSpec, **options) -> Executor:
     )
 
   fields: dict[str, Any] = {}
+  if opts.get("post_filter") is not None:
+    if not isinstance(opts["post_filter"], LinearFilter):
+      raise ValueError(
+        f"post_filter must be a cfjax.chunking.LinearFilter (cfjax.filters.causal_filter), "
+        f"got {opts['post_filter']!r}"
+      )
+    fields["post_filter"] = opts["post_filter"]
   if "schedule" in opts:
     _check_schedule(opts["schedule"])
     fields["schedule"] = opts["schedule"]

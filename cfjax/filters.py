@@ -16,6 +16,7 @@ from scipy import interpolate as sp_interpolate
 from scipy import signal as sp_signal
 
 from cfjax import metrics
+from cfjax.chunking import LinearFilter
 
 
 def savgol(
@@ -166,3 +167,80 @@ def apply_filter(name: str, executed, mask=None, control_hz: float = 10.0, **par
     except ValueError as err:
       raise ValueError(f"episode {i}: {err}") from err
   return out[0] if single else out
+
+
+# ----------------------------------------------------------------------------------------------
+# Causal designs, run online inside the rollout (closed loop): chunking.LinearFilter.
+
+
+def causal_savgol(control_hz: float, window_length: int = 5, polyorder: int = 2) -> LinearFilter:
+  """Savitzky–Golay at the window's newest end: the polynomial of degree ``polyorder`` fit to
+  the last ``window_length`` actions, evaluated at the newest (``scipy.signal.savgol_coeffs``,
+  ``pos = window_length - 1``); an FIR filter."""
+  del control_hz  # in steps
+  window_length = metrics.check_int("causal_savgol", "window_length", window_length, 1)
+  polyorder = metrics.check_int("causal_savgol", "polyorder", polyorder, 0)
+  if polyorder >= window_length:
+    raise ValueError(
+      f"causal_savgol: polyorder={polyorder} must be < window_length={window_length}"
+    )
+  coeffs = sp_signal.savgol_coeffs(window_length, polyorder, pos=window_length - 1, use="dot")
+  return LinearFilter("savgol", tuple(float(c) for c in coeffs[::-1]))
+
+
+def causal_butterworth(control_hz: float, cutoff_hz: float = 2.5, order: int = 2) -> LinearFilter:
+  """Butterworth low-pass, causal (``scipy.signal.butter``; one pass, so it lags, unlike the
+  zero-phase offline :func:`butterworth`)."""
+  order = metrics.check_int("causal_butterworth", "order", order, 1)
+  nyquist = control_hz / 2.0
+  if (
+    isinstance(cutoff_hz, bool)
+    or not isinstance(cutoff_hz, numbers.Real)
+    or not 0.0 < float(cutoff_hz) < nyquist
+  ):
+    raise ValueError(
+      f"causal_butterworth: cutoff_hz={cutoff_hz!r} must lie in (0, Nyquist = {nyquist})"
+    )
+  b, a = sp_signal.butter(order, float(cutoff_hz), btype="low", fs=control_hz)
+  return LinearFilter(
+    "butterworth", tuple(float(v) for v in b / a[0]), tuple(float(v) for v in a[1:] / a[0])
+  )
+
+
+def causal_spline(control_hz: float, window_length: int = 8, lam: float = 0.01) -> LinearFilter:
+  """Cubic smoothing spline (``scipy.interpolate.make_smoothing_spline``, penalty ``lam`` on
+  time in seconds) through the last ``window_length`` actions, evaluated at the newest. The
+  spline is linear in the data, so this is an FIR filter: its coefficients are the spline of
+  each unit vector at the window's end."""
+  window_length = metrics.check_int("causal_spline", "window_length", window_length, 5)
+  if isinstance(lam, bool) or not isinstance(lam, numbers.Real) or not float(lam) >= 0.0:
+    raise ValueError(f"causal_spline: lam must be a real >= 0, got lam={lam!r}")
+  t = np.arange(window_length, dtype=np.float64) / control_hz
+  eye = np.eye(window_length)
+  coeffs = np.array(
+    [
+      sp_interpolate.make_smoothing_spline(t, eye[i], lam=float(lam))(t[-1])
+      for i in range(window_length)
+    ]
+  )
+  return LinearFilter("spline", tuple(float(c) for c in coeffs[::-1]))
+
+
+CAUSAL_FILTERS: dict[str, Callable[..., LinearFilter]] = {
+  "savgol": causal_savgol,
+  "butterworth": causal_butterworth,
+  "spline": causal_spline,
+}
+
+
+def causal_filter(name: str, control_hz: float = 10.0, **params) -> LinearFilter:
+  """The causal design ``name`` (a key of :data:`CAUSAL_FILTERS`) for
+  ``chunking.make_executor(..., post_filter=...)``; ``params`` are the design's."""
+  if name not in CAUSAL_FILTERS:
+    raise ValueError(f"unknown causal filter {name!r}; choose one of {sorted(CAUSAL_FILTERS)}")
+  fn = CAUSAL_FILTERS[name]
+  allowed = [p for p in inspect.signature(fn).parameters if p != "control_hz"]
+  unknown = sorted(set(params) - set(allowed))
+  if unknown:
+    raise ValueError(f"causal filter {name!r} got unknown parameters {unknown}; allowed: {allowed}")
+  return fn(metrics.check_control_hz(control_hz), **params)

@@ -214,6 +214,16 @@ def record_provenance(run_dir: pathlib.Path, resumed: bool) -> dict:
   return record
 
 
+@contextlib.contextmanager
+def _timed(into: dict[str, float], name: str):
+  """Adds the wall time of the block to ``into[name]`` (seconds)."""
+  start = time.time()
+  try:
+    yield
+  finally:
+    into[name] = into.get(name, 0.0) + time.time() - start
+
+
 def _report(
   log: RunLogger | None,
   progress_fn: ProgressFn | None,
@@ -614,26 +624,41 @@ def _run_locked(config, run_dir: pathlib.Path, progress_fn: ProgressFn | None) -
       f"rollout loop {config_lib.rollout_loop(config)}; "
       f"git {origin['git']['commit']}{' (dirty)' if origin['git']['dirty'] else ''}"
     )
+    seconds: dict[str, float] = {}  # wall time per stage, compile included (this start's)
     env = config_lib.make_env(config)
-    demos = demonstrations(config, env, run_dir, log, progress_fn)
+    with _timed(seconds, "demos"):
+      demos = demonstrations(config, env, run_dir, log, progress_fn)
     policy, critics = build_networks(config, env, demos)
     stage_kw = dict(log=log, mesh=mesh, progress_fn=progress_fn)
     with ckpt.open_run_checkpoints(run_dir, max_to_keep=config.keep) as manager:
-      bc_params = run_bc(config, env, policy, demos, manager, **stage_kw)
+      with _timed(seconds, "bc"):
+        bc_params = run_bc(config, env, policy, demos, manager, **stage_kw)
       log.info("evaluating the BC policy")
-      bc_eval = evaluate_run(
-        config, env, policy, bc_params, executors=["chunkflow"], stage="eval_bc", **stage_kw
-      )
-      params = run_awac(config, env, policy, critics, bc_params, demos, manager, **stage_kw)
+      with _timed(seconds, "eval_bc"):
+        bc_eval = evaluate_run(
+          config, env, policy, bc_params, executors=["chunkflow"], stage="eval_bc", **stage_kw
+        )
+      with _timed(seconds, "awac"):
+        params = run_awac(config, env, policy, critics, bc_params, demos, manager, **stage_kw)
       log.info("evaluating the final policy with every executor")
-      final_eval = evaluate_run(
-        config, env, policy, params, return_trajectories=True, measure_arl=True, **stage_kw
-      )
+      with _timed(seconds, "eval"):
+        final_eval = evaluate_run(
+          config, env, policy, params, return_trajectories=True, measure_arl=True, **stage_kw
+        )
+    log.drop("timing")
+    _report(log, progress_fn, "timing", 0, {f"{k}_s": v for k, v in seconds.items()})
     elapsed = time.time() - started
     report = run_dir / "report.md"
     if is_main_process():
       report = report_lib.write_report(
-        run_dir, config, env, final_eval, bc_eval, elapsed, provenance=origin
+        run_dir,
+        config,
+        env,
+        final_eval,
+        bc_eval,
+        elapsed,
+        provenance=origin,
+        stage_seconds=seconds,
       )
     log.info(f"done in {elapsed / 60:.1f} min; report {report}")
   return {
@@ -642,6 +667,7 @@ def _run_locked(config, run_dir: pathlib.Path, progress_fn: ProgressFn | None) -
     "results": final_eval.table,
     "bc_results": bc_eval.table,
     "elapsed_s": elapsed,
+    "stage_seconds": seconds,
     "config": config,
   }
 

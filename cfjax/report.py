@@ -102,12 +102,14 @@ def write_report(
   bc_eval,
   elapsed_s: float,
   provenance: dict | None = None,
+  stage_seconds: dict | None = None,
 ):
   """Writes ``report.md`` (+ plots) and ``results.json``; returns the report's path.
 
   Every cell is the mean over the held-out episodes ± the half-width of its 95% confidence
   interval (Student t); ``n`` is the episodes per row. ``provenance`` (a
-  :func:`cfjax.provenance.describe` record) names the code, device and versions.
+  :func:`cfjax.provenance.describe` record) names the code, device and versions;
+  ``stage_seconds`` the wall time of each stage of this start (compile included).
   """
   run_dir = pathlib.Path(run_dir)
   control_hz = float(getattr(env, "control_hz", 10.0))
@@ -121,7 +123,13 @@ def write_report(
   lines = [
     f"# cfjax run: {config.env}, preset {config.preset}, seed {config.seed}",
     "",
-    f"Machine: {record.get('device')}. Wall time {elapsed_s / 60:.1f} min.",
+    f"Machine: {record.get('device')}. Wall time {elapsed_s / 60:.1f} min"
+    + (
+      " (" + ", ".join(f"{k} {v:.0f} s" for k, v in stage_seconds.items()) + ", compile included)"
+      if stage_seconds
+      else ""
+    )
+    + ".",
     f"Chunk geometry L={config.chunk_len}, O={config.overlap}, d={config.delay}, "
     f"p={config.history_len}; blending against the previous "
     f"{_BLEND_SOURCE.get(config.blend_against, config.blend_against)}.",
@@ -161,6 +169,7 @@ def write_report(
       "final_sem": final_eval.spread,
       "bc_sem": bc_eval.spread,
       "elapsed_s": elapsed_s,
+      "stage_seconds": stage_seconds or {},
       "machine": record.get("device"),
       "provenance": provenance,
     },

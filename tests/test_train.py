@@ -193,6 +193,14 @@ def test_smoke_run_folder(smoke_run):
     "BC only",
   ):
     assert header in report, header
+  # Each stage's wall time (compile included) in results.json, report.md and one
+  # metrics.jsonl record: where the time goes, for the benchmarks' profiles.
+  seconds = fileio.read_json(run_dir / "results.json")["stage_seconds"]
+  assert set(seconds) == {"demos", "bc", "eval_bc", "awac", "eval"}
+  assert all(v > 0 for v in seconds.values())
+  assert "compile included" in report
+  records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+  assert [r["stage"] for r in records].count("timing") == 1
   with ckpt.open_run_checkpoints(run_dir, create=False) as manager:
     assert ckpt.latest(manager, "bc_final")[0] == 1000
     assert ckpt.latest(manager, "awac_final")[0] == 1
