@@ -47,8 +47,12 @@ EVAL_EXECUTORS = (
   "temporal_ensemble_stride",
   "ema",
   "blend_ema",
+  "savgol",
+  "butterworth",
+  "spline",
 )
-DEFAULT_EVAL_EXECUTORS = EVAL_EXECUTORS[:6]  # blend_ema on request (one more evaluation)
+# blend_ema and the causal filters on request (each is one more evaluation).
+DEFAULT_EVAL_EXECUTORS = EVAL_EXECUTORS[:6]
 
 
 def _help(text: str, **kw):
@@ -137,6 +141,11 @@ class TrainConfig:
   w_max: float = _help("clip of the advantage weights", default=20.0)
   beta_kl: float = _help("β, KL(π || π_old) weight", default=0.01)
   lambda_h: float = _help("λ_H, entropy bonus", default=0.0)
+  awac_smoothness: bool = _help(
+    "keep the continuity and seam terms (λ_TV, λ_D2, λ_B) in AWAC's actor loss; false drops "
+    "them from AWAC only (the paper's 'AWAC w/o continuity' row)",
+    default=True,
+  )
   demo_fraction: float = _help("share of each AWAC batch from the demonstrations", default=0.5)
   awac_log_std_floor: float = _help(
     "AWAC's likelihood and KL read the log-std as max(log_std, this) (normalised action "
@@ -186,6 +195,14 @@ class TrainConfig:
     "α of the ema / blend_ema executors (weight on the new action)", default=0.3
   )
   te_m: float = _help("m of temporal ensembling's weights exp(-m i)", default=0.01)
+  eval_jitter: float = _help(
+    "control-delay jitter of the evaluation, ±ms (cfjax.rollouts; 0 = none)", default=0.0
+  )
+  eval_delay: int = _help(
+    "inference delay d of the evaluated executors in control steps (-1 = the run's --delay; "
+    "0 <= d <= min(L-O, O))",
+    default=-1,
+  )
   log_every: int = _help("BC updates per log line / jitted call", default=100)
   ckpt_every: int = _help("BC updates between checkpoints", default=1000)
   keep: int = _help("checkpoints kept per stage", default=3)
@@ -264,6 +281,7 @@ FLOAT_RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
   "expectile": (0, 1, True, True),
   "temperature": (0, None, True, False),
   "w_max": (1, None, False, False),
+  "eval_jitter": (0, None, False, False),
   "beta_kl": (0, None, False, False),
   "lambda_h": (0, None, False, False),
   "demo_fraction": (0, 1, False, False),
@@ -341,6 +359,13 @@ def _validate(c: TrainConfig) -> None:
   for name in ("awac_iters", "history_len"):
     if getattr(c, name) < 0:
       raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(c, name)!r}")
+  if c.eval_delay >= 0:
+    try:
+      chunking.ChunkSpec(c.chunk_len, c.overlap, c.eval_delay)
+    except ValueError as e:
+      raise ValueError(f"--eval-delay={c.eval_delay}: {e}") from None
+  elif c.eval_delay != -1:
+    raise ValueError(f"--eval-delay must be -1 (the run's --delay) or >= 0, got {c.eval_delay}")
   if c.awac_likelihood_positions not in awac_lib.LIKELIHOOD_POSITIONS:
     raise ValueError(
       f"--awac-likelihood-positions must be one of "
@@ -396,12 +421,13 @@ def bc_config(c: TrainConfig) -> bc_lib.BCConfig:
 
 
 def awac_config(c: TrainConfig) -> awac_lib.AWACConfig:
+  smooth = 1.0 if c.awac_smoothness else 0.0
   loss = rl_losses.AWACLossConfig(
     temperature=c.temperature,
     w_max=c.w_max,
-    lambda_tv=c.lambda_tv,
-    lambda_d2=c.lambda_d2,
-    lambda_b=c.lambda_b,
+    lambda_tv=smooth * c.lambda_tv,
+    lambda_d2=smooth * c.lambda_d2,
+    lambda_b=smooth * c.lambda_b,
     beta_kl=c.beta_kl,
     lambda_h=c.lambda_h,
     expectile=c.expectile,
@@ -466,16 +492,34 @@ def network_config(
   )
 
 
-def executors(c: TrainConfig, names: Sequence[str] | None = None) -> dict[str, chunking.Executor]:
+def executors(
+  c: TrainConfig, names: Sequence[str] | None = None, delay: int | None = None
+) -> dict[str, chunking.Executor]:
   """ChunkFlow's executor and the baselines on the run's policy (same L), by short name.
 
   ``chunkflow`` is ``blend`` on the run's geometry; ``none`` runs the same policy with O = 0
   (raw chunks back to back, one query every L steps); ``temporal_ensemble`` queries every
   control step (ACT), ``temporal_ensemble_stride`` every S steps (chunkflow's query rate);
-  the others use the run's geometry.
+  ``savgol``, ``butterworth`` and ``spline`` run the ``latest`` stream through a causal filter
+  online (``cfjax.filters.causal_filter`` at the env's control rate, the designs' defaults);
+  the others use the run's geometry. ``delay``: the executors' inference delay d (default
+  ``--eval-delay``, else the run's ``--delay``; ``none`` keeps d = 0, as O = 0 requires).
   """
-  spec = c.spec
+  from cfjax import filters  # pylint: disable=import-outside-toplevel
+
+  if delay is None:
+    delay = c.eval_delay if c.eval_delay >= 0 else c.delay
+  try:
+    spec = chunking.ChunkSpec(c.chunk_len, c.overlap, delay)
+  except ValueError as e:
+    raise ValueError(f"--eval-delay={delay}: {e}") from None
   no_overlap = chunking.ChunkSpec(c.chunk_len, 0, 0)
+
+  def filtered(name):
+    return chunking.make_executor(
+      "latest", spec, post_filter=filters.causal_filter(name, control_hz=_control_hz(c))
+    )
+
   makers = {
     "chunkflow": lambda: chunking.make_executor("blend", spec, blend_against=c.blend_against),
     "none": lambda: chunking.make_executor("none", no_overlap),
@@ -488,9 +532,20 @@ def executors(c: TrainConfig, names: Sequence[str] | None = None) -> dict[str, c
     "blend_ema": lambda: chunking.make_executor(
       "blend_ema", spec, alpha=c.ema_alpha, blend_against=c.blend_against
     ),
+    **{name: (lambda name=name: filtered(name)) for name in ("savgol", "butterworth", "spline")},
   }
   names = c.eval_executor_names if names is None else tuple(names)
+  unknown = [n for n in names if n not in makers]
+  if unknown:
+    raise ValueError(f"unknown executor name(s) {unknown}; choose from {EVAL_EXECUTORS}")
   return {name: makers[name]() for name in names}
+
+
+def _control_hz(c: TrainConfig) -> float:
+  """The env's control rate (its config with ``--env-options``; no model is built)."""
+  import envs  # pylint: disable=import-outside-toplevel
+
+  return float(envs.config_with(c.env, **env_options(c)).control_hz)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -523,6 +578,8 @@ def eval_seed(seed: int) -> int:
 # Flags that may change on --resume (what is evaluated and how it is logged or run, not what is
 # trained); the new values are stored in config.json and the change in provenance.json.
 RESUME_MAY_CHANGE = (
+  "eval_jitter",
+  "eval_delay",
   "eval_envs",
   "eval_executors",
   "ema_alpha",

@@ -481,7 +481,7 @@ def run_bc(
 
 def _awac_collect(config, env, policy):
   """The AWAC stage's rollout: the chunkflow executor, sampled actions, observations kept."""
-  executor = config_lib.executors(config, ["chunkflow"])["chunkflow"]
+  executor = config_lib.executors(config, ["chunkflow"], delay=config.delay)["chunkflow"]
   return rollouts.make_rollout(
     env,
     policy,
@@ -573,10 +573,12 @@ def evaluate_run(
   ``--eval-executors``; names of :func:`cfjax.config.executors` or ``{name: Executor}``) on
   ``num_envs`` (default ``--eval-envs``) held-out episodes of seed
   :func:`cfjax.config.eval_seed`, with the run's rollout loop. ``kwargs`` go to
-  :func:`cfjax.evaluation.evaluate` (``return_trajectories``, ``measure_arl``, ...). Logs one
+  :func:`cfjax.evaluation.evaluate` (``return_trajectories``, ``measure_arl``, ``jitter``:
+  default ``--eval-jitter``, ...). Logs one
   ``stage`` record (replacing an earlier one) and calls ``progress_fn(stage, 0, record)``."""
   if executors is None or not isinstance(executors, Mapping):
     executors = config_lib.executors(config, executors)
+  kwargs.setdefault("jitter", config.eval_jitter or None)  # --eval-jitter (ms); 0: none
   result = evaluation.evaluate(
     env,
     policy,

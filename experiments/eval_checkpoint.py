@@ -17,6 +17,7 @@ source), ``alpha=``, ``m=``. Prints a Markdown table and writes ``OUT.md`` and `
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 import cfjax  # noqa: F401  (XLA flags before jax)
@@ -54,16 +55,38 @@ def main(argv=None) -> int:
   parser.add_argument("--stage", default="bc_final", choices=("bc_final", "awac_final"))
   parser.add_argument("--executors", nargs="+", required=True)
   parser.add_argument("--eval-envs", type=int, default=0, help="default: the run's")
+  parser.add_argument(
+    "--jitter", type=float, default=0.0, help="control-delay jitter, ±ms (cfjax.rollouts)"
+  )
+  parser.add_argument(
+    "--delay",
+    type=int,
+    default=-1,
+    help="inference delay d of every executor that names no d= (default: the run's)",
+  )
   parser.add_argument("--out", default="eval_checkpoint", help="writes OUT.md and OUT.json")
   args = parser.parse_args(argv)
 
   config, env, _, policy, _, params = pipeline.restore_finished(args.run, args.stage)
   try:
-    executors = dict(parse_executor(text, config.spec) for text in args.executors)
+    if args.delay >= 0:
+      config = dataclasses.replace(config, eval_delay=args.delay)
+    base = chunking.ChunkSpec(
+      config.chunk_len,
+      config.overlap,
+      config.eval_delay if config.eval_delay >= 0 else config.delay,
+    )
+    executors = dict(parse_executor(text, base) for text in args.executors)
   except ValueError as e:
     parser.error(str(e))
   result = pipeline.evaluate_run(
-    config, env, policy, params, executors=executors, num_envs=args.eval_envs or config.eval_envs
+    config,
+    env,
+    policy,
+    params,
+    executors=executors,
+    num_envs=args.eval_envs or config.eval_envs,
+    jitter=args.jitter or None,
   )
   command = common.command_line("experiments.eval_checkpoint", argv)
   text = "\n".join(

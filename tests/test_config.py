@@ -116,3 +116,21 @@ def test_docs_defaults_table_is_the_code_s():
   # Every field has a row.
   for field in config_lib.TrainConfig.__dataclass_fields__:
     assert f"| `{config_lib.flag(field)}` |" in text
+
+
+def test_eval_delay_and_filters_build_the_evaluated_executors():
+  c = config_lib.resolve(
+    "smoke", eval_delay=2, eval_jitter=50.0, eval_executors="chunkflow,none,savgol,butterworth"
+  )
+  ex = config_lib.executors(c)
+  assert ex["chunkflow"].spec.d == 2 and ex["none"].spec.d == 0  # O = 0 keeps d = 0
+  assert ex["savgol"].name == "latest" and ex["savgol"].post_filter.name == "savgol"
+  assert ex["butterworth"].post_filter.a  # IIR
+  # Training keeps the run's own delay (AWAC rollouts pass it explicitly).
+  assert config_lib.executors(c, ["chunkflow"], delay=c.delay)["chunkflow"].spec.d == c.delay
+  for bad, match in ((3, "--eval-delay=3"), (-2, "--eval-delay must be -1")):
+    with pytest.raises(ValueError, match=match):
+      config_lib.resolve("smoke", eval_delay=bad)
+  with pytest.raises(ValueError, match="--eval_jitter must be|--eval-jitter must be"):
+    config_lib.resolve("smoke", eval_jitter=-1.0)
+  assert "eval_jitter" in config_lib.RESUME_MAY_CHANGE
