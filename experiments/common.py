@@ -143,5 +143,14 @@ def write_outputs(out: pathlib.Path | str, payload: Mapping[str, Any], text: str
     stem = stem.with_suffix("")
   stem.parent.mkdir(parents=True, exist_ok=True)
   fileio.write_text_atomic(stem.with_suffix(".md"), text)
-  record = {**payload, "machine": payload.get("machine", machine_info())}
+  record = _str_keys({**payload, "machine": payload.get("machine", machine_info())})
   return fileio.write_json_atomic(stem.with_suffix(".json"), record)
+
+
+def _str_keys(obj):
+  """``obj`` with int dict keys (seeds) written as strings, as ``json.dumps`` would."""
+  if isinstance(obj, Mapping):
+    return {str(k) if isinstance(k, int) else k: _str_keys(v) for k, v in obj.items()}
+  if isinstance(obj, (list, tuple)):
+    return [_str_keys(v) for v in obj]
+  return obj

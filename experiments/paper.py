@@ -146,8 +146,20 @@ class Ctx:
   seeds: list[int]
   flags: list[str]
 
+  restored: dict = dataclasses.field(default_factory=dict)
+
   def base_dir(self, seed: int) -> pathlib.Path:
     return self.out / "base" / f"s{seed}"
+
+  def restore(self, run_dir: pathlib.Path, stage: str = "awac_final"):
+    """``pipeline.restore_finished(run_dir, stage)``, once per process: the env (and with it
+    every compiled env step) is shared by all the evaluations of a table."""
+    from cfjax import pipeline  # pylint: disable=import-outside-toplevel
+
+    key = (str(run_dir), stage)
+    if key not in self.restored:
+      self.restored[key] = pipeline.restore_finished(run_dir, stage)
+    return self.restored[key]
 
 
 def train_runs(ctx: Ctx, group: str, variants: dict[str, list[str]]) -> dict[str, dict]:
@@ -199,7 +211,7 @@ def evaluate_executors(ctx: Ctx, seed: int, key: str, make_executors, jitter=Non
   from cfjax import pipeline  # pylint: disable=import-outside-toplevel
 
   def compute():
-    config, env, _, policy, _, params = pipeline.restore_finished(ctx.base_dir(seed), "awac_final")
+    config, env, _, policy, _, params = ctx.restore(ctx.base_dir(seed))
     result = pipeline.evaluate_run(
       config,
       env,
@@ -424,7 +436,7 @@ def _offline_rows(ctx: Ctx, seed: int) -> dict:
   from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
 
   def compute():
-    config, env, _, policy, _, params = pipeline.restore_finished(ctx.base_dir(seed), "awac_final")
+    config, env, _, policy, _, params = ctx.restore(ctx.base_dir(seed))
     ex = config_lib.executors(config, ["latest"])
     result = pipeline.evaluate_run(
       config,
@@ -554,9 +566,7 @@ def _rl_run(ctx: Ctx, seed: int, name: str, flags: list[str]) -> dict:
   done = folder / "results.json"
   if done.is_file():
     return json.loads(done.read_text(encoding="utf-8"))["final"]["chunkflow"]
-  base, env, demos, policy, critics, bc_params = pipeline.restore_finished(
-    ctx.base_dir(seed), "bc_final"
-  )
+  base, env, demos, policy, critics, bc_params = ctx.restore(ctx.base_dir(seed), "bc_final")
   config = common.train_config(flags, base=base)
   folder.mkdir(parents=True, exist_ok=True)
   with RunLogger(folder) as log, ckpt.open_run_checkpoints(folder, max_to_keep=1) as manager:
@@ -606,7 +616,7 @@ def _spectrum_and_seams(ctx: Ctx, run_dir: pathlib.Path) -> dict:
   from cfjax import chunking, pipeline, spectra  # pylint: disable=import-outside-toplevel
 
   def compute():
-    config, env, _, policy, _, params = pipeline.restore_finished(run_dir, "awac_final")
+    config, env, _, policy, _, params = ctx.restore(run_dir)
     result = pipeline.evaluate_run(
       config,
       env,

@@ -93,10 +93,51 @@ def test_paired_difference_by_hand():
 
 
 def test_write_outputs_writes_both_files(tmp_path):
-  path = common.write_outputs(tmp_path / "sub" / "table.json", {"rows": [1, 2]}, "# table\n")
+  path = common.write_outputs(
+    tmp_path / "sub" / "table.json", {"rows": [1, 2], "per_seed": {0: 0.5, 2: 1.0}}, "# table\n"
+  )
   assert path == tmp_path / "sub" / "table.json"
   assert (tmp_path / "sub" / "table.md").read_text() == "# table\n"
   record = json.loads(path.read_text())
   assert record["rows"] == [1, 2] and "device" in record["machine"]
+  assert record["per_seed"] == {"0": 0.5, "2": 1.0}  # seeds as keys, as json.dumps writes them
   assert common.format_ci({"mean": 0.5, "ci95": float("nan")}) == "0.500"
   assert common.format_ci({"mean": 0.5, "ci95": 0.25}, 2) == "0.50 ± 0.25"
+
+
+def test_paper_tables_run_end_to_end_in_quick_mode(tmp_path):
+  # main (evaluation only) and rl (a training table) at smoke sizes, from the repository root,
+  # as a user runs them; rl reuses main's base run, and a second main reuses everything.
+  env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+  out = tmp_path / "paper"
+  for table in ("main", "rl", "main"):
+    done = subprocess.run(
+      [
+        sys.executable,
+        "-m",
+        "experiments.paper",
+        table,
+        "--quick",
+        "--seeds",
+        "0",
+        "--out",
+        str(out),
+      ],
+      cwd=ROOT,
+      env=env,
+      capture_output=True,
+      text=True,
+      timeout=900,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+  main = json.loads((out / "main.json").read_text())
+  from experiments import paper
+
+  assert list(main["rows"]) == list(paper.MAIN_EXECUTORS)
+  assert main["rows"]["chunkflow"]["success"]["n"] == 1
+  text = (out / "main.md").read_text()
+  assert "| savgol |" in text and "Command: `python -m experiments.paper main" in text
+  assert "--quick: smoke sizes" in text
+  rl = json.loads((out / "rl.json").read_text())
+  assert set(rl["rows"]) == {"BC only (no AWAC)", "AWAC (ours)", "AWAC w/o continuity & seam"}
+  assert (out / "rl" / "AWAC_w_o_continuity___seam" / "s0" / "results.json").is_file()
