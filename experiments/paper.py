@@ -205,26 +205,60 @@ def _jsonable_row(row: dict) -> dict:
   return {k: float(v) for k, v in row.items() if np.isscalar(v)}
 
 
-def evaluate_executors(ctx: Ctx, seed: int, key: str, make_executors, jitter=None) -> dict:
-  """``{row: metrics}`` of seed's base run (``awac_final``) under ``make_executors(config)``
-  (``{row: Executor}``), on the run's held-out resets; cached per run folder."""
-  from cfjax import pipeline  # pylint: disable=import-outside-toplevel
+def _eval_key(executor, jitter, num_envs: int) -> str:
+  return json.dumps(
+    {"executor": executor.config(), "jitter_ms": float(jitter or 0.0), "episodes": num_envs},
+    sort_keys=True,
+  )
 
-  def compute():
-    config, env, _, policy, _, params = ctx.restore(ctx.base_dir(seed))
+
+def _run_config(run_dir: pathlib.Path):
+  """The stored config of a run folder (its config.json), without opening the run."""
+  from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
+
+  stored = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))
+  stored.pop("out_given", None)
+  return config_lib.TrainConfig(**stored)
+
+
+def evaluate_executors(ctx: Ctx, seed: int, make_executors, jitter=None) -> dict:
+  """``{row: metrics}`` of seed's base run (``awac_final``) under ``make_executors(config)``
+  (``{row: Executor}``) on the run's held-out resets. Each (executor, jitter, episodes) is
+  evaluated once per run folder (``paper-evals.json``, first filled from the run's own
+  evaluation in results.json: same checkpoint, resets and code path), so the tables share
+  their rows."""
+  from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import fileio, pipeline  # pylint: disable=import-outside-toplevel
+
+  run_dir = ctx.base_dir(seed)
+  config = _run_config(run_dir)
+  num_envs = ctx.args.eval_envs or config.eval_envs
+  path = run_dir / "paper-evals.json"
+  cache = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
+  if not cache:
+    stored = _results(run_dir)["final"]
+    for name, ex in config_lib.executors(config).items():
+      if name in stored:
+        cache[_eval_key(ex, config.eval_jitter, config.eval_envs)] = _jsonable_row(stored[name])
+  executors = make_executors(config)
+  keys = {name: _eval_key(ex, jitter, num_envs) for name, ex in executors.items()}
+  todo = {name: ex for name, ex in executors.items() if keys[name] not in cache}
+  if todo:
+    config, env, _, policy, _, params = ctx.restore(run_dir)
     result = pipeline.evaluate_run(
       config,
       env,
       policy,
       params,
-      executors=make_executors(config),
-      num_envs=ctx.args.eval_envs or config.eval_envs,
+      executors=todo,
+      num_envs=num_envs,
       jitter=jitter,
       measure_arl=True,
     )
-    return {name: _jsonable_row(row) for name, row in result.table.items()}
-
-  return _cached_eval(ctx.base_dir(seed), key, compute)
+    for name in todo:
+      cache[keys[name]] = _jsonable_row(result.table[name])
+    fileio.write_json_atomic(path, cache)
+  return {name: cache[keys[name]] for name in executors}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -310,22 +344,10 @@ def table_main(ctx: Ctx) -> pathlib.Path:
   from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
 
   train_runs(ctx, "base", {"base": []})
-  per_seed = {}
-  for seed in ctx.seeds:
-    stored = _results(ctx.base_dir(seed))["final"]
-    missing = [n for n in MAIN_EXECUTORS if n not in stored]
-    extra = (
-      evaluate_executors(
-        ctx,
-        seed,
-        "main-" + ",".join(missing),
-        lambda c, missing=missing: config_lib.executors(c, missing),
-      )
-      if missing
-      else {}
-    )
-    rows = {**{n: _jsonable_row(stored[n]) for n in MAIN_EXECUTORS if n in stored}, **extra}
-    per_seed[seed] = {n: rows[n] for n in MAIN_EXECUTORS}
+  per_seed = {
+    seed: evaluate_executors(ctx, seed, lambda c: config_lib.executors(c, MAIN_EXECUTORS))
+    for seed in ctx.seeds
+  }
   table = aggregate(per_seed)
   body = [
     "Executors on each seed's final (AWAC) policy, the same held-out resets for every row. "
@@ -366,9 +388,7 @@ def _stabilizer_executors(config) -> dict:
 def table_stabilizers(ctx: Ctx) -> pathlib.Path:
   """tab:abl_infer_stab A1/A2: inference-time stabilisers, no retraining."""
   train_runs(ctx, "base", {"base": []})
-  per_seed = {
-    s: evaluate_executors(ctx, s, "stabilizers", _stabilizer_executors) for s in ctx.seeds
-  }
+  per_seed = {s: evaluate_executors(ctx, s, _stabilizer_executors) for s in ctx.seeds}
   table = aggregate(per_seed)
   body = [
     "A1: the trained policy executed with a naive overlap (the newest chunk wins) at O = 0, 2, "
@@ -400,14 +420,13 @@ def table_jitter(ctx: Ctx) -> pathlib.Path:
       got = evaluate_executors(
         ctx,
         seed,
-        f"jitter-{j}",
         lambda c: config_lib.executors(c, ["chunkflow"], delay=c.delay),
         jitter=float(j) or None,
       )
       rows[f"jitter ±{j} ms"] = got["chunkflow"]
     for d in (0, 1, 2):
       got = evaluate_executors(
-        ctx, seed, f"delay-{d}", lambda c, d=d: config_lib.executors(c, ["chunkflow"], delay=d)
+        ctx, seed, lambda c, d=d: config_lib.executors(c, ["chunkflow"], delay=d)
       )
       rows[f"inference delay d={d}"] = got["chunkflow"]
     per_seed[seed] = rows
@@ -482,7 +501,7 @@ def table_filters(ctx: Ctx) -> pathlib.Path:
   train_runs(ctx, "base", {"base": []})
   per_seed = {}
   for seed in ctx.seeds:
-    closed = evaluate_executors(ctx, seed, "filters-closed", _filter_executors)
+    closed = evaluate_executors(ctx, seed, _filter_executors)
     rows = {
       "no smoothing (latest)": closed["latest"],
       "Savitzky–Golay, causal, closed loop": closed["savgol"],
