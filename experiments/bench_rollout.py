@@ -27,7 +27,6 @@ Prints a Markdown table and writes JSON naming the machine. Usable unchanged on 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
@@ -361,11 +360,9 @@ def main(argv=None):
     "results",
     f"bench_rollout_{result['machine']['platform']}.json",
   )
-  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
   result["markdown"] = md
-  with open(out, "w", encoding="utf-8") as f:
-    json.dump(result, f, indent=2)
-  print(f"wrote {out}")
+  out = common.write_outputs(out, result, md + "\n")  # OUT.json and OUT.md
+  print(f"wrote {out} and its .md")
 
 
 if __name__ == "__main__":

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
 import platform
 import time
@@ -415,10 +414,8 @@ def main(argv=None) -> dict:
   out = args.out or os.path.join(
     ROOT, "experiments", "results", f"scaling-{machine['platform']}.json"
   )
-  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-  with open(out, "w") as f:
-    json.dump(result, f, indent=2)
-  print(f"\nwrote {out}")
+  out = common.write_outputs(out, result, table + "\n")  # OUT.json and OUT.md
+  print(f"\nwrote {out} and its .md")
   return result
 
 
