@@ -508,7 +508,7 @@ def executors(
   from cfjax import filters  # pylint: disable=import-outside-toplevel
 
   if delay is None:
-    delay = c.eval_delay if c.eval_delay >= 0 else c.delay
+    delay = evaluated_delay(c)
   try:
     spec = chunking.ChunkSpec(c.chunk_len, c.overlap, delay)
   except ValueError as e:
@@ -539,6 +539,11 @@ def executors(
   if unknown:
     raise ValueError(f"unknown executor name(s) {unknown}; choose from {EVAL_EXECUTORS}")
   return {name: makers[name]() for name in names}
+
+
+def evaluated_delay(c: TrainConfig) -> int:
+  """The inference delay the evaluation runs at: ``--eval-delay``, else the run's ``--delay``."""
+  return c.eval_delay if c.eval_delay >= 0 else c.delay
 
 
 def _control_hz(c: TrainConfig) -> float:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 
 # (key, header, +1 higher is better / -1 lower is better), in table order.
@@ -28,6 +28,11 @@ _ALIASES.update({"arl (ms)": "arl", "success_rate": "success"})
 _SKIPPED = ("num_episodes", "num_valid_steps")
 
 
+def header(key: str) -> str:
+  """The column header of metric ``key`` (``msd2`` -> ``MSD-Δ²a``); the key itself if none."""
+  return {k: h for k, h, _ in _COLUMNS}.get(key, key)
+
+
 def _cell(value, spread, precision: int, scale: float) -> str:
   v = float(value)
   if math.isnan(v):
@@ -43,6 +48,8 @@ def to_markdown(
   spread: Mapping[str, Mapping[str, Any]] | None = None,
   precision: int = 3,
   bold_best: bool = False,
+  columns: Sequence[str] | None = None,
+  first: str = "Executor",
 ) -> str:
   """A markdown results table: one row per executor, metric columns in the paper's order.
 
@@ -58,6 +65,8 @@ def to_markdown(
     spread: optional ``{row: {metric: std or sem}}`` printed as ``mean ± spread``.
     precision: decimals.
     bold_best: bold the column best (highest Success, lowest otherwise; extra columns never).
+    columns: the metric keys to show, in this order (those present in some row); default all.
+    first: the header of the row-name column.
 
   Returns:
     The table as a string (no trailing newline).
@@ -81,7 +90,11 @@ def to_markdown(
       raise ValueError(f"spread row {row!r} is not a table row; rows are {list(rows)}")
     spreads[row] = {_ALIASES.get(str(k).lower(), k): v for k, v in metrics.items()}
   present = {k for metrics in rows.values() for k in metrics}
-  columns = [(k, h, s) for k, h, s in _COLUMNS if k in present] + [(k, str(k), 0) for k in extra]
+  if columns is None:
+    columns = [(k, h, s) for k, h, s in _COLUMNS if k in present] + [(k, str(k), 0) for k in extra]
+  else:
+    senses = {k: s for k, _, s in _COLUMNS}
+    columns = [(k, header(k), senses.get(k, 0)) for k in columns if k in present]
   best = {}
   if bold_best:
     for key, _, sense in columns:
@@ -89,7 +102,7 @@ def to_markdown(
       if sense and vals:
         best[key] = max(vals) if sense > 0 else min(vals)
   lines = [
-    "| Executor | " + " | ".join(h for _, h, _ in columns) + " |",
+    f"| {first} | " + " | ".join(h for _, h, _ in columns) + " |",
     "|---|" + "---:|" * len(columns),
   ]
   for row, metrics in rows.items():

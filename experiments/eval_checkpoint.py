@@ -23,6 +23,7 @@ import sys
 import cfjax  # noqa: F401  (XLA flags before jax)
 
 from cfjax import chunking, pipeline
+from cfjax import config as config_lib
 from experiments import common
 
 
@@ -71,11 +72,7 @@ def main(argv=None) -> int:
   try:
     if args.delay >= 0:
       config = dataclasses.replace(config, eval_delay=args.delay)
-    base = chunking.ChunkSpec(
-      config.chunk_len,
-      config.overlap,
-      config.eval_delay if config.eval_delay >= 0 else config.delay,
-    )
+    base = chunking.ChunkSpec(config.chunk_len, config.overlap, config_lib.evaluated_delay(config))
     executors = dict(parse_executor(text, base) for text in args.executors)
   except ValueError as e:
     parser.error(str(e))

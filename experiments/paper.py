@@ -53,18 +53,6 @@ TABLES = (
 EVAL_ONLY = ("main", "stabilizers", "jitter", "filters")
 # Columns of every table (result keys of cfjax.evaluation), in the paper's order.
 COLUMNS = ("success", "msd1", "msd2", "msd3", "bjump", "bratio", "hf_ratio", "tv_l1", "arl")
-HEADERS = {
-  "success": "Success",
-  "avg_len": "Avg. Len",
-  "msd1": "MSD-Δa",
-  "msd2": "MSD-Δ²a",
-  "msd3": "MSD-Δ³a",
-  "bjump": "Bjump",
-  "bratio": "Bratio",
-  "hf_ratio": "HF_ratio",
-  "tv_l1": "TV-L1",
-  "arl": "ARL (ms)",
-}
 # The smoke sizes of --quick (flags on top of the smoke preset).
 QUICK_FLAGS = [
   "--num-demos=8",
@@ -213,12 +201,11 @@ def _eval_key(executor, jitter, num_envs: int) -> str:
 
 
 def _run_config(run_dir: pathlib.Path):
-  """The stored config of a run folder (its config.json), without opening the run."""
+  """The stored config of a run folder, read and checked as ``--resume`` reads it."""
   from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import pipeline  # pylint: disable=import-outside-toplevel
 
-  stored = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))
-  stored.pop("out_given", None)
-  return config_lib.TrainConfig(**stored)
+  return pipeline.prepare_run_dir(config_lib.TrainConfig(out=str(run_dir), resume=True))[1]
 
 
 def evaluate_executors(ctx: Ctx, seed: int, make_executors, jitter=None) -> dict:
@@ -278,23 +265,13 @@ def aggregate(per_seed: dict[int, dict[str, dict]]) -> dict[str, dict[str, dict]
   }
 
 
-def _cell(stats: dict | None, key: str) -> str:
-  if stats is None:
-    return "n/a"
-  scale = 1000.0 if key == "arl" else 1.0
-  scaled = {"mean": stats["mean"] * scale, "ci95": stats["ci95"] * scale}
-  return common.format_ci(scaled, 3)
-
-
 def markdown_table(table: dict, columns=COLUMNS, first: str = "row") -> str:
-  cols = [c for c in columns if any(c in metrics for metrics in table.values())]
-  lines = [
-    f"| {first} | " + " | ".join(HEADERS.get(c, c) for c in cols) + " |",
-    "|---|" + "---:|" * len(cols),
-  ]
-  for row, metrics in table.items():
-    lines.append(f"| {row} | " + " | ".join(_cell(metrics.get(c), c) for c in cols) + " |")
-  return "\n".join(lines)
+  """``aggregate``'s table as Markdown: mean ± 95% CI per cell (``cfjax.tables``)."""
+  from cfjax import tables  # pylint: disable=import-outside-toplevel
+
+  means = {row: {k: v["mean"] for k, v in m.items()} for row, m in table.items()}
+  ci95 = {row: {k: v["ci95"] for k, v in m.items()} for row, m in table.items()}
+  return tables.to_markdown(means, spread=ci95, columns=columns, first=first)
 
 
 def footer(ctx: Ctx, table: str) -> list[str]:
@@ -723,6 +700,8 @@ def table_pareto(ctx: Ctx) -> pathlib.Path:
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
 
+  from cfjax import tables  # pylint: disable=import-outside-toplevel
+
   runs = train_runs(ctx, "hyper", _variants(ctx, _hyper_variants()))
   agg = aggregate(_final_rows(runs))
   fig, axes = plt.subplots(1, 2, figsize=(10, 4))
@@ -737,7 +716,7 @@ def table_pareto(ctx: Ctx) -> pathlib.Path:
         capsize=3,
       )
       ax.annotate(name, (m[key]["mean"], m["success"]["mean"]), fontsize=7)
-    ax.set_xlabel(HEADERS[key] + " (lower is smoother)")
+    ax.set_xlabel(tables.header(key) + " (lower is smoother)")
     ax.set_ylabel("success")
   fig.tight_layout()
   fig.savefig(ctx.out / "pareto.png", dpi=120)
