@@ -22,6 +22,7 @@ from envs.common import VOCAB, INSTRUCTION_LENGTH, tokenize, detokenize  # noqa:
 _REGISTRY: dict[str, tuple[str, str]] = {
   "arm_reach": ("envs.arm_reach", "ArmReach"),
   "arm_insert": ("envs.arm_insert", "ArmInsert"),
+  "arm_chain": ("envs.arm_chain", "ArmChain"),
 }
 
 

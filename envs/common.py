@@ -35,6 +35,9 @@ from brax.envs import base as brax_base  # noqa: E402
 ASSET_DIR = os.path.dirname(os.path.abspath(__file__))
 
 # One vocabulary shared by every cfjax env, so that token ids mean the same thing everywhere.
+# Words are only ever appended. An env's ``vocab`` is the prefix that holds its words (its
+# policy's embedding table has that many rows), so adding an env's words never changes the
+# networks (or checkpoints) of the envs before it.
 VOCAB: tuple[str, ...] = (
   "<pad>",
   "insert",
@@ -47,7 +50,20 @@ VOCAB: tuple[str, ...] = (
   "fixture",
   "reach",
   "target",
+  # arm_chain
+  "lift",
+  "place",
+  "in",
+  "zone",
+  "stack",
+  "on",
+  "open",
+  "close",
+  "slider",
+  "press",
+  "button",
 )
+BASE_VOCAB_SIZE = 11  # arm_reach and arm_insert use VOCAB[:11]
 INSTRUCTION_LENGTH = 8
 PAD_ID = 0
 
@@ -464,9 +480,12 @@ class ArmEnv(brax_base.Env):
   def instruction_length(self) -> int:
     return INSTRUCTION_LENGTH
 
+  vocab_size: int = BASE_VOCAB_SIZE  # subclasses whose words come later raise it
+
   @property
   def vocab(self) -> tuple[str, ...]:
-    return VOCAB
+    """The prefix of :data:`VOCAB` that holds this env's words (ids as in :data:`VOCAB`)."""
+    return VOCAB[: self.vocab_size]
 
   @property
   def mj_model(self) -> mujoco.MjModel:
