@@ -32,6 +32,7 @@ _SUBMODULES = (
   "config",
   "fileio",
   "checkpoint_meta",
+  "video",
 )
 
 

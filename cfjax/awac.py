@@ -151,7 +151,7 @@ def critic_loss(critic_params, target_q_params, tr: Transitions, *, critics, con
   q_net, v_net = critics.q, critics.v
   cfg = config.loss
   next_v = v_net.apply(
-    critic_params["v"], tr.next_obs, tr.next_history, tr.next_history_mask, tr.instruction
+    critic_params["v"], tr.next_obs, tr.next_history, tr.next_history_mask, tr.next_instruction
   )
   q = q_net.apply(
     critic_params["q"], tr.obs, tr.history, tr.history_mask, tr.instruction, tr.action, tr.position
@@ -192,12 +192,13 @@ def actor_loss(
   """
   num, L = batch.target.shape[0], spec.L
   obs_k, hist_k, hmask_k = batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1]
-  mean, log_std = policy.apply(params, obs_k, hist_k, hmask_k, batch.instruction)
+  ins_k = batch.instruction[:, 1]
+  mean, log_std = policy.apply(params, obs_k, hist_k, hmask_k, ins_k)
   prev_mean, _ = policy.apply(
-    params, batch.obs[:, 0], batch.history[:, 0], batch.history_mask[:, 0], batch.instruction
+    params, batch.obs[:, 0], batch.history[:, 0], batch.history_mask[:, 0], batch.instruction[:, 0]
   )
   prev_mean = jax.lax.stop_gradient(prev_mean)
-  mean_old, log_std_old = policy.apply(old_params, obs_k, hist_k, hmask_k, batch.instruction)
+  mean_old, log_std_old = policy.apply(old_params, obs_k, hist_k, hmask_k, ins_k)
   if config.log_std_floor is not None:
     floor = jnp.full((mean.shape[-1],), config.log_std_floor, mean.dtype)
     scale = getattr(getattr(policy, "config", None), "action_scale", ())

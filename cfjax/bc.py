@@ -175,7 +175,7 @@ def apply_pair(policy, params, batch: data_lib.ChunkPairBatch, history: jax.Arra
   """Policy on both windows in one call: ``(mean, log_std)`` each ``[B, 2, L, A]``."""
   num = batch.obs.shape[0]
   flat = lambda x: x.reshape((num * 2,) + x.shape[2:])  # noqa: E731
-  instruction = jnp.repeat(batch.instruction, 2, axis=0)
+  instruction = flat(batch.instruction)
   mean, log_std = policy.apply(
     params, flat(batch.obs), flat(history), flat(batch.history_mask), instruction
   )
@@ -196,7 +196,11 @@ def bc_loss(
 ):
   """``L_sup`` + prior on one batch of window pairs; returns ``(loss, metrics)``."""
   mean_ema, _ = policy.apply(
-    ema_params, batch.obs[:, 0], batch.history[:, 0], batch.history_mask[:, 0], batch.instruction
+    ema_params,
+    batch.obs[:, 0],
+    batch.history[:, 0],
+    batch.history_mask[:, 0],
+    batch.instruction[:, 0],
   )
   hc = config.history
   alpha = history_lib.alpha_schedule(

@@ -53,6 +53,7 @@ EVAL_EXECUTORS = (
 )
 # blend_ema and the causal filters on request (each is one more evaluation).
 DEFAULT_EVAL_EXECUTORS = EVAL_EXECUTORS[:6]
+VIDEO_FORMATS = ("auto", "mp4", "gif")  # cfjax.video.FORMATS
 
 
 def _help(text: str, **kw):
@@ -203,6 +204,14 @@ class TrainConfig:
     "0 <= d <= min(L-O, O))",
     default=-1,
   )
+  video: int = _help(
+    "render this many evaluation episodes per evaluated executor into <run>/videos (MuJoCo's "
+    "renderer, headless: EGL or OSMesa, checked at start; 0 = none)",
+    default=0,
+  )
+  video_format: str = _help(
+    "video file format: auto (mp4 with imageio-ffmpeg, else gif), mp4 or gif", default="auto"
+  )
   log_every: int = _help("BC updates per log line / jitted call", default=100)
   ckpt_every: int = _help("BC updates between checkpoints", default=1000)
   keep: int = _help("checkpoints kept per stage", default=3)
@@ -260,6 +269,33 @@ PRESETS: dict[str, dict[str, Any]] = {
     ckpt_every=5000,
   ),
 }
+
+
+# Per-env replacements of a preset's sizes (flags given on the command line still win). A
+# chained env's episodes are 250 control steps (arm_chain: 5 subtasks of up to 50), three times
+# arm_insert's 80: the `cpu` sizes keep a run within 30 minutes on the 2-core CPU.
+ENV_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+  "arm_chain": {
+    "smoke": dict(num_demos=8, demo_batch=8, eval_envs=4, num_envs=4, replay_episodes=8),
+    "cpu": dict(
+      num_demos=192,
+      demo_batch=96,
+      awac_iters=1,
+      num_envs=32,
+      replay_episodes=64,
+      eval_envs=64,
+      eval_executors="chunkflow,none,latest,temporal_ensemble",
+    ),
+    "gpu": dict(eval_executors="chunkflow,none,latest,temporal_ensemble"),
+  },
+}
+
+
+def preset_values(preset: str, env: str) -> dict[str, Any]:
+  """The sizes preset ``preset`` gives env ``env``: :data:`PRESETS` <- :data:`ENV_PRESETS`."""
+  if preset not in PRESETS:
+    raise ValueError(f"preset must be one of {PRESETS_ORDER}, got {preset!r}")
+  return {**PRESETS[preset], **ENV_PRESETS.get(env, {}).get(preset, {})}
 
 
 # Allowed range of every float flag: (low, high, low_open, high_open); None = unbounded.
@@ -356,6 +392,10 @@ def _validate(c: TrainConfig) -> None:
     value = getattr(c, name)
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
       raise ValueError(f"--{name.replace('_', '-')} must be an int >= 1, got {value!r}")
+  if isinstance(c.video, bool) or not isinstance(c.video, int) or c.video < 0:
+    raise ValueError(f"--video must be an int >= 0 (episodes per executor), got {c.video!r}")
+  if c.video_format not in VIDEO_FORMATS:
+    raise ValueError(f"--video-format must be one of {VIDEO_FORMATS}, got {c.video_format!r}")
   for name in ("awac_iters", "history_len"):
     if getattr(c, name) < 0:
       raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(c, name)!r}")
@@ -583,6 +623,8 @@ def eval_seed(seed: int) -> int:
 # Flags that may change on --resume (what is evaluated and how it is logged or run, not what is
 # trained); the new values are stored in config.json and the change in provenance.json.
 RESUME_MAY_CHANGE = (
+  "video",
+  "video_format",
   "eval_jitter",
   "eval_delay",
   "eval_envs",
@@ -601,15 +643,15 @@ RUN_LOCATION = ("out", "resume")
 
 
 def resolve(preset: str = "cpu", **overrides) -> TrainConfig:
-  """``TrainConfig``: defaults <- ``PRESETS[preset]`` <- ``overrides`` (what the CLI builds
-  from ``--preset=preset`` and the flags given). Unknown names are refused, naming them."""
-  if preset not in PRESETS:
-    raise ValueError(f"preset must be one of {PRESETS_ORDER}, got {preset!r}")
+  """``TrainConfig``: defaults <- :func:`preset_values` of ``preset`` and the env <-
+  ``overrides`` (what the CLI builds from ``--preset=preset`` and the flags given). Unknown
+  names are refused, naming them."""
+  values = preset_values(preset, overrides.get("env", TrainConfig.env))
   names = {f.name for f in dataclasses.fields(TrainConfig)}
   unknown = sorted(set(overrides) - names)
   if unknown:
     raise ValueError(f"unknown TrainConfig field(s) {unknown}; fields: {sorted(names)}")
-  return TrainConfig(**{**PRESETS[preset], **overrides, "preset": preset})
+  return TrainConfig(**{**values, **overrides, "preset": preset})
 
 
 def env_options(c: TrainConfig) -> dict[str, Any]:
@@ -756,7 +798,13 @@ def defaults_table() -> str:
   for field in dataclasses.fields(TrainConfig):
     value = getattr(base, field.name)
     presets = ", ".join(
-      f"{p}: {_cell(PRESETS[p][field.name])}" for p in PRESETS_ORDER if field.name in PRESETS[p]
+      [f"{p}: {_cell(PRESETS[p][field.name])}" for p in PRESETS_ORDER if field.name in PRESETS[p]]
+      + [
+        f"{env} {p}: {_cell(sizes[p][field.name])}"
+        for env, sizes in ENV_PRESETS.items()
+        for p in PRESETS_ORDER
+        if field.name in sizes.get(p, {})
+      ]
     )
     lines.append(
       f"| `{flag(field.name)}` | {_cell(value)} | {presets} | "

@@ -43,7 +43,8 @@ class EvalResult:
 
   Attributes:
     table: ``{executor name: {"success": float, <metrics.METRIC_KEYS>: float,
-      "num_episodes": int, "mean_return": float, "final/<key>": float, ["arl": seconds]}}``;
+      "num_episodes": int, "mean_return": float, "final/<key>": float, ["arl": seconds],
+      ["avg_len", "len>=1" .. "len>=N": for an env with ``num_subtasks``]}}``;
       ``final/<key>`` is the episode mean of the env's ``State.metrics[key]`` at the last
       valid step; ``prediction_age`` the executor's :func:`mean_prediction_age` (control
       steps between a prediction's observation and its execution, a property of the
@@ -143,6 +144,7 @@ def evaluate(
   hf_cutoff: float = 0.5,
   return_trajectories: bool = False,
   record_obs: bool = False,
+  record_qpos: bool = False,
   measure_arl: bool = False,
   arl_calls: int = 20,
   loop: str = "flat",
@@ -166,6 +168,7 @@ def evaluate(
     hf_cutoff: HF cutoff as a fraction of Nyquist.
     return_trajectories: keep the trajectories in the result.
     record_obs: record observations in the kept trajectories.
+    record_qpos: record the MJX ``qpos`` in the kept trajectories (videos).
     measure_arl: also time the jitted policy call at batch 1 (deployment latency) and add
       ``arl`` (seconds per executed action, :func:`cfjax.timing.arl`) to each row.
     arl_calls: timed policy calls for the ARL.
@@ -209,12 +212,13 @@ def evaluate(
       history_len=history_len,
       deterministic=deterministic,
       record_obs=record_obs and return_trajectories,
+      record_qpos=record_qpos and return_trajectories,
       jitter=jitter,
       loop=loop,
       reset_keys=reset_keys,
     )
     table[name], spread[name], ci95[name], counts[name] = _executor_summary(
-      traj, ex, int(horizon), control_hz, hf_cutoff, call_times
+      traj, ex, int(horizon), control_hz, hf_cutoff, call_times, getattr(env, "num_subtasks", None)
     )
     if return_trajectories:
       trajectories[name] = traj
@@ -242,9 +246,13 @@ def evaluate(
   )
 
 
-def _per_episode_values(traj: rollouts.Trajectory, metric_args) -> tuple[dict, dict]:
+def _per_episode_values(
+  traj: rollouts.Trajectory, metric_args, num_subtasks: int | None = None
+) -> tuple[dict, dict]:
   """``(means, per_episode)``: the batch means of the metrics, and the per-episode values of
-  the metrics, success, return and the env's final ``[B]`` metrics (``final/<key>``)."""
+  the metrics, success, return, the env's final ``[B]`` metrics (``final/<key>``) and, for a
+  chained env (``num_subtasks`` and a ``completed`` metric), Avg. Len and the rates of
+  completing at least k subtasks (:func:`cfjax.metrics.chain_lengths`)."""
   means = jax.device_get(metrics_lib.compute(*metric_args))
   per_episode = jax.device_get(metrics_lib.compute_per_episode(*metric_args))
   per_episode.pop("num_valid_steps", None)
@@ -254,17 +262,26 @@ def _per_episode_values(traj: rollouts.Trajectory, metric_args) -> tuple[dict, d
     v = np.asarray(v)
     if v.ndim == 1:
       per_episode[f"final/{k}"] = v
+  if num_subtasks is not None and "completed" in traj.final_metrics:
+    per_episode.update(metrics_lib.chain_lengths(traj.final_metrics["completed"], num_subtasks))
   return means, per_episode
 
 
-def _executor_summary(traj, ex, horizon: int, control_hz: float, hf_cutoff: float, call_times):
+def _executor_summary(
+  traj, ex, horizon: int, control_hz: float, hf_cutoff: float, call_times, num_subtasks=None
+):
   """One executor's ``(table row, spread, ci95, counts)`` (:class:`EvalResult`'s entries)."""
   spec = metrics_spec(ex)
   means, per_episode = _per_episode_values(
-    traj, (traj.actions, traj.chunks, spec, traj.valid, traj.chunk_valid, control_hz, hf_cutoff)
+    traj,
+    (traj.actions, traj.chunks, spec, traj.valid, traj.chunk_valid, control_hz, hf_cutoff),
+    num_subtasks,
   )
   summary = metrics_lib.summarize(per_episode)
   row = {"success": float(metrics_lib.success_rate(traj.success))}
+  row.update(
+    {k: summary[k]["mean"] for k in per_episode if k == "avg_len" or k.startswith("len>=")}
+  )
   row.update({k: float(means[k]) for k in metrics_lib.METRIC_KEYS})
   row["num_episodes"] = int(means["num_episodes"])
   row["mean_return"] = summary["mean_return"]["mean"]

@@ -620,6 +620,26 @@ def summarize(per_episode: Mapping[str, Any]) -> dict[str, dict[str, float]]:
 # --------------------------------------------------------------------------- success
 
 
+def chain_lengths(completed, num_subtasks: int) -> dict[str, np.ndarray]:
+  """CALVIN's columns from the subtasks each episode completed in a row (host side).
+
+  Args:
+    completed: ``[B]`` subtasks completed in a row (an env's ``metrics["completed"]``).
+    num_subtasks: the chain's length (5 in CALVIN and arm_chain).
+
+  Returns:
+    ``{"avg_len": [B] completed, "len>=k": [B] 0/1 for k = 1 .. num_subtasks}``: their
+    means are the average completed length (Avg. Len) and the rate of completing at least k.
+  """
+  num_subtasks = check_int("chain_lengths", "num_subtasks", num_subtasks, 1)
+  c = np.asarray(completed, np.float64).reshape(-1)
+  if np.any((c < 0) | (c > num_subtasks)):
+    raise ValueError(f"completed must lie in [0, num_subtasks={num_subtasks}], got {c}")
+  out = {"avg_len": c}
+  out.update({f"len>={k}": (c >= k).astype(np.float64) for k in range(1, num_subtasks + 1)})
+  return out
+
+
 def success_rate(success: jax.Array, mask: jax.Array | None = None) -> jax.Array:
   """Fraction of successful episodes.
 

@@ -43,6 +43,7 @@ from cfjax import networks
 from cfjax import provenance
 from cfjax import report as report_lib
 from cfjax import rollouts
+from cfjax import video as video_lib
 from cfjax.logging_utils import RunLogger
 
 LOG = logging.getLogger("cfjax.train")
@@ -610,12 +611,41 @@ def run(config, given=None, progress_fn: ProgressFn | None = None) -> dict:
   ``eval_bc``, ``awac``, ``eval``)."""
   if config.distributed:
     distributed.initialize_distributed()
+  # --video: a GL backend must exist before anything is written (cfjax.video.gl_backend).
+  backend = video_lib.gl_backend() if config.video > 0 and is_main_process() else None
   run_dir, config = prepare_run_dir(config, given)
   with run_lock(run_dir):
-    return _run_locked(config, run_dir, progress_fn)
+    return _run_locked(config, run_dir, progress_fn, backend)
 
 
-def _run_locked(config, run_dir: pathlib.Path, progress_fn: ProgressFn | None) -> dict:
+def render_videos(config, env, policy, params, out_dir, *, num: int, backend=None, executors=None):
+  """Renders ``num`` held-out episodes per executor (default ``--eval-executors``) of
+  ``params`` into ``out_dir`` (:mod:`cfjax.video`); returns the written paths. The episodes
+  are the first ``num`` of an evaluation on ``num`` envs (the evaluation seed's stream)."""
+  result = evaluate_run(
+    config,
+    env,
+    policy,
+    params,
+    executors=executors,
+    num_envs=num,
+    return_trajectories=True,
+    record_qpos=True,
+  )
+  return video_lib.write_videos(
+    env.mj_model,
+    video_lib.trajectories_episodes(result.trajectories, num),
+    out_dir,
+    vocab=env.vocab,
+    control_hz=env.control_hz,
+    fmt=config.video_format,
+    backend=backend,
+  )
+
+
+def _run_locked(
+  config, run_dir: pathlib.Path, progress_fn: ProgressFn | None, backend=None
+) -> dict:
   mesh = make_run_mesh(config)
   started = time.time()
   origin = record_provenance(run_dir, config.resume)
@@ -647,6 +677,13 @@ def _run_locked(config, run_dir: pathlib.Path, progress_fn: ProgressFn | None) -
         final_eval = evaluate_run(
           config, env, policy, params, return_trajectories=True, measure_arl=True, **stage_kw
         )
+    if config.video > 0 and is_main_process():
+      log.info(f"rendering {config.video} episode(s) per executor into {run_dir / 'videos'}")
+      with _timed(seconds, "video"):
+        paths = render_videos(
+          config, env, policy, params, run_dir / "videos", num=config.video, backend=backend
+        )
+      log.info(f"videos: {', '.join(p.name for p in paths)}")
     log.drop("timing")
     _report(log, progress_fn, "timing", 0, {f"{k}_s": v for k, v in seconds.items()})
     elapsed = time.time() - started

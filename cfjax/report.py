@@ -81,8 +81,8 @@ _BLEND_SOURCE = {"raw": "raw chunk (the paper's equation)", "plan": "plan"}
 
 
 # Row entries report.md leaves out: counts, the return (the sparse reward: equal to success)
-# and final/success (the latched success again).
-_NOT_SHOWN = ("mean_return", "final/success", "num_episodes")
+# final/success (the latched success again) and final/completed (Avg. Len again).
+_NOT_SHOWN = ("mean_return", "final/success", "final/completed", "num_episodes")
 
 
 def _rows(final_eval, bc_eval, field: str) -> dict:

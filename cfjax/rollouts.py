@@ -83,11 +83,14 @@ class Trajectory:
     valid: ``[B, T]`` 1 until and including the step that set done.
     chunk_valid: ``[B, K]`` 1 where the query time ``k * query_period`` is a valid step.
     success: ``[B]`` latched success at the last valid step.
-    instruction: ``[B, W]`` the episode's instruction tokens.
+    instruction: ``[B, T, W]`` the instruction tokens each ``ã_t`` was chosen under (a
+      chained env switches them mid-episode).
     final_metrics: dict of ``[B]``: ``State.metrics`` at the last valid step.
     observations: ``[B, T, obs]`` the observation each ``ã_t`` was chosen at (``o_t``), or
       None unless ``record_obs``.
     final_observation: ``[B, obs]`` ``o_T`` after the last step, or None unless ``record_obs``.
+    qpos: ``[B, T, nq]`` the MJX state's ``qpos`` each ``ã_t`` was chosen at, or None unless
+      ``record_qpos`` (what a video renders).
     query_period: control steps between queries (static); step t came from chunk
       ``t // query_period`` at plan position ``t % query_period``.
   """
@@ -106,6 +109,7 @@ class Trajectory:
   final_metrics: dict[str, jax.Array]
   observations: jax.Array | None = None
   final_observation: jax.Array | None = None
+  qpos: jax.Array | None = None
   query_period: int = struct.field(pytree_node=False, default=1)
 
   @property
@@ -176,6 +180,7 @@ class RolloutFn:
     jitter=None,
     loop="flat",
     noise_scale=1.0,
+    record_qpos=False,
   ):
     if not isinstance(executor, chunking.Executor):
       raise ValueError(
@@ -201,6 +206,7 @@ class RolloutFn:
       raise ValueError(f"noise_scale must be >= 0, got {noise_scale!r}")
     self.noise_scale = noise_scale
     self.record_obs = bool(record_obs)
+    self.record_qpos = bool(record_qpos)
     self.loop = loop
     if jitter is not None:
       jitter = float(jitter)
@@ -298,11 +304,22 @@ class RolloutFn:
       applied = jnp.where(hold[:, None], carry.prev_action, action)
     return exec_state, action, applied
 
-  def _record(self, carry: _Carry, stepped, exec_state, action, applied, obs):
+  def _before(self, env_state) -> dict:
+    """What a step records of the state its action is chosen at: the instruction tokens, and
+    the observation and ``qpos`` when asked."""
+    out = {"instruction": env_state.info["instruction"]}
+    if self.record_obs:
+      out["observations"] = env_state.obs
+    if self.record_qpos:
+      out["qpos"] = env_state.pipeline_state.qpos
+    return out
+
+  def _record(self, carry: _Carry, stepped, exec_state, action, applied, before: dict):
     """Bookkeeping after the env step: latches, history, the step's outputs.
 
     ``stepped``: ``(reward [B], done [B], success [B], metrics)`` of the stepped env state;
-    ``obs [B, obs]`` the observation the action was chosen at. The returned carry keeps
+    ``before`` what :meth:`_before` took of the state the action was chosen at. The returned
+    carry keeps
     ``carry.env_state`` (the caller puts the new one in).
     """
     reward, env_done, env_success, metrics = stepped
@@ -338,9 +355,8 @@ class RolloutFn:
       "rewards": reward * valid,
       "done": done,
       "valid": valid,
+      **before,
     }
-    if self.record_obs:
-      out["observations"] = obs
     return new_carry, out
 
   def act_and_step(self, carry: _Carry, t, key):
@@ -348,7 +364,12 @@ class RolloutFn:
     exec_state, action, applied = self._act(carry, t, key)
     env_state = jax.vmap(self.env.step)(carry.env_state, applied)
     new_carry, out = self._record(
-      carry, _stepped(env_state), exec_state, action, applied, carry.env_state.obs
+      carry,
+      _stepped(env_state),
+      exec_state,
+      action,
+      applied,
+      self._before(carry.env_state),
     )
     return new_carry.replace(env_state=env_state), out
 
@@ -421,11 +442,11 @@ class RolloutFn:
       final_metrics=jax.tree.map(jnp.asarray, env_state.metrics),
     )
 
-  def trajectory(self, carry, queries, outs, instruction, final_obs) -> Trajectory:
+  def trajectory(self, carry, queries, outs, final_obs) -> Trajectory:
     """Assembles the Trajectory from time-major ``[K, B, ...]`` / ``[T, B, ...]`` records.
 
     ``queries``: the stacked outputs of :meth:`query`; ``outs``: of :meth:`act_and_step`;
-    ``instruction [B, W]``; ``final_obs [B, obs]`` the observation after the last step.
+    ``final_obs [B, obs]`` the observation after the last step.
     """
     chunks, hist, hmask = queries
     swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  [T, B, ...] -> [B, T, ...]
@@ -442,10 +463,11 @@ class RolloutFn:
       valid=valid,
       chunk_valid=valid[:, :: self.query_period],
       success=carry.success,
-      instruction=instruction,
+      instruction=outs["instruction"],
       final_metrics=carry.final_metrics,
       observations=outs.get("observations"),
       final_observation=final_obs if self.record_obs else None,
+      qpos=outs.get("qpos"),
       query_period=self.query_period,
     )
 
@@ -455,7 +477,7 @@ class RolloutFn:
     env_state = jax.vmap(self.env.reset)(reset_keys)
     carry = self.init_carry(env_state, reset_keys.shape[0])
     carry, queries, outs = self._flat(params, carry, key)
-    return self.trajectory(carry, queries, outs, env_state.info["instruction"], carry.env_state.obs)
+    return self.trajectory(carry, queries, outs, carry.env_state.obs)
 
   # ------------------------------------------------------------------ host loop
 
@@ -473,7 +495,13 @@ class RolloutFn:
       )
       return carry.replace(exec_state=exec_state), outs
 
-    return jax.jit(init), jax.jit(query), jax.jit(self._act), jax.jit(self._record)
+    return (
+      jax.jit(init),
+      jax.jit(query),
+      jax.jit(self._act),
+      jax.jit(self._record),
+      jax.jit(self._before),
+    )
 
   def _host(self, params, reset_keys, key) -> Trajectory:
     """``loop="host"``: the control steps run from Python; each piece is its own jit.
@@ -485,7 +513,7 @@ class RolloutFn:
     """
     chex.assert_rank(reset_keys, 2)
     env_fns = batched_env(self.env)
-    init, query, act, record = self._host_pieces
+    init, query, act, record, before = self._host_pieces
     env_state = env_fns.reset(reset_keys)
     carry = init(env_state)
     queries, outs = [], []
@@ -495,16 +523,15 @@ class RolloutFn:
         carry, q = query(params, carry, env_state.obs, env_state.info["instruction"], t_arr, key)
         queries.append(q)
       exec_state, action, applied = act(carry, t_arr, key)
-      obs = env_state.obs
+      seen = before(env_state)
       env_state = env_fns.step(env_state, applied)
-      carry, out = record(carry, _stepped(env_state), exec_state, action, applied, obs)
+      carry, out = record(carry, _stepped(env_state), exec_state, action, applied, seen)
       outs.append(out)
     stack = lambda *xs: jnp.stack(xs)  # noqa: E731
     return self.trajectory(
       carry,
       jax.tree.map(stack, *queries),
       jax.tree.map(stack, *outs),
-      env_state.info["instruction"],
       env_state.obs,
     )
 
@@ -548,6 +575,7 @@ def make_rollout(
   jitter: float | None = None,
   loop: str = "flat",
   noise_scale: float = 1.0,
+  record_qpos: bool = False,
 ) -> RolloutFn:
   """Builds the jitted batched rollout.
 
@@ -563,6 +591,7 @@ def make_rollout(
     noise_scale: samples are ``mean + noise_scale * std * ε`` (1 = the policy's own
       distribution; smaller explores less), when not deterministic.
     record_obs: also return the observations.
+    record_qpos: also return the MJX ``qpos`` of every step (for videos).
     jitter: control-delay jitter amplitude in ms (module docstring), or None.
     loop: ``"flat"`` (default) or ``"host"`` (module docstring).
 
@@ -586,6 +615,7 @@ def make_rollout(
     jitter=jitter,
     loop=loop,
     noise_scale=noise_scale,
+    record_qpos=record_qpos,
   )
 
 
@@ -608,6 +638,7 @@ def rollout(
   loop: str = "flat",
   reset_keys=None,
   noise_scale: float = 1.0,
+  record_qpos: bool = False,
 ) -> Trajectory:
   """One-call rollout; caches the compiled :class:`RolloutFn` on its static arguments.
 
@@ -629,6 +660,7 @@ def rollout(
     jitter,
     loop,
     float(noise_scale),
+    bool(record_qpos),
   )
   fn = _CACHE.get(
     static,
@@ -643,6 +675,7 @@ def rollout(
       jitter=jitter,
       loop=loop,
       noise_scale=noise_scale,
+      record_qpos=record_qpos,
     ),
   )
   return fn(params, key, num_envs, reset_keys=reset_keys)

@@ -35,6 +35,7 @@ from cfjax import checkpoint as ckpt
 from cfjax import config as config_lib
 from cfjax import data as data_lib
 from cfjax import errors
+from cfjax import video as video_lib
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,7 +80,7 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[config_lib.TrainConfi
       a == flag or a.startswith(flag + "=") for a in (argv if argv is not None else sys.argv[1:])
     )
   )
-  values = dict(config_lib.PRESETS[args.preset])
+  values = config_lib.preset_values(args.preset, args.env)
   values.update({k: v for k, v in vars(args).items() if k in given or k not in values})
   try:
     return config_lib.TrainConfig(**values), given
@@ -102,6 +103,7 @@ USER_ERRORS = (
   ckpt.CheckpointMismatchError,
   ckpt.CheckpointCorruptError,
   data_lib.DemoFormatError,
+  video_lib.VideoBackendError,
 )
 
 

@@ -117,7 +117,7 @@ def make_period_rollout(env, policy, executor, *, horizon, history_len, nested, 
     env_state = jax.vmap(env.reset)(reset_keys)
     carry = base.init_carry(env_state, reset_keys.shape[0])
     carry, queries, outs = period_loop(base, params, carry, key, nested)
-    return base.trajectory(carry, queries, outs, env_state.info["instruction"], carry.env_state.obs)
+    return base.trajectory(carry, queries, outs, carry.env_state.obs)
 
   def fn(params, key, *, reset_keys):
     return run(

@@ -11,7 +11,7 @@ named executors on the run's held-out resets, side by side:
 Executor syntax: ``name:kind key=value ...`` with ``kind`` a ``cfjax.chunking`` executor and
 optional ``O=``, ``L=``, ``d=`` (chunk geometry; default the run's), ``against=`` (blend
 source), ``alpha=``, ``m=``. Prints a Markdown table and writes ``OUT.md`` and ``OUT.json``
-(``--out``).
+(``--out``). ``--video N`` also renders N episodes per executor into ``OUT-videos/``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import sys
 
 import cfjax  # noqa: F401  (XLA flags before jax)
 
-from cfjax import chunking, pipeline
+from cfjax import chunking, pipeline, video
 from cfjax import config as config_lib
 from experiments import common
 
@@ -66,7 +66,20 @@ def main(argv=None) -> int:
     help="inference delay d of every executor that names no d= (default: the run's)",
   )
   parser.add_argument("--out", default="eval_checkpoint", help="writes OUT.md and OUT.json")
+  parser.add_argument(
+    "--video",
+    type=int,
+    default=0,
+    help="also render this many episodes per executor into OUT-videos/ (cfjax.video)",
+  )
+  parser.add_argument("--video-format", default="auto", choices=video.FORMATS)
   args = parser.parse_args(argv)
+  if args.video < 0:
+    parser.error(f"--video must be >= 0, got {args.video}")
+  try:
+    backend = video.gl_backend() if args.video else None  # before any work
+  except video.VideoBackendError as e:
+    parser.error(str(e))
 
   config, env, _, policy, _, params = pipeline.restore_finished(args.run, args.stage)
   try:
@@ -89,6 +102,19 @@ def main(argv=None) -> int:
   text = "\n".join(
     [result.markdown, "", f"Command: `{command}`", "", f"Machine: {common.machine_line()}", ""]
   )
+  if args.video:
+    config = dataclasses.replace(config, video_format=args.video_format)
+    paths = pipeline.render_videos(
+      config,
+      env,
+      policy,
+      params,
+      f"{args.out}-videos",
+      num=args.video,
+      backend=backend,
+      executors=executors,
+    )
+    text += "\nVideos: " + ", ".join(str(p) for p in paths) + "\n"
   print(text)
   common.write_outputs(
     args.out,

@@ -139,11 +139,15 @@ class Ctx:
   def base_dir(self, seed: int) -> pathlib.Path:
     return self.out / "base" / f"s{seed}"
 
-  def restore(self, run_dir: pathlib.Path, stage: str = "awac_final"):
+  def restore(self, run_dir: pathlib.Path, stage: str | None = None):
     """``pipeline.restore_finished(run_dir, stage)``, once per process: the env (and with it
-    every compiled env step) is shared by all the evaluations of a table."""
+    every compiled env step) is shared by all the evaluations of a table. ``stage`` defaults
+    to the run's final policy (``awac_final``; ``bc_final`` for a run with ``--awac-iters=0``,
+    whose final policy is the BC one)."""
     from cfjax import pipeline  # pylint: disable=import-outside-toplevel
 
+    if stage is None:
+      stage = "awac_final" if _run_config(run_dir).awac_iters > 0 else "bc_final"
     key = (str(run_dir), stage)
     if key not in self.restored:
       self.restored[key] = pipeline.restore_finished(run_dir, stage)
@@ -265,9 +269,16 @@ def aggregate(per_seed: dict[int, dict[str, dict]]) -> dict[str, dict[str, dict]
   }
 
 
-def markdown_table(table: dict, columns=COLUMNS, first: str = "row") -> str:
-  """``aggregate``'s table as Markdown: mean ± 95% CI per cell (``cfjax.tables``)."""
+def markdown_table(table: dict, columns=None, first: str = "row") -> str:
+  """``aggregate``'s table as Markdown: mean ± 95% CI per cell (``cfjax.tables``). Default
+  columns: :data:`COLUMNS`, with a chained env's Avg. Len and at-least-k rates (CALVIN's
+  columns) in place of Success."""
   from cfjax import tables  # pylint: disable=import-outside-toplevel
+
+  if columns is None:
+    keys = {k for metrics in table.values() for k in metrics}
+    chain = ["avg_len"] + sorted(k for k in keys if k.startswith("len>="))
+    columns = (tuple(chain) + COLUMNS[1:]) if "avg_len" in keys else COLUMNS
 
   means = {row: {k: v["mean"] for k, v in m.items()} for row, m in table.items()}
   ci95 = {row: {k: v["ci95"] for k, v in m.items()} for row, m in table.items()}

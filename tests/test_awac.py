@@ -297,7 +297,7 @@ def test_likelihood_positions_chunk_adds_the_later_positions():
     )
 
   mean, log_std = policy.apply(
-    params, batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1], batch.instruction
+    params, batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1], batch.instruction[:, 1]
   )
   z = (np.asarray(batch.target[:, 1]) - np.asarray(mean)) / np.exp(np.asarray(log_std))
   nll = np.sum(0.5 * z**2 + np.asarray(log_std) + 0.5 * np.log(2 * np.pi), axis=-1)  # [B, L]

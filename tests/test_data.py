@@ -1,5 +1,6 @@
 """Tests for cfjax.data: DemoSet, HDF5 save/load validation, generate_demos, chunk-pair sampling."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -84,7 +85,9 @@ def _assert_matches_reference(batch, episodes, times):
       np.testing.assert_array_equal(batch.history_mask[b, w], hm)
       np.testing.assert_array_equal(batch.target[b, w], g)
       np.testing.assert_array_equal(batch.target_mask[b, w], gm)
-    np.testing.assert_array_equal(batch.instruction[b], [[3, 1], [4, 1], [5, 9]][int(i)])
+    # Both window starts are valid steps, where the episode's one instruction is in force.
+    want = [[3, 1], [4, 1], [5, 9]][int(i)]
+    np.testing.assert_array_equal(batch.instruction[b], [want, want])
 
 
 # --------------------------------------------------------------------------------------------
@@ -106,7 +109,7 @@ class SlicerTest(chex.TestCase):
     chex.assert_shape(b.history_mask, (3, 2, P))
     chex.assert_shape(b.target, (3, 2, SPEC.L, A))
     chex.assert_shape(b.target_mask, (3, 2, SPEC.L))
-    chex.assert_shape(b.instruction, (3, W))
+    chex.assert_shape(b.instruction, (3, 2, W))
     # Pair (episode 0, t = 2): windows start at 0 and 2.
     #   window 0: history times -3, -2, -1 -> all padding; target times 0..3 -> [1, 10]..[4, 40].
     np.testing.assert_array_equal(b.obs[0, 0], [0, 0, 1, -1])
@@ -133,7 +136,7 @@ class SlicerTest(chex.TestCase):
     np.testing.assert_array_equal(b.target_mask[2, 0], [1, 1, 1, 0])
     np.testing.assert_array_equal(b.history[2, 1], [[0, 0], [101, 10], [102, 20]])
     np.testing.assert_array_equal(b.target_mask[2, 1], [1, 0, 0, 0])
-    np.testing.assert_array_equal(b.instruction, [[3, 1], [3, 1], [4, 1]])
+    np.testing.assert_array_equal(b.instruction, [[[3, 1]] * 2, [[3, 1]] * 2, [[4, 1]] * 2])
     _assert_matches_reference(b, [0, 0, 1], [2, 8, 2])
 
 
@@ -256,13 +259,13 @@ def test_round_trip(hand_demos, good_file):
   # The robomimic-style layout: valid steps only, per-episode attrs, /data attrs.
   with h5py.File(good_file, "r") as f:
     d = f["data"]
-    assert d.attrs["cfjax_format_version"] == 1
+    assert d.attrs["cfjax_format_version"] == 2
     assert d.attrs["total"] == 9 + 3 + 2
     assert d.attrs["num_demos"] == 3
     assert json.loads(d.attrs["env_args"])["env_name"] == "toy"
     assert d["demo_1"].attrs["num_samples"] == 3 and not d["demo_1"].attrs["success"]
     assert d["demo_1/obs"].shape == (3, OBS) and d["demo_1/actions"].shape == (3, A)
-    np.testing.assert_array_equal(d["demo_1/instruction"][()], [4, 1])
+    np.testing.assert_array_equal(d["demo_1/instruction"][()], [[4, 1]] * 3)  # per step
 
 
 def test_round_trip_without_final_obs(tmp_path):
@@ -271,6 +274,50 @@ def test_round_trip_without_final_obs(tmp_path):
   loaded = data.load_demos(tmp_path / "d.h5")
   assert loaded.final_obs is None
   chex.assert_trees_all_equal(loaded, demos)
+
+
+def _per_step_demos():
+  """Hand demos whose instruction switches mid-episode (as arm_chain's does)."""
+  demos = _hand_demos()
+  ins = np.array(demos.instruction)
+  ins[0, 5:9] = [6, 2]  # episode 0 (length 9): a new instruction from step 5 on
+  return dataclasses.replace(demos, instruction=ins)
+
+
+def test_per_step_instructions_round_trip_and_reach_the_windows(tmp_path):
+  demos = _per_step_demos()
+  data.check_demos(demos)
+  data.save_demos(tmp_path / "d.h5", demos)
+  loaded = data.load_demos(tmp_path / "d.h5")
+  chex.assert_trees_all_equal(loaded, demos)
+  # Pair (episode 0, t = 6): the windows start at 4 (old instruction) and 6 (the new one).
+  b = data.slice_chunk_pair(loaded.as_jax(), jnp.int32(0), jnp.int32(6), SPEC, P)
+  np.testing.assert_array_equal(b.instruction, [[3, 1], [6, 2]])
+
+
+def test_version_1_file_reads_with_the_instruction_repeated(tmp_path, good_file):
+  """A file of format 1 (one instruction per episode) loads into today's per-step layout."""
+  path = tmp_path / "v1.h5"
+  shutil.copy(good_file, path)
+  with h5py.File(path, "r+") as f:
+    f["data"].attrs["cfjax_format_version"] = 1
+    for i in range(len(LENGTHS)):
+      g = f[f"data/demo_{i}"]
+      first = g["instruction"][0]
+      del g["instruction"]
+      g.create_dataset("instruction", data=first)
+      del g.attrs["sha256"]  # version-1 files could predate the digest
+  loaded = data.load_demos(path)
+  chex.assert_trees_all_equal(loaded, _hand_demos())
+  assert loaded.format_version == data.FORMAT_VERSION == 2
+
+
+def test_padding_instruction_must_be_zero():
+  demos = _hand_demos()
+  ins = np.array(demos.instruction)
+  ins[1, 5] = [4, 1]  # episode 1 has length 3
+  with pytest.raises(ValueError, match=r"DemoSet.instruction\[1, 5\] is padding"):
+    data.check_demos(dataclasses.replace(demos, instruction=ins))
 
 
 def test_save_is_atomic(tmp_path, good_file, monkeypatch):
@@ -332,13 +379,13 @@ CORRUPTIONS = {
   "deleted_dataset": (_del("data/demo_1/actions"), r"/data/demo_1 has no dataset 'actions'"),
   "deleted_data_group": (_del("data"), r"has no /data group"),
   "wrong_version": (
-    _set_attr("data", "cfjax_format_version", 2),
-    r"cfjax_format_version=2, this cfjax reads version 1",
+    _set_attr("data", "cfjax_format_version", 3),
+    r"cfjax_format_version=3, this cfjax reads versions 1 and 2",
   ),
   "missing_version": (
     lambda p: _edit(p, lambda f: f["data"].attrs.__delitem__("cfjax_format_version")),
     r"no 'cfjax_format_version' attribute; expected "
-    r"cfjax_format_version=1",
+    r"cfjax_format_version=2",
   ),
   "shapes_disagree": (_reshape_obs, r"/data/demo_1/obs has shape \(3, 5\), expected \(3, 4\)"),
   "num_samples_disagree": (
@@ -503,8 +550,9 @@ def test_generate_records_episodes(all_demos):
   np.testing.assert_array_equal(d.length, np.minimum(goal, h))
   np.testing.assert_array_equal(d.success, goal <= h)
   assert 0 < d.success.sum() < 10  # the seed gives both outcomes
-  np.testing.assert_array_equal(d.instruction[:, 0], goal % 3)
-  np.testing.assert_array_equal(d.instruction[:, 1], 7)
+  valid = np.arange(h)[None] < d.length[:, None]
+  np.testing.assert_array_equal(d.instruction[..., 0], (goal % 3)[:, None] * valid)
+  np.testing.assert_array_equal(d.instruction[..., 1], 7 * valid)
   for i in range(10):
     n = d.length[i]
     # obs[t] is the observation before action t: pos = step = t.

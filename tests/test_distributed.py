@@ -246,7 +246,7 @@ def test_sharded_rollout_equals_single_device(rollouts_1_and_4):
   _assert_trees_close(sharded, single)
   # The episodes differ from each other (the comparison is not vacuous).
   assert np.ptp(np.asarray(single.actions[:, 0]), axis=0).min() > 1e-3
-  assert len({tuple(x) for x in np.asarray(single.instruction)}) > 1
+  assert len({tuple(x) for x in np.asarray(single.instruction[:, 0])}) > 1
   assert not np.allclose(r["again"].actions, sharded.actions)
 
 
@@ -402,7 +402,8 @@ def test_bc_update_keeps_state_replicated_and_pins_the_batch(bc_runs, mesh):
     assert leaf.sharding.is_fully_replicated and leaf.sharding.num_devices == 4
   assert bc_runs["sharded"]["update"]._cache_size() == 1  # pylint: disable=protected-access
   # The sampled batch [8, ...] is pinned along "data": obs [8, 2, obs], history [8, 2, p, A],
-  # history mask [8, 2, p], target [8, 2, L, A], target mask [8, 2, L], instruction [8, W]
+  # history mask [8, 2, p], target [8, 2, L, A], target mask [8, 2, L], instruction [8, 2, W]
+  # (W = p = 2 here, so the instruction's shape is the history mask's)
   # (episode and t feed no loss and are dropped before lowering); the partitioned program
   # sums the gradients across devices.
   pinned = set(
@@ -412,7 +413,7 @@ def test_bc_update_keeps_state_replicated_and_pins_the_batch(bc_runs, mesh):
       bc_runs["lowered"],
     )
   )
-  assert {"8x2x4x", "8x2x2x2x", "8x2x2x", "8x2x4x2x", "8x2x"} <= pinned, pinned
+  assert {"8x2x4x", "8x2x2x2x", "8x2x2x", "8x2x4x2x"} <= pinned, pinned
   assert re.search(r"\ball-reduce(-start)?\(", bc_runs["compiled"])
 
 

@@ -83,7 +83,7 @@ def test_import_is_silent_and_sets_the_cpu_flag():
 
 
 def test_registry_lists_envs():
-  assert envs.registered() == ("arm_insert", "arm_reach")
+  assert envs.registered() == ("arm_chain", "arm_insert", "arm_reach")
 
 
 def test_registry_unknown_name_lists_what_exists():
@@ -156,7 +156,7 @@ def test_interface(compiled):
   assert env.action_size == 7
   assert env.control_hz == 10.0
   assert env.instruction_length == envs.INSTRUCTION_LENGTH == 8
-  assert env.vocab == envs.VOCAB
+  assert env.vocab == envs.VOCAB[: common.BASE_VOCAB_SIZE]
   assert 50 <= env.horizon <= 100
   # timestep x substeps = one 10 Hz control period.
   assert env.mj_model.opt.timestep * env.n_substeps == pytest.approx(0.1)

@@ -107,3 +107,53 @@ def test_list_of_executors_and_errors(env):
     evaluation.evaluate(
       env, ToyPolicy(SPEC.L), PARAMS, executors=exs, num_envs=0, seed=0, history_len=P_HIST
     )
+
+
+class ChainToyEnv(ToyEnv):
+  """ToyEnv as a chain of 3 subtasks: one completes every 3 steps (``metrics["completed"]``)."""
+
+  num_subtasks = 3
+
+  def reset(self, rng):
+    s = super().reset(rng)
+    return s.replace(metrics={**s.metrics, "completed": jnp.zeros(())})
+
+  def step(self, state, action):
+    s = super().step(state, action)
+    done_tasks = jnp.minimum(s.info["step"] // 3, self.num_subtasks).astype(jnp.float32)
+    return s.replace(metrics={**s.metrics, "completed": done_tasks})
+
+
+def test_chained_env_rows_have_avg_len_and_the_at_least_k_rates():
+  env = ChainToyEnv(horizon=T)
+  res = evaluation.evaluate(
+    env,
+    ToyPolicy(SPEC.L),
+    PARAMS,
+    executors=[chunking.make_executor("blend", SPEC)],
+    num_envs=N,
+    seed=4,
+    history_len=P_HIST,
+  )
+  # Episode i ends at min(stop_at_i, T) steps and has completed min(steps // 3, 3) subtasks.
+  reset_keys, _ = evaluation.eval_keys(4, N)
+  steps = np.minimum(np.asarray(jax.vmap(env.reset)(reset_keys).info["stop_at"]), T)
+  completed = np.minimum(steps // 3, 3)
+  row = res.table["blend"]
+  assert row["avg_len"] == pytest.approx(completed.mean())
+  for k in (1, 2, 3):
+    assert row[f"len>={k}"] == pytest.approx((completed >= k).mean())
+  assert "len>=4" not in row
+  assert res.ci95["blend"]["avg_len"] > 0 or np.ptp(completed) == 0
+  assert "avg_len" in res.markdown
+  # An env without subtasks gets no such columns.
+  plain = evaluation.evaluate(
+    ToyEnv(horizon=T),
+    ToyPolicy(SPEC.L),
+    PARAMS,
+    executors=[chunking.make_executor("blend", SPEC)],
+    num_envs=N,
+    seed=4,
+    history_len=P_HIST,
+  )
+  assert "avg_len" not in plain.table["blend"]

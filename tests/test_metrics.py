@@ -331,3 +331,15 @@ class SuccessRateTest(chex.TestCase):
       fn(jnp.array([1.0, 0.0, 1.0, 1.0]), jnp.array([1, 1, 0, 1])), 2 / 3
     )  # (1+0+1) / 3
     assert np.isnan(fn(jnp.array([1.0]), jnp.array([0])))
+
+
+def test_chain_lengths_by_hand():
+  # completed [0, 1, 5, 3]: Avg. Len 9 / 4 = 2.25; at least 1: 3 of 4; at least 3: 2 of 4;
+  # at least 4 and 5: 1 of 4 (CALVIN's columns).
+  out = metrics.chain_lengths(np.array([0, 1, 5, 3]), 5)
+  assert float(out["avg_len"].mean()) == 2.25
+  assert [float(out[f"len>={k}"].mean()) for k in range(1, 6)] == [0.75, 0.5, 0.5, 0.25, 0.25]
+  with pytest.raises(ValueError, match="completed must lie in"):
+    metrics.chain_lengths(np.array([6]), 5)
+  with pytest.raises(ValueError, match="num_subtasks"):
+    metrics.chain_lengths(np.array([1]), 0)

@@ -18,10 +18,11 @@ import numpy as np
 import pytest
 
 import envs
+import imageio.v3 as iio
 from cfjax import bc as bc_lib
 from cfjax import checkpoint as ckpt
 from cfjax import config as config_lib
-from cfjax import data, errors, evaluation, fileio, pipeline, train
+from cfjax import data, errors, evaluation, fileio, pipeline, train, video
 
 SMOKE = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none"]
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -493,3 +494,44 @@ def test_rollout_loop_follows_the_backend():
     named = config_lib.TrainConfig(rollout_loop=loop)
     assert config_lib.rollout_loop(named, backend="gpu") == loop
     assert config_lib.rollout_loop(named, backend="cpu") == loop
+
+
+def _has_gl() -> bool:
+  try:
+    video.gl_backend()
+  except video.VideoBackendError:
+    return False
+  return True
+
+
+def test_video_renders_evaluation_episodes_with_seams_and_instruction(smoke_run, tmp_path):
+  if not _has_gl():
+    pytest.skip("no OpenGL backend (EGL or OSMesa) for mujoco.Renderer on this machine")
+  from experiments import eval_checkpoint  # pylint: disable=import-outside-toplevel
+
+  out = tmp_path / "ev"
+  argv = ["--run", smoke_run["run_dir"], "--stage", "awac_final", "--executors"]
+  argv += ["chunkflow:blend", "--eval-envs=2", "--video=1", "--video-format=gif", f"--out={out}"]
+  assert eval_checkpoint.main(argv) == 0
+  path = tmp_path / "ev-videos" / "episode-chunkflow-0.gif"
+  frames = iio.imread(path, index=None)[..., :3]
+  # One frame per valid control step of the first episode (arm_reach: 50-step horizon).
+  assert 1 <= frames.shape[0] <= 50 and frames.shape[1:] == (360, 480, 3)
+  # The seam marker (a red box at the bottom left) is on the steps where a new chunk takes
+  # over (S = L - O = 2: t = 2, 4, ...), not on the others; the text band is on every frame.
+  corner = frames[:, -10, 20].astype(int)
+  red = (corner[:, 0] > 180) & (corner[:, 1] < 90)
+  steps = np.arange(frames.shape[0])
+  np.testing.assert_array_equal(red, (steps % 2 == 0) & (steps > 0))
+  assert np.all(frames[:, 5, 200] < 40)  # the black band holding the instruction
+
+
+def test_video_without_a_gl_backend_stops_at_start(tmp_path, monkeypatch, capsys):
+  monkeypatch.delenv("MUJOCO_GL", raising=False)
+  monkeypatch.setattr(video, "_probe", lambda backend: f"{backend} is missing")
+  out = tmp_path / "never"
+  assert train.main([*SMOKE, f"--out={out}", "--video=1"]) == 2
+  err = capsys.readouterr().err
+  assert "OpenGL backend" in err and "MUJOCO_GL=egl: egl is missing" in err
+  assert "libegl" in err and "libosmesa6" in err
+  assert not out.exists()  # nothing was written

@@ -3,7 +3,9 @@
 * ``obs [N, T, obs]``: the observation before each action (``obs[i, t]`` is what the expert saw
   when it chose ``actions[i, t]``);
 * ``actions [N, T, A]``: the executed actions;
-* ``instruction [N, W] int32``: the instruction tokens of each episode;
+* ``instruction [N, T, W] int32``: the instruction tokens in force at each step (constant
+  over an episode for single-task envs; a chained env such as arm_chain switches them as
+  its subtasks succeed), zero for steps ``t >= length[i]``;
 * ``length [N] int32``: valid steps per episode; steps ``t >= length[i]`` are zero padding;
 * ``success [N] bool``;
 * ``final_obs [N, obs]`` (optional): the observation after the last valid action;
@@ -30,7 +32,8 @@ from flax import struct
 __all__ = ["FORMAT_VERSION", "DemoSet", "make_demo_set", "check_demos", "select_episodes"]
 
 # Version of the in-memory and on-disk format (cfjax.data.hdf5 writes and checks it).
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: per-step instructions [N, T, W] (1: one per episode, [N, W])
+READABLE_VERSIONS = (1, 2)  # on disk; a version-1 file's instruction is repeated over its steps
 
 
 @struct.dataclass
@@ -40,7 +43,7 @@ class DemoSet:
   Attributes:
     obs: ``[N, T, obs]`` observation before each action, zero for ``t >= length``.
     actions: ``[N, T, A]`` executed actions, zero for ``t >= length``.
-    instruction: ``[N, W] int32`` instruction tokens.
+    instruction: ``[N, T, W] int32`` instruction tokens in force at each step.
     length: ``[N] int32`` valid steps per episode, ``0 <= length <= T``.
     success: ``[N] bool`` whether the episode succeeded.
     final_obs: ``[N, obs]`` observation after the last valid action, or None.
@@ -79,7 +82,7 @@ class DemoSet:
 
   @property
   def instruction_length(self) -> int:
-    return int(self.instruction.shape[1])
+    return int(self.instruction.shape[-1])
 
   @property
   def attrs(self) -> dict:
@@ -123,7 +126,8 @@ def make_demo_set(
   Args:
     obs: ``[N, T, obs]`` float, zero for steps ``>= length``.
     actions: ``[N, T, A]`` float, zero for steps ``>= length``.
-    instruction: ``[N, W]`` integer.
+    instruction: ``[N, T, W]`` integer, or ``[N, W]`` (one instruction per episode,
+      repeated over the T steps).
     length: ``[N]`` integer in ``[0, T]``.
     success: ``[N]`` bool (or 0/1).
     final_obs: ``[N, obs]`` float or None.
@@ -144,8 +148,13 @@ def make_demo_set(
   for name, arr in (("instruction", instruction), ("length", length)):
     if not np.issubdtype(arr.dtype, np.integer):
       raise ValueError(f"{name} must have an integer dtype, got {arr.dtype}")
+  obs = np.asarray(obs)
+  if instruction.ndim == 2 and obs.ndim == 3 and length.ndim == 1:
+    # One instruction per episode: in force at each valid step, zero padding after.
+    valid = np.arange(obs.shape[1])[None, :] < length[:, None]
+    instruction = instruction[:, None, :] * valid[..., None]
   demos = DemoSet(
-    obs=np.asarray(obs),
+    obs=obs,
     actions=np.asarray(actions),
     instruction=instruction.astype(np.int32),
     length=length.astype(np.int32),
@@ -169,7 +178,7 @@ def check_demos(demos: DemoSet) -> None:
     raise ValueError(f"expected a DemoSet, got {type(demos).__name__}")
   if demos.format_version != FORMAT_VERSION:
     raise ValueError(
-      f"DemoSet.format_version={demos.format_version!r}; this cfjax reads {FORMAT_VERSION}"
+      f"DemoSet.format_version={demos.format_version!r}; this cfjax holds {FORMAT_VERSION}"
     )
   obs, actions = np.asarray(demos.obs), np.asarray(demos.actions)
   instruction, length = np.asarray(demos.instruction), np.asarray(demos.length)
@@ -177,7 +186,7 @@ def check_demos(demos: DemoSet) -> None:
   for name, arr, rank in (
     ("obs", obs, 3),
     ("actions", actions, 3),
-    ("instruction", instruction, 2),
+    ("instruction", instruction, 3),
     ("length", length, 1),
     ("success", success, 1),
   ):
@@ -189,7 +198,12 @@ def check_demos(demos: DemoSet) -> None:
       f"DemoSet.actions shape {actions.shape} disagrees with obs shape {obs.shape}: "
       f"expected [N={n}, T={t}, A]"
     )
-  for name, arr in (("instruction", instruction), ("length", length), ("success", success)):
+  if instruction.shape[:2] != (n, t):
+    raise ValueError(
+      f"DemoSet.instruction shape {instruction.shape} disagrees with obs shape {obs.shape}: "
+      f"expected [N={n}, T={t}, W]"
+    )
+  for name, arr in (("length", length), ("success", success)):
     if arr.shape[0] != n:
       raise ValueError(f"DemoSet.{name} has {arr.shape[0]} episodes, expected N={n} as in obs")
   for name, arr in (("obs", obs), ("actions", actions)):
@@ -205,6 +219,13 @@ def check_demos(demos: DemoSet) -> None:
   if bad.size:
     raise ValueError(f"DemoSet.length[{bad[0]}]={length[bad[0]]} is outside [0, T={t}]")
   pad = np.arange(t)[None, :] >= length[:, None]  # [N, T]
+  nonzero = np.argwhere(pad & np.any(instruction != 0, axis=-1))
+  if nonzero.size:
+    i, s = nonzero[0]
+    raise ValueError(
+      f"DemoSet.instruction[{i}, {s}] is padding (length[{i}]={length[i]}) but not zero: "
+      f"{instruction[i, s]}"
+    )
   for name, arr in (("obs", obs), ("actions", actions)):
     if not np.all(np.isfinite(arr)):
       i, s = np.argwhere(~np.all(np.isfinite(arr), axis=-1))[0]

@@ -58,19 +58,22 @@ def _demo_record(state, nstate, action, alive):
   """One step's bookkeeping: the record of step t and the state frozen after done."""
   rec_obs = _select(alive, state.obs, jnp.zeros_like(state.obs))
   rec_act = _select(alive, action, jnp.zeros_like(action))
+  # The tokens the action was chosen under (zero after the episode, like obs and actions).
+  ins = state.info["instruction"].astype(jnp.int32)
+  rec_ins = _select(alive, ins, jnp.zeros_like(ins))
   state = jax.tree.map(functools.partial(_select, alive), nstate, state)
   alive_next = alive & ~(nstate.done > 0.5)
-  return state, alive_next, (rec_obs, rec_act, alive)
+  return state, alive_next, (rec_obs, rec_act, rec_ins, alive)
 
 
-def _demo_result(state0, final, obs, act, alive):
+def _demo_result(final, obs, act, ins, alive):
   """Time-major records ``[T, B, ...]`` -> the rollout's result dict (batch-major)."""
   return dict(
     obs=jnp.swapaxes(obs, 0, 1),
     actions=jnp.swapaxes(act, 0, 1),
     length=jnp.sum(alive, axis=0).astype(jnp.int32),
     success=final.info["success"] > 0.5,
-    instruction=state0.info["instruction"].astype(jnp.int32),
+    instruction=jnp.swapaxes(ins, 0, 1),
     final_obs=final.obs,
   )
 
@@ -85,7 +88,8 @@ def make_demo_rollout(env, batch_size: int, loop: str = "scan"):
   alike. Both give the same result. An episode is recorded until ``state.done`` is set (that
   step included), after which its state is frozen. The result holds ``obs [B, T, obs]`` and
   ``actions [B, T, A]`` (zero after the episode), ``length [B] int32``, ``success [B] bool``
-  and ``instruction [B, W]`` from the final / reset states, and ``final_obs [B, obs]``.
+  from the final state, ``instruction [B, T, W]`` (the tokens each action was chosen under)
+  and ``final_obs [B, obs]``.
   """
   if loop not in DEMO_LOOPS:
     raise ValueError(f"loop must be one of {DEMO_LOOPS}, got {loop!r}")
@@ -104,15 +108,15 @@ def make_demo_rollout(env, batch_size: int, loop: str = "scan"):
 
     def host_rollout(reset_keys, expert_keys):
       chex.assert_shape([reset_keys, expert_keys], (batch_size,) + reset_keys.shape[1:])
-      state0 = state = env_fns.reset(reset_keys)
+      state = env_fns.reset(reset_keys)
       alive = jnp.ones((batch_size,), bool)
       records = []
       for t in range(horizon):
         action = expert(state, expert_keys, jnp.asarray(t, jnp.int32))
         state, alive, rec = record(state, env_fns.step(state, action), action, alive)
         records.append(rec)
-      obs, act, alive_t = (jnp.stack(x) for x in zip(*records))
-      return result(state0, state, obs, act, alive_t)
+      obs, act, ins, alive_t = (jnp.stack(x) for x in zip(*records))
+      return result(state, obs, act, ins, alive_t)
 
     return host_rollout
 
@@ -127,10 +131,10 @@ def make_demo_rollout(env, batch_size: int, loop: str = "scan"):
       return (state, alive_next), rec
 
     alive0 = jnp.ones((batch_size,), bool)
-    (final, _), (obs, act, alive) = jax.lax.scan(
+    (final, _), (obs, act, ins, alive) = jax.lax.scan(
       body, (state0, alive0), jnp.arange(horizon, dtype=jnp.int32)
     )
-    return _demo_result(state0, final, obs, act, alive)
+    return _demo_result(final, obs, act, ins, alive)
 
   return jax.jit(rollout)
 

@@ -2,7 +2,8 @@
 episode holding only its valid steps::
 
   /data                                  group
-    attrs  cfjax_format_version = 1      int; a file without it, or with another value, is refused
+    attrs  cfjax_format_version = 2      int; 1 is read too (see instruction); a file without it,
+                                         or with another value, is refused
            env_name                      str
            env_args                      JSON str {"env_name", "type": "cfjax",
                                                    "env_kwargs": {"control_hz"}}
@@ -17,7 +18,8 @@ episode holding only its valid steps::
              success                     bool
       obs          [num_samples, obs_size]     float
       actions      [num_samples, action_size]  float
-      instruction  [instruction_length]        int
+      instruction  [num_samples, instruction_length]  int, the tokens in force at each step
+                                         (version 1: [instruction_length], one per episode)
       final_obs    [obs_size]                  float (optional; all episodes or none)
 
 It differs from robomimic in that ``obs`` is one dataset rather than a group of modality keys,
@@ -41,7 +43,7 @@ import h5py
 import numpy as np
 
 from cfjax import fileio
-from cfjax.data.demos import FORMAT_VERSION, DemoSet, check_demos
+from cfjax.data.demos import FORMAT_VERSION, READABLE_VERSIONS, DemoSet, check_demos
 
 __all__ = [
   "FORMAT_VERSION",
@@ -122,7 +124,7 @@ def _write_demos(f, demos: DemoSet) -> None:
     arrays = {
       "obs": demos.obs[i, :n],
       "actions": demos.actions[i, :n],
-      "instruction": demos.instruction[i],
+      "instruction": demos.instruction[i, :n],
     }
     if demos.final_obs is not None:
       arrays["final_obs"] = demos.final_obs[i]
@@ -275,7 +277,7 @@ def _read_demos(path, f, *, env_name, obs_size, action_size) -> DemoSet:
     path, data, env_name=env_name, obs_size=obs_size, action_size=action_size
   )
   names = _episode_groups(path, data, sizes["num_demos"])
-  arrays = _read_episodes(path, data, names, sizes)
+  arrays = _read_episodes(path, data, names, sizes, version)
   total = int(np.sum(arrays["length"]))
   if total != sizes["total"]:
     raise DemoFormatError(
@@ -286,7 +288,7 @@ def _read_demos(path, f, *, env_name, obs_size, action_size) -> DemoSet:
     env_name=file_env,
     control_hz=control_hz,
     attrs_json=json.dumps(attrs, sort_keys=True),
-    format_version=version,
+    format_version=FORMAT_VERSION,  # in memory, every version reads into the current layout
   )
 
 
@@ -298,9 +300,10 @@ def _read_header(path, data, *, env_name, obs_size, action_size):
       f"cfjax_format_version={FORMAT_VERSION} (was this file written by cfjax.data.save_demos?)"
     )
   version = _attr(path, data, "cfjax_format_version", int)
-  if version != FORMAT_VERSION:
+  if version not in READABLE_VERSIONS:
     raise DemoFormatError(
-      f"{path}: cfjax_format_version={version}, this cfjax reads version {FORMAT_VERSION}"
+      f"{path}: cfjax_format_version={version}, this cfjax reads versions "
+      f"{' and '.join(map(str, READABLE_VERSIONS))}"
     )
   file_env = _attr(path, data, "env_name", str)
   if env_name is not None and file_env != env_name:
@@ -336,13 +339,13 @@ def _episode_groups(path, data, num_demos: int) -> list[str]:
   return [name for _, name in indexed]
 
 
-def _read_episodes(path, data, names, sizes) -> dict:
+def _read_episodes(path, data, names, sizes, version: int) -> dict:
   """The padded arrays (DemoSet fields ``obs`` .. ``final_obs``) of the episode groups."""
   n, t = len(names), sizes["max_steps"]
   d_obs, d_act, w = sizes["obs_size"], sizes["action_size"], sizes["instruction_length"]
   obs = np.zeros((n, t, d_obs), np.float32)
   actions = np.zeros((n, t, d_act), np.float32)
-  instruction = np.zeros((n, w), np.int32)
+  instruction = np.zeros((n, t, w), np.int32)
   length = np.zeros((n,), np.int32)
   success = np.zeros((n,), bool)
   final_obs = None
@@ -350,7 +353,7 @@ def _read_episodes(path, data, names, sizes) -> dict:
   obs_dtype = act_dtype = None
   for i, name in enumerate(names):
     g = data[name]
-    num, success[i], o, a, ins = _read_episode(path, g, t, d_obs, d_act, w)
+    num, success[i], o, a, ins = _read_episode(path, g, t, d_obs, d_act, w, version)
     if obs_dtype is None:
       obs_dtype, act_dtype = o.dtype, a.dtype
       obs, actions = obs.astype(obs_dtype), actions.astype(act_dtype)
@@ -376,7 +379,7 @@ def _read_episodes(path, data, names, sizes) -> dict:
     _check_episode_values(path, g, o, a, ins, final_obs[i] if has_final else None)
     obs[i, :num] = o
     actions[i, :num] = a
-    instruction[i] = ins
+    instruction[i, :num] = ins if ins.ndim == 2 else ins[None]  # version 1: one per episode
     length[i] = num
   return dict(
     obs=obs,
@@ -388,7 +391,7 @@ def _read_episodes(path, data, names, sizes) -> dict:
   )
 
 
-def _read_episode(path, g, t: int, d_obs: int, d_act: int, w: int):
+def _read_episode(path, g, t: int, d_obs: int, d_act: int, w: int, version: int):
   """``(num_samples, success, obs, actions, instruction)`` of one demo_<i> group, checked."""
   if not isinstance(g, h5py.Group):
     raise DemoFormatError(f"{path}: {g.name} must be a group, got {type(g).__name__}")
@@ -408,5 +411,5 @@ def _read_episode(path, g, t: int, d_obs: int, d_act: int, w: int):
       )
   o = _dataset(path, g, "obs", (num, d_obs), "f")
   a = _dataset(path, g, "actions", (num, d_act), "f")
-  ins = _dataset(path, g, "instruction", (w,), "i")
+  ins = _dataset(path, g, "instruction", (w,) if version == 1 else (num, w), "i")
   return num, success, o, a, ins

@@ -40,7 +40,7 @@ class ChunkPairBatch:
     history_mask: ``[B, 2, p]`` float32, 1 where the history entry exists (time >= 0).
     target: ``[B, 2, L, A]`` expert actions ``a_s, ..., a_{s+L-1}``, zero past the episode end.
     target_mask: ``[B, 2, L]`` float32, 1 where the target step is inside the episode.
-    instruction: ``[B, W] int32``.
+    instruction: ``[B, 2, W] int32`` the instruction in force at each window start.
     episode: ``[B] int32`` episode index (-1 where no valid pair exists; traced use only).
     t: ``[B] int32`` start of the newer window (-1 likewise).
   """
@@ -97,7 +97,7 @@ def slice_chunk_pair(demos: DemoSet, episode, t, spec: ChunkSpec, p: int) -> Chu
   Returns:
     A ChunkPairBatch without the batch axis: ``obs [2, obs]``, ``history [2, p, A]``,
     ``history_mask [2, p]``, ``target [2, L, A]``, ``target_mask [2, L]``,
-    ``instruction [W]``, ``episode []``, ``t []``.
+    ``instruction [2, W]``, ``episode []``, ``t []``.
   """
   chex.assert_rank([episode, t], 0)
   obs_e, act_e, len_e = demos.obs[episode], demos.actions[episode], demos.length[episode]
@@ -111,7 +111,7 @@ def slice_chunk_pair(demos: DemoSet, episode, t, spec: ChunkSpec, p: int) -> Chu
     history_mask=hm,
     target=g,
     target_mask=gm,
-    instruction=demos.instruction[episode],
+    instruction=demos.instruction[episode][jnp.clip(starts, 0, demos.instruction.shape[1] - 1)],
     episode=episode,
     t=t,
   )
@@ -143,7 +143,7 @@ def sample_chunk_pairs(
 
   Args:
     key: PRNG key.
-    demos: DemoSet with ``obs [N, T, obs]``, ``actions [N, T, A]``, ``instruction [N, W]``,
+    demos: DemoSet with ``obs [N, T, obs]``, ``actions [N, T, A]``, ``instruction [N, T, W]``,
       ``length [N]`` (numpy or jax arrays).
     spec: chunk geometry (L, O, S = L - O).
     p: history length, >= 0.
@@ -157,9 +157,9 @@ def sample_chunk_pairs(
       traced, such a batch has all-zero masks and ``episode = t = -1``), or on bad arguments.
   """
   _check_spec(spec, p, batch_size)
-  chex.assert_rank([demos.obs, demos.actions, demos.instruction, demos.length], [3, 3, 2, 1])
+  chex.assert_rank([demos.obs, demos.actions, demos.instruction, demos.length], [3, 3, 3, 1])
   chex.assert_equal_shape_prefix([demos.obs, demos.actions, demos.instruction, demos.length], 1)
-  chex.assert_equal_shape_prefix([demos.obs, demos.actions], 2)
+  chex.assert_equal_shape_prefix([demos.obs, demos.actions, demos.instruction], 2)
   if not isinstance(demos.length, jax.core.Tracer):
     _check_has_pairs(demos.length, spec)
   arrays = DemoSet(

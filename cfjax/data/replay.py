@@ -50,7 +50,7 @@ class Episodes:
     rewards: ``[N, T]``.
     terminal: ``[N, T]`` 1 on the step whose successor is terminal (success latched).
     length: ``[N] int32`` valid steps.
-    instruction: ``[N, W] int32``.
+    instruction: ``[N, T, W] int32`` the tokens in force at each step (zero past the end).
   """
 
   obs: jax.Array
@@ -123,7 +123,9 @@ def episodes_from_trajectory(traj) -> Episodes:
     rewards=rewards,
     terminal=(rewards > 0).astype(jnp.float32),
     length=length,
-    instruction=traj.instruction.astype(jnp.int32),
+    instruction=(traj.instruction * valid[..., None].astype(traj.instruction.dtype)).astype(
+      jnp.int32
+    ),
   )
 
 
@@ -173,7 +175,8 @@ class Transitions:
   next_obs: jax.Array
   next_history: jax.Array
   next_history_mask: jax.Array
-  instruction: jax.Array
+  instruction: jax.Array  # [B, W] in force at t
+  next_instruction: jax.Array  # [B, W] at t + 1 (the last valid step's past the end)
   mask: jax.Array
 
 
@@ -194,7 +197,8 @@ def _transition(ep: Episodes, n, t, spec: ChunkSpec, p: int) -> Transitions:
     next_obs=ep.obs[n, t_next],
     next_history=next_hist,
     next_history_mask=next_hmask,
-    instruction=ep.instruction[n],
+    instruction=ep.instruction[n, t],
+    next_instruction=ep.instruction[n, jnp.clip(jnp.minimum(t_next, ep.length[n] - 1), 0)],
     mask=(t < ep.length[n]).astype(jnp.float32),
   )
 
