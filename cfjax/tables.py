@@ -9,6 +9,9 @@ from typing import Any, Mapping, Sequence
 # (key, header, +1 higher is better / -1 lower is better), in table order.
 _COLUMNS = (
   ("success", "Success", +1),
+  # A chained env's (CALVIN's) columns: average completed length, then at least k completed.
+  ("avg_len", "Avg. Len", +1),
+  *((f"len>={k}", f"≥{k}", +1) for k in range(1, 10)),
   ("msd1", "MSD-Δa", -1),
   ("msd2", "MSD-Δ²a", -1),
   ("msd3", "MSD-Δ³a", -1),
@@ -53,7 +56,7 @@ def to_markdown(
 ) -> str:
   """A markdown results table: one row per executor, metric columns in the paper's order.
 
-  Columns (where present in any row): Success, MSD-Δa, MSD-Δ²a, MSD-Δ³a, Bjump, Bratio,
+  Columns (where present in any row): Success, Avg. Len and ≥k (a chained env), MSD-Δa, MSD-Δ²a, MSD-Δ³a, Bjump, Bratio,
   Bratio_step, HF_ratio, HF_ratio_Δ, TV-L1, ARL (ms); then any other keys as given. Metric keys
   may be :mod:`cfjax.metrics` keys (``msd1``, ...) or the headers; the counts ``num_episodes``
   and ``num_valid_steps`` of :func:`cfjax.metrics.compute` are skipped, so its output can be

@@ -34,6 +34,8 @@ from experiments import common
 # (metric key, +1 higher is better / -1 lower is better) shown in the tables.
 METRICS = (
   ("success", +1),
+  ("avg_len", +1),  # a chained env's (arm_chain's) Avg. Len and at-least-k rates
+  *((f"len>={k}", +1) for k in range(1, 6)),
   ("msd1", -1),
   ("msd2", -1),
   ("msd3", -1),
