@@ -56,8 +56,9 @@ def to_markdown(
 ) -> str:
   """A markdown results table: one row per executor, metric columns in the paper's order.
 
-  Columns (where present in any row): Success, Avg. Len and ≥k (a chained env), MSD-Δa, MSD-Δ²a, MSD-Δ³a, Bjump, Bratio,
-  Bratio_step, HF_ratio, HF_ratio_Δ, TV-L1, ARL (ms); then any other keys as given. Metric keys
+  Columns (where present in any row): Success, Avg. Len and ≥k (a chained env), MSD-Δa,
+  MSD-Δ²a, MSD-Δ³a, Bjump, Bratio, Bratio_step, HF_ratio, HF_ratio_Δ, TV-L1, ARL (ms); then any
+  other keys as given. Metric keys
   may be :mod:`cfjax.metrics` keys (``msd1``, ...) or the headers; the counts ``num_episodes``
   and ``num_valid_steps`` of :func:`cfjax.metrics.compute` are skipped, so its output can be
   passed as a row. ``arl`` is in SECONDS (what :func:`cfjax.timing.arl` returns) and shown in
