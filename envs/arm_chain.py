@@ -216,12 +216,7 @@ class ArmChainConfig:
 
   def __post_init__(self):
     common.check_int("subtask_steps", self.subtask_steps, 1)
-    common.check_positive("control_hz", self.control_hz)
-    common.check_positive("timestep", self.timestep)
-    common.check_positive("max_joint_speed", self.max_joint_speed, allow_zero=True)
-    common.check_solver(self)
-    common.substeps_for(self.timestep, self.control_hz)
-    common.check_vec("home_tcp", self.home_tcp, 3)
+    common.check_arm_config(self)
     for name in ("block_x_range", "block_y_band", "zone_center", "stack_tolerance"):
       common.check_vec(name, getattr(self, name), 2)
     if not self.block_x_range[0] <= self.block_x_range[1]:

@@ -135,12 +135,7 @@ class ArmInsertConfig:
     common.check_int("horizon", self.horizon, 1)
     common.check_int("push_step", self.push_step, -1)
     common.check_positive("push_distance", self.push_distance, allow_zero=True)
-    common.check_positive("control_hz", self.control_hz)
-    common.check_positive("timestep", self.timestep)
-    common.check_positive("max_joint_speed", self.max_joint_speed, allow_zero=True)
-    common.check_solver(self)
-    common.substeps_for(self.timestep, self.control_hz)
-    common.check_vec("home_tcp", self.home_tcp, 3)
+    common.check_arm_config(self)
     common.check_vec("block_half_size", self.block_half_size, 3)
     if min(self.block_half_size) <= 0.005:
       raise ValueError(f"block_half_size must be > 0.005 m each, got {self.block_half_size}")

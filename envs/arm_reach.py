@@ -86,12 +86,7 @@ class ArmReachConfig:
 
   def __post_init__(self):
     common.check_int("horizon", self.horizon, 1)
-    common.check_positive("control_hz", self.control_hz)
-    common.check_positive("timestep", self.timestep)
-    common.check_positive("max_joint_speed", self.max_joint_speed, allow_zero=True)
-    common.check_solver(self)
-    common.substeps_for(self.timestep, self.control_hz)
-    common.check_vec("home_tcp", self.home_tcp, 3)
+    common.check_arm_config(self)
     common.check_vec("target_low", self.target_low, 3)
     common.check_vec("target_high", self.target_high, 3)
     if any(lo > hi for lo, hi in zip(self.target_low, self.target_high)):

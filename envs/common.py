@@ -132,6 +132,17 @@ def substeps_for(timestep: float, control_hz: float) -> int:
 CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
 
 
+def check_arm_config(config) -> None:
+  """The fields every arm env config has: ``control_hz``, ``timestep`` (dividing the control
+  period), ``max_joint_speed`` (>= 0), the solver's (:func:`check_solver`) and ``home_tcp``."""
+  check_positive("control_hz", config.control_hz)
+  check_positive("timestep", config.timestep)
+  check_positive("max_joint_speed", config.max_joint_speed, allow_zero=True)
+  check_solver(config)
+  substeps_for(config.timestep, config.control_hz)
+  check_vec("home_tcp", config.home_tcp, 3)
+
+
 def check_solver(config) -> None:
   """The solver fields every arm env config has: ``solver_iterations`` and ``ls_iterations``
   (ints >= 1) and ``cone`` (a key of :data:`CONES`)."""
