@@ -141,3 +141,21 @@ def test_paper_tables_run_end_to_end_in_quick_mode(tmp_path):
   rl = json.loads((out / "rl.json").read_text())
   assert set(rl["rows"]) == {"BC only (no AWAC)", "AWAC (ours)", "AWAC w/o continuity & seam"}
   assert (out / "rl" / "AWAC_w_o_continuity___seam" / "s0" / "results.json").is_file()
+
+
+def test_paper_tables_show_avg_len_for_a_chained_env():
+  from experiments import paper  # pylint: disable=import-outside-toplevel
+
+  # Two seeds of two executors: Avg. Len (seeds 4.0 and 3.0 -> 3.5) and the at-least-k rates
+  # take Success's place; an env without subtasks keeps Success.
+  per_seed = {
+    0: {"chunkflow": {"success": 0.5, "avg_len": 4.0, "len>=1": 1.0, "len>=5": 0.5, "msd2": 0.1}},
+    1: {"chunkflow": {"success": 0.3, "avg_len": 3.0, "len>=1": 0.9, "len>=5": 0.3, "msd2": 0.2}},
+  }
+  text = paper.markdown_table(paper.aggregate(per_seed), first="executor")
+  header = text.splitlines()[0]
+  assert header.startswith("| executor | Avg. Len | ≥1 | ≥5 | MSD-Δ²a |"), header
+  assert "Success" not in header
+  assert "3.500 ±" in text.splitlines()[2]
+  plain = {0: {"chunkflow": {"success": 0.5, "msd2": 0.1}}}
+  assert "| Success |" in paper.markdown_table(paper.aggregate(plain)).splitlines()[0]
