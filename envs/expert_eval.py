@@ -28,14 +28,12 @@ def make_expert_rollout(env):
   """Returns jitted ``rollout(keys [B, 2]) -> dict of [B] arrays`` for the env's expert.
 
   Output keys: ``success`` (latched, at the horizon), ``failed``, ``final_distance`` (the
-  env's distance metric at the horizon), ``steps_to_success`` (first step with success; the
-  horizon when never).
+  env's distance metric at the horizon, where it has one), ``completed`` (a chained env's
+  subtasks completed in a row), ``steps_to_success`` (first step with success; the horizon
+  when never).
   """
-  dist_key = (
-    "block_to_target"
-    if "block_to_target" in env.reset(jax.random.PRNGKey(0)).metrics
-    else "tcp_to_target"
-  )
+  metrics0 = env.reset(jax.random.PRNGKey(0)).metrics
+  dist_key = next((k for k in ("block_to_target", "tcp_to_target") if k in metrics0), None)
 
   def one(key):
     k_reset, k_expert = jax.random.split(key)
@@ -49,12 +47,16 @@ def make_expert_rollout(env):
 
     keys = jax.random.split(k_expert, env.horizon)
     (state, first), _ = jax.lax.scan(body, (state, jnp.int32(env.horizon)), keys)
-    return {
+    out = {
       "success": state.info["success"],
       "failed": state.info["failed"],
-      "final_distance": state.metrics[dist_key],
       "steps_to_success": first,
     }
+    if dist_key is not None:
+      out["final_distance"] = state.metrics[dist_key]
+    if "completed" in state.metrics:  # a chained env: subtasks completed in a row
+      out["completed"] = state.metrics["completed"]
+    return out
 
   return jax.jit(jax.vmap(one))
 
@@ -85,7 +87,13 @@ def evaluate(name: str, episodes: int, batch: int, seed: int = 0, **overrides) -
     "success_rate": rate,
     "success_stderr": math.sqrt(max(rate * (1 - rate), 1e-12) / episodes),
     "failed_rate": float(out["failed"].mean()),
-    "mean_final_distance": float(out["final_distance"].mean()),
+    "mean_final_distance": float(out["final_distance"].mean()) if "final_distance" in out else None,
+    "mean_completed": float(out["completed"].mean()) if "completed" in out else None,
+    "completed_counts": (
+      np.bincount(out["completed"].astype(int), minlength=6).tolist()
+      if "completed" in out
+      else None
+    ),
     "mean_steps_to_success": float(out["steps_to_success"][ok].mean()) if ok.any() else None,
     "horizon": env.horizon,
     "compile_plus_first_batch_s": compile_s,
@@ -122,7 +130,8 @@ def main(argv=None):
     f"{res['env']}: expert success {res['success_rate']:.3f} +- "
     f"{res['success_stderr']:.3f} over {res['episodes']} episodes (seed {res['seed']}); "
     f"failed {res['failed_rate']:.3f}; mean final distance "
-    f"{res['mean_final_distance']:.4f} m; mean steps to success "
+    f"{res['mean_final_distance'] or float('nan'):.4f} m; mean completed {res['mean_completed']} "
+    f"(counts 0..5: {res['completed_counts']}); mean steps to success "
     f"{res['mean_steps_to_success']}; compile+first batch "
     f"{res['compile_plus_first_batch_s']:.1f} s, run {res['run_s']:.1f} s on {res['device']}"
   )
