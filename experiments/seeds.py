@@ -234,7 +234,8 @@ def markdown(table: dict, comp: dict, seeds: list[int], command: str, machines: 
     for pair, rows in section.items():
       for row, metrics in rows.items():
         for key, res in metrics.items():
-          names = pair.split(" vs ")
+          # Configurations: the pair names them; executors: the row does (pair = config).
+          names = (pair if " vs " in pair else row).split(" vs ")
           better = {"first": names[0], "second": names[-1]}.get(res["better"], res["better"])
           diff = common.format_ci({"mean": res["diff_mean"], "ci95": res["diff_ci95"]})
           lines.append(f"| {pair} | {row} | {key} | {diff} | {better} |")

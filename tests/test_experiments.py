@@ -159,3 +159,19 @@ def test_paper_tables_show_avg_len_for_a_chained_env():
   assert "3.500 ±" in text.splitlines()[2]
   plain = {0: {"chunkflow": {"success": 0.5, "msd2": 0.1}}}
   assert "| Success |" in paper.markdown_table(paper.aggregate(plain)).splitlines()[0]
+
+
+def test_seeds_table_names_the_better_executor_not_the_configuration():
+  from experiments import seeds  # pylint: disable=import-outside-toplevel
+
+  res = {"diff_mean": -0.036, "diff_ci95": 0.022, "n": 3, "better": "second"}
+  comp = {
+    "configs": {"a vs b": {"AWAC, chunkflow": {"avg_len": dict(res, better="first")}}},
+    "executors": {"base": {"chunkflow vs temporal_ensemble": {"avg_len": res}}},
+  }
+  text = seeds.markdown({}, comp, [0, 1, 2], "cmd", {"cpu"})
+  assert (
+    "| base | chunkflow vs temporal_ensemble | avg_len | -0.036 ± 0.022 | temporal_ensemble |"
+    in text
+  )
+  assert "| a vs b | AWAC, chunkflow | avg_len | -0.036 ± 0.022 | a |" in text
