@@ -145,7 +145,7 @@ def test_chained_env_rows_have_avg_len_and_the_at_least_k_rates():
     assert row[f"len>={k}"] == pytest.approx((completed >= k).mean())
   assert "len>=4" not in row
   assert res.ci95["blend"]["avg_len"] > 0 or np.ptp(completed) == 0
-  assert "avg_len" in res.markdown
+  assert "| Avg. Len | ≥1 | ≥2 | ≥3 |" in res.markdown
   # An env without subtasks gets no such columns.
   plain = evaluation.evaluate(
     ToyEnv(horizon=T),
