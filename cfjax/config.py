@@ -28,6 +28,7 @@ from cfjax import bc as bc_lib
 from cfjax import chunking
 from cfjax import history as history_lib
 from cfjax import losses
+from cfjax import video as video_lib
 from cfjax import rl_losses
 from cfjax import networks
 from cfjax import rollouts
@@ -53,7 +54,6 @@ EVAL_EXECUTORS = (
 )
 # blend_ema and the causal filters on request (each is one more evaluation).
 DEFAULT_EVAL_EXECUTORS = EVAL_EXECUTORS[:6]
-VIDEO_FORMATS = ("auto", "mp4", "gif")  # cfjax.video.FORMATS
 
 
 def _help(text: str, **kw):
@@ -394,8 +394,8 @@ def _validate(c: TrainConfig) -> None:
       raise ValueError(f"--{name.replace('_', '-')} must be an int >= 1, got {value!r}")
   if isinstance(c.video, bool) or not isinstance(c.video, int) or c.video < 0:
     raise ValueError(f"--video must be an int >= 0 (episodes per executor), got {c.video!r}")
-  if c.video_format not in VIDEO_FORMATS:
-    raise ValueError(f"--video-format must be one of {VIDEO_FORMATS}, got {c.video_format!r}")
+  if c.video_format not in video_lib.FORMATS:
+    raise ValueError(f"--video-format must be one of {video_lib.FORMATS}, got {c.video_format!r}")
   for name in ("awac_iters", "history_len"):
     if getattr(c, name) < 0:
       raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(c, name)!r}")

@@ -618,31 +618,6 @@ def run(config, given=None, progress_fn: ProgressFn | None = None) -> dict:
     return _run_locked(config, run_dir, progress_fn, backend)
 
 
-def render_videos(config, env, policy, params, out_dir, *, num: int, backend=None, executors=None):
-  """Renders ``num`` held-out episodes per executor (default ``--eval-executors``) of
-  ``params`` into ``out_dir`` (:mod:`cfjax.video`); returns the written paths. The episodes
-  are the first ``num`` of an evaluation on ``num`` envs (the evaluation seed's stream)."""
-  result = evaluate_run(
-    config,
-    env,
-    policy,
-    params,
-    executors=executors,
-    num_envs=num,
-    return_trajectories=True,
-    record_qpos=True,
-  )
-  return video_lib.write_videos(
-    env.mj_model,
-    video_lib.trajectories_episodes(result.trajectories, num),
-    out_dir,
-    vocab=env.vocab,
-    control_hz=env.control_hz,
-    fmt=config.video_format,
-    backend=backend,
-  )
-
-
 def _run_locked(
   config, run_dir: pathlib.Path, progress_fn: ProgressFn | None, backend=None
 ) -> dict:
@@ -675,13 +650,25 @@ def _run_locked(
       log.info("evaluating the final policy with every executor")
       with _timed(seconds, "eval"):
         final_eval = evaluate_run(
-          config, env, policy, params, return_trajectories=True, measure_arl=True, **stage_kw
+          config,
+          env,
+          policy,
+          params,
+          return_trajectories=True,
+          measure_arl=True,
+          record_qpos=config.video > 0,  # the videos are of these episodes
+          **stage_kw,
         )
     if config.video > 0 and is_main_process():
       log.info(f"rendering {config.video} episode(s) per executor into {run_dir / 'videos'}")
       with _timed(seconds, "video"):
-        paths = render_videos(
-          config, env, policy, params, run_dir / "videos", num=config.video, backend=backend
+        paths = video_lib.write_env_videos(
+          env,
+          final_eval.trajectories,
+          run_dir / "videos",
+          num=config.video,
+          fmt=config.video_format,
+          backend=backend,
         )
       log.info(f"videos: {', '.join(p.name for p in paths)}")
     log.drop("timing")

@@ -319,8 +319,7 @@ class RolloutFn:
 
     ``stepped``: ``(reward [B], done [B], success [B], metrics)`` of the stepped env state;
     ``before`` what :meth:`_before` took of the state the action was chosen at. The returned
-    carry keeps
-    ``carry.env_state`` (the caller puts the new one in).
+    carry keeps ``carry.env_state`` (the caller puts the new one in).
     """
     reward, env_done, env_success, metrics = stepped
     valid = 1.0 - carry.done

@@ -7,7 +7,9 @@ process (``python -m cfjax.video JOB.npz``) with the backend chosen for it:
 * :func:`gl_backend` finds one: ``MUJOCO_GL`` if set, else EGL (a GPU's, or Mesa's software
   EGL on a CPU), else OSMesa, each tried by rendering one tiny frame in a child process. None
   working raises :class:`VideoBackendError` naming what to install. A run calls it at start.
-* :func:`write_videos` saves the compiled model (MJB) and the episodes' ``qpos``, validity,
+* :func:`write_env_videos` draws the first episodes of an evaluation's trajectories (made
+  with ``record_qpos=True``); :func:`write_videos` saves the compiled model (MJB) and the
+  episodes' ``qpos``, validity,
   instruction tokens and query steps into a job file and runs the child on it.
 * The child renders each valid step from a fixed camera, prints the executor, the time, the
   current instruction and a "seam" marker on every step where a new chunk takes over, and
@@ -194,6 +196,25 @@ def write_videos(
   return [pathlib.Path(n) for n in names]
 
 
+def write_env_videos(
+  env, trajectories: Mapping[str, object], out_dir, *, num: int, fmt: str = "auto", backend=None
+) -> list[pathlib.Path]:
+  """:func:`write_videos` of the first ``num`` episodes of each executor's trajectory
+  (``{name: Trajectory}`` made with ``record_qpos=True``, e.g. an evaluation's) of ``env``."""
+  episodes = [
+    ep for name, traj in trajectories.items() for ep in episodes_from_trajectory(traj, name, num)
+  ]
+  return write_videos(
+    env.mj_model,
+    episodes,
+    out_dir,
+    vocab=env.vocab,
+    control_hz=env.control_hz,
+    fmt=fmt,
+    backend=backend,
+  )
+
+
 # ----------------------------------------------------------------------------- the child
 
 
@@ -264,14 +285,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 2
   _render_job(args[0])
   return 0
-
-
-def trajectories_episodes(trajectories: Mapping[str, object], num: int) -> list[Episode]:
-  """:func:`episodes_from_trajectory` of every executor's trajectory, in order."""
-  out: list[Episode] = []
-  for name, traj in trajectories.items():
-    out += episodes_from_trajectory(traj, name, num)
-  return out
 
 
 if __name__ == "__main__":

@@ -318,11 +318,14 @@ class ArmChain(common.ArmEnv):
   def num_subtasks(self) -> int:
     return NUM_SUBTASKS
 
-  @property
-  def subtask_steps(self) -> int:
-    return self.config.subtask_steps
-
   # --------------------------------------------------------------------------- state
+
+  @staticmethod
+  def _current(info, subtask=None):
+    """``(k, task)``: the index of the subtask in force (the last once all are done) and its
+    task (an index into :data:`TASKS`); ``subtask`` defaults to ``info["subtask"]``."""
+    k = jnp.minimum(info["subtask"] if subtask is None else subtask, NUM_SUBTASKS - 1)
+    return k, info["chain"][k]
 
   def _blocks(self, d):
     """(positions [2, 3], rotations [2, 3, 3]) of the red and blue blocks."""
@@ -365,7 +368,7 @@ class ArmChain(common.ArmEnv):
   def _subtask_done(self, d, info):
     """bool[]: the current subtask's success test (DESIGN of each in the module docstring)."""
     cfg = self.config
-    task = info["chain"][jnp.minimum(info["subtask"], NUM_SUBTASKS - 1)]
+    _, task = self._current(info)
     x, y = jnp.asarray(self._block)[task], jnp.asarray(self._other)[task]
     pos, rot = self._blocks(d)
     start = info["subtask_start"]["blocks"]
@@ -463,7 +466,7 @@ class ArmChain(common.ArmEnv):
     start = common.tree_where(advance, self._snapshot(d, step), info["subtask_start"])
     timed_out = step - start["t0"] >= cfg.subtask_steps
     done = (timed_out | (success > 0) | (failed > 0) | (state.done > 0)).astype(jnp.float32)
-    task = info["chain"][jnp.minimum(subtask, NUM_SUBTASKS - 1)]
+    _, task = self._current(info, subtask)
     info.update(
       instruction=jnp.asarray(self._instructions)[task],
       subtask=subtask,
@@ -509,8 +512,7 @@ class ArmChain(common.ArmEnv):
     g1 [6, 4])`` for the current subtask's objects.
     """
     ex, start = info["expert"], info["subtask_start"]
-    k = jnp.minimum(info["subtask"], NUM_SUBTASKS - 1)
-    task = info["chain"][k]
+    k, task = self._current(info)
     x, y = jnp.asarray(self._block)[task], jnp.asarray(self._other)[task]
     tcp0, rot0 = start["tcp"], start["rot"]
     up = jnp.array([0.0, 0.0, 1.0])
@@ -614,8 +616,8 @@ class ArmChain(common.ArmEnv):
     idx, cfg = self._idx, self.config
     d, info = state.pipeline_state, state.info
     ex = info["expert"]
-    k = jnp.minimum(info["subtask"], NUM_SUBTASKS - 1)
-    kind = jnp.asarray(self._kind)[info["chain"][k]]
+    k, task = self._current(info)
+    kind = jnp.asarray(self._kind)[task]
     t = (info["step"] - info["subtask_start"]["t0"]).astype(jnp.float32) + 1.0
     ends = jnp.cumsum(jnp.asarray(self._phase_steps)[kind] * ex["duration_scale"][k])
     starts = jnp.concatenate([jnp.zeros(1), ends[:-1]])

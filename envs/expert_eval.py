@@ -90,7 +90,7 @@ def evaluate(name: str, episodes: int, batch: int, seed: int = 0, **overrides) -
     "mean_final_distance": float(out["final_distance"].mean()) if "final_distance" in out else None,
     "mean_completed": float(out["completed"].mean()) if "completed" in out else None,
     "completed_counts": (
-      np.bincount(out["completed"].astype(int), minlength=6).tolist()
+      np.bincount(out["completed"].astype(int), minlength=env.num_subtasks + 1).tolist()
       if "completed" in out
       else None
     ),
@@ -130,8 +130,9 @@ def main(argv=None):
     f"{res['env']}: expert success {res['success_rate']:.3f} +- "
     f"{res['success_stderr']:.3f} over {res['episodes']} episodes (seed {res['seed']}); "
     f"failed {res['failed_rate']:.3f}; mean final distance "
-    f"{res['mean_final_distance'] or float('nan'):.4f} m; mean completed {res['mean_completed']} "
-    f"(counts 0..5: {res['completed_counts']}); mean steps to success "
+    + ("n/a; " if res["mean_final_distance"] is None else f"{res['mean_final_distance']:.4f} m; ")
+    + f"mean completed {res['mean_completed']} (episodes per count 0, 1, ...: "
+    f"{res['completed_counts']}); mean steps to success "
     f"{res['mean_steps_to_success']}; compile+first batch "
     f"{res['compile_plus_first_batch_s']:.1f} s, run {res['run_s']:.1f} s on {res['device']}"
   )

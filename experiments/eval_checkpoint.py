@@ -11,7 +11,8 @@ named executors on the run's held-out resets, side by side:
 Executor syntax: ``name:kind key=value ...`` with ``kind`` a ``cfjax.chunking`` executor and
 optional ``O=``, ``L=``, ``d=`` (chunk geometry; default the run's), ``against=`` (blend
 source), ``alpha=``, ``m=``. Prints a Markdown table and writes ``OUT.md`` and ``OUT.json``
-(``--out``). ``--video N`` also renders N episodes per executor into ``OUT-videos/``.
+(``--out``). ``--video N`` also renders the first N evaluated episodes per executor into
+``OUT-videos/``.
 """
 
 from __future__ import annotations
@@ -97,22 +98,21 @@ def main(argv=None) -> int:
     executors=executors,
     num_envs=args.eval_envs or config.eval_envs,
     jitter=args.jitter or None,
+    return_trajectories=bool(args.video),
+    record_qpos=bool(args.video),  # the videos are of these episodes
   )
   command = common.command_line("experiments.eval_checkpoint", argv)
   text = "\n".join(
     [result.markdown, "", f"Command: `{command}`", "", f"Machine: {common.machine_line()}", ""]
   )
   if args.video:
-    config = dataclasses.replace(config, video_format=args.video_format)
-    paths = pipeline.render_videos(
-      config,
+    paths = video.write_env_videos(
       env,
-      policy,
-      params,
+      result.trajectories,
       f"{args.out}-videos",
       num=args.video,
+      fmt=args.video_format,
       backend=backend,
-      executors=executors,
     )
     text += "\nVideos: " + ", ".join(str(p) for p in paths) + "\n"
   print(text)
