@@ -246,6 +246,27 @@ def evaluate(
   )
 
 
+def select(result: EvalResult, names: Sequence[str]) -> EvalResult:
+  """The rows of ``result`` for the executors ``names`` (in that order), as if evaluated alone:
+  every executor of :func:`evaluate` runs on the same episodes and keys, so a row does not
+  depend on the others. Raises ``KeyError`` naming a name ``result`` lacks."""
+  missing = [n for n in names if n not in result.table]
+  if missing:
+    raise KeyError(f"executors {missing} not in the evaluation (it has {list(result.table)})")
+  table = {n: result.table[n] for n in names}
+  ci95 = {n: result.ci95[n] for n in names}
+  trajectories = result.trajectories
+  return EvalResult(
+    table=table,
+    spread={n: result.spread[n] for n in names},
+    ci95=ci95,
+    counts={n: result.counts[n] for n in names},
+    markdown=_markdown(table, ci95),
+    trajectories=None if trajectories is None else {n: trajectories[n] for n in names},
+    config={**result.config, "executors": {n: result.config["executors"][n] for n in names}},
+  )
+
+
 def _per_episode_values(
   traj: rollouts.Trajectory, metric_args, num_subtasks: int | None = None
 ) -> tuple[dict, dict]:
@@ -308,4 +329,4 @@ def _markdown(table, ci95) -> str:
   return tables.to_markdown(shown, spread=ci95)
 
 
-__all__ = ["EvalResult", "evaluate", "eval_keys", "metrics_spec", "EVAL_STREAM"]
+__all__ = ["EvalResult", "evaluate", "eval_keys", "metrics_spec", "select", "EVAL_STREAM"]

@@ -16,6 +16,7 @@ a resumed AWAC stage refills it from fresh rollouts of the restored policy.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import logging
 import math
@@ -592,6 +593,12 @@ def evaluate_run(
     mesh=mesh,
     **kwargs,
   )
+  _report_eval(log, progress_fn, stage, result)
+  return result
+
+
+def _report_eval(log, progress_fn, stage: str, result: evaluation.EvalResult) -> None:
+  """One ``stage`` record of an evaluation (replacing an earlier one) and its progress call."""
   if log is not None:
     log.drop(stage)  # one evaluation record per run, the newest
   _report(
@@ -602,7 +609,6 @@ def evaluate_run(
     flat_eval_record(result),
     [f"{name}/success" for name in result.table],
   )
-  return result
 
 
 def run(config, given=None, progress_fn: ProgressFn | None = None) -> dict:
@@ -640,11 +646,15 @@ def _run_locked(
     with ckpt.open_run_checkpoints(run_dir, max_to_keep=config.keep) as manager:
       with _timed(seconds, "bc"):
         bc_params = run_bc(config, env, policy, demos, manager, **stage_kw)
-      log.info("evaluating the BC policy")
-      with _timed(seconds, "eval_bc"):
-        bc_eval = evaluate_run(
-          config, env, policy, bc_params, executors=["chunkflow"], stage="eval_bc", **stage_kw
-        )
+      # --awac-iters=0: the final policy is the BC policy, and the final evaluation's
+      # chunkflow row (same episodes and keys) is its BC evaluation; none runs twice.
+      bc_is_final = config.awac_iters == 0
+      if not bc_is_final:
+        log.info("evaluating the BC policy")
+        with _timed(seconds, "eval_bc"):
+          bc_eval = evaluate_run(
+            config, env, policy, bc_params, executors=["chunkflow"], stage="eval_bc", **stage_kw
+          )
       with _timed(seconds, "awac"):
         params = run_awac(config, env, policy, critics, bc_params, demos, manager, **stage_kw)
       log.info("evaluating the final policy with every executor")
@@ -659,6 +669,11 @@ def _run_locked(
           record_qpos=config.video > 0,  # the videos are of these episodes
           **stage_kw,
         )
+      if bc_is_final:
+        bc_eval = dataclasses.replace(
+          evaluation.select(final_eval, ["chunkflow"]), trajectories=None
+        )
+        _report_eval(log, progress_fn, "eval_bc", bc_eval)
     if config.video > 0 and is_main_process():
       log.info(f"rendering {config.video} episode(s) per executor into {run_dir / 'videos'}")
       with _timed(seconds, "video"):

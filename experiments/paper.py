@@ -154,9 +154,25 @@ class Ctx:
     return self.restored[key]
 
 
+def _base_demos(ctx: Ctx):
+  """``seed_flags`` for a variant's new run: the base run's demonstrations of that seed
+  (``--demos``). The expert's episodes depend only on the env, the seed and ``--num-demos``,
+  which no variant changes, so they equal the ones the run would collect; sharing them saves
+  each variant the demos stage. A run folder that already holds a config resumes as it was."""
+
+  def flags(seed: int, folder: pathlib.Path) -> list[str]:
+    demos = ctx.base_dir(seed) / "demos.hdf5"
+    if (folder / "config.json").is_file() or not demos.is_file():
+      return []
+    return [f"--demos={demos.absolute()}"]
+
+  return flags
+
+
 def train_runs(ctx: Ctx, group: str, variants: dict[str, list[str]]) -> dict[str, dict]:
   """Runs (or resumes) ``python -m cfjax.train`` for every (variant, seed) not finished;
-  returns ``{variant: {seed: run folder}}`` (a variant with no flags is the base run)."""
+  returns ``{variant: {seed: run folder}}`` (a variant with no flags is the base run, which
+  runs first; the others reuse its demonstrations, :func:`_base_demos`)."""
   from experiments import seeds as seeds_lib  # pylint: disable=import-outside-toplevel
 
   folders = {name: _folder_name(name) for name, flags in variants.items() if flags}
@@ -164,7 +180,9 @@ def train_runs(ctx: Ctx, group: str, variants: dict[str, list[str]]) -> dict[str
     seeds_lib.run_all(ctx.out, {"base": []}, ctx.seeds, ctx.flags, ctx.args.jobs, 0)
   if folders:
     todo = {folders[name]: flags for name, flags in variants.items() if flags}
-    codes = seeds_lib.run_all(ctx.out / group, todo, ctx.seeds, ctx.flags, ctx.args.jobs, 0)
+    codes = seeds_lib.run_all(
+      ctx.out / group, todo, ctx.seeds, ctx.flags, ctx.args.jobs, 0, _base_demos(ctx)
+    )
     failed = {k: c for k, c in codes.items() if c}
     if failed:
       raise RuntimeError(f"{group}: runs failed {failed}; their logs are in {ctx.out / group}")

@@ -26,6 +26,7 @@ import shutil
 import subprocess
 import sys
 import time
+from typing import Callable
 
 
 from cfjax import tables
@@ -69,8 +70,10 @@ def run_all(
   base: list[str],
   jobs: int,
   cores_per_job: int,
+  seed_flags: Callable[[int, pathlib.Path], list[str]] | None = None,
 ) -> dict[tuple[str, int], int]:
-  """Runs every unfinished (config, seed); returns ``{(config, seed): exit code}``."""
+  """Runs every unfinished (config, seed); returns ``{(config, seed): exit code}``.
+  ``seed_flags(seed, folder)``: more flags for one run (after ``base`` and the config's)."""
   # Seed-major order: a sweep cut short still has every configuration on its first seeds.
   todo = [
     (name, seed)
@@ -88,7 +91,8 @@ def run_all(
       slot = free_slots.pop(0)
       folder = out / name / f"s{seed}"
       folder.parent.mkdir(parents=True, exist_ok=True)
-      cmd = run_command(folder, seed, base + configs[name])
+      more = [] if seed_flags is None else seed_flags(seed, folder)
+      cmd = run_command(folder, seed, base + configs[name] + more)
       if taskset:
         first = slot * cores_per_job
         cmd = [taskset, "-c", f"{first}-{first + cores_per_job - 1}", *cmd]

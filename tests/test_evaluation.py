@@ -89,6 +89,31 @@ def test_arl_and_markdown(result):
   assert len(lines) == 2 + 3 and lines[2].startswith("| blend |")
 
 
+def test_select_is_the_executor_evaluated_alone(result, env):
+  # The pipeline's --awac-iters=0 path takes the BC row from the final evaluation: a row must
+  # not depend on the other executors, on return_trajectories or on measure_arl.
+  alone = evaluation.evaluate(
+    env,
+    ToyPolicy(SPEC.L),
+    PARAMS,
+    executors={"latest": chunking.make_executor("latest", SPEC)},
+    num_envs=N,
+    seed=4,
+    history_len=P_HIST,
+  )
+  picked = evaluation.select(result, ["latest"])
+  assert list(picked.table) == ["latest"] and list(picked.trajectories) == ["latest"]
+  assert picked.config["executors"] == alone.config["executors"]
+  row = {k: v for k, v in picked.table["latest"].items() if k != "arl"}
+  assert row.keys() == alone.table["latest"].keys()
+  for key, value in alone.table["latest"].items():
+    np.testing.assert_allclose(row[key], value, rtol=1e-6, equal_nan=True, err_msg=key)
+  assert picked.counts == alone.counts
+  assert picked.markdown.splitlines()[2].startswith("| latest |")
+  with pytest.raises(KeyError, match="'ema'.*blend"):
+    evaluation.select(result, ["latest", "ema"])
+
+
 def test_list_of_executors_and_errors(env):
   exs = [
     chunking.make_executor("blend", SPEC),

@@ -175,3 +175,44 @@ def test_seeds_table_names_the_better_executor_not_the_configuration():
     in text
   )
   assert "| a vs b | AWAC, chunkflow | avg_len | -0.036 ± 0.022 | a |" in text
+
+
+def test_paper_variants_reuse_the_base_runs_demonstrations(tmp_path, monkeypatch):
+  # The base run of each seed runs first; a variant's new run gets --demos=<its demos.hdf5>, a
+  # variant folder that already holds a config resumes with the flags it had.
+  import argparse
+
+  from experiments import paper
+  from experiments import seeds as seeds_lib
+
+  started = []
+
+  class FakeRun:
+    returncode = 0
+
+    def __init__(self, cmd, **_):
+      started.append(cmd)
+      folder = pathlib.Path(next(a for a in cmd if a.startswith("--out="))[len("--out=") :])
+      folder.mkdir(exist_ok=True)
+      (folder / "demos.hdf5").write_bytes(b"")
+      (folder / "results.json").write_text("{}")
+
+    def poll(self):
+      return 0
+
+  monkeypatch.setattr(seeds_lib.subprocess, "Popen", FakeRun)
+  monkeypatch.setattr(seeds_lib.time, "sleep", lambda _: None)
+  ctx = paper.Ctx(args=argparse.Namespace(jobs=2), out=tmp_path, seeds=[0, 1], flags=["--x=1"])
+  resumed = tmp_path / "hyper" / "O-2" / "s1"
+  resumed.mkdir(parents=True)
+  (resumed / "config.json").write_text("{}")
+  runs = paper.train_runs(ctx, "hyper", {"default": [], "O=2": ["--overlap=2"]})
+  assert runs == {
+    "default": {0: ctx.base_dir(0), 1: ctx.base_dir(1)},
+    "O=2": {0: tmp_path / "hyper" / "O-2" / "s0", 1: resumed},
+  }
+  by_folder = {pathlib.Path(c[c.index("-m") + 2][len("--out=") :]): c for c in started}
+  assert [c for c in by_folder[ctx.base_dir(0)] if c.startswith("--demos")] == []
+  demos = f"--demos={(ctx.base_dir(0) / 'demos.hdf5').absolute()}"
+  assert by_folder[tmp_path / "hyper" / "O-2" / "s0"][-3:] == ["--x=1", "--overlap=2", demos]
+  assert by_folder[resumed][-3:] == ["--x=1", "--overlap=2", "--resume"]

@@ -321,8 +321,21 @@ def test_killed_run_resumes_from_its_last_checkpoint(smoke_run, tmp_path, monkey
   # Restarting without --resume refuses to overwrite the run.
   with pytest.raises(errors.RunFolderError, match="--resume"):
     train.train(_config(out, *extra))
+  evaluated = []
+  real_evaluate = pipeline.evaluation.evaluate
+
+  def counting_evaluate(*args, **kw):
+    evaluated.append(list(kw["executors"]))
+    return real_evaluate(*args, **kw)
+
+  monkeypatch.setattr(pipeline.evaluation, "evaluate", counting_evaluate)
   result = train.train(_config(out, *extra, "--resume"))
+  # --awac-iters=0: the BC policy is the final one, evaluated once; its chunkflow row is the
+  # BC evaluation (tests/test_evaluation.py: a row does not depend on the others).
+  assert evaluated == [["chunkflow"]] and "eval_bc" not in result["stage_seconds"]
+  assert result["bc_results"] == result["results"]
   records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+  assert [r["stage"] for r in records if r["stage"].startswith("eval")] == ["eval", "eval_bc"]
   bc_steps = [r["step"] for r in records if r["stage"] == "bc"]
   assert bc_steps == [50, 100, 150, 200, 250, 300], bc_steps  # continued, not restarted
   with ckpt.open_run_checkpoints(out, create=False) as manager:
