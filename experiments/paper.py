@@ -541,7 +541,23 @@ def table_filters(ctx: Ctx) -> pathlib.Path:
 # The retraining tables.
 
 
+def _factor(variant: str) -> str:
+  """The flag a variant changes, from its row name: ``"L=8 (O=6)"`` -> ``"L"``."""
+  return variant.split("=")[0]
+
+
+def factors() -> list[str]:
+  """Every factor the retraining tables vary (``--factors`` picks among them)."""
+  names = [_factor(n) for make in TRAINED.values() for n, flags in make().items() if flags]
+  return list(dict.fromkeys(names))
+
+
 def _variants(ctx: Ctx, variants: dict[str, list[str]]) -> dict[str, list[str]]:
+  """The rows to run: the default (no flags) and, with ``--factors``, only those factors' rows;
+  ``--quick``: the first two."""
+  if ctx.args.factors:
+    keep = set(ctx.args.factors.split(","))
+    variants = {k: v for k, v in variants.items() if not v or _factor(k) in keep}
   if not ctx.args.quick:
     return variants
   return dict(list(variants.items())[:2])
@@ -571,6 +587,8 @@ def table_trained(ctx: Ctx, table: str) -> pathlib.Path:
     "history": "Each row retrains with history length p; 'no corruption/SS' sets q = σ = 0 "
     "and α_max = 0 (no drop, no noise, no scheduled sampling).",
   }[table]
+  if ctx.args.factors:
+    note += f" Only the default row and the factors {ctx.args.factors} (--factors) were run."
   body = [note, "", markdown_table(agg, first="variant")]
   return _write(ctx, table, title, body, {"rows": agg, "runs": _paths(runs)})
 
@@ -824,6 +842,12 @@ def build_parser() -> argparse.ArgumentParser:
   parser.add_argument("--jobs", type=int, default=1, help="training runs at once (processes)")
   parser.add_argument("--eval-envs", type=int, default=0, help="default: each run's")
   parser.add_argument("--flags", default="", help="more cfjax.train flags for every run")
+  parser.add_argument(
+    "--factors",
+    default="",
+    help="retraining tables (hyper, history, pareto, spectrum, seam_theory): only the default "
+    f"row and these factors' rows, comma-separated, from {','.join(factors())}; default all",
+  )
   return parser
 
 
@@ -851,6 +875,9 @@ def main(argv=None) -> int:
     parser.error(str(e))
   if args.jobs < 1:
     parser.error(f"--jobs must be >= 1, got {args.jobs}")
+  unknown = sorted(set(filter(None, args.factors.split(","))) - set(factors()))
+  if unknown:
+    parser.error(f"--factors: unknown {unknown}; choose from {factors()}")
   default = f"runs/paper-{args.env}-{args.preset}" + ("-quick" if args.quick else "")
   out = pathlib.Path(args.out or default).absolute()
   out.mkdir(parents=True, exist_ok=True)

@@ -216,3 +216,23 @@ def test_paper_variants_reuse_the_base_runs_demonstrations(tmp_path, monkeypatch
   demos = f"--demos={(ctx.base_dir(0) / 'demos.hdf5').absolute()}"
   assert by_folder[tmp_path / "hyper" / "O-2" / "s0"][-3:] == ["--x=1", "--overlap=2", demos]
   assert by_folder[resumed][-3:] == ["--x=1", "--overlap=2", "--resume"]
+
+
+def test_paper_factors_pick_the_rows_of_a_retraining_table(capsys):
+  import argparse
+
+  from experiments import paper
+
+  def rows(factors, quick=False):
+    ctx = paper.Ctx(argparse.Namespace(factors=factors, quick=quick), pathlib.Path(), [], [])
+    return list(paper._variants(ctx, paper._hyper_variants()))
+
+  assert rows("O,L") == ["default", "O=0", "O=2", "O=4", "L=8 (O=6)", "L=12"]
+  assert rows("lambda_b") == ["default", "lambda_b=0.02", "lambda_b=0.04"]
+  assert len(rows("")) == 14 and rows("", quick=True) == ["default", "lambda_tv=0.008"]
+  history = paper.Ctx(argparse.Namespace(factors="p", quick=False), pathlib.Path(), [], [])
+  assert len(paper._variants(history, paper._history_variants())) == 7
+  assert paper.factors() == ["lambda_tv", "lambda_d2", "lambda_b", "lambda_prior", "O", "L", "p"]
+  with pytest.raises(SystemExit):
+    paper.main(["hyper", "--factors", "O,overlap"])
+  assert "--factors: unknown ['overlap']" in capsys.readouterr().err
