@@ -702,6 +702,14 @@ def _geometry_variants(ctx: Ctx) -> dict[str, list[str]]:
   return _variants(ctx, keep)
 
 
+def common_grid(curves: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+  """``(freqs [F], power [seeds, F])``: every seed's PSD on the coarsest seed's frequency grid
+  (linear interpolation). Welch's grid follows each run's shortest episode (episodes end at
+  success, :func:`cfjax.spectra.psd`), so the seeds of one variant rarely share it."""
+  grid = np.asarray(min((c["freqs"] for c in curves), key=len), float)
+  return grid, np.array([np.interp(grid, c["freqs"], c["power"]) for c in curves], float)
+
+
 def table_spectrum(ctx: Ctx) -> pathlib.Path:
   """fig:hf_plot: PSD of Δã of the O and L variants, seed spread shaded, 2.5-5 Hz marked."""
   import matplotlib  # pylint: disable=import-outside-toplevel
@@ -716,8 +724,7 @@ def table_spectrum(ctx: Ctx) -> pathlib.Path:
   fig, ax = plt.subplots(figsize=(6.5, 4))
   payload = {}
   for name, per_seed in curves.items():
-    freqs = np.asarray(per_seed[0]["freqs"])
-    power = np.array([c["power"] for c in per_seed])
+    freqs, power = common_grid(per_seed)
     mean = power.mean(0)
     ax.semilogy(freqs[1:], mean[1:], label=name)
     if len(per_seed) > 1:
@@ -732,7 +739,8 @@ def table_spectrum(ctx: Ctx) -> pathlib.Path:
   plt.close(fig)
   body = [
     "PSD (Welch) of the executed action differences Δã of chunkflow on each variant's final "
-    "policy; the line is the mean over seeds, the shading spans the seeds' min to max; the "
+    "policy; the line is the mean over seeds, the shading spans the seeds' min to max (each "
+    "seed's PSD linearly interpolated onto the coarsest seed's frequency grid); the "
     "grey band is 2.5–5 Hz (the upper half of the 10 Hz control's band).",
     "",
     "![spectrum](spectrum.png)",

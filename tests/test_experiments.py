@@ -10,6 +10,7 @@ import pathlib
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from cfjax import config as config_lib
@@ -236,3 +237,29 @@ def test_paper_factors_pick_the_rows_of_a_retraining_table(capsys):
   with pytest.raises(SystemExit):
     paper.main(["hyper", "--factors", "O,overlap"])
   assert "--factors: unknown ['overlap']" in capsys.readouterr().err
+
+
+def test_paper_spectrum_averages_seeds_whose_welch_grids_differ(tmp_path, monkeypatch):
+  # Welch's grid follows each run's shortest episode, so two seeds of a variant can have 24 and
+  # 26 frequency bins; the table interpolates them onto the coarsest grid (it once crashed).
+  import argparse
+
+  from experiments import paper
+
+  def curve(n):  # PSD = 2 f + 1 on n bins over 0..5 Hz
+    f = np.linspace(0.0, 5.0, n)
+    return {"freqs": f.tolist(), "power": (2 * f + 1).tolist(), "seam_sq": 0.1, "S": 2}
+
+  curves = {tmp_path / "s0": curve(24), tmp_path / "s1": curve(26)}
+  monkeypatch.setattr(
+    paper,
+    "train_runs",
+    lambda ctx, group, variants: {"default": {0: tmp_path / "s0", 1: tmp_path / "s1"}},
+  )
+  monkeypatch.setattr(paper, "_spectrum_and_seams", lambda ctx, run_dir: curves[run_dir])
+  args = argparse.Namespace(quick=False, factors="", argv=["spectrum"])
+  paper.table_spectrum(paper.Ctx(args=args, out=tmp_path, seeds=[0, 1], flags=[]))
+  got = json.loads((tmp_path / "spectrum.json").read_text())["curves"]["default"]
+  assert len(got["freqs"]) == 24 and np.array(got["per_seed"]).shape == (2, 24)
+  np.testing.assert_allclose(got["mean"], 2 * np.linspace(0.0, 5.0, 24) + 1, rtol=1e-12)
+  assert (tmp_path / "spectrum.png").is_file()
