@@ -805,27 +805,31 @@ def table_seam_theory(ctx: Ctx) -> pathlib.Path:
       "L": got[0]["L"],
       "O": got[0]["O"],
       "seam_sq": common.summary(sq),
+      # the bound is on one position's E‖δ_t‖²; the sum runs over the O positions
+      "seam_sq_per_position": common.summary([v / got[0]["O"] for v in sq]),
     }
-  # The bound says ‖δ‖² <= C S² (paper, seam theorem); C fitted by least squares through 0.
+  # The bound says E‖δ_t‖² <= C S² (paper, seam theorem); C fitted by least squares through 0.
   s2 = np.array([r["S"] ** 2 for r in rows.values()], float)
-  y = np.array([r["seam_sq"]["mean"] for r in rows.values()], float)
+  y = np.array([r["seam_sq_per_position"]["mean"] for r in rows.values()], float)
   c = float(np.dot(s2, y) / np.dot(s2, s2)) if len(rows) else float("nan")
   lines = [
-    "| variant | L | O | S | mean ‖δ‖² (95% CI) | ‖δ‖² / S² | C·S² (fit) |",
-    "|---|---:|---:|---:|---:|---:|---:|",
+    "| variant | L | O | S | Σ_j ‖δ_j‖² (95% CI) | per position (95% CI) | per position / S² "
+    "| C·S² (fit) |",
+    "|---|---:|---:|---:|---:|---:|---:|---:|",
   ]
   for name, r in sorted(rows.items(), key=lambda kv: kv[1]["S"]):
-    m = r["seam_sq"]
+    m, per = r["seam_sq"], r["seam_sq_per_position"]
     lines.append(
       f"| {name} | {r['L']} | {r['O']} | {r['S']} | {common.format_ci(m, 4)} | "
-      f"{m['mean'] / r['S'] ** 2:.4f} | {c * r['S'] ** 2:.4f} |"
+      f"{common.format_ci(per, 4)} | {per['mean'] / r['S'] ** 2:.4f} | {c * r['S'] ** 2:.4f} |"
     )
   body = [
     "δ_k[j] = c_k[j] - c_{k-1}[j + S], j < O: the overlap of consecutive raw chunks "
-    "(cfjax.chunking.seam_discrepancy), summed over positions and action dimensions and "
-    "averaged over the seams of chunkflow's held-out episodes. The paper bounds the seam "
-    "discrepancy by O(S²) under smoothness assumptions; the last column is C·S² with C fitted "
-    "through the origin, and a constant ‖δ‖²/S² column is what the bound's rate predicts.",
+    "(cfjax.chunking.seam_discrepancy); Σ_j ‖δ_j‖² sums over the O positions and the action "
+    "dimensions, averaged over the seams of chunkflow's held-out episodes; 'per position' "
+    "divides it by O. The paper bounds one position's E‖δ_t‖² by O(S²) under smoothness "
+    "assumptions; the last column is C·S² with C fitted through the origin on the per-position "
+    "means, and a constant 'per position / S²' column is what the bound's rate predicts.",
     "",
     "\n".join(lines),
   ]
