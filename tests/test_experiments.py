@@ -263,3 +263,29 @@ def test_paper_spectrum_averages_seeds_whose_welch_grids_differ(tmp_path, monkey
   assert len(got["freqs"]) == 24 and np.array(got["per_seed"]).shape == (2, 24)
   np.testing.assert_allclose(got["mean"], 2 * np.linspace(0.0, 5.0, 24) + 1, rtol=1e-12)
   assert (tmp_path / "spectrum.png").is_file()
+
+
+def test_paper_seam_theory_compares_the_per_position_discrepancy_with_s_squared(
+  tmp_path, monkeypatch
+):
+  # The bound is on one overlap position's E‖δ_t‖²; the cached value sums the O positions.
+  import argparse
+
+  from experiments import paper
+
+  geometry = {"default": (10, 8, 0.08), "O=4": (10, 4, 0.36), "O=0": (10, 0, float("nan"))}
+  runs = {name: {0: tmp_path / name} for name in geometry}
+  cached = {
+    tmp_path / name: {"L": L, "O": O, "S": L - O, "seam_sq": sq}
+    for name, (L, O, sq) in geometry.items()
+  }
+  monkeypatch.setattr(paper, "train_runs", lambda ctx, group, variants: runs)
+  monkeypatch.setattr(paper, "_spectrum_and_seams", lambda ctx, run_dir: cached[run_dir])
+  args = argparse.Namespace(quick=False, factors="", argv=["seam_theory"])
+  paper.table_seam_theory(paper.Ctx(args=args, out=tmp_path, seeds=[0], flags=[]))
+  got = json.loads((tmp_path / "seam_theory.json").read_text())
+  assert set(got["rows"]) == {"default", "O=4"}  # O = 0 has no overlap
+  per = {k: r["seam_sq_per_position"]["mean"] for k, r in got["rows"].items()}
+  assert per == pytest.approx({"default": 0.01, "O=4": 0.09})  # 0.08 / 8, 0.36 / 4
+  # per position = C S² exactly (S = 2, 6 with C = 0.0025): the fit recovers C.
+  assert got["C"] == pytest.approx(0.0025)
