@@ -9,8 +9,8 @@ process (``python -m cfjax.video JOB.npz``) with the backend chosen for it:
   working raises :class:`VideoBackendError` naming what to install. A run calls it at start.
 * :func:`write_env_videos` draws the first episodes of an evaluation's trajectories (made
   with ``record_qpos=True``); :func:`write_videos` saves the compiled model (MJB) and the
-  episodes' ``qpos``, validity,
-  instruction tokens and query steps into a job file and runs the child on it.
+  episodes' ``qpos``, validity, instruction tokens and query steps into a job file and runs
+  the child on it.
 * The child renders each valid step from a fixed camera, prints the executor, the time, the
   current instruction and a "seam" marker on every step where a new chunk takes over, and
   writes one file per episode with imageio: MP4 when ``imageio-ffmpeg`` is installed, else GIF.
