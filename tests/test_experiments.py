@@ -289,3 +289,28 @@ def test_paper_seam_theory_compares_the_per_position_discrepancy_with_s_squared(
   assert per == pytest.approx({"default": 0.01, "O=4": 0.09})  # 0.08 / 8, 0.36 / 4
   # per position = C S² exactly (S = 2, 6 with C = 0.0025): the fit recovers C.
   assert got["C"] == pytest.approx(0.0025)
+
+
+def test_bench_paper_quick_times_each_table_in_its_own_empty_folder(tmp_path, monkeypatch):
+  from experiments import bench_paper_quick as bench
+
+  with pytest.raises(SystemExit):
+    bench.build_parser().parse_args(["--tables", "main,nope"])
+  calls, real_run = [], subprocess.run
+
+  def fake_run(cmd, **kwargs):
+    if cmd[1:3] != ["-m", "experiments.paper"]:  # provenance's git calls
+      return real_run(cmd, **kwargs)
+    folder = pathlib.Path(cmd[-1].removeprefix("--out="))
+    calls.append((cmd[3], folder, folder.exists()))
+    return subprocess.CompletedProcess(cmd, 1 if cmd[3] == "rl" else 0, "", "boom")
+
+  monkeypatch.setattr(bench.subprocess, "run", fake_run)
+  rc = bench.main(["--tables", "main,rl", "--out", str(tmp_path)])
+  assert rc == 1  # a failing table fails the benchmark
+  assert [c[0] for c in calls] == ["main", "rl"]
+  assert calls[0][1] != calls[1][1] and not any(c[2] for c in calls)  # fresh folders
+  record = json.loads((tmp_path / "bench_paper_quick.json").read_text())
+  assert [(r["table"], r["rc"]) for r in record["rows"]] == [("main", 0), ("rl", 1)]
+  assert record["rows"][1]["tail"].endswith("boom") and "--quick" not in record["rows"][0]["tail"]
+  assert "| rl |" in (tmp_path / "bench_paper_quick.md").read_text()
