@@ -248,6 +248,40 @@ def test_restore_finished_reopens_the_run(smoke_run):
     pipeline.restore_finished(run_dir, "bc")
 
 
+def test_loss_balance_splits_the_bc_gradient_into_its_terms(smoke_run):
+  """experiments.loss_balance: a term's gradient is linear in its weight and 0 at weight 0, the
+  others do not move, and the prior's is λ_prior·sign(θ) on the kernels, so its norm is
+  λ_prior·sqrt(number of kernel entries)."""
+  import dataclasses
+
+  from cfjax import losses
+  from experiments import loss_balance
+
+  config, _, demos, policy, _, params = pipeline.restore_finished(smoke_run["run_dir"], "bc_final")
+  base = config_lib.bc_config(config)
+  loss = base.loss
+  changed = dataclasses.replace(
+    base, loss=dataclasses.replace(loss, lambda_tv=2 * loss.lambda_tv, lambda_b=0.0)
+  )
+  key_batch, key_hist = jax.random.split(jax.random.PRNGKey(3))
+  with jax.enable_x64(True):
+    params64 = loss_balance.as_float64(params)
+    demos64 = loss_balance.as_float64(demos.as_jax())
+    batch = data.sample_chunk_pairs(key_batch, demos64, config.spec, policy.config.p, 16)
+    grads = [
+      loss_balance.term_gradients(policy, config.spec, c, params64, batch, key_hist, 0)
+      for c in (base, changed)
+    ]
+  one, two = grads
+  assert min(one[t] for t in ("bc", *loss_balance.TERMS)) > 0
+  assert two["tv"] == pytest.approx(2 * one["tv"], rel=1e-9)
+  assert two["seam"] == 0.0
+  for term in ("bc", "d2", "prior"):
+    assert two[term] == pytest.approx(one[term], rel=1e-9), term
+  num_kernel = float(losses.l1_prior(params, base.lambda_prior)[1]["prior/num_params"])
+  assert one["prior"] == pytest.approx(base.lambda_prior * np.sqrt(num_kernel), rel=1e-6)
+
+
 def test_run_on_4_devices_equals_1_device(smoke_run, tmp_path):
   # --devices=4 splits the env batches and the BC / AWAC batches over the 4 host devices
   # tests/conftest.py forces; the same seeds then give the 1-device numbers (float rounding).
