@@ -19,8 +19,9 @@ TABLE is one of :data:`TABLES` (after the paper's labels):
 Every run is a folder: a finished one is reused, a killed one resumed, so a killed table
 continues where it stopped. Every cell is mean ± 95% CI over seeds (Student t); the command,
 machine and versions are printed under each table. ``--quick`` shrinks everything to smoke
-sizes (tiny networks, a few episodes, the first variants of each table) to check the path end
-to end; its numbers mean nothing. Writes ``DIR/TABLE.md``, ``DIR/TABLE.json`` (and PNGs).
+sizes (tiny networks, a few episodes, the first variants of each table, seed 0 unless
+``--seeds`` says otherwise) to check the path end to end; its numbers mean nothing. Writes
+``DIR/TABLE.md``, ``DIR/TABLE.json`` (and PNGs).
 """
 
 from __future__ import annotations
@@ -847,7 +848,7 @@ def build_parser() -> argparse.ArgumentParser:
   )
   parser.add_argument("table", choices=TABLES)
   parser.add_argument("--env", default="arm_insert")
-  parser.add_argument("--seeds", default="0,1,2")
+  parser.add_argument("--seeds", default="", help="default 0,1,2 (with --quick: 0)")
   parser.add_argument("--preset", default="cpu", choices=("cpu", "gpu"))
   parser.add_argument("--quick", action="store_true", help="smoke sizes: checks the path only")
   parser.add_argument("--out", default="", help="default runs/paper-<env>-<preset>[-quick]")
@@ -861,6 +862,11 @@ def build_parser() -> argparse.ArgumentParser:
     f"row and these factors' rows, comma-separated, from {','.join(factors())}; default all",
   )
   return parser
+
+
+def seeds_of(args: argparse.Namespace) -> list[int]:
+  """``--seeds``, or its default: 0, 1, 2 (seed 0 alone with ``--quick``, which checks a path)."""
+  return common.parse_seeds(args.seeds or ("0" if args.quick else "0,1,2"))
 
 
 RUNNERS = {
@@ -882,7 +888,7 @@ def main(argv=None) -> int:
   args = parser.parse_args(argv)
   args.argv = list(sys.argv[1:] if argv is None else argv)
   try:
-    seeds = common.parse_seeds(args.seeds)
+    seeds = seeds_of(args)
   except ValueError as e:
     parser.error(str(e))
   if args.jobs < 1:

@@ -314,3 +314,14 @@ def test_bench_paper_quick_times_each_table_in_its_own_empty_folder(tmp_path, mo
   assert [(r["table"], r["rc"]) for r in record["rows"]] == [("main", 0), ("rl", 1)]
   assert record["rows"][1]["tail"].endswith("boom") and "--quick" not in record["rows"][0]["tail"]
   assert "| rl |" in (tmp_path / "bench_paper_quick.md").read_text()
+
+
+def test_paper_quick_defaults_to_one_seed():
+  from experiments import paper
+
+  def seeds(*argv):
+    return paper.seeds_of(paper.build_parser().parse_args(["main", *argv]))
+
+  assert seeds() == [0, 1, 2]
+  assert seeds("--quick") == [0]
+  assert seeds("--quick", "--seeds", "0,2") == [0, 2]
