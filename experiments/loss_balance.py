@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import pathlib
 import sys
 
@@ -61,19 +62,30 @@ def _weights(bc_config, on: str | None):
   )
 
 
+@functools.cache
+def _bc_grad():
+  """Jitted ``(params, batch, key, step, *, policy, spec, config) -> ∇ bc_loss``, built once, so
+  each (policy, spec, weights) compiles once for all batches, runs and params points."""
+  import jax  # pylint: disable=import-outside-toplevel
+
+  from cfjax import bc as bc_lib  # pylint: disable=import-outside-toplevel
+
+  def loss(params, batch, key, step, *, policy, spec, config):
+    return bc_lib.bc_loss(
+      params, params, batch, key, step, policy=policy, spec=spec, config=config
+    )[0]
+
+  return jax.jit(jax.grad(loss), static_argnames=("policy", "spec", "config"))
+
+
 def term_gradients(policy, spec, bc_config, params, batch, key, step: int) -> dict:
   """Global gradient norms of each term, float64 (``{"bc": ‖g‖, "tv": ..., "cos": ...}``)."""
   import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   import optax  # pylint: disable=import-outside-toplevel
 
-  from cfjax import bc as bc_lib  # pylint: disable=import-outside-toplevel
-
   def grad(config):
-    fn = jax.grad(
-      lambda p: bc_lib.bc_loss(p, p, batch, key, step, policy=policy, spec=spec, config=config)[0]
-    )
-    return jax.jit(fn)(params)
+    return _bc_grad()(params, batch, key, step, policy=policy, spec=spec, config=config)
 
   g_bc = grad(_weights(bc_config, None))
   out = {"bc": float(optax.tree.norm(g_bc))}
