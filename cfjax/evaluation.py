@@ -116,16 +116,16 @@ def _named_executors(executors) -> dict[str, chunking.Executor]:
   return named
 
 
-def _policy_call_times(policy, params, env, history_len, batch_size, n):
-  """Wall seconds ``[n]`` of the jitted policy call at ``batch_size`` (timing.arl input)."""
-  state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), batch_size))
-  A = env.action_size
-  history = jax.numpy.zeros((batch_size, history_len, A), state.obs.dtype)
-  mask = jax.numpy.ones((batch_size, history_len), state.obs.dtype)
+def _policy_call_times(policy, params, env, history_len, reset_keys, n):
+  """Wall seconds ``[n]`` of the jitted policy call at batch 1 (timing.arl input), on the
+  first episode's initial observation. ``reset_keys`` ``[B, 2]``: the evaluation's own, so the
+  reset is the rollouts' compiled one (:func:`cfjax.rollouts.batched_env`)."""
+  state = rollouts.batched_env(env).reset(reset_keys)
+  obs, instruction = state.obs[:1], state.info["instruction"][:1]
+  history = jax.numpy.zeros((1, history_len, env.action_size), obs.dtype)
+  mask = jax.numpy.ones((1, history_len), obs.dtype)
   fn = jax.jit(policy.apply)
-  return timing.time_policy_calls(
-    fn, (params, state.obs, history, mask, state.info["instruction"]), n=n, warmup=2
-  )
+  return timing.time_policy_calls(fn, (params, obs, history, mask, instruction), n=n, warmup=2)
 
 
 def evaluate(
@@ -195,7 +195,7 @@ def evaluate(
   if measure_arl:  # batch-1 latency: one device, as deployed
     p = history_len if history_len is not None else policy.config.p
     local = params if mesh is None else jax.device_get(params)
-    call_times = _policy_call_times(policy, local, env, p, 1, arl_calls)
+    call_times = _policy_call_times(policy, local, env, p, reset_keys, arl_calls)
   if mesh is not None:
     reset_keys = distributed.shard_batch(reset_keys, mesh)
     params, key = distributed.replicate((params, key), mesh)
@@ -274,8 +274,12 @@ def _per_episode_values(
   the metrics, success, return, the env's final ``[B]`` metrics (``final/<key>``) and, for a
   chained env (``num_subtasks`` and a ``completed`` metric), Avg. Len and the rates of
   completing at least k subtasks (:func:`cfjax.metrics.chain_lengths`)."""
-  means = jax.device_get(metrics_lib.compute(*metric_args))
-  per_episode = jax.device_get(metrics_lib.compute_per_episode(*metric_args))
+  executed, chunks, spec, mask, chunk_mask, control_hz, hf_cutoff = metric_args
+  metrics_lib.check_prefix_mask(mask)  # the jitted metrics do not check it
+  static = {"control_hz": control_hz, "hf_cutoff": hf_cutoff}
+  arrays = (executed, chunks, mask, chunk_mask)
+  means = jax.device_get(metrics_lib.make_compute(spec, **static)(*arrays))
+  per_episode = jax.device_get(metrics_lib.make_compute(spec, per_episode=True, **static)(*arrays))
   per_episode.pop("num_valid_steps", None)
   per_episode["success"] = np.asarray(traj.success)
   per_episode["mean_return"] = np.asarray(traj.rewards.sum(axis=1))

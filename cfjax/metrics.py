@@ -509,11 +509,19 @@ def make_compute(
 ) -> Callable[..., dict[str, jax.Array]]:
   """Jitted ``fn(executed, chunks, mask=None, chunk_mask=None) -> dict`` with static config.
 
-  ``per_episode`` selects :func:`compute_per_episode` instead of :func:`compute`.
+  ``per_episode`` selects :func:`compute_per_episode` instead of :func:`compute`. One function
+  per static config (cached), so its compilation is shared by every caller in the process and,
+  with JAX's persistent compilation cache, across processes. Under jit a mask is not checked to
+  be a prefix (:func:`check_prefix_mask` checks a concrete one).
   """
   check_spec(spec)
-  check_control_hz(control_hz)
-  _check_hf_cutoff(hf_cutoff)
+  return _jitted_compute(
+    spec, check_control_hz(control_hz), _check_hf_cutoff(hf_cutoff), bool(per_episode)
+  )
+
+
+@functools.lru_cache(maxsize=256)
+def _jitted_compute(spec: ChunkSpec, control_hz: float, hf_cutoff: float, per_episode: bool):
   base = compute_per_episode if per_episode else compute
 
   def fn(executed, chunks, mask=None, chunk_mask=None):

@@ -541,10 +541,21 @@ def _stepped(env_state):
 
 
 class BatchedEnv(NamedTuple):
-  """Jitted batched ``reset(keys [B, 2])`` and ``step(state, action [B, A])`` of one env."""
+  """Jitted batched ``reset(keys [B, 2])`` and ``step(state, action [B, A])`` of one env.
 
-  reset: Callable
+  ``reset`` commits its keys to the device they are on before calling ``reset_jit``: a jit
+  compiles one program per placement of its inputs (committed or not), and a committed input
+  commits every output, so every ``step`` then sees committed states and actions whether the
+  caller's params were restored (committed) or freshly made (not). The step is then one
+  program, and one persistent-cache entry, in every process.
+  """
+
+  reset_jit: Callable
   step: Callable
+
+  def reset(self, keys) -> Any:
+    keys = jnp.asarray(keys)
+    return self.reset_jit(keys if keys.committed else jax.device_put(keys, keys.sharding))
 
 
 _CACHE_SIZE = 32
@@ -558,7 +569,7 @@ def batched_env(env) -> BatchedEnv:
   generation) goes through these, so an env is compiled once per batch size per process.
   """
   return _ENV_CACHE.get(
-    (env,), lambda: BatchedEnv(reset=jax.jit(jax.vmap(env.reset)), step=jax.jit(jax.vmap(env.step)))
+    (env,), lambda: BatchedEnv(jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step)))
   )
 
 

@@ -7,6 +7,8 @@
 * :func:`parse_seeds`, :func:`parse_ints`: comma-separated lists.
 * :func:`paired_difference`: the paired difference of two per-seed (or per-run) series with its
   95% CI and which side is better.
+* :func:`share_compilation_cache`: one persistent JAX compilation cache for a process and the
+  runs it starts.
 * :func:`machine_info` / :func:`machine_line`: the device and versions (``cfjax.provenance``);
   :func:`write_outputs` writes ``OUT.md`` and ``OUT.json`` atomically, naming the command.
 """
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import pathlib
 import shlex
 import sys
@@ -111,6 +114,27 @@ def format_ci(stats: Mapping[str, float], precision: int = 3) -> str:
   return f"{mean:.{precision}f}" + (
     "" if half is None or math.isnan(half) else f" ± {half:.{precision}f}"
   )
+
+
+def share_compilation_cache(folder: pathlib.Path | str) -> str:
+  """One persistent JAX compilation cache for this process and the processes it starts, so a
+  process loads what an earlier one compiled. The cache already configured (by
+  ``$JAX_COMPILATION_CACHE_DIR`` or ``jax.config``) is kept; without one, ``folder``, keeping
+  every program (no minimum compile time). It is exported to the environment, which a started
+  process's JAX reads when imported (this process's JAX has read it already, so it is
+  configured directly). Returns the cache folder."""
+  import jax  # pylint: disable=import-outside-toplevel
+
+  cache = jax.config.jax_compilation_cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR")
+  if not cache:
+    cache = str(folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+  jax.config.update("jax_compilation_cache_dir", cache)
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = cache
+  os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(
+    jax.config.jax_persistent_cache_min_compile_time_secs
+  )
+  return cache
 
 
 def machine_info() -> dict:

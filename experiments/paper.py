@@ -30,7 +30,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import pathlib
 import sys
 import time
@@ -57,7 +56,7 @@ COLUMNS = ("success", "msd1", "msd2", "msd3", "bjump", "bratio", "hf_ratio", "tv
 # The smoke sizes of --quick (flags on top of the smoke preset).
 QUICK_FLAGS = [
   "--num-demos=8",
-  "--demo-batch=8",
+  "--demo-batch=4",  # the batch of the evaluation and AWAC: one compiled env step for all
   "--bc-steps=40",
   "--bc-batch=16",
   "--hidden=32,32",
@@ -899,6 +898,8 @@ def main(argv=None) -> int:
   default = f"runs/paper-{args.env}-{args.preset}" + ("-quick" if args.quick else "")
   out = pathlib.Path(args.out or default).absolute()
   out.mkdir(parents=True, exist_ok=True)
+  # The table and its runs share one compilation cache (they compile the same programs).
+  common.share_compilation_cache(out / ".jax_cache")
   preset = "smoke" if args.quick else args.preset
   flags = [
     f"--env={args.env}",
@@ -910,8 +911,6 @@ def main(argv=None) -> int:
     common.train_config(flags)  # refuse bad flags before any run starts
   except (ValueError, SystemExit) as e:
     parser.error(f"bad run flags {flags}: {e}")
-  # Every run of the table shares one compilation cache (the runs compile the same programs).
-  os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(out / ".jax_cache"))
   start = time.time()
   path = RUNNERS[args.table](Ctx(args=args, out=out, seeds=seeds, flags=flags))
   print(f"[paper] {args.table}: {path} in {time.time() - start:.0f} s", flush=True)

@@ -281,6 +281,7 @@ def main(argv=None) -> int:
   out.mkdir(parents=True, exist_ok=True)
   failed = {}
   if not args.aggregate_only:
+    common.share_compilation_cache(out / ".jax_cache")  # the runs compile the same programs
     codes = run_all(out, configs, seeds, base, args.jobs, args.cores_per_job)
     failed = {k: c for k, c in codes.items() if c != 0}
   results = load_results(out, configs, seeds)

@@ -316,6 +316,35 @@ def test_bench_paper_quick_times_each_table_in_its_own_empty_folder(tmp_path, mo
   assert "| rl |" in (tmp_path / "bench_paper_quick.md").read_text()
 
 
+def test_share_compilation_cache_configures_this_process_and_its_children(tmp_path, monkeypatch):
+  # experiments.paper once set $JAX_COMPILATION_CACHE_DIR after jax was imported: its runs
+  # shared a cache, but the table's own process never used it and compiled every env step again.
+  import jax  # pylint: disable=import-outside-toplevel
+
+  before = (
+    jax.config.jax_compilation_cache_dir,
+    jax.config.jax_persistent_cache_min_compile_time_secs,
+  )
+  monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+  monkeypatch.delenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", raising=False)
+  try:
+    jax.config.update("jax_compilation_cache_dir", None)
+    assert common.share_compilation_cache(tmp_path / "c") == str(tmp_path / "c")
+    assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
+    assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
+    assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(tmp_path / "c")
+    assert os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] == "0.0"
+    # A cache already configured is kept (and exported to the children).
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "mine"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    assert common.share_compilation_cache(tmp_path / "c") == str(tmp_path / "mine")
+    assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(tmp_path / "mine")
+    assert os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] == "0.5"
+  finally:
+    jax.config.update("jax_compilation_cache_dir", before[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
+
+
 def test_paper_quick_defaults_to_one_seed():
   from experiments import paper
 

@@ -82,6 +82,17 @@ def test_straight_line():
     np.testing.assert_allclose(out["seam_step_ratio"], 1.0, rtol=1e-6)
 
 
+def test_make_compute_is_one_jitted_function_per_static_config():
+  # The evaluation calls it per executor: one compilation per geometry, not one per call.
+  fn = metrics.make_compute(SPEC, hf_cutoff=0.5)
+  assert fn is metrics.make_compute(SPEC, hf_cutoff=0.5, control_hz=10)
+  assert fn is not metrics.make_compute(SPEC, per_episode=True)
+  with pytest.raises(ValueError, match="hf_cutoff"):
+    metrics.make_compute(SPEC, hf_cutoff=1.5)
+  with pytest.raises(ValueError, match="control_hz"):
+    metrics.make_compute(SPEC, control_hz=0.0)
+
+
 def test_bjump_constant_offset():
   executed, chunks = _line_batch()
   chunks = chunks.copy()

@@ -268,10 +268,31 @@ def test_host_loop_shares_the_env_step_across_executors(env, reset_keys):
     _run(env, chunking.make_executor(name, spec), reset_keys, loop="host")
   fns = rollouts.batched_env(env)
   assert fns is rollouts.batched_env(env)
-  assert fns.step._cache_size() == 1 and fns.reset._cache_size() == 1
+  assert fns.step._cache_size() == 1 and fns.reset_jit._cache_size() == 1
   with pytest.raises(ValueError, match="host"):
     fn, _ = _run(env, chunking.make_executor("blend", SPEC_D0), reset_keys, loop="host")
     fn.lower(PARAMS, reset_keys, jax.random.PRNGKey(0))
+
+
+def test_host_loop_compiles_the_env_step_once_for_committed_params(env, reset_keys):
+  # Restored params are committed to a device, fresh ones are not. A committed input commits a
+  # jit's outputs, so without committing the reset's keys the first env step saw an
+  # uncommitted state with a committed action and every later step a committed state: two
+  # programs of the step in one process, and a persistent-cache miss in the next.
+  rollouts.clear_cache()
+  committed = jax.device_put(PARAMS, jax.devices()[0])
+  executor = chunking.make_executor("blend", SPEC_D0)
+  for params, keys in (
+    (PARAMS, reset_keys),
+    (committed, reset_keys),
+    (committed, np.asarray(reset_keys)),
+  ):
+    fn = rollouts.make_rollout(
+      env, ToyPolicy(SPEC_D0.L), executor, horizon=T, history_len=P_HIST, loop="host"
+    )
+    fn(params, jax.random.PRNGKey(0), reset_keys=keys)
+  fns = rollouts.batched_env(env)
+  assert fns.step._cache_size() == 1 and fns.reset_jit._cache_size() == 1
 
 
 def test_history_is_last_p_executed_actions(env, reset_keys):
