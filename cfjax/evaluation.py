@@ -275,7 +275,8 @@ def _per_episode_values(
   chained env (``num_subtasks`` and a ``completed`` metric), Avg. Len and the rates of
   completing at least k subtasks (:func:`cfjax.metrics.chain_lengths`)."""
   executed, chunks, spec, mask, chunk_mask, control_hz, hf_cutoff = metric_args
-  metrics_lib.check_prefix_mask(mask)  # the jitted metrics do not check it
+  if mask is not None:
+    metrics_lib.check_prefix_mask(mask)  # the jitted metrics do not check it
   static = {"control_hz": control_hz, "hf_cutoff": hf_cutoff}
   arrays = (executed, chunks, mask, chunk_mask)
   means = jax.device_get(metrics_lib.make_compute(spec, **static)(*arrays))
