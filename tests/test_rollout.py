@@ -282,14 +282,14 @@ def test_host_loop_compiles_the_env_step_once_for_committed_params(env, reset_ke
   rollouts.clear_cache()
   committed = jax.device_put(PARAMS, jax.devices()[0])
   executor = chunking.make_executor("blend", SPEC_D0)
+  fn = rollouts.make_rollout(
+    env, ToyPolicy(SPEC_D0.L), executor, horizon=T, history_len=P_HIST, loop="host"
+  )
   for params, keys in (
     (PARAMS, reset_keys),
     (committed, reset_keys),
     (committed, np.asarray(reset_keys)),
   ):
-    fn = rollouts.make_rollout(
-      env, ToyPolicy(SPEC_D0.L), executor, horizon=T, history_len=P_HIST, loop="host"
-    )
     fn(params, jax.random.PRNGKey(0), reset_keys=keys)
   fns = rollouts.batched_env(env)
   assert fns.step._cache_size() == 1 and fns.reset_jit._cache_size() == 1
