@@ -664,6 +664,37 @@ def env_options(c: TrainConfig) -> dict[str, Any]:
     raise ValueError(f"--env-options: {e}") from None
 
 
+def with_resolved_physics(c: TrainConfig, platform: str | None = None) -> TrainConfig:
+  """``c`` with ``--env-options`` naming the physics backend the run uses: ``physics=auto``
+  (or no ``physics``) resolved on this machine's JAX backend (``platform``, default
+  ``jax.default_backend()``; :func:`envs.host_physics.resolve`), the other options as given.
+  A new run stores this in config.json, so that its resume steps the same physics wherever it
+  runs."""
+  from envs import host_physics  # pylint: disable=import-outside-toplevel
+
+  physics = host_physics.resolve(str(env_options(c).get("physics", "auto")), platform)
+  items = [
+    item for item in envs_split(c.env_options) if item.partition("=")[0].strip() != "physics"
+  ]
+  text = ",".join(items + [f"physics={physics}"])
+  return dataclasses.replace(c, env_options=text)
+
+
+def with_stored_physics(c: TrainConfig) -> TrainConfig:
+  """A stored run's config with its physics named: a config.json whose ``env_options`` name no
+  ``physics`` was written before cfjax had a C MuJoCo backend, so that run stepped MJX."""
+  if "physics" in env_options(c):
+    return c
+  return dataclasses.replace(c, env_options=",".join([*envs_split(c.env_options), "physics=mjx"]))
+
+
+def envs_split(text: str) -> list[str]:
+  """The items of an ``--env-options`` text (:func:`envs.split_options`)."""
+  import envs  # pylint: disable=import-outside-toplevel
+
+  return envs.split_options(text)
+
+
 def check_env(c: TrainConfig) -> None:
   """Refuses an unknown ``--env`` or ``--env-options`` the env's config does not accept,
   naming them, without building the env."""

@@ -89,13 +89,14 @@ def _resumed_config(config, run_dir: pathlib.Path, given) -> Any:
       raise ValueError("it does not hold a JSON object")
     stored = {k: v for k, v in on_disk.items() if k not in _FOLDER_KEYS}
     stored.update(resume=True, out=str(run_dir))
-    resumed = config_lib.TrainConfig(**stored)
+    resumed = config_lib.with_stored_physics(config_lib.TrainConfig(**stored))
+    stored["env_options"] = resumed.env_options
   except (TypeError, ValueError, OSError) as e:
     raise errors.RunFolderError(
       f"--resume: {config_path} is not a valid run config ({e}); restore it or start a new "
       "run in another --out"
     ) from None
-  wanted = config.to_dict()
+  wanted = config_lib.with_resolved_physics(config).to_dict()
   changed = {
     k for k in frozenset(given or ()) - set(config_lib.RUN_LOCATION) if wanted[k] != stored[k]
   }
@@ -148,6 +149,7 @@ def prepare_run_dir(config, given=None) -> tuple[pathlib.Path, Any]:
     return run_dir, config
   check_startable(config)
   given_out = config.out
+  config = config_lib.with_resolved_physics(config)
   config = config_lib.TrainConfig(**{**config.to_dict(), "out": str(run_dir)})
   if not is_main_process():  # process 0 checks and writes the folder
     return run_dir, config

@@ -50,7 +50,7 @@ def config_with(name: str, **overrides):
   return common.replace_config(default_config(name), overrides)
 
 
-def _split_top_level(text: str) -> list[str]:
+def split_options(text: str) -> list[str]:
   """Splits ``text`` at the commas outside brackets: ``a=1,b=(2,3)`` -> ``[a=1, b=(2,3)]``."""
   parts, depth, current = [], 0, []
   for ch in text:
@@ -69,7 +69,7 @@ def parse_options(options: str | Iterable[str]) -> dict[str, Any]:
   """Env config overrides from text: ``"obs_noise=0.01,home_tcp=(0.3,0,0.25)"`` or a list of
   ``NAME=VALUE`` items. Values are Python literals (numbers, booleans, tuples); anything else
   is kept as a string. Names are checked by :func:`make` / :func:`config_with`."""
-  items = _split_top_level(options) if isinstance(options, str) else list(options)
+  items = split_options(options) if isinstance(options, str) else list(options)
   out: dict[str, Any] = {}
   for item in items:
     name, sep, value = item.partition("=")

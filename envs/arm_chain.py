@@ -173,8 +173,8 @@ class ArmChainConfig:
   Attributes:
     subtask_steps: control steps each subtask may take; the episode's horizon is
       ``5 * subtask_steps``.
-    control_hz, timestep, max_joint_speed, solver_iterations, ls_iterations, cone: as
-      arm_insert.
+    control_hz, timestep, max_joint_speed, solver_iterations, ls_iterations, cone, physics:
+      as arm_insert.
     home_tcp: tcp position of the home pose. init_qpos_noise: uniform +- on its joints.
     block_x_range: (low, high) of the blocks' x. block_y_band: (near, far) |y| of the blocks:
       one block is drawn at y in [near, far], the other at -y's band, the colours assigned
@@ -197,6 +197,7 @@ class ArmChainConfig:
   solver_iterations: int = 6
   ls_iterations: int = 8
   cone: str = "pyramidal"
+  physics: str = "auto"
   home_tcp: tuple = (0.30, 0.0, 0.25)
   init_qpos_noise: float = 0.02
   block_x_range: tuple = (0.30, 0.42)
@@ -274,6 +275,7 @@ class ArmChain(common.ArmEnv):
       config.control_hz,
       NUM_SUBTASKS * config.subtask_steps,
       config.max_joint_speed,
+      config.physics,
     )
     heading = math.atan2(config.home_tcp[1], config.home_tcp[0])
     self._home_q = common.ik_numpy(
@@ -453,9 +455,7 @@ class ArmChain(common.ArmEnv):
     cfg = self.config
     info = dict(state.info)
     k_next, k_act, k_obs = jax.random.split(info["rng"], 3)
-    d, _, ok = self._guarded_step(
-      self._mjx_model, state.pipeline_state, action, k_act, cfg.action_noise
-    )
+    d, _, ok = self._guarded_step(state.pipeline_state, action, k_act, cfg.action_noise)
     failed = jnp.maximum(info["failed"], 1.0 - ok.astype(jnp.float32))
     step = info["step"] + 1
     running = (state.done == 0) & (failed == 0)

@@ -65,6 +65,9 @@ class ArmInsertConfig:
     solver_iterations, ls_iterations, cone: MuJoCo's constraint solver (``opt.iterations``,
       ``opt.ls_iterations``, ``opt.cone``: "pyramidal" or "elliptic"); the defaults are the
       measured choice (docs/envs.md, "MJX configuration").
+    physics: what steps the physics: "mjx" (MJX, inside the jitted program), "mujoco" (C
+      MuJoCo through one host callback per control step, envs/host_physics.py), or "auto"
+      ("mujoco" on a CPU backend, "mjx" on GPU/TPU).
     home_tcp: tcp position of the home pose (pointing down, facing +x).
     init_qpos_noise: uniform +- noise on the home joint angles at reset.
     block_half_size: block half extents (x, y, z).
@@ -105,6 +108,7 @@ class ArmInsertConfig:
   solver_iterations: int = 6
   ls_iterations: int = 8
   cone: str = "pyramidal"
+  physics: str = "auto"
   home_tcp: tuple = (0.30, 0.0, 0.25)
   init_qpos_noise: float = 0.02
   block_half_size: tuple = (0.02, 0.02, 0.03)
@@ -234,7 +238,12 @@ class ArmInsert(common.ArmEnv):
     mj_model = _build_model(config)
     common.set_solver(mj_model, config)
     self._init_model(
-      mj_model, config.timestep, config.control_hz, config.horizon, config.max_joint_speed
+      mj_model,
+      config.timestep,
+      config.control_hz,
+      config.horizon,
+      config.max_joint_speed,
+      config.physics,
     )
     heading = math.atan2(config.home_tcp[1], config.home_tcp[0])
     self._home_q = common.ik_numpy(
@@ -272,19 +281,18 @@ class ArmInsert(common.ArmEnv):
 
   # --------------------------------------------------------------------------- helpers
 
-  def _model(self, info):
-    """The MJX model with this episode's domain randomisation (identity when off)."""
+  def _model_fields(self, info) -> dict:
+    """The model fields this episode's domain randomisation changes (none when off)."""
     cfg, mx = self.config, self._mjx_model
+    fields = {}
     if cfg.block_size_jitter > 0:
       size = info["block_half_size"]
-      mx = mx.replace(
-        geom_size=mx.geom_size.at[self._block_geom].set(size),
-        geom_rbound=mx.geom_rbound.at[self._block_geom].set(jnp.linalg.norm(size)),
-      )
+      fields["geom_size"] = mx.geom_size.at[self._block_geom].set(size)
+      fields["geom_rbound"] = mx.geom_rbound.at[self._block_geom].set(jnp.linalg.norm(size))
     if cfg.friction_jitter > 0:
       pairs = jnp.asarray(self._block_pairs)
-      mx = mx.replace(pair_friction=mx.pair_friction.at[pairs].multiply(info["friction_scale"]))
-    return mx
+      fields["pair_friction"] = mx.pair_friction.at[pairs].multiply(info["friction_scale"])
+    return fields
 
   def _fixture_poses(self, d):
     """[3, 4]: (x, y, cos yaw, sin yaw) of the red, green, blue fixtures."""
@@ -403,7 +411,7 @@ class ArmInsert(common.ArmEnv):
     d = state.pipeline_state
     if cfg.push_step >= 0:
       d = self._push(d, info)
-    d, _, ok = self._guarded_step(self._model(info), d, action, k_act, cfg.action_noise)
+    d, _, ok = self._guarded_step(d, action, k_act, cfg.action_noise, self._model_fields(info))
     failed = jnp.maximum(info["failed"], 1.0 - ok.astype(jnp.float32))
     seated, dist = self._task(d, info)
     success = jnp.maximum(info["success"], (seated & (failed == 0)).astype(jnp.float32))

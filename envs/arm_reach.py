@@ -51,6 +51,9 @@ class ArmReachConfig:
     solver_iterations, ls_iterations, cone: MuJoCo's constraint solver (``opt.iterations``,
       ``opt.ls_iterations``, ``opt.cone``: "pyramidal" or "elliptic"); the defaults are the
       measured choice (docs/envs.md, "MJX configuration").
+    physics: what steps the physics: "mjx" (MJX, inside the jitted program), "mujoco" (C
+      MuJoCo through one host callback per control step, envs/host_physics.py), or "auto"
+      ("mujoco" on a CPU backend, "mjx" on GPU/TPU).
     home_tcp: tcp position of the home pose (pointing down, facing +x).
     init_qpos_noise: uniform +- noise (rad) on the home joint angles at reset.
     target_low, target_high: box the target is drawn from (m).
@@ -71,6 +74,7 @@ class ArmReachConfig:
   solver_iterations: int = 4
   ls_iterations: int = 8
   cone: str = "pyramidal"
+  physics: str = "auto"
   home_tcp: tuple = (0.30, 0.0, 0.25)
   init_qpos_noise: float = 0.02
   target_low: tuple = (0.25, -0.25, 0.08)
@@ -121,7 +125,12 @@ class ArmReach(common.ArmEnv):
     mj_model = mujoco.MjModel.from_xml_path(f"{common.ASSET_DIR}/{XML}")
     common.set_solver(mj_model, config)
     self._init_model(
-      mj_model, config.timestep, config.control_hz, config.horizon, config.max_joint_speed
+      mj_model,
+      config.timestep,
+      config.control_hz,
+      config.horizon,
+      config.max_joint_speed,
+      config.physics,
     )
     idx = self._idx
     heading = math.atan2(config.home_tcp[1], config.home_tcp[0])
@@ -199,9 +208,7 @@ class ArmReach(common.ArmEnv):
     cfg, idx = self.config, self._idx
     info = dict(state.info)
     k_next, k_act, k_obs = jax.random.split(info["rng"], 3)
-    d, _, ok = self._guarded_step(
-      self._mjx_model, state.pipeline_state, action, k_act, cfg.action_noise
-    )
+    d, _, ok = self._guarded_step(state.pipeline_state, action, k_act, cfg.action_noise)
     failed = jnp.maximum(info["failed"], 1.0 - ok.astype(jnp.float32))
     target = info["target"]
     dist = jnp.linalg.norm(d.site_xpos[idx.tcp_site] - target)

@@ -32,6 +32,8 @@ mjx = _platform.import_mjx()  # before brax, which imports mjx itself (and would
 
 from brax.envs import base as brax_base  # noqa: E402
 
+from envs import host_physics  # noqa: E402
+
 ASSET_DIR = os.path.dirname(os.path.abspath(__file__))
 
 # One vocabulary shared by every cfjax env, so that token ids mean the same thing everywhere.
@@ -134,7 +136,9 @@ CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCon
 
 def check_arm_config(config) -> None:
   """The fields every arm env config has: ``control_hz``, ``timestep`` (dividing the control
-  period), ``max_joint_speed`` (>= 0), the solver's (:func:`check_solver`) and ``home_tcp``."""
+  period), ``max_joint_speed`` (>= 0), the solver's (:func:`check_solver`), ``home_tcp`` and
+  ``physics`` (one of :data:`envs.host_physics.PHYSICS`)."""
+  host_physics.check_physics(config.physics)
   check_positive("control_hz", config.control_hz)
   check_positive("timestep", config.timestep)
   check_positive("max_joint_speed", config.max_joint_speed, allow_zero=True)
@@ -432,6 +436,7 @@ class ArmEnv(brax_base.Env):
     control_hz: float,
     horizon: int,
     max_joint_speed: float = math.pi,
+    physics: str = "auto",
   ):
     mj_model.opt.timestep = timestep
     self._max_joint_speed = float(max_joint_speed)
@@ -439,6 +444,12 @@ class ArmEnv(brax_base.Env):
     self._mjx_model = mjx.put_model(mj_model, impl="jax")
     self._idx = arm_index(mj_model)
     self._n_substeps = substeps_for(timestep, control_hz)
+    self._physics_backend = host_physics.resolve(physics)
+    self._host = (
+      host_physics.HostPhysics(mj_model, self._n_substeps)
+      if self._physics_backend == "mujoco"
+      else None
+    )
     self._control_hz = float(control_hz)
     self._horizon = int(horizon)
     arm = mujoco.MjModel.from_xml_path(f"{ASSET_DIR}/arm.xml")
@@ -454,7 +465,10 @@ class ArmEnv(brax_base.Env):
   # -- the interface of docs/interfaces.md
   @property
   def backend(self) -> str:
-    return "mjx"
+    """The physics that steps this env: ``"mjx"`` (in the jitted program) or ``"mujoco"``
+    (C MuJoCo through a host callback, :mod:`envs.host_physics`); the config's ``physics``
+    with ``auto`` resolved."""
+    return self._physics_backend
 
   @property
   def action_size(self) -> int:
@@ -513,7 +527,16 @@ class ArmEnv(brax_base.Env):
     return self._max_joint_speed
 
   # -- shared helpers
-  def _physics(self, mx, d, target: jax.Array):
+  def _limited_setpoint(self, setpoint: jax.Array, target: jax.Array) -> jax.Array:
+    """The actuator controls ``[nu]`` one physics step after ``setpoint`` on the way to
+    ``target``: the arm's joints move by at most ``max_joint_speed * timestep``, the fingers
+    jump (:meth:`_physics`)."""
+    arm = jnp.asarray(self._idx.arm_ctrl)
+    max_step = self._max_joint_speed * float(self._mj_model.opt.timestep)
+    limited = setpoint[arm] + jnp.clip(target[arm] - setpoint[arm], -max_step, max_step)
+    return target.at[arm].set(limited)
+
+  def _physics(self, d, target: jax.Array, fields: dict | None = None):
     """``n_substeps`` physics steps toward the actuator targets ``[nu]``.
 
     The arm's joint setpoints move toward their targets by at most ``max_joint_speed *
@@ -523,21 +546,47 @@ class ArmEnv(brax_base.Env):
     range (a random or badly trained action) swung the links at up to 51 rad/s, which flung
     the block and spun it up until MJX's integration of the free body diverged
     (docs/envs.md, "Stability under any action").
+
+    ``fields``: per-episode values of model fields (domain randomisation; the keys are
+    :data:`envs.host_physics.MODEL_FIELDS`). Under ``physics="mujoco"`` the substeps run in
+    C MuJoCo (:mod:`envs.host_physics`) on the setpoints computed here, and the positions
+    come back through ``mjx.kinematics``.
     """
+    if self._host is not None:
+      return self._host_physics(d, target, fields)
+    mx = self._mjx_model.replace(**fields) if fields else self._mjx_model
     if self._max_joint_speed <= 0:
       d = d.replace(ctrl=target)
       return jax.lax.fori_loop(0, self._n_substeps, lambda _, x: mjx.step(mx, x), d)
-    arm = jnp.asarray(self._idx.arm_ctrl)
-    max_step = self._max_joint_speed * float(self._mj_model.opt.timestep)
 
     def substep(_, x):
-      setpoint = x.ctrl[arm] + jnp.clip(target[arm] - x.ctrl[arm], -max_step, max_step)
-      return mjx.step(mx, x.replace(ctrl=target.at[arm].set(setpoint)))
+      return mjx.step(mx, x.replace(ctrl=self._limited_setpoint(x.ctrl, target)))
 
     return jax.lax.fori_loop(0, self._n_substeps, substep, d)
 
-  def _guarded_step(self, mx, d, action: jax.Array, key_noise: jax.Array, action_noise: float):
-    """One control step with the non-finite policy.
+  def _host_physics(self, d, target: jax.Array, fields: dict | None):
+    """:meth:`_physics` in C MuJoCo: the setpoints of every substep ``[n_substeps, nu]``
+    from the same limiter, one host call, then kinematics at the positions before the last
+    substep (what ``mjx.step`` leaves in ``xpos``, ``site_xpos``, ...)."""
+    if self._max_joint_speed <= 0:
+      controls = jnp.broadcast_to(target, (self._n_substeps,) + target.shape)
+    else:
+
+      def substep(setpoint, _):
+        setpoint = self._limited_setpoint(setpoint, target)
+        return setpoint, setpoint
+
+      _, controls = jax.lax.scan(substep, d.ctrl, None, length=self._n_substeps)
+    qpos, qvel, act, time, qpos_before = self._host.advance(d, controls, fields)
+    d = mjx.kinematics(self._mjx_model, d.replace(qpos=qpos_before, ctrl=controls[-1]))
+    return d.replace(
+      qpos=qpos, qvel=qvel, act=act, time=time, qacc_warmstart=jnp.zeros_like(d.qacc_warmstart)
+    )
+
+  def _guarded_step(
+    self, d, action: jax.Array, key_noise: jax.Array, action_noise: float, fields=None
+  ):
+    """One control step with the non-finite policy (``fields``: see :meth:`_physics`).
 
     A non-finite action is replaced by the previous controls (the arm holds its last
     target). If the physics itself produces a non-finite qpos/qvel, the pre-step state is
@@ -551,7 +600,7 @@ class ArmEnv(brax_base.Env):
     if action_noise > 0:
       a = jnp.clip(a + action_noise * jax.random.normal(key_noise, a.shape), -1.0, 1.0)
     ctrl = jnp.where(finite, action_to_ctrl(self._idx, self._mj_model.nu, a), d.ctrl)
-    d_new = self._physics(mx, d, ctrl)
+    d_new = self._physics(d, ctrl, fields)
     physics_ok = jnp.all(jnp.isfinite(d_new.qpos)) & jnp.all(jnp.isfinite(d_new.qvel))
     d_new = jax.tree.map(lambda n, o: jnp.where(physics_ok, n, o), d_new, d)
     return d_new, a, finite & physics_ok

@@ -1,17 +1,21 @@
-"""Env throughput: batched MJX env steps/s beside single-thread C MuJoCo, with compile times.
+"""Env throughput per physics backend: batched env steps/s of MJX, of C MuJoCo through the
+env's host callback, and of raw ``mujoco.rollout`` without JAX, with compile times.
 
   python -m experiments.bench_env_throughput [--envs arm_reach,arm_insert]
-      [--batch-sizes 1,256,1024,4096] [--steps 20] [--repeats 2] [--mujoco-steps 300]
-      [--actions random|zero] [--out bench]    (writes bench.md and bench.json)
+      [--batch-sizes 1,256,1024,4096] [--physics mjx,mujoco] [--steps 20] [--repeats 2]
+      [--mujoco-steps 300] [--threads 0] [--actions random|zero] [--out bench]
+      (writes bench.md and bench.json)
 
-For every env and batch size B: ``jit(vmap(reset))`` and one jitted ``lax.scan`` of ``--steps``
-control steps of ``vmap(step)`` (random actions drawn on the device inside the scan, nothing
-leaves the device until the end), compiled ahead of time (compile time
-reported), then timed ``--repeats`` times (best run reported); the state is donated except
-on CPU (``--donate``). An env step is one 10 Hz
-control step = ``n_substeps`` physics steps. Beside it, C MuJoCo ``mj_step`` on the same
-compiled MjModel, single thread, the same substeps per control step and random controls.
-Runs unchanged on GPU (MJX ``impl='jax'``; nothing here assumes a CPU). Prints a Markdown
+For every env, backend (``--physics``, the env option) and batch size B: ``jit(vmap(reset))``
+and one jitted ``lax.scan`` of ``--steps`` control steps of ``vmap(step)`` (random actions
+drawn inside the scan), compiled ahead of time (compile time reported), then timed
+``--repeats`` times (best run reported); the state is donated except on CPU (``--donate``).
+An env step is one 10 Hz control step = ``n_substeps`` physics steps. Beside them, at every
+B, raw ``mujoco.rollout`` on ``--threads`` threads (default every core) from the same reset
+states with the same kind of actions and the env's joint-speed limiter applied to the
+setpoints, one rollout call per control step as a closed loop needs (engine
+``mujoco_rollout``): the ratio of the callback's rate to this one is the callback's overhead.
+And single-thread ``mj_step`` (``--mujoco-steps``). Runs unchanged on GPU. Prints a Markdown
 table and writes JSON naming the machine.
 """
 
@@ -31,6 +35,7 @@ import numpy as np
 
 import envs
 from envs import common as env_common
+from envs import host_physics
 from experiments import common
 
 
@@ -64,7 +69,8 @@ def make_rollout(env, batch: int, steps: int, actions: str, donate: bool):
   return jax.jit(rollout, donate_argnums=(0,) if donate else ())
 
 
-def bench_mjx(env, batch: int, steps: int, repeats: int, actions: str, donate: bool) -> dict:
+def bench_jax(env, batch: int, steps: int, repeats: int, actions: str, donate: bool) -> dict:
+  """The env's jitted batched step, on whichever physics the env steps (``env.backend``)."""
   keys = jax.random.split(jax.random.PRNGKey(0), batch)
   t0 = time.perf_counter()
   reset = jax.jit(jax.vmap(env.reset)).lower(keys).compile()
@@ -84,7 +90,7 @@ def bench_mjx(env, batch: int, steps: int, repeats: int, actions: str, donate: b
   best = min(times)
   return {
     "env": env.name,
-    "engine": "mjx",
+    "engine": "mjx" if env.backend == "mjx" else "mujoco_callback",
     "batch": batch,
     "steps": steps,
     "env_steps_per_s": batch * steps / best,
@@ -154,30 +160,71 @@ def bench_mujoco_c(env, control_steps: int, actions: str) -> dict:
   }
 
 
+def _limited_controls(env, setpoint: np.ndarray, target: np.ndarray) -> np.ndarray:
+  """``[B, n_substeps, nu]`` setpoints from ``setpoint [B, nu]`` toward ``target [B, nu]``
+  under the env's joint-speed limit (the arm's joints move by at most ``max_joint_speed *
+  timestep`` a substep; the fingers jump), as ``envs.common.ArmEnv._physics`` computes them."""
+  arm = np.asarray(env._idx.arm_ctrl)  # pylint: disable=protected-access
+  max_step = env.max_joint_speed * env.mj_model.opt.timestep
+  out = np.empty((target.shape[0], env.n_substeps, target.shape[1]))
+  for k in range(env.n_substeps):
+    new = target.copy()
+    if max_step > 0:
+      new[:, arm] = setpoint[:, arm] + np.clip(
+        target[:, arm] - setpoint[:, arm], -max_step, max_step
+      )
+    out[:, k] = setpoint = new
+  return out
+
+
 def bench_mujoco_threads(env, batch: int, control_steps: int, actions: str, nthread: int) -> dict:
-  """C MuJoCo on ``nthread`` threads (``mujoco.rollout``): ``batch`` episodes from the env's
-  reset state, ``control_steps`` control steps each (controls held for the substeps)."""
+  """Raw ``mujoco.rollout`` on ``nthread`` threads, no JAX: ``batch`` episodes from the env's
+  resets (seeds as :func:`bench_jax`'s), one rollout call of ``n_substeps`` per control step
+  on limited setpoints toward random (or zero) targets, mocap bodies held."""
   m = env.mj_model
   spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-  state0 = np.empty(mujoco.mj_stateSize(m, spec))
-  mujoco.mj_getState(m, _reset_data(env), state0, spec)
-  initial = np.tile(state0, (batch, 1))
-  ctrl = np.repeat(_controls(env, (batch, control_steps), actions), env.n_substeps, axis=1)
+  control_spec = (
+    mujoco.mjtState.mjSTATE_CTRL
+    | mujoco.mjtState.mjSTATE_MOCAP_POS
+    | mujoco.mjtState.mjSTATE_MOCAP_QUAT
+  )
+  ps = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch)).pipeline_state
+  state = np.concatenate(
+    [np.asarray(ps.time)[:, None], np.asarray(ps.qpos), np.asarray(ps.qvel), np.asarray(ps.act)],
+    axis=1,
+  ).astype(np.float64)
+  assert state.shape[1] == mujoco.mj_stateSize(m, spec)
+  mocap = np.concatenate(
+    [np.asarray(ps.mocap_pos).reshape(batch, -1), np.asarray(ps.mocap_quat).reshape(batch, -1)],
+    axis=1,
+  ).astype(np.float64)
+  setpoint = np.asarray(ps.ctrl, np.float64)
+  targets = _controls(env, (control_steps, batch), actions)
   datas = [mujoco.MjData(m) for _ in range(nthread)]
+  out = np.empty((batch, env.n_substeps, state.shape[1]))
   with mujoco.rollout.Rollout(nthread=nthread) as pool:
-    pool.rollout(m, datas, initial[:nthread], ctrl[:nthread, : env.n_substeps])  # warm-up
+    warm = np.zeros((batch, m.nv))
     t0 = time.perf_counter()
-    states, _ = pool.rollout(m, datas, initial, ctrl)
+    for i in range(control_steps):
+      ctrl = _limited_controls(env, setpoint, targets[i])
+      control = np.concatenate(
+        [ctrl, np.broadcast_to(mocap[:, None], (batch, env.n_substeps, mocap.shape[1]))], axis=2
+      )
+      pool.rollout(
+        m, datas, state, control, control_spec=int(control_spec), initial_warmstart=warm, state=out
+      )
+      state, setpoint = out[:, -1].copy(), ctrl[:, -1]
     dt = time.perf_counter() - t0
   return {
     "env": env.name,
-    "engine": f"mujoco_c_{nthread}threads",
+    "engine": "mujoco_rollout",
+    "threads": nthread,
     "batch": batch,
     "steps": control_steps,
     "env_steps_per_s": batch * control_steps / dt,
     "physics_steps_per_s": batch * control_steps * env.n_substeps / dt,
     "ms_per_batched_step": 1e3 * dt / control_steps,
-    "obs_finite": bool(np.all(np.isfinite(states[:, -1]))),
+    "obs_finite": bool(np.all(np.isfinite(state))),
   }
 
 
@@ -186,15 +233,19 @@ def markdown(rows: list[dict], info: dict) -> str:
     f"Machine: {info['device']}; {info['platform']}",
     "",
     "| env | engine | batch | env steps/s | physics steps/s | ms / batched step "
-    "| compile s (step) | compile s (reset) |",
-    "|---|---|---:|---:|---:|---:|---:|---:|",
+    "| vs raw rollout | compile s (step) | compile s (reset) |",
+    "|---|---|---:|---:|---:|---:|---:|---:|---:|",
   ]
+  raw = {(r["env"], r["batch"]): r for r in rows if r["engine"] == "mujoco_rollout"}
   for r in rows:
     comp = f"{r['step_compile_s']:.1f}" if "step_compile_s" in r else "-"
     rcomp = f"{r['reset_compile_s']:.1f}" if "reset_compile_s" in r else "-"
+    base = raw.get((r["env"], r["batch"]))
+    ratio = f"{r['env_steps_per_s'] / base['env_steps_per_s']:.2f}" if base else "-"
     lines.append(
       f"| {r['env']} | {r['engine']} | {r['batch']} | {r['env_steps_per_s']:,.0f} | "
-      f"{r['physics_steps_per_s']:,.0f} | {r['ms_per_batched_step']:.2f} | {comp} | {rcomp} |"
+      f"{r['physics_steps_per_s']:,.0f} | {r['ms_per_batched_step']:.2f} | {ratio} | {comp} | "
+      f"{rcomp} |"
     )
   return "\n".join(lines)
 
@@ -203,6 +254,9 @@ def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   p.add_argument("--envs", default="arm_reach,arm_insert")
   p.add_argument("--batch-sizes", default="1,256,1024,4096")
+  p.add_argument(
+    "--physics", default="mjx,mujoco", help="backends of the env's jitted step (env option)"
+  )
   p.add_argument("--steps", type=int, default=20, help="control steps per timed run")
   p.add_argument("--repeats", type=int, default=2)
   p.add_argument(
@@ -215,11 +269,9 @@ def main(argv=None):
     "--threads",
     type=int,
     default=0,
-    help="threads of the multi-threaded C MuJoCo baseline (mujoco.rollout, "
-    "--mujoco-batch episodes of --steps control steps; default: every core, "
-    "-1 to skip)",
+    help="threads of the raw mujoco.rollout baseline at every batch size (default: the "
+    "cores this process may use, as the callback's pool; -1 to skip)",
   )
-  p.add_argument("--mujoco-batch", type=int, default=256)
   p.add_argument("--actions", choices=("random", "zero"), default="random")
   p.add_argument(
     "--donate",
@@ -238,11 +290,14 @@ def main(argv=None):
       "batch sizes, --steps and --repeats must be >= 1, got "
       f"{batches}, {args.steps}, {args.repeats}"
     )
+  physics = [n for n in args.physics.split(",") if n]
+  for name in physics:
+    host_physics.check_physics(name)
   info = machine_info()
   donate = args.donate == "yes" or (args.donate == "auto" and jax.default_backend() != "cpu")
   rows = []
   for name in names:
-    env = envs.make(name)
+    env = envs.make(name, physics="mjx")
     meta = {
       "env": name,
       "timestep": float(env.mj_model.opt.timestep),
@@ -258,20 +313,22 @@ def main(argv=None):
       r = bench_mujoco_c(env, args.mujoco_steps, args.actions)
       rows.append({**meta, **r})
       print(f"  C mj_step: {r['env_steps_per_s']:,.0f} env steps/s", flush=True)
-    if args.threads >= 0:
-      r = bench_mujoco_threads(
-        env, args.mujoco_batch, args.steps, args.actions, args.threads or os.cpu_count()
-      )
-      rows.append({**meta, **r})
-      print(f"  C {r['engine']}: {r['env_steps_per_s']:,.0f} env steps/s", flush=True)
     for b in batches:
-      r = bench_mjx(env, b, args.steps, args.repeats, args.actions, donate)
-      rows.append({**meta, **r})
-      print(
-        f"  MJX B={b}: {r['env_steps_per_s']:,.0f} env steps/s (compile "
-        f"{r['step_compile_s']:.1f} s)",
-        flush=True,
-      )
+      if args.threads >= 0:
+        threads = args.threads or host_physics.thread_count()
+        r = bench_mujoco_threads(env, b, args.steps, args.actions, threads)
+        rows.append({**meta, **r})
+        print(f"  raw mujoco.rollout B={b}: {r['env_steps_per_s']:,.0f} env steps/s", flush=True)
+      for backend in physics:
+        r = bench_jax(
+          envs.make(name, physics=backend), b, args.steps, args.repeats, args.actions, donate
+        )
+        rows.append({**meta, **r})
+        print(
+          f"  {r['engine']} B={b}: {r['env_steps_per_s']:,.0f} env steps/s (compile "
+          f"{r['step_compile_s']:.1f} s)",
+          flush=True,
+        )
   table = markdown(rows, info)
   print(table)
   if args.out:

@@ -152,7 +152,7 @@ class ActionMappingTest(chex.TestCase):
 def test_interface(compiled):
   env = compiled.env
   assert isinstance(env, brax_base.Env)
-  assert env.backend == "mjx"
+  assert env.backend == "mujoco"  # physics="auto" on a CPU
   assert env.action_size == 7
   assert env.control_hz == 10.0
   assert env.instruction_length == envs.INSTRUCTION_LENGTH == 8

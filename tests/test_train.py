@@ -209,6 +209,17 @@ def test_smoke_run_folder(smoke_run):
   assert [r["step"] for r in records if r["stage"] == "bc"] == list(range(50, 1001, 50))
   stored = json.loads((run_dir / "config.json").read_text())
   assert stored["bc_steps"] == 1000 and stored["env"] == "arm_reach"
+  # The physics a run stepped is stored resolved ("auto" is C MuJoCo on this CPU), so that a
+  # resume on another machine steps the same; changing it on --resume is refused.
+  assert stored["env_options"] == "physics=mujoco"
+  with pytest.raises(errors.RunConfigError, match=r"--env-options=physics=mjx \(the run has"):
+    pipeline.prepare_run_dir(
+      _config(run_dir, "--resume", "--env-options=physics=mjx"), given={"env_options"}
+    )
+  _, same = pipeline.prepare_run_dir(
+    _config(run_dir, "--resume", "--env-options=physics=auto"), given={"env_options"}
+  )
+  assert same.env_options == "physics=mujoco"
 
 
 def test_network_config_normalisers_come_from_the_demos(smoke_run):
