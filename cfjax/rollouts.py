@@ -568,9 +568,17 @@ def batched_env(env) -> BatchedEnv:
   Everything that steps an env from Python (``loop="host"`` rollouts, host-loop demo
   generation) goes through these, so an env is compiled once per batch size per process.
   """
-  return _ENV_CACHE.get(
-    (env,), lambda: BatchedEnv(jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step)))
-  )
+  return _ENV_CACHE.get((env,), lambda: BatchedEnv(jax.jit(jax.vmap(env.reset)), _host_step(env)))
+
+
+def _host_step(env) -> Callable:
+  """The batched step a Python loop calls: ``jit(vmap(env.step))``, or for an env whose physics
+  runs on the host (``physics="mujoco"``: ``env.host_step()``) two jitted halves around the
+  host physics, which JAX's persistent compilation cache keeps (it skips programs with host
+  callbacks, so each process would compile the callback step again)."""
+  host_step = getattr(env, "host_step", None)
+  step = host_step() if host_step is not None else None
+  return step if step is not None else jax.jit(jax.vmap(env.step))
 
 
 def make_rollout(

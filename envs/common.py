@@ -445,11 +445,10 @@ class ArmEnv(brax_base.Env):
     self._idx = arm_index(mj_model)
     self._n_substeps = substeps_for(timestep, control_hz)
     self._physics_backend = host_physics.resolve(physics)
-    self._host = (
-      host_physics.HostPhysics(mj_model, self._n_substeps)
-      if self._physics_backend == "mujoco"
-      else None
-    )
+    self._host = None
+    if self._physics_backend == "mujoco":
+      host_physics.warn_if_off_cpu()
+      self._host = host_physics.HostPhysics(mj_model, self._n_substeps)
     self._control_hz = float(control_hz)
     self._horizon = int(horizon)
     arm = mujoco.MjModel.from_xml_path(f"{ASSET_DIR}/arm.xml")
@@ -520,6 +519,12 @@ class ArmEnv(brax_base.Env):
   @property
   def mjx_model(self):
     return self._mjx_model
+
+  def host_step(self):
+    """Under ``physics="mujoco"``, the batched step for Python loops with no host callback
+    inside a compiled program (:meth:`envs.host_physics.HostPhysics.split_step`); None under
+    MJX (``jit(vmap(step))`` is that already)."""
+    return None if self._host is None else self._host.split_step(self.step)
 
   @property
   def max_joint_speed(self) -> float:

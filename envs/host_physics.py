@@ -35,8 +35,9 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import threading
-from typing import Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -69,6 +70,27 @@ def resolve(physics: str, platform: str | None = None) -> str:
     return physics
   platform = platform or jax.default_backend()
   return "mujoco" if platform == "cpu" else "mjx"
+
+
+_WARNED: set[str] = set()
+
+
+def warn_if_off_cpu(platform: str | None = None) -> bool:
+  """Prints one line (once per process and platform) when C MuJoCo physics is asked for on a
+  GPU/TPU backend: it works, but every control step copies the batch to the host and back.
+  Returns whether it warned."""
+  platform = platform or jax.default_backend()
+  if platform == "cpu" or platform in _WARNED:
+    return False
+  _WARNED.add(platform)
+  print(
+    f"warning: physics=mujoco on the {platform} backend steps C MuJoCo on the host's "
+    f"{thread_count()} cores, copying every control step's batch off the device and back "
+    "(slow); physics=mjx (or auto) steps on the device",
+    file=sys.stderr,
+    flush=True,
+  )
+  return True
 
 
 def thread_count() -> int:
@@ -117,6 +139,7 @@ class HostPhysics:
     self._datas: list[mujoco.MjData] = []
     self._copies: list[mujoco.MjModel] = []  # per-environment models (randomised fields)
     self._base = {name: np.array(getattr(model, name)) for name in MODEL_FIELDS}
+    self._mode = threading.local()  # what advance does while a split step is traced
 
   @property
   def model(self) -> mujoco.MjModel:
@@ -158,9 +181,56 @@ class HostPhysics:
       jax.ShapeDtypeStruct((), jnp.float32),
       jax.ShapeDtypeStruct((self._nq,), jnp.float32),
     )
+    mode = getattr(self._mode, "value", None)
+    if isinstance(mode, _Capture):
+      raise _Captured(names, args)
+    if mode is not None:  # _Inject: the host's results of this very call
+      return tuple(mode.outputs)
     return jax.pure_callback(
       lambda *a: self._host_advance(names, *a), out, *args, vmap_method="broadcast_all"
     )
+
+  def split_step(self, step: Callable) -> Callable:
+    """``step(state, action)`` (an env's unbatched step) as a Python function of a batch
+    that runs no host callback inside a compiled program: ``jit(vmap)`` of the step up to
+    the physics (its inputs), the C physics on the host, then ``jit(vmap)`` of the step with
+    those results. Same values as ``jit(vmap(step))``; both programs are kept by JAX's
+    persistent compilation cache, which skips programs with host callbacks. For states on
+    one device (the host loop of ``cfjax.rollouts``); sharded states take the callback."""
+    names_of: dict = {}
+
+    def inputs(state, action):
+      with self._mode_set(_Capture()):
+        try:
+          step(state, action)
+        except _Captured as captured:
+          names_of["names"] = captured.names
+          return captured.args
+      raise RuntimeError("the env step never advanced its physics")
+
+    def finish(state, action, outputs):
+      with self._mode_set(_Inject(outputs)):
+        return step(state, action)
+
+    inputs_jit = jax.jit(jax.vmap(inputs))
+    finish_jit = jax.jit(jax.vmap(finish))
+    callback_jit = jax.jit(jax.vmap(step))
+
+    def batched(state, action):
+      if len(state.obs.sharding.device_set) > 1:
+        return callback_jit(state, action)
+      args = inputs_jit(state, action)
+      outputs = self._host_advance(names_of["names"], *(np.asarray(a) for a in args))
+      device = next(iter(state.obs.sharding.device_set))
+      committed = getattr(state.obs, "committed", False)
+      outputs = tuple(jax.device_put(o, device) if committed else jnp.asarray(o) for o in outputs)
+      return finish_jit(state, action, outputs)
+
+    batched.halves = (inputs_jit, finish_jit)  # for tests: neither holds a host callback
+    return batched
+
+  def _mode_set(self, value):
+    return _ModeSet(self._mode, value)
 
   # -- host side
   def _host_advance(
@@ -219,6 +289,38 @@ class HostPhysics:
       for i in range(b):
         getattr(self._copies[i], name)[...] = values[i]
     return self._copies[:b]
+
+
+class _Capture:
+  """advance raises :class:`_Captured` with its inputs (tracing a split step's first half)."""
+
+
+class _Inject:
+  """advance returns ``outputs`` (tracing a split step's second half)."""
+
+  def __init__(self, outputs):
+    self.outputs = outputs
+
+
+class _Captured(Exception):
+  def __init__(self, names, args):
+    super().__init__("physics inputs")
+    self.names, self.args = names, args
+
+
+class _ModeSet:
+  """Sets a thread-local mode for the duration of a ``with`` block."""
+
+  def __init__(self, local: threading.local, value):
+    self._local, self._value = local, value
+
+  def __enter__(self):
+    self._previous = getattr(self._local, "value", None)
+    self._local.value = self._value
+
+  def __exit__(self, *exc):
+    self._local.value = self._previous
+    return False
 
 
 def _copy_model(m: mujoco.MjModel) -> mujoco.MjModel:

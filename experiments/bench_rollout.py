@@ -2,6 +2,8 @@
 
 For each batch size B it measures, in one run on one machine:
 
+* per physics backend (``--physics``: MJX, or C MuJoCo through the env's host callback; a
+  column of the table), everything below;
 * raw env stepping: ``vmap(env.step)`` with a fixed action sequence in one flat ``lax.scan``
   (``cfjax.rollouts.raw_env_rollout``), env steps/s = B * T / wall. The fixed sequence is the
   one the (first) rollout applied, replayed from the same reset keys, so that both runs
@@ -213,16 +215,26 @@ class PointMass:
     )
 
 
-def make_env(name):
+def make_env(name, physics: str = "auto"):
   if name == "pointmass":
     return PointMass()
   import envs  # pylint: disable=import-outside-toplevel
 
-  return envs.make(name)
+  return envs.make(name, physics=physics)
 
 
 def run(args):
-  env = make_env(args.env)
+  """The rows of every ``--physics`` backend (one for the analytic point mass)."""
+  backends = ["-"] if args.env == "pointmass" else [b for b in args.physics.split(",") if b]
+  results = [run_backend(args, physics) for physics in backends]
+  out = results[0]
+  out["setup"]["physics"] = backends
+  out["rows"] = [row for r in results for row in r["rows"]]
+  return out
+
+
+def run_backend(args, physics: str):
+  env = make_env(args.env, physics)
   horizon = args.horizon or env.horizon
   spec = chunking.ChunkSpec(L=args.L, O=args.O, d=args.d)
   executor = chunking.make_executor(args.executor, spec)
@@ -255,7 +267,7 @@ def run(args):
   for batch in common.parse_ints(args.batch_sizes):
     reset_keys = jax.random.split(jax.random.PRNGKey(1), batch)
     key = jax.random.PRNGKey(2)
-    row = {"batch": batch, "horizon": horizon}
+    row = {"physics": getattr(env, "backend", "-"), "batch": batch, "horizon": horizon}
     applied = None
     for loop, fn in rollout_fns.items():
       compile_s, wall, traj = _timed(
@@ -300,13 +312,13 @@ def run(args):
 
 def to_markdown(result):
   loops = result["setup"]["loops"]
-  head = ["B", "raw env steps/s"]
+  head = ["physics", "B", "raw env steps/s"]
   for loop in loops:
     head += [f"{loop} steps/s", f"{loop} / raw", f"{loop} compile s"]
   head += ["ARL B=1 (ms)", "ARL B (ms)"]
   lines = ["| " + " | ".join(head) + " |", "|" + "---:|" * len(head)]
   for r in result["rows"]:
-    cells = [str(r["batch"]), f"{r['raw_steps_per_s']:.4g}"]
+    cells = [r["physics"], str(r["batch"]), f"{r['raw_steps_per_s']:.4g}"]
     for loop in loops:
       cells += [
         f"{r[f'{loop}_steps_per_s']:.4g}",
@@ -333,6 +345,12 @@ def main(argv=None):
     "--env",
     default="arm_reach",
     help="an envs.make name, or 'pointmass' (analytic, loop overhead only)",
+  )
+  parser.add_argument(
+    "--physics",
+    default="mjx,mujoco",
+    help="comma list of env physics backends (the env option; MJX or C MuJoCo through the "
+    "host callback), each measured with its own raw-env baseline",
   )
   parser.add_argument("--executor", default="blend", choices=chunking.EXECUTOR_NAMES)
   parser.add_argument("--L", type=int, default=10)

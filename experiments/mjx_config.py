@@ -6,12 +6,13 @@
 Each variant is a set of env options (``envs.make(env, **options)``, the same syntax as
 ``--env-options``); the default list varies one option at a time from the env's defaults:
 solver iterations, line-search iterations, the friction cone, and the physics timestep against
-the 10 Hz control step. Per variant: batched MJX env steps/s under random actions
-(``experiments.bench_env_throughput.bench_mjx``: one compiled ``lax.scan`` of ``--steps``
-control steps of ``vmap(step)``, best of ``--repeats``), and the scripted expert's success on
-``--episodes`` seeds (``envs.expert_eval.evaluate``, with its binomial standard error). The
-contacts are not a variant: every geom has ``contype = conaffinity = 0`` and only the explicit
-``<pair>``s of the env's XML are checked (docs/envs.md). Writes ``OUT.md`` and ``OUT.json``.
+the 10 Hz control step. Per variant: batched env steps/s under random actions (MJX unless the
+variant names ``physics``; ``experiments.bench_env_throughput.bench_jax``: one compiled
+``lax.scan`` of ``--steps`` control steps of ``vmap(step)``, best of ``--repeats``), and the
+scripted expert's success on ``--episodes`` seeds (``envs.expert_eval.evaluate``, with its
+binomial standard error). The contacts are not a variant: every geom has ``contype =
+conaffinity = 0`` and only the explicit ``<pair>``s of the env's XML are checked
+(docs/envs.md). Writes ``OUT.md`` and ``OUT.json``.
 """
 
 from __future__ import annotations
@@ -41,9 +42,10 @@ DEFAULT_VARIANTS = (
 
 def measure(env_name: str, options: dict, args) -> dict:
   """Env steps/s and expert success of ``env_name`` with ``options``."""
+  options = {"physics": "mjx", **options}  # MJX's configuration unless a variant names physics
   env = envs.make(env_name, **options)
   donate = jax.default_backend() != "cpu"
-  speed = bench_env_throughput.bench_mjx(
+  speed = bench_env_throughput.bench_jax(
     env, args.batch, args.steps, args.repeats, "random", donate
   )
   expert = expert_eval.evaluate(

@@ -99,10 +99,14 @@ def test_env_options_are_stored_and_restored_on_resume(tmp_path):
   config, given = train.parse_args([*base, "--env-options=obs_noise=0.01"])
   run_dir, _ = pipeline.prepare_run_dir(config, given)
   stored = json.loads((run_dir / "config.json").read_text())
-  assert stored["env_options"] == "obs_noise=0.01"
+  # Stored with the physics the run steps ("auto" resolved: C MuJoCo on this CPU).
+  assert stored["env_options"] == "obs_noise=0.01,physics=mujoco"
   config, given = train.parse_args([*base, "--resume"])
   _, resumed = pipeline.prepare_run_dir(config, given)
-  assert resumed.env_options == "obs_noise=0.01"
+  assert resumed.env_options == "obs_noise=0.01,physics=mujoco"
+  # Giving the same options again on resume is no conflict.
+  config, given = train.parse_args([*base, "--resume", "--env-options=obs_noise=0.01"])
+  assert pipeline.prepare_run_dir(config, given)[1].env_options == stored["env_options"]
   config, given = train.parse_args([*base, "--resume", "--env-options=obs_noise=0.05"])
   with pytest.raises(errors.RunConfigError, match="--env_options=obs_noise=0.05|env-options"):
     pipeline.prepare_run_dir(config, given)

@@ -63,6 +63,14 @@ def test_resolve_auto_by_platform_and_refuse_unknown():
     envs.config_with("arm_chain", physics=3)
 
 
+def test_c_physics_off_cpu_warns_once_in_one_line(capsys):
+  assert host_physics.warn_if_off_cpu("gpu")
+  assert not host_physics.warn_if_off_cpu("gpu")
+  assert not host_physics.warn_if_off_cpu("cpu")
+  err = capsys.readouterr().err
+  assert err.count("\n") == 1 and err.startswith("warning: physics=mujoco on the gpu backend")
+
+
 def test_default_env_on_cpu_steps_c_mujoco():
   assert envs.make("arm_reach").backend == "mujoco"
   assert envs.make("arm_reach", physics="mjx").backend == "mjx"
@@ -87,6 +95,27 @@ def test_control_step_equals_a_plain_mj_step_loop(insert):
     np.testing.assert_allclose(got.xpos, ref.xpos, atol=2e-6)
     np.testing.assert_allclose(got.ctrl, ref.ctrl, atol=1e-6)
   np.testing.assert_array_equal(out.info["failed"], 0.0)
+
+
+def test_split_host_step_equals_the_callback_step_and_holds_no_callback(insert):
+  # What the rollouts' host loop calls: two jitted halves around the C physics, which the
+  # persistent compilation cache keeps (it skips programs with a host callback).
+  env, reset, step = insert
+  s = reset(jax.random.split(jax.random.PRNGKey(11), B))
+  action = jax.random.uniform(jax.random.PRNGKey(12), (B, 7), minval=-1.0, maxval=1.0)
+  split = env.host_step()
+  got, want = split(s, action), step(s, action)
+  np.testing.assert_array_equal(got.pipeline_state.qpos, want.pipeline_state.qpos)
+  np.testing.assert_array_equal(got.pipeline_state.qvel, want.pipeline_state.qvel)
+  np.testing.assert_allclose(got.obs, want.obs, atol=1e-6)
+  np.testing.assert_array_equal(got.info["step"], want.info["step"])
+  inputs, finish = split.halves
+  ps = want.pipeline_state
+  outputs = (ps.qpos, ps.qvel, ps.act, ps.time, ps.qpos)  # the host's results' shapes
+  for half, operands in ((inputs, (s, action)), (finish, (s, action, outputs))):
+    assert "callback" not in half.lower(*operands).as_text()
+  assert "callback" in step.lower(s, action).as_text()
+  assert envs.make("arm_reach", physics="mjx").host_step() is None
 
 
 def test_domain_randomised_fields_reach_the_c_model():
