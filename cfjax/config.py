@@ -131,7 +131,7 @@ class TrainConfig:
   bc_lr: float = _help("BC learning rate", default=1e-3)
   ema_decay: float = _help("EMA actor decay (scheduled sampling)", default=0.995)
   # AWAC.
-  awac_iters: int = _help("AWAC iterations (rollout + updates); 0 skips AWAC", default=3)
+  awac_iters: int = _help("AWAC iterations (rollout + updates); 0 skips AWAC", default=6)
   awac_updates: int = _help("AWAC updates per iteration", default=100)
   awac_batch: int = _help("transitions / chunk windows per AWAC update", default=256)
   actor_lr: float = _help("AWAC actor learning rate", default=1e-4)
@@ -187,7 +187,7 @@ class TrainConfig:
     default=False,
   )
   # Evaluation and bookkeeping.
-  eval_envs: int = _help("held-out episodes per executor", default=100)
+  eval_envs: int = _help("held-out episodes per executor", default=500)
   eval_executors: str = _help(
     "executors evaluated on the final policy, comma separated, from " + ", ".join(EVAL_EXECUTORS),
     default=",".join(DEFAULT_EVAL_EXECUTORS),
@@ -235,8 +235,8 @@ class TrainConfig:
     return dataclasses.asdict(self)
 
 
-# Sizes per preset; flags given on the command line win. `cpu` fits this project's 2-core CPU in
-# 20 minutes; `smoke` is the test suite's end-to-end run; `gpu` is for one H100/H200.
+# Sizes per preset; flags given on the command line win. `cpu` (the defaults) fits this project's
+# 2-core CPU in about 10 minutes with C MuJoCo physics; `smoke` is the test suite's end-to-end run; `gpu` is for one H100/H200.
 PRESETS: dict[str, dict[str, Any]] = {
   "smoke": dict(
     num_demos=48,
