@@ -236,7 +236,8 @@ class TrainConfig:
 
 
 # Sizes per preset; flags given on the command line win. `cpu` (the defaults) fits this project's
-# 2-core CPU in about 10 minutes with C MuJoCo physics; `smoke` is the test suite's end-to-end run; `gpu` is for one H100/H200.
+# 2-core CPU in about 10 minutes with C MuJoCo physics; `smoke` is the test suite's end-to-end
+# run; `gpu` is for one H100/H200.
 PRESETS: dict[str, dict[str, Any]] = {
   "smoke": dict(
     num_demos=48,

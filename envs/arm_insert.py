@@ -237,14 +237,7 @@ class ArmInsert(common.ArmEnv):
     self.config = config
     mj_model = _build_model(config)
     common.set_solver(mj_model, config)
-    self._init_model(
-      mj_model,
-      config.timestep,
-      config.control_hz,
-      config.horizon,
-      config.max_joint_speed,
-      config.physics,
-    )
+    self._init_model(mj_model, config, config.horizon)
     heading = math.atan2(config.home_tcp[1], config.home_tcp[0])
     self._home_q = common.ik_numpy(
       mj_model,

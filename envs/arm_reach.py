@@ -124,14 +124,7 @@ class ArmReach(common.ArmEnv):
     self.config = config
     mj_model = mujoco.MjModel.from_xml_path(f"{common.ASSET_DIR}/{XML}")
     common.set_solver(mj_model, config)
-    self._init_model(
-      mj_model,
-      config.timestep,
-      config.control_hz,
-      config.horizon,
-      config.max_joint_speed,
-      config.physics,
-    )
+    self._init_model(mj_model, config, config.horizon)
     idx = self._idx
     heading = math.atan2(config.home_tcp[1], config.home_tcp[0])
     self._home_q = common.ik_numpy(

@@ -429,15 +429,12 @@ class ArmEnv(brax_base.Env):
 
   name: str = "arm"
 
-  def _init_model(
-    self,
-    mj_model: mujoco.MjModel,
-    timestep: float,
-    control_hz: float,
-    horizon: int,
-    max_joint_speed: float = math.pi,
-    physics: str = "auto",
-  ):
+  def _init_model(self, mj_model: mujoco.MjModel, config, horizon: int):
+    """Sets up the model from the config's arm fields (:func:`check_arm_config`): its
+    ``timestep``, ``control_hz``, ``max_joint_speed`` and ``physics``; ``horizon`` in control
+    steps."""
+    timestep, control_hz = config.timestep, config.control_hz
+    max_joint_speed, physics = config.max_joint_speed, config.physics
     mj_model.opt.timestep = timestep
     self._max_joint_speed = float(max_joint_speed)
     self._mj_model = mj_model
