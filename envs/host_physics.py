@@ -135,20 +135,14 @@ class HostPhysics:
         "physics='mujoco' supports models whose full physics state is (time, qpos, qvel, act); "
         f"this one has {self._nstate} entries (history or plugin state)"
       )
-    self._ncontrol = mujoco.mj_stateSize(model, _CONTROL_SPEC)
     self._datas: list[mujoco.MjData] = []
     self._copies: list[mujoco.MjModel] = []  # per-environment models (randomised fields)
-    self._base = {name: np.array(getattr(model, name)) for name in MODEL_FIELDS}
     self._mode = threading.local()  # what advance does while a split step is traced
 
   @property
   def model(self) -> mujoco.MjModel:
     """The model the rollouts step (the env's, with automatic reset disabled)."""
     return self._model
-
-  def base_fields(self) -> dict[str, jax.Array]:
-    """The model's values of :data:`MODEL_FIELDS` (what ``advance`` takes without DR)."""
-    return {k: jnp.asarray(v, jnp.float32) for k, v in self._base.items()}
 
   # -- JAX side
   def advance(self, d, controls: jax.Array, fields: dict[str, jax.Array] | None = None):
@@ -158,7 +152,7 @@ class HostPhysics:
     randomisation); the others are the model's. Returns ``(qpos, qvel, act, time,
     qpos_before_last)`` as float32 arrays shaped like ``d``'s.
     """
-    fields = {k: v for k, v in (fields or {}).items()}
+    fields = dict(fields or {})
     unknown = sorted(set(fields) - set(MODEL_FIELDS))
     if unknown:
       raise ValueError(f"physics='mujoco' cannot vary {unknown}; it varies {MODEL_FIELDS}")
