@@ -15,6 +15,8 @@ B, raw ``mujoco.rollout`` on ``--threads`` threads (default every core) from the
 states with the same kind of actions and the env's joint-speed limiter applied to the
 setpoints, one rollout call per control step as a closed loop needs (engine
 ``mujoco_rollout``): the ratio of the callback's rate to this one is the callback's overhead.
+Under ``mujoco`` also the host loop's step (``mujoco_host_loop``: ``env.host_step()``, what
+``cfjax.rollouts`` runs on CPU), a Python loop with no callback inside a program.
 And single-thread ``mj_step`` (``--mujoco-steps``). Runs unchanged on GPU. Prints a Markdown
 table and writes JSON naming the machine.
 """
@@ -101,6 +103,48 @@ def bench_jax(env, batch: int, steps: int, repeats: int, actions: str, donate: b
     "times_s": times,
     "obs_finite": finite,
     "donated": donate,
+  }
+
+
+def bench_host_loop(env, batch: int, steps: int, repeats: int, actions: str) -> dict:
+  """``physics=mujoco`` stepped from a Python loop as ``cfjax.rollouts``' host loop does
+  (``env.host_step()``: two jitted halves around the C physics, no callback), one random
+  action batch per control step drawn on the host beforehand."""
+  keys = jax.random.split(jax.random.PRNGKey(0), batch)
+  state = jax.jit(jax.vmap(env.reset))(keys)
+  step = env.host_step()
+  rng = np.random.default_rng(1)
+  acts = [
+    jnp.asarray(
+      rng.uniform(-1, 1, (batch, env.action_size))
+      if actions == "random"
+      else np.zeros((batch, env.action_size)),
+      jnp.float32,
+    )
+    for _ in range(steps)
+  ]
+  t0 = time.perf_counter()
+  state = jax.block_until_ready(step(state, acts[0]))  # compiles both halves
+  compile_s = time.perf_counter() - t0
+  times = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    for a in acts:
+      state = step(state, a)
+    jax.block_until_ready(state)
+    times.append(time.perf_counter() - t0)
+  best = min(times)
+  return {
+    "env": env.name,
+    "engine": "mujoco_host_loop",
+    "batch": batch,
+    "steps": steps,
+    "env_steps_per_s": batch * steps / best,
+    "physics_steps_per_s": batch * steps * env.n_substeps / best,
+    "ms_per_batched_step": 1e3 * best / steps,
+    "step_compile_s": compile_s,
+    "times_s": times,
+    "obs_finite": bool(jnp.all(jnp.isfinite(state.obs))),
   }
 
 
@@ -319,6 +363,12 @@ def main(argv=None):
         r = bench_mujoco_threads(env, b, args.steps, args.actions, threads)
         rows.append({**meta, **r})
         print(f"  raw mujoco.rollout B={b}: {r['env_steps_per_s']:,.0f} env steps/s", flush=True)
+      if "mujoco" in physics:
+        r = bench_host_loop(
+          envs.make(name, physics="mujoco"), b, args.steps, args.repeats, args.actions
+        )
+        rows.append({**meta, **r})
+        print(f"  mujoco_host_loop B={b}: {r['env_steps_per_s']:,.0f} env steps/s", flush=True)
       for backend in physics:
         r = bench_jax(
           envs.make(name, physics=backend), b, args.steps, args.repeats, args.actions, donate
