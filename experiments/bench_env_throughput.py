@@ -88,21 +88,29 @@ def bench_jax(env, batch: int, steps: int, repeats: int, actions: str, donate: b
     t0 = time.perf_counter()
     state, total = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2 + r)))
     times.append(time.perf_counter() - t0)
-  finite = bool(jnp.all(jnp.isfinite(state.obs)))
+  engine = "mjx" if env.backend == "mjx" else "mujoco_callback"
+  return {
+    **_rate_row(env, engine, batch, steps, times, state),
+    "reset_compile_s": reset_compile,
+    "step_compile_s": step_compile,
+    "donated": donate,
+  }
+
+
+def _rate_row(env, engine: str, batch: int, steps: int, times: list, state) -> dict:
+  """The row of an engine that stepped ``batch`` envs ``steps`` times in each of ``times``
+  (s; the best counts), ending in env ``state``."""
   best = min(times)
   return {
     "env": env.name,
-    "engine": "mjx" if env.backend == "mjx" else "mujoco_callback",
+    "engine": engine,
     "batch": batch,
     "steps": steps,
     "env_steps_per_s": batch * steps / best,
     "physics_steps_per_s": batch * steps * env.n_substeps / best,
     "ms_per_batched_step": 1e3 * best / steps,
-    "reset_compile_s": reset_compile,
-    "step_compile_s": step_compile,
     "times_s": times,
-    "obs_finite": finite,
-    "donated": donate,
+    "obs_finite": bool(jnp.all(jnp.isfinite(state.obs))),
   }
 
 
@@ -133,18 +141,9 @@ def bench_host_loop(env, batch: int, steps: int, repeats: int, actions: str) -> 
       state = step(state, a)
     jax.block_until_ready(state)
     times.append(time.perf_counter() - t0)
-  best = min(times)
   return {
-    "env": env.name,
-    "engine": "mujoco_host_loop",
-    "batch": batch,
-    "steps": steps,
-    "env_steps_per_s": batch * steps / best,
-    "physics_steps_per_s": batch * steps * env.n_substeps / best,
-    "ms_per_batched_step": 1e3 * best / steps,
+    **_rate_row(env, "mujoco_host_loop", batch, steps, times, state),
     "step_compile_s": compile_s,
-    "times_s": times,
-    "obs_finite": bool(jnp.all(jnp.isfinite(state.obs))),
   }
 
 
