@@ -673,20 +673,24 @@ def with_resolved_physics(c: TrainConfig, platform: str | None = None) -> TrainC
   runs."""
   from envs import host_physics  # pylint: disable=import-outside-toplevel
 
-  physics = host_physics.resolve(str(env_options(c).get("physics", "auto")), platform)
-  items = [
-    item for item in envs_split(c.env_options) if item.partition("=")[0].strip() != "physics"
-  ]
-  text = ",".join(items + [f"physics={physics}"])
-  return dataclasses.replace(c, env_options=text)
+  return _with_physics(
+    c, host_physics.resolve(str(env_options(c).get("physics", "auto")), platform)
+  )
 
 
 def with_stored_physics(c: TrainConfig) -> TrainConfig:
   """A stored run's config with its physics named: a config.json whose ``env_options`` name no
   ``physics`` was written before cfjax had a C MuJoCo backend, so that run stepped MJX."""
-  if "physics" in env_options(c):
-    return c
-  return dataclasses.replace(c, env_options=",".join([*envs_split(c.env_options), "physics=mjx"]))
+  return c if "physics" in env_options(c) else _with_physics(c, "mjx")
+
+
+def _with_physics(c: TrainConfig, physics: str) -> TrainConfig:
+  """``c`` with its ``--env-options``' physics item (if any) replaced by ``physics=PHYSICS``
+  at the end, the other items as given."""
+  items = [
+    item for item in envs_split(c.env_options) if item.partition("=")[0].strip() != "physics"
+  ]
+  return dataclasses.replace(c, env_options=",".join(items + [f"physics={physics}"]))
 
 
 def envs_split(text: str) -> list[str]:
