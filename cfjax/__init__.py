@@ -33,6 +33,11 @@ _SUBMODULES = (
   "fileio",
   "checkpoint_meta",
   "video",
+  "executors",
+  "flags",
+  "presets",
+  "run_folder",
+  "defaults_table",
 )
 
 

@@ -1,4 +1,4 @@
-"""Continuity-constrained AWAC fine-tuning (DESIGN.md §3; paper Sec. awac).
+"""Continuity-constrained AWAC fine-tuning (docs/design.md §3; paper Sec. awac).
 
 Data are *episodes* of executed (post-blend) actions: the demonstrations, and a ring buffer of
 the current policy's batched rollouts with the blending executor. Both use one layout,
@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-import cfjax  # noqa: F401  (XLA flags before jax)
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -1,4 +1,4 @@
-"""Behaviour cloning with seam and continuity losses (DESIGN.md §2; paper Sec. history_policy).
+"""Behaviour cloning with seam and continuity losses (docs/design.md §2; paper Sec. history_policy).
 
 One update on a batch of consecutive chunk-window pairs ``(k-1, k)`` (``cfjax.data``):
 
@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-import cfjax  # noqa: F401  (XLA flags before jax)
 import chex
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,5 @@
-"""Atomic, self-describing Orbax checkpoints for cfjax runs (DESIGN.md §7).
+"""Atomic, self-describing Orbax checkpoints for cfjax runs (docs/design.md §7: step-numbered
+Orbax folders plus a JSON config).
 
 A run keeps one Orbax ``CheckpointManager`` per training stage, each over its own
 step-numbered folder tree, plus a JSON ``meta`` that says what the checkpoint was written for::
@@ -77,13 +78,12 @@ import shutil
 import time
 from typing import Any, Iterable, Mapping, Sequence
 
-import cfjax  # noqa: F401  (sets XLA flags before jax is imported)
-
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
 from cfjax import fileio
+from cfjax import run_folder
 from cfjax.checkpoint_meta import (
   MATCH_FIELDS,
   REQUIRED_META_FIELDS,
@@ -192,7 +192,7 @@ class RunCheckpoints:
 
   def __init__(self, run_dir: pathlib.Path, max_to_keep: int, stages: tuple[str, ...]):
     self.run_dir = run_dir
-    self.directory = run_dir / "checkpoints"
+    self.directory = run_folder.RunFolder(run_dir).checkpoints
     self.max_to_keep = max_to_keep
     self.stages = stages
     self._managers: dict[str, ocp.CheckpointManager] = {}

@@ -18,11 +18,10 @@ import os
 import pathlib
 from typing import Any, Iterable, Mapping, Sequence
 
-import cfjax  # noqa: F401  (sets XLA flags before jax is imported)
-
 import jax
 import numpy as np
 
+import cfjax
 from cfjax.fileio import jsonable
 
 __all__ = [

@@ -1,4 +1,4 @@
-"""Chunk geometry, overlap-blend weights, blending and executors (DESIGN.md §1).
+"""Chunk geometry, overlap-blend weights, blending and executors (docs/design.md §1).
 
 Indices are 0-based. Chunk k is requested at control time ``t_k = k*S`` and covers
 ``[t_k, t_k + L)``. Zones of a chunk: frozen ``[0, d)``, editable ``[d, O)``, future ``[O, L)``.
@@ -21,8 +21,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from typing import Any
-
-import cfjax  # noqa: F401  (sets XLA_FLAGS before jax is imported)
 
 import chex
 from flax import struct
@@ -68,7 +66,6 @@ class ChunkSpec:
 
 SCHEDULES = ("linear", "cosine")
 BLEND_AGAINST = ("raw", "plan")
-EXECUTOR_NAMES = ("none", "latest", "blend", "temporal_ensemble", "ema", "blend_ema")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -235,7 +232,7 @@ def blend(
   *,
   frozen_from: jax.Array | None = None,
 ) -> jax.Array:
-  """ChunkFlow overlap blend (paper Eq. blend; DESIGN.md §1).
+  """ChunkFlow overlap blend (paper Eq. blend; docs/design.md §1).
 
   ``plan[j] = w_j new[j] + (1 - w_j) prev[j + S]`` for ``j < O``, ``plan[j] = new[j]`` for
   ``j >= O``, with ``w = blend_weights(spec, schedule)``. O = 0 returns ``new_chunk`` itself.
@@ -347,7 +344,7 @@ class Executor:
   (``blend_ema``) stream and ``alpha`` the weight on the NEW action (alpha = 1: no filter).
 
   Attributes:
-    name: one of ``EXECUTOR_NAMES``.
+    name: its kind, one of :func:`kind_names`.
     spec: chunk geometry.
     query_period: control steps between updates: ``spec.S`` (1 for ``temporal_ensemble``
       unless it queries every stride).
@@ -374,7 +371,7 @@ class Executor:
 
   @property
   def is_ensemble(self) -> bool:
-    return self.name == "temporal_ensemble"
+    return KINDS[self.name].store == "ensemble"
 
   @property
   def num_slots(self) -> int:
@@ -518,15 +515,53 @@ class Executor:
     return state, y
 
 
-# Options each executor accepts, with their defaults.
-_EXECUTOR_OPTIONS: dict[str, dict[str, Any]] = {
-  "none": {"post_filter": None},
-  "latest": {"post_filter": None},
-  "blend": {"schedule": "linear", "blend_against": "raw", "post_filter": None},
-  "temporal_ensemble": {"m": DEFAULT_ENSEMBLE_M, "query_every": "step"},
-  "ema": {"alpha": DEFAULT_EMA_ALPHA},
-  "blend_ema": {"schedule": "linear", "blend_against": "raw", "alpha": DEFAULT_EMA_ALPHA},
-}
+# ----------------------------------------------------------------------------------------------
+# Executor kinds: the registry make_executor builds from.
+
+
+@dataclasses.dataclass(frozen=True)
+class ExecutorKind:
+  """One kind of :func:`make_executor`: what it stores, how it weights a new chunk, and the
+  options it accepts (with their defaults). Register a new one with :func:`register_kind`.
+
+  Attributes:
+    name: the kind's name (``make_executor(name, ...)``; :attr:`Executor.name`).
+    store: ``"plan"`` (one committed plan rebuilt at each update with per-position weights)
+      or ``"ensemble"`` (the last L raw chunks, averaged at their ages).
+    weighting: plan kinds: ``"blend"`` (the ChunkFlow ramp, :func:`chunk_weights` of the
+      ``schedule`` option) or ``"replace"`` (weight 1 on the new chunk outside the frozen
+      zone). Ignored for ensembles.
+    options: ``{option: default}``, each option one of :data:`OPTION_CHECKS`.
+    no_overlap: whether the kind requires ``spec.O == 0``.
+    doc: one line for help texts and tables.
+  """
+
+  name: str
+  store: str = "plan"
+  weighting: str = "replace"
+  options: tuple[tuple[str, Any], ...] = ()
+  no_overlap: bool = False
+  doc: str = ""
+
+  def __post_init__(self):
+    if self.store not in ("plan", "ensemble"):
+      raise ValueError(f"ExecutorKind.store must be 'plan' or 'ensemble', got {self.store!r}")
+    if self.weighting not in ("blend", "replace"):
+      raise ValueError(
+        f"ExecutorKind.weighting must be 'blend' or 'replace', got {self.weighting!r}"
+      )
+    unknown = sorted(set(self.defaults) - set(OPTION_CHECKS))
+    if unknown:
+      raise ValueError(
+        f"executor kind {self.name!r} names unknown options {unknown}; known: "
+        f"{tuple(OPTION_CHECKS)}"
+      )
+    if self.weighting == "blend" and "schedule" not in self.defaults:
+      raise ValueError(f"executor kind {self.name!r} blends, so it needs a 'schedule' option")
+
+  @property
+  def defaults(self) -> dict[str, Any]:
+    return dict(self.options)
 
 
 def _as_real(name: str, value) -> float:
@@ -538,87 +573,151 @@ def _as_real(name: str, value) -> float:
   return value
 
 
+def _one_of(name: str, allowed: tuple[str, ...]):
+  def check(value):
+    if value not in allowed:
+      raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+    return value
+
+  return check
+
+
+def _check_alpha(value) -> float:
+  alpha = _as_real("alpha", value)
+  if not 0.0 < alpha <= 1.0:
+    raise ValueError(f"alpha (EMA weight on the new action) must be in (0, 1], got {alpha}")
+  return alpha
+
+
+def _check_m(value) -> float:
+  m = _as_real("m", value)
+  if m < 0.0:
+    raise ValueError(f"m (temporal-ensemble decay) must be >= 0, got {m}")
+  return m
+
+
+def _check_post_filter(value):
+  if value is not None and not isinstance(value, LinearFilter):
+    raise ValueError(
+      f"post_filter must be a cfjax.chunking.LinearFilter (cfjax.filters.causal_filter), "
+      f"got {value!r}"
+    )
+  return value
+
+
+def _check_schedule_option(value):
+  _check_schedule(value)
+  return value
+
+
+# Every option an executor kind may accept: its check (returns the value to store).
+OPTION_CHECKS = {
+  "schedule": _check_schedule_option,
+  "blend_against": _one_of("blend_against", BLEND_AGAINST),
+  "alpha": _check_alpha,
+  "m": _check_m,
+  "query_every": _one_of("query_every", ENSEMBLE_QUERIES),
+  "post_filter": _check_post_filter,
+}
+
+KINDS: dict[str, ExecutorKind] = {}
+
+
+def register_kind(kind: ExecutorKind) -> ExecutorKind:
+  """Adds ``kind`` to :data:`KINDS` (refusing a name already taken); returns it."""
+  if not isinstance(kind, ExecutorKind):
+    raise ValueError(f"register_kind takes an ExecutorKind, got {type(kind).__name__}")
+  if kind.name in KINDS:
+    raise ValueError(f"executor kind {kind.name!r} is already registered")
+  KINDS[kind.name] = kind
+  return kind
+
+
+def kind_names() -> tuple[str, ...]:
+  """The registered executor kinds, in registration order."""
+  return tuple(KINDS)
+
+
+_BLEND = (("schedule", "linear"), ("blend_against", "raw"))
+for _kind in (
+  ExecutorKind(
+    "none", options=(("post_filter", None),), no_overlap=True, doc="raw chunks back to back"
+  ),
+  ExecutorKind("latest", options=(("post_filter", None),), doc="the newest chunk overrides"),
+  ExecutorKind(
+    "blend",
+    weighting="blend",
+    options=(*_BLEND, ("post_filter", None)),
+    doc="ChunkFlow overlap blend",
+  ),
+  ExecutorKind(
+    "temporal_ensemble",
+    store="ensemble",
+    options=(("m", DEFAULT_ENSEMBLE_M), ("query_every", "step")),
+    doc="ACT's temporal ensembling",
+  ),
+  ExecutorKind("ema", options=(("alpha", DEFAULT_EMA_ALPHA),), doc="EMA over latest"),
+  ExecutorKind(
+    "blend_ema",
+    weighting="blend",
+    options=(*_BLEND, ("alpha", DEFAULT_EMA_ALPHA)),
+    doc="EMA over blend (paper Table A2)",
+  ),
+):
+  register_kind(_kind)
+
+
 def make_executor(name: str, spec: ChunkSpec, **options) -> Executor:
-  """Builds an executor (see :class:`Executor` for the exact semantics of each).
+  """Builds an executor of the registered kind ``name`` (see :class:`Executor` for the exact
+  semantics of each).
 
   The option defaults are the paper's (``blend_against="raw"``, its blend equation);
-  :func:`cfjax.config.executors` builds the run's executors with the recipe's options.
+  :func:`cfjax.executors.build` builds the run's executors with the recipe's options.
 
   Args:
-    name: one of ``EXECUTOR_NAMES``: ``none`` (raw chunks back to back; requires O = 0),
+    name: one of :func:`kind_names`: ``none`` (raw chunks back to back; requires O = 0),
       ``latest`` (newest chunk overrides), ``blend`` (ChunkFlow overlap blend),
       ``temporal_ensemble`` (ACT), ``ema`` (EMA over ``latest``), ``blend_ema`` (EMA over
       ``blend``; paper Table A2).
     spec: chunk geometry.
-    **options: ``schedule`` in ``SCHEDULES`` (blend, blend_ema; default ``"linear"``),
-      ``blend_against`` in ``BLEND_AGAINST`` (blend, blend_ema; default ``"raw"``, the
-      paper's equation), ``alpha`` in (0, 1], the EMA weight on the NEW action (ema,
-      blend_ema; default 0.3), ``m >= 0`` (temporal_ensemble; default 0.01, ACT's),
-      ``query_every`` in ``ENSEMBLE_QUERIES`` (temporal_ensemble): ``"step"`` (default, ACT:
-      a new chunk every control step) or ``"stride"`` (a new chunk every S steps, the plan
-      executors' query rate: the like-for-like ensemble at equal policy calls),
-      ``post_filter`` (none, latest, blend): a causal :class:`LinearFilter` run online on the
-      executed stream (``cfjax.filters.causal_filter``: the paper's filter table, closed loop).
+    **options: those of the kind (:attr:`ExecutorKind.options`): ``schedule`` in
+      ``SCHEDULES`` (default ``"linear"``), ``blend_against`` in ``BLEND_AGAINST`` (default
+      ``"raw"``, the paper's equation), ``alpha`` in (0, 1], the EMA weight on the NEW action
+      (default 0.3), ``m >= 0`` (temporal_ensemble; default 0.01, ACT's), ``query_every`` in
+      ``ENSEMBLE_QUERIES`` (temporal_ensemble): ``"step"`` (default, ACT: a new chunk every
+      control step) or ``"stride"`` (a new chunk every S steps, the plan executors' query
+      rate: the like-for-like ensemble at equal policy calls), ``post_filter`` (none, latest,
+      blend): a causal :class:`LinearFilter` run online on the executed stream
+      (``cfjax.filters.causal_filter``: the paper's filter table, closed loop).
 
   Returns:
     A frozen, hashable :class:`Executor`.
   """
-  if name not in EXECUTOR_NAMES:
-    raise ValueError(f"unknown executor {name!r}; allowed: {EXECUTOR_NAMES}")
+  if name not in KINDS:
+    raise ValueError(f"unknown executor {name!r}; allowed: {kind_names()}")
   _check_spec(spec)
-  allowed = _EXECUTOR_OPTIONS[name]
+  kind = KINDS[name]
+  allowed = kind.defaults
   unknown = sorted(set(options) - set(allowed))
   if unknown:
     raise ValueError(
       f"executor {name!r} got unknown options {unknown}; allowed: "
       f"{tuple(sorted(allowed)) or 'none'}"
     )
-  opts = {**allowed, **options}
-  if name == "none" and spec.O != 0:
+  if kind.no_overlap and spec.O != 0:
     raise ValueError(
-      f"executor 'none' requires spec.O == 0, got O={spec.O}; use 'latest' "
+      f"executor {name!r} requires spec.O == 0, got O={spec.O}; use 'latest' "
       f"for overlapping chunks or a spec with O = 0"
     )
-
-  fields: dict[str, Any] = {}
-  if opts.get("post_filter") is not None:
-    if not isinstance(opts["post_filter"], LinearFilter):
-      raise ValueError(
-        f"post_filter must be a cfjax.chunking.LinearFilter (cfjax.filters.causal_filter), "
-        f"got {opts['post_filter']!r}"
-      )
-    fields["post_filter"] = opts["post_filter"]
-  if "schedule" in opts:
-    _check_schedule(opts["schedule"])
-    fields["schedule"] = opts["schedule"]
-  if "blend_against" in opts:
-    if opts["blend_against"] not in BLEND_AGAINST:
-      raise ValueError(
-        f"blend_against must be one of {BLEND_AGAINST}, got {opts['blend_against']!r}"
-      )
-    fields["blend_against"] = opts["blend_against"]
-  if "alpha" in opts:
-    alpha = _as_real("alpha", opts["alpha"])
-    if not 0.0 < alpha <= 1.0:
-      raise ValueError(f"alpha (EMA weight on the new action) must be in (0, 1], got {alpha}")
-    fields["alpha"] = alpha
-  if "m" in opts:
-    m = _as_real("m", opts["m"])
-    if m < 0.0:
-      raise ValueError(f"m (temporal-ensemble decay) must be >= 0, got {m}")
-    fields["m"] = m
-
-  if name == "temporal_ensemble":
-    if opts["query_every"] not in ENSEMBLE_QUERIES:
-      raise ValueError(
-        f"query_every must be one of {ENSEMBLE_QUERIES}, got {opts['query_every']!r}"
-      )
-    period = 1 if opts["query_every"] == "step" else spec.S
+  opts = {key: OPTION_CHECKS[key](value) for key, value in {**allowed, **options}.items()}
+  query_every = opts.pop("query_every", None)
+  fields = {key: value for key, value in opts.items() if value is not None}
+  if kind.store == "ensemble":
+    period = 1 if query_every == "step" else spec.S
     return Executor(name=name, spec=spec, query_period=period, **fields)
-  if name in ("blend", "blend_ema"):
+  if kind.weighting == "blend":
     weights = chunk_weights(spec, fields["schedule"])
-  else:  # none, latest, ema: the new chunk wins outside the frozen zone.
-    # Weight 1 on the new chunk outside the frozen zone (which reads the old plan).
+  else:  # Weight 1 on the new chunk outside the frozen zone (which reads the old plan).
     weights = np.where(frozen_mask(spec), 0.0, 1.0).astype(np.float32)
   return Executor(
     name=name, spec=spec, query_period=spec.S, weights=tuple(float(w) for w in weights), **fields

@@ -1,4 +1,4 @@
-"""Side-by-side evaluation of executors on the same params and episodes (DESIGN.md §4).
+"""Side-by-side evaluation of executors on the same params and episodes (docs/design.md §4).
 
 ``evaluate`` runs the jitted rollout (:mod:`cfjax.rollouts`) once per executor from the SAME
 reset keys (held-out episodes derived from ``seed``), then computes success and every metric of
@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 from typing import Any, Mapping, Sequence
-
-import cfjax  # noqa: F401  (sets XLA_FLAGS before jax is imported)
 
 import jax
 import numpy as np

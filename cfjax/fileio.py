@@ -21,8 +21,6 @@ import pathlib
 import tempfile
 from typing import Any, Iterator, Mapping
 
-import cfjax  # noqa: F401  (sets XLA flags before jax is imported)
-
 import jax
 import numpy as np
 

@@ -1,5 +1,5 @@
 """Training-time history corruption and scheduled sampling (paper Eq. history_dropout,
-DESIGN.md §2).
+docs/design.md §2).
 
 Per history entry i = 1..p of one example: with probability q the entry (the whole action
 vector) becomes 0, otherwise it gets Gaussian noise ``N(0, σ² I)``; then it is mixed with the

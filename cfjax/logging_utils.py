@@ -19,6 +19,7 @@ import tqdm
 from tensorboardX import SummaryWriter
 
 from cfjax import fileio
+from cfjax import run_folder
 
 
 class RunLogger:
@@ -30,8 +31,8 @@ class RunLogger:
     self._jsonl = self._tb = None
     if write_files:
       self.run_dir.mkdir(parents=True, exist_ok=True)
-      self._jsonl = open(self.run_dir / "metrics.jsonl", "a", encoding="utf-8")
-      self._tb = SummaryWriter(str(self.run_dir / "tb"))
+      self._jsonl = open(run_folder.RunFolder(self.run_dir).metrics, "a", encoding="utf-8")
+      self._tb = SummaryWriter(str(run_folder.RunFolder(self.run_dir).tensorboard))
     self._stream = stream if stream is not None else sys.stdout
     self._start = time.time()
 
@@ -54,7 +55,7 @@ class RunLogger:
     if self._jsonl is None:
       return 0
     self._jsonl.close()
-    path = self.run_dir / "metrics.jsonl"
+    path = run_folder.RunFolder(self.run_dir).metrics
     kept, dropped = [], 0
     for line in path.read_text(encoding="utf-8").splitlines():
       try:

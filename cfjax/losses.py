@@ -1,4 +1,4 @@
-"""Losses of the supervised stage (DESIGN.md §2; paper Eqs. L_cont, L_bdry) and the Gaussian
+"""Losses of the supervised stage (docs/design.md §2; paper Eqs. L_cont, L_bdry) and the Gaussian
 likelihood terms AWAC shares (its own losses: :mod:`cfjax.rl_losses`).
 
 Conventions (one for the whole module):
@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from cfjax import loss_checks as checks
 from cfjax.chunking import ChunkSpec, seam_discrepancy  # δ_k[j] = c_k[j] - c_{k-1}[j+S]
 
-# Paper defaults (DESIGN.md §2).
+# Paper defaults (docs/design.md §2).
 LAMBDA_TV = 0.005
 LAMBDA_D2 = 0.005
 LAMBDA_B = 0.03
@@ -164,7 +164,7 @@ def gaussian_entropy(log_std: jax.Array, mask: jax.Array) -> jax.Array:
 def bc_loss(
   mean: jax.Array, log_std: jax.Array, target: jax.Array, mask: jax.Array, *, kind: str = "nll"
 ) -> tuple[jax.Array, Metrics]:
-  """Behaviour-cloning loss of one expert chunk (DESIGN.md §2 L_BC).
+  """Behaviour-cloning loss of one expert chunk (docs/design.md §2 L_BC).
 
   Args:
     mean, log_std, target: ``[L, A]``.
@@ -284,7 +284,7 @@ def seam_sq_error(
     spec: chunk geometry.
     mask: ``[L]`` over the NEW chunk's positions (time ``t_k + j`` valid); only ``j < O`` is
       read. ``None`` means all valid. Pass 0s where there is no previous chunk.
-    stop_gradient_prev: True (default, DESIGN.md §2): the older chunk is a fixed target; False:
+    stop_gradient_prev: True (default, docs/design.md §2): the older chunk is a fixed target; False:
       both chunks take gradient.
 
   Returns:
@@ -365,7 +365,7 @@ def seam_loss_batch(
 
 @dataclasses.dataclass(frozen=True)
 class SupervisedLossConfig:
-  """Weights of ``L_sup`` (DESIGN.md §2); frozen and hashable (a static jit argument).
+  """Weights of ``L_sup`` (docs/design.md §2); frozen and hashable (a static jit argument).
 
   Its defaults are the paper's where it gives one and generic otherwise; the recommended
   recipe is built by :mod:`cfjax.config` (the table in docs/design.md §9).

@@ -1,7 +1,7 @@
-"""Evaluation metrics for chunked execution (DESIGN.md §4): **metric definition version 1**.
+"""Evaluation metrics for chunked execution (docs/design.md §4): **metric definition version 1**.
 
 The paper's released code disagrees with itself about several of these metrics; this module
-implements the one definition of each that DESIGN.md §4 fixes. Any change of definition is a
+implements the one definition of each that docs/design.md §4 fixes. Any change of definition is a
 breaking change and must bump :data:`METRICS_VERSION`.
 
 Notation: executed (post-blend) actions ``ã_t ∈ R^A`` for the valid steps ``t`` of an episode;

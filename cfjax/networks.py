@@ -1,4 +1,4 @@
-"""Chunked Gaussian policy and twin-Q / V critics (DESIGN.md §1-§3).
+"""Chunked Gaussian policy and twin-Q / V critics (docs/design.md §1-§3).
 
 The policy is ``π(c | o, h, l)``: a diagonal Gaussian over an ``[L, A]`` action chunk,
 conditioned on the observation ``o``, the ``p``-step executed-action history ``h`` with its

@@ -25,7 +25,6 @@ import pathlib
 import time
 from typing import Any, Callable, Mapping
 
-import cfjax  # noqa: F401  (XLA flags before jax)
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -34,6 +33,7 @@ from cfjax import awac as awac_lib
 from cfjax import bc as bc_lib
 from cfjax import checkpoint as ckpt
 from cfjax import config as config_lib
+from cfjax import executors as executors_lib
 from cfjax import data as data_lib
 from cfjax.data import replay as replay_lib
 from cfjax import distributed
@@ -46,6 +46,7 @@ from cfjax import report as report_lib
 from cfjax import rollouts
 from cfjax import video as video_lib
 from cfjax.logging_utils import RunLogger
+from cfjax import run_folder
 
 LOG = logging.getLogger("cfjax.train")
 
@@ -68,7 +69,7 @@ def default_out(config) -> str:
 def _run_dir(config) -> pathlib.Path:
   """``--out`` (or :func:`default_out`) resolved once to an absolute path: Orbax refuses
   relative checkpoint paths, and a later ``chdir`` must not move the run."""
-  return pathlib.Path(config.out or default_out(config)).expanduser().absolute()
+  return run_folder.RunFolder(config.out or default_out(config)).root
 
 
 # Keys of config.json that describe the folder rather than configure the run.
@@ -78,7 +79,7 @@ _FOLDER_KEYS = ("out_given",)
 def _resumed_config(config, run_dir: pathlib.Path, given) -> Any:
   """The stored config of ``run_dir`` with the allowed flags of this call applied; refuses a
   flag that conflicts with the stored run, naming it."""
-  config_path = run_dir / "config.json"
+  config_path = run_folder.RunFolder(run_dir).config
   if not config_path.is_file():
     raise errors.RunFolderError(
       f"--resume: no run to resume in {run_dir} (no config.json); start it without --resume"
@@ -130,9 +131,9 @@ def check_startable(config) -> None:
 
 def _is_failed_start(run_dir: pathlib.Path) -> bool:
   """A folder whose start stopped before it made demos or checkpoints: safe to start over."""
-  checkpoints = run_dir / "checkpoints"
-  has_checkpoint = checkpoints.is_dir() and any(checkpoints.glob("*/*"))
-  return not (run_dir / "demos.hdf5").exists() and not has_checkpoint
+  folder = run_folder.RunFolder(run_dir)
+  has_checkpoint = folder.checkpoints.is_dir() and any(folder.checkpoints.glob("*/*"))
+  return not folder.demos.exists() and not has_checkpoint
 
 
 def prepare_run_dir(config, given=None) -> tuple[pathlib.Path, Any]:
@@ -153,7 +154,7 @@ def prepare_run_dir(config, given=None) -> tuple[pathlib.Path, Any]:
   config = config_lib.TrainConfig(**{**config.to_dict(), "out": str(run_dir)})
   if not is_main_process():  # process 0 checks and writes the folder
     return run_dir, config
-  config_path = run_dir / "config.json"
+  config_path = run_folder.RunFolder(run_dir).config
   if config_path.exists() and not _is_failed_start(run_dir):
     raise errors.RunFolderError(
       f"{run_dir} already holds a run; pass --resume to continue it or choose another --out"
@@ -177,7 +178,7 @@ def run_lock(run_dir: pathlib.Path):
   if not is_main_process():
     yield
     return
-  path = run_dir / ".lock"
+  path = run_folder.RunFolder(run_dir).lock
   handle = open(path, "a+", encoding="utf-8")  # noqa: SIM115  (held for the run's life)
   try:
     try:
@@ -206,7 +207,7 @@ def record_provenance(run_dir: pathlib.Path, resumed: bool) -> dict:
     "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     **provenance.describe(),
   }
-  path = run_dir / "provenance.json"
+  path = run_folder.RunFolder(run_dir).provenance
   history = []
   if path.is_file():
     try:
@@ -273,7 +274,7 @@ def demonstrations(
   expert's (:func:`generate`, seed stream ``demos``); saved to ``run_dir/demos.hdf5`` (when
   ``run_dir`` is given). ``progress_fn("demos", 0, {"expert_success", "kept"})`` after the
   expert ran."""
-  path = None if run_dir is None else pathlib.Path(run_dir) / "demos.hdf5"
+  path = None if run_dir is None else run_folder.RunFolder(run_dir).demos
   expect = dict(env_name=config.env, obs_size=env.observation_size, action_size=env.action_size)
   if path is not None and path.is_file():
     demos = data_lib.load_demos(path, **expect)
@@ -405,7 +406,7 @@ def restore_finished(run_dir, stage: str):
     raise ValueError(f"stage must be 'bc_final' or 'awac_final', got {stage!r}")
   run_dir, config = prepare_run_dir(config_lib.TrainConfig(out=str(run_dir), resume=True))
   env = config_lib.make_env(config)
-  demos = data_lib.load_demos(run_dir / "demos.hdf5", env_name=config.env)
+  demos = data_lib.load_demos(run_folder.RunFolder(run_dir).demos, env_name=config.env)
   policy, critics = build_networks(config, env, demos)
   if stage == "bc_final":
     target = bc_lib.init_bc_state(policy, jax.random.PRNGKey(0), config_lib.bc_config(config))
@@ -485,7 +486,7 @@ def run_bc(
 
 def _awac_collect(config, env, policy):
   """The AWAC stage's rollout: the chunkflow executor, sampled actions, observations kept."""
-  executor = config_lib.executors(config, ["chunkflow"], delay=config.delay)["chunkflow"]
+  executor = executors_lib.build(config, ["chunkflow"], delay=config.delay)["chunkflow"]
   return rollouts.make_rollout(
     env,
     policy,
@@ -581,7 +582,7 @@ def evaluate_run(
   default ``--eval-jitter``, ...). Logs one
   ``stage`` record (replacing an earlier one) and calls ``progress_fn(stage, 0, record)``."""
   if executors is None or not isinstance(executors, Mapping):
-    executors = config_lib.executors(config, executors)
+    executors = executors_lib.build(config, executors)
   kwargs.setdefault("jitter", config.eval_jitter or None)  # --eval-jitter (ms); 0: none
   result = evaluation.evaluate(
     env,
@@ -677,12 +678,13 @@ def _run_locked(
         )
         _report_eval(log, progress_fn, "eval_bc", bc_eval)
     if config.video > 0 and is_main_process():
-      log.info(f"rendering {config.video} episode(s) per executor into {run_dir / 'videos'}")
+      videos = run_folder.RunFolder(run_dir).videos
+      log.info(f"rendering {config.video} episode(s) per executor into {videos}")
       with _timed(seconds, "video"):
         paths = video_lib.write_env_videos(
           env,
           final_eval.trajectories,
-          run_dir / "videos",
+          videos,
           num=config.video,
           fmt=config.video_format,
           backend=backend,
@@ -691,7 +693,7 @@ def _run_locked(
     log.drop("timing")
     _report(log, progress_fn, "timing", 0, {f"{k}_s": v for k, v in seconds.items()})
     elapsed = time.time() - started
-    report = run_dir / "report.md"
+    report = run_folder.RunFolder(run_dir).report
     if is_main_process():
       report = report_lib.write_report(
         run_dir,

@@ -21,6 +21,7 @@ from cfjax import fileio  # noqa: E402
 from cfjax import provenance as provenance_lib  # noqa: E402
 from cfjax import spectra  # noqa: E402
 from cfjax import tables  # noqa: E402
+from cfjax import run_folder
 
 
 def machine_description() -> str:
@@ -111,12 +112,12 @@ def write_report(
   :func:`cfjax.provenance.describe` record) names the code, device and versions;
   ``stage_seconds`` the wall time of each stage of this start (compile included).
   """
-  run_dir = pathlib.Path(run_dir)
+  folder = run_folder.RunFolder(run_dir)
   control_hz = float(getattr(env, "control_hz", 10.0))
   trajectories = getattr(final_eval, "trajectories", None) or {}
   if trajectories:
-    plot_psd(trajectories, run_dir / "psd.png", control_hz)
-    plot_trace(trajectories, run_dir / "trace.png", control_hz)
+    plot_psd(trajectories, folder.psd, control_hz)
+    plot_trace(trajectories, folder.trace, control_hz)
   rows, ci95 = _rows(final_eval, bc_eval, "table"), _rows(final_eval, bc_eval, "ci95")
   episodes = sorted({int(row.get("num_episodes", 0)) for row in final_eval.table.values()})
   record = provenance or {"device": machine_description()}
@@ -144,7 +145,12 @@ def write_report(
     "",
   ]
   if trajectories:
-    lines += ["![PSD of action differences](psd.png)", "", "![joint trace](trace.png)", ""]
+    lines += [
+      f"![PSD of action differences]({folder.psd.name})",
+      "",
+      f"![joint trace]({folder.trace.name})",
+      "",
+    ]
   lines += [
     "Command: `python -m cfjax.train "
     + " ".join(
@@ -157,10 +163,10 @@ def write_report(
   ]
   if provenance is not None:
     lines += [provenance_lib.markdown(provenance), ""]
-  path = run_dir / "report.md"
+  path = folder.report
   fileio.write_text_atomic(path, "\n".join(lines))
   fileio.write_json_atomic(
-    run_dir / "results.json",
+    folder.results,
     {
       "final": final_eval.table,
       "bc": bc_eval.table,

@@ -1,4 +1,4 @@
-"""AWAC's losses (DESIGN.md §3; paper Eqs. loss_qv, adv_weight, L_AWAC, loss_total): the
+"""AWAC's losses (docs/design.md §3; paper Eqs. loss_qv, adv_weight, L_AWAC, loss_total): the
 advantage weights, the actor's weighted likelihood, the expectile value and TD losses, and
 the whole policy loss with the continuity and seam terms of :mod:`cfjax.losses`.
 
@@ -222,7 +222,7 @@ def q_loss(
 
 @dataclasses.dataclass(frozen=True)
 class AWACLossConfig:
-  """Coefficients of the AWAC stage (DESIGN.md §3); frozen and hashable.
+  """Coefficients of the AWAC stage (docs/design.md §3); frozen and hashable.
 
   Its defaults are the paper's where it gives one and generic otherwise; the recommended
   recipe is built by :mod:`cfjax.config` (the table in docs/design.md §9).

@@ -1,4 +1,4 @@
-"""The jitted chunked-policy rollout (DESIGN.md §1, §5).
+"""The jitted chunked-policy rollout (docs/design.md §1, §5).
 
 ``make_rollout`` binds the static structure (env, policy, executor, horizon, history length,
 sampling mode, jitter, loop structure) and returns a :class:`RolloutFn`, one ``jax.jit`` over the
@@ -52,8 +52,6 @@ from __future__ import annotations
 
 import functools
 from typing import Any, Callable, NamedTuple
-
-import cfjax  # noqa: F401  (sets XLA_FLAGS before jax is imported)
 
 import chex
 from flax import struct

@@ -1,11 +1,9 @@
-"""Policy-call timing and the Average Reasoning Latency (DESIGN.md §4: ARL)."""
+"""Policy-call timing and the Average Reasoning Latency (docs/design.md §4: ARL)."""
 
 from __future__ import annotations
 
 import time
 from typing import Any, Callable, Sequence
-
-import cfjax  # noqa: F401  (XLA flags before jax)
 
 import jax
 import numpy as np

@@ -6,15 +6,8 @@ EMA actor -> AWAC fine-tuning on batched rollouts of the current policy with the
 executor plus the demonstrations -> evaluation on held-out seeds with ChunkFlow's executor and
 the baselines on the same checkpoint -> ``report.md`` and plots.
 
-Run folder (``--out``)::
-
-  config.json        the resolved config (rebuilds everything; read back by --resume)
-  demos.hdf5         the demonstrations used (cfjax.data format)
-  checkpoints/       orbax checkpoints per stage (cfjax.checkpoint): bc, bc_final, awac, awac_final
-  metrics.jsonl      one JSON object per log interval and per evaluation
-  tb/                TensorBoard event files
-  report.md          results table per executor (+ BC-only row), plots below
-  psd.png, trace.png the paper's spectrum and teaser figures on this run
+Run folder (``--out``): its files are named in :mod:`cfjax.run_folder` (config.json,
+demos.hdf5, checkpoints/, metrics.jsonl, results.json, report.md, figures, videos/, ...).
 
 Every flag is a field of :class:`cfjax.config.TrainConfig` (the one home of the settings, their
 defaults and presets); this module is the command line over it and :func:`cfjax.pipeline.run`.
@@ -29,13 +22,18 @@ import dataclasses
 import sys
 from typing import Any, Sequence
 
-import cfjax  # noqa: F401  (XLA flags before jax)
-
 from cfjax import checkpoint as ckpt
 from cfjax import config as config_lib
 from cfjax import data as data_lib
 from cfjax import errors
+from cfjax import flags
+from cfjax import presets
+from cfjax import run_folder
 from cfjax import video as video_lib
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+  """Defaults shown; the epilog's layout kept as written."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,27 +41,28 @@ def build_parser() -> argparse.ArgumentParser:
     prog="python -m cfjax.train",
     description="Train a ChunkFlow policy: expert demonstrations -> BC with seam and "
     "continuity losses -> AWAC fine-tuning -> evaluation of ChunkFlow and the baselines.",
-    formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    formatter_class=_HelpFormatter,
+    epilog="The run folder (--out):\n" + run_folder.layout_text(),
   )
   base = config_lib.TrainConfig()
   for field in dataclasses.fields(config_lib.TrainConfig):
     default = getattr(base, field.name)
     preset_values = {
-      p: config_lib.PRESETS[p][field.name]
-      for p in config_lib.PRESETS_ORDER
-      if field.name in config_lib.PRESETS[p]
+      p: presets.PRESETS[p][field.name]
+      for p in presets.PRESETS_ORDER
+      if field.name in presets.PRESETS[p]
     }
     text = field.metadata["help"]
     if preset_values:
       text += " [presets: " + ", ".join(f"{p}={v}" for p, v in preset_values.items()) + "]"
     kwargs: dict[str, Any] = dict(help=text, default=default, dest=field.name)
     if field.type in ("bool", bool):
-      kwargs.update(type=config_lib.parse_bool, nargs="?", const=True)
+      kwargs.update(type=flags.parse_bool, nargs="?", const=True)
     elif field.name == "preset":
-      kwargs.update(choices=config_lib.PRESETS_ORDER)
+      kwargs.update(choices=presets.PRESETS_ORDER)
     else:
       kwargs.update(type={"int": int, "float": float, "str": str}.get(field.type, str))
-    parser.add_argument(config_lib.flag(field.name), **kwargs)
+    parser.add_argument(flags.flag_name(field.name), **kwargs)
   return parser
 
 
@@ -72,15 +71,15 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[config_lib.TrainConfi
   names of the fields given there (``--resume`` checks them against the stored run)."""
   parser = build_parser()
   args = parser.parse_args(argv)
-  flags = {f.name: config_lib.flag(f.name) for f in dataclasses.fields(config_lib.TrainConfig)}
+  names = {f.name: flags.flag_name(f.name) for f in dataclasses.fields(config_lib.TrainConfig)}
   given = frozenset(
     name
-    for name, flag in flags.items()
+    for name, flag in names.items()
     if any(
       a == flag or a.startswith(flag + "=") for a in (argv if argv is not None else sys.argv[1:])
     )
   )
-  values = config_lib.preset_values(args.preset, args.env)
+  values = presets.preset_values(args.preset, args.env)
   values.update({k: v for k, v in vars(args).items() if k in given or k not in values})
   try:
     return config_lib.TrainConfig(**values), given

@@ -31,7 +31,7 @@ Observation [54]:
   [50]    button position (m, 0 = up, negative = pressed)   [51:54] button cap - tcp
 Action [7]: as arm_insert (6 normalised joint targets + gripper command).
 Reward: 1 on the step the fifth subtask succeeds (the chain's success, latched in
-  ``info/metrics["success"]``), else 0: DESIGN.md's sparse terminal reward.
+  ``info/metrics["success"]``), else 0: the sparse terminal reward of docs/design.md §3.
 Non-finite action or physics: as arm_insert (hold, ``failed``, done).
 """
 

@@ -28,7 +28,7 @@ import cfjax  # noqa: F401  (XLA flags before jax)
 
 from cfjax import config as config_lib
 from cfjax import data as data_lib
-from cfjax import pipeline
+from cfjax import pipeline, presets
 from experiments import common
 
 COLUMNS = ("success", "final_distance", "bc_mean_abs_err", "msd2", "bjump", "bc_s")
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
     prog="python -m experiments.bc_sweep", description=__doc__.split("\n")[0]
   )
   parser.add_argument("--env", default="arm_insert")
-  parser.add_argument("--preset", default="cpu", choices=config_lib.PRESETS_ORDER)
+  parser.add_argument("--preset", default="cpu", choices=presets.PRESETS_ORDER)
   parser.add_argument("--base", default="", help="train flags shared by every variant")
   parser.add_argument(
     "--variant",

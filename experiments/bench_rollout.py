@@ -14,7 +14,7 @@ For each batch size B it measures, in one run on one machine:
   profiling, built from ``cfjax.rollouts.RolloutFn``'s step pieces (:func:`make_period_rollout`):
   ``unrolled``, a ``lax.scan`` over query periods with the period's steps unrolled in Python,
   and ``nested``, a scan over periods with a nested ``lax.scan`` over the steps (the structure
-  DESIGN.md §5 warns about on GPUs; measurements in docs/rollout.md);
+  docs/design.md §5 warns about on GPUs; measurements in docs/rollout.md);
 * ARL (``cfjax.timing.arl``): wall time of the jitted policy call per executed action, at
   batch 1 (deployment latency) and at batch B (the latency every stream sees in the batched
   rollout; divide by B for the amortised compute).
@@ -352,7 +352,7 @@ def main(argv=None):
     help="comma list of env physics backends (the env option; MJX or C MuJoCo through the "
     "host callback), each measured with its own raw-env baseline",
   )
-  parser.add_argument("--executor", default="blend", choices=chunking.EXECUTOR_NAMES)
+  parser.add_argument("--executor", default="blend", choices=chunking.kind_names())
   parser.add_argument("--L", type=int, default=10)
   parser.add_argument("--O", type=int, default=8)
   parser.add_argument("--d", type=int, default=0)

@@ -24,7 +24,7 @@ import sys
 import cfjax  # noqa: F401  (XLA flags before jax)
 
 from cfjax import chunking, pipeline, video
-from cfjax import config as config_lib
+from cfjax import executors as executors_lib
 from experiments import common
 
 
@@ -86,7 +86,9 @@ def main(argv=None) -> int:
   try:
     if args.delay >= 0:
       config = dataclasses.replace(config, eval_delay=args.delay)
-    base = chunking.ChunkSpec(config.chunk_len, config.overlap, config_lib.evaluated_delay(config))
+    base = chunking.ChunkSpec(
+      config.chunk_len, config.overlap, executors_lib.evaluated_delay(config)
+    )
     executors = dict(parse_executor(text, base) for text in args.executors)
   except ValueError as e:
     parser.error(str(e))

@@ -1,6 +1,6 @@
 """How much of the BC gradient each term of ``L_sup`` + prior carries, at a run's checkpoint.
 
-``L = L_BC + λ_TV·TV + λ_D2·curv + λ_B·seam + λ_prior·‖θ‖₁`` (DESIGN.md §2) is linear in the
+``L = L_BC + λ_TV·TV + λ_D2·curv + λ_B·seam + λ_prior·‖θ‖₁`` (docs/design.md §2) is linear in the
 four weights, so each term's parameter gradient is ``∇L(only that weight on) − ∇L(all off)``
 at the same params, batch and history-corruption key (the BC term alone is ``∇L(all off)``).
 The subtraction runs in float64, so it is exact to far below the terms' sizes.

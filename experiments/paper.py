@@ -18,8 +18,8 @@ TABLE is one of :data:`TABLES` (after the paper's labels):
 
 Every run is a folder: a finished one is reused, a killed one resumed, so a killed table
 continues where it stopped. Every cell is mean ± 95% CI over seeds (Student t); the command,
-machine and versions are printed under each table. ``--quick`` shrinks everything to smoke
-sizes (tiny networks, a few episodes, the first variants of each table, seed 0 unless
+machine and versions are printed under each table. ``--quick`` shrinks everything to the
+``quick`` preset (tiny networks, a few episodes, the first variants of each table, seed 0 unless
 ``--seeds`` says otherwise) to check the path end to end; its numbers mean nothing. Writes
 ``DIR/TABLE.md``, ``DIR/TABLE.json`` (and PNGs).
 """
@@ -53,22 +53,6 @@ TABLES = (
 EVAL_ONLY = ("main", "stabilizers", "jitter", "filters")
 # Columns of every table (result keys of cfjax.evaluation), in the paper's order.
 COLUMNS = ("success", "msd1", "msd2", "msd3", "bjump", "bratio", "hf_ratio", "tv_l1", "arl")
-# The smoke sizes of --quick (flags on top of the smoke preset).
-QUICK_FLAGS = [
-  "--num-demos=8",
-  "--demo-batch=4",  # the batch of the evaluation and AWAC: one compiled env step for all
-  "--bc-steps=40",
-  "--bc-batch=16",
-  "--hidden=32,32",
-  "--awac-iters=1",
-  "--awac-updates=4",
-  "--awac-batch=16",
-  "--num-envs=4",
-  "--replay-episodes=8",
-  "--eval-envs=4",
-  "--log-every=20",
-  "--ckpt-every=40",
-]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -116,13 +100,21 @@ RL_VARIANTS = {
 TRAINED = {"hyper": _hyper_variants, "history": _history_variants}
 
 
-def _folder_name(name: str) -> str:
-  keep = "".join(ch if ch.isalnum() or ch in "-_.=" else "_" for ch in name)
-  return keep.replace("=", "-")
-
-
 # ----------------------------------------------------------------------------------------------
 # Runs.
+
+
+def _folder(run_dir: pathlib.Path):
+  """``cfjax.run_folder.RunFolder(run_dir)`` (imported here: ``--help`` answers without jax)."""
+  from cfjax import run_folder  # pylint: disable=import-outside-toplevel
+
+  return run_folder.RunFolder(run_dir)
+
+
+def _file_name(name: str) -> str:
+  from cfjax import run_folder  # pylint: disable=import-outside-toplevel
+
+  return run_folder.file_name(name)
 
 
 @dataclasses.dataclass
@@ -161,8 +153,8 @@ def _base_demos(ctx: Ctx):
   each variant the demos stage. A run folder that already holds a config resumes as it was."""
 
   def flags(seed: int, folder: pathlib.Path) -> list[str]:
-    demos = ctx.base_dir(seed) / "demos.hdf5"
-    if (folder / "config.json").is_file() or not demos.is_file():
+    demos = _folder(ctx.base_dir(seed)).demos
+    if _folder(folder).has_run or not demos.is_file():
       return []
     return [f"--demos={demos.absolute()}"]
 
@@ -175,7 +167,7 @@ def train_runs(ctx: Ctx, group: str, variants: dict[str, list[str]]) -> dict[str
   runs first; the others reuse its demonstrations, :func:`_base_demos`)."""
   from experiments import seeds as seeds_lib  # pylint: disable=import-outside-toplevel
 
-  folders = {name: _folder_name(name) for name, flags in variants.items() if flags}
+  folders = {name: _file_name(name) for name, flags in variants.items() if flags}
   if group == "base" or any(not flags for flags in variants.values()):
     seeds_lib.run_all(ctx.out, {"base": []}, ctx.seeds, ctx.flags, ctx.args.jobs, 0)
   if folders:
@@ -196,14 +188,14 @@ def train_runs(ctx: Ctx, group: str, variants: dict[str, list[str]]) -> dict[str
 
 
 def _results(run_dir: pathlib.Path) -> dict:
-  return json.loads((run_dir / "results.json").read_text(encoding="utf-8"))
+  return json.loads(_folder(run_dir).results.read_text(encoding="utf-8"))
 
 
 def _cached_eval(run_dir: pathlib.Path, key: str, compute) -> dict:
-  """``compute()`` once per run folder and key (kept in ``run_dir/paper-<key>.json``)."""
+  """``compute()`` once per run folder and key (kept in ``RunFolder.cache(key)``)."""
   from cfjax import fileio  # pylint: disable=import-outside-toplevel
 
-  path = run_dir / f"paper-{_folder_name(key)}.json"
+  path = _folder(run_dir).cache(key)
   if path.is_file():
     return json.loads(path.read_text(encoding="utf-8"))
   value = compute()
@@ -236,7 +228,7 @@ def evaluate_executors(ctx: Ctx, seed: int, make_executors, jitter=None) -> dict
   evaluated once per run folder (``paper-evals.json``, first filled from the run's own
   evaluation in results.json: same checkpoint, resets and code path), so the tables share
   their rows."""
-  from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
   from cfjax import fileio, pipeline  # pylint: disable=import-outside-toplevel
 
   run_dir = ctx.base_dir(seed)
@@ -246,7 +238,7 @@ def evaluate_executors(ctx: Ctx, seed: int, make_executors, jitter=None) -> dict
   cache = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
   if not cache:
     stored = _results(run_dir)["final"]
-    for name, ex in config_lib.executors(config).items():
+    for name, ex in executors_lib.build(config).items():
       if name in stored:
         cache[_eval_key(ex, config.eval_jitter, config.eval_envs)] = _jsonable_row(stored[name])
   executors = make_executors(config)
@@ -311,7 +303,9 @@ def footer(ctx: Ctx, table: str) -> list[str]:
     "",
     f"Each cell: mean ± 95% CI over {n} seed(s) {ctx.seeds} (Student t; one seed: the mean "
     "alone); each seed's value is the mean over its held-out episodes."
-    + (" **--quick: smoke sizes, the numbers mean nothing.**" if ctx.args.quick else ""),
+    + (
+      " **--quick: the quick preset's sizes, the numbers mean nothing.**" if ctx.args.quick else ""
+    ),
     "",
     f"Command: `{common.command_line('experiments.paper', ctx.args.argv)}`",
     "",
@@ -332,26 +326,15 @@ def _write(ctx: Ctx, table: str, title: str, body: list[str], payload: dict) -> 
 # The evaluation-only tables.
 
 
-MAIN_EXECUTORS = (
-  "chunkflow",
-  "none",
-  "latest",
-  "temporal_ensemble",
-  "ema",
-  "blend_ema",
-  "savgol",
-  "butterworth",
-  "spline",
-)
-
-
 def table_main(ctx: Ctx) -> pathlib.Path:
   """tab:main_results: the executors on one trained policy per seed."""
-  from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
 
   train_runs(ctx, "base", {"base": []})
   per_seed = {
-    seed: evaluate_executors(ctx, seed, lambda c: config_lib.executors(c, MAIN_EXECUTORS))
+    seed: evaluate_executors(
+      ctx, seed, lambda c: executors_lib.build(c, executors_lib.names(main_table=True))
+    )
     for seed in ctx.seeds
   }
   table = aggregate(per_seed)
@@ -416,7 +399,7 @@ def table_stabilizers(ctx: Ctx) -> pathlib.Path:
 
 def table_jitter(ctx: Ctx) -> pathlib.Path:
   """tab:abl_infer_stab B: control-delay jitter ±j ms and inference delay d, chunkflow."""
-  from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
 
   train_runs(ctx, "base", {"base": []})
   per_seed: dict[int, dict] = {}
@@ -426,13 +409,13 @@ def table_jitter(ctx: Ctx) -> pathlib.Path:
       got = evaluate_executors(
         ctx,
         seed,
-        lambda c: config_lib.executors(c, ["chunkflow"], delay=c.delay),
+        lambda c: executors_lib.build(c, ["chunkflow"], delay=c.delay),
         jitter=float(j) or None,
       )
       rows[f"jitter ±{j} ms"] = got["chunkflow"]
     for d in (0, 1, 2):
       got = evaluate_executors(
-        ctx, seed, lambda c, d=d: config_lib.executors(c, ["chunkflow"], delay=d)
+        ctx, seed, lambda c, d=d: executors_lib.build(c, ["chunkflow"], delay=d)
       )
       rows[f"inference delay d={d}"] = got["chunkflow"]
     per_seed[seed] = rows
@@ -458,11 +441,11 @@ OFFLINE_FILTERS = {
 def _offline_rows(ctx: Ctx, seed: int) -> dict:
   """The recorded ``latest`` stream re-filtered offline (non-causal) and scored."""
   from cfjax import evaluation, filters, metrics, pipeline  # pylint: disable=import-outside-toplevel
-  from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
 
   def compute():
     config, env, _, policy, _, params = ctx.restore(ctx.base_dir(seed))
-    ex = config_lib.executors(config, ["latest"])
+    ex = executors_lib.build(config, ["latest"])
     result = pipeline.evaluate_run(
       config,
       env,
@@ -495,9 +478,9 @@ def _offline_rows(ctx: Ctx, seed: int) -> dict:
 
 
 def _filter_executors(config) -> dict:
-  from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
 
-  return config_lib.executors(config, ["latest", "savgol", "butterworth", "spline", "chunkflow"])
+  return executors_lib.build(config, ["latest", "savgol", "butterworth", "spline", "chunkflow"])
 
 
 def table_filters(ctx: Ctx) -> pathlib.Path:
@@ -605,8 +588,8 @@ def _rl_run(ctx: Ctx, seed: int, name: str, flags: list[str]) -> dict:
 
   if not flags:
     return _jsonable_row(_results(ctx.base_dir(seed))["final"]["chunkflow"])
-  folder = ctx.out / "rl" / _folder_name(name) / f"s{seed}"
-  done = folder / "results.json"
+  folder = ctx.out / "rl" / _file_name(name) / f"s{seed}"
+  done = _folder(folder).results
   if done.is_file():
     return json.loads(done.read_text(encoding="utf-8"))["final"]["chunkflow"]
   base, env, demos, policy, critics, bc_params = ctx.restore(ctx.base_dir(seed), "bc_final")
@@ -849,7 +832,9 @@ def build_parser() -> argparse.ArgumentParser:
   parser.add_argument("--env", default="arm_insert")
   parser.add_argument("--seeds", default="", help="default 0,1,2 (with --quick: 0)")
   parser.add_argument("--preset", default="cpu", choices=("cpu", "gpu"))
-  parser.add_argument("--quick", action="store_true", help="smoke sizes: checks the path only")
+  parser.add_argument(
+    "--quick", action="store_true", help="the quick preset (cfjax.presets): checks the path only"
+  )
   parser.add_argument("--out", default="", help="default runs/paper-<env>-<preset>[-quick]")
   parser.add_argument("--jobs", type=int, default=1, help="training runs at once (processes)")
   parser.add_argument("--eval-envs", type=int, default=0, help="default: each run's")
@@ -900,13 +885,8 @@ def main(argv=None) -> int:
   out.mkdir(parents=True, exist_ok=True)
   # The table and its runs share one compilation cache (they compile the same programs).
   common.share_compilation_cache(out / ".jax_cache")
-  preset = "smoke" if args.quick else args.preset
-  flags = [
-    f"--env={args.env}",
-    f"--preset={preset}",
-    *(QUICK_FLAGS if args.quick else []),
-    *common.as_flags(args.flags),
-  ]
+  preset = "quick" if args.quick else args.preset  # cfjax.presets
+  flags = [f"--env={args.env}", f"--preset={preset}", *common.as_flags(args.flags)]
   try:
     common.train_config(flags)  # refuse bad flags before any run starts
   except (ValueError, SystemExit) as e:

@@ -26,7 +26,9 @@ import cfjax  # noqa: F401  (XLA flags before jax)
 import numpy as np
 
 from cfjax import config as config_lib
+from cfjax import executors as executors_lib
 from cfjax import evaluation, fileio, pipeline
+from cfjax import run_folder
 from experiments import common
 
 TCP_TO_BLOCK = slice(31, 34)  # arm_insert observation: block - tcp (docs/envs.md)
@@ -53,11 +55,11 @@ def evaluate_run(
   config, env, _, policy, _, params = pipeline.restore_finished(run_dir, stage)
   if config.env != "arm_insert":
     raise ValueError(f"the push exists on arm_insert only; {run_dir} trained {config.env!r}")
-  executors = config_lib.executors(config, names)
+  executors = executors_lib.build(config, names)
   # The run's own evaluation (same checkpoint, resets and code path) gives the unpushed
   # success when it is there; only the executors it lacks are evaluated again.
   stored = {}
-  results = pathlib.Path(run_dir) / "results.json"
+  results = run_folder.RunFolder(run_dir).results
   if stage == "awac_final" and results.is_file():
     stored = json.loads(results.read_text(encoding="utf-8"))["final"]
   missing = {n: ex for n, ex in executors.items() if n not in stored}

@@ -29,7 +29,7 @@ import time
 from typing import Callable
 
 
-from cfjax import tables
+from cfjax import run_folder, tables
 from experiments import common
 
 # (metric key, +1 higher is better / -1 lower is better) shown in the tables.
@@ -58,7 +58,7 @@ WITHIN = (
 def run_command(folder: pathlib.Path, seed: int, flags: list[str]) -> list[str]:
   """The ``cfjax.train`` command of one run (``--resume`` once its folder holds a config)."""
   cmd = [sys.executable, "-m", "cfjax.train", f"--out={folder}", f"--seed={seed}", *flags]
-  if (folder / "config.json").is_file():
+  if run_folder.RunFolder(folder).has_run:
     cmd.append("--resume")
   return cmd
 
@@ -79,7 +79,7 @@ def run_all(
     (name, seed)
     for seed in seeds
     for name in configs
-    if not (out / name / f"s{seed}" / "results.json").is_file()
+    if not run_folder.RunFolder(out / name / f"s{seed}").is_finished
   ]
   codes: dict[tuple[str, int], int] = {}
   running: list[tuple[tuple[str, int], subprocess.Popen, object, int]] = []
@@ -120,7 +120,7 @@ def load_results(out: pathlib.Path, configs, seeds) -> dict:
   found = {}
   for name in configs:
     for seed in seeds:
-      path = out / name / f"s{seed}" / "results.json"
+      path = run_folder.RunFolder(out / name / f"s{seed}").results
       if path.is_file():
         found.setdefault(name, {})[seed] = json.loads(path.read_text(encoding="utf-8"))
   return found

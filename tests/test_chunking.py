@@ -1,4 +1,4 @@
-"""Tests for cfjax.chunking: geometry, weights, blend, executors (DESIGN.md §1)."""
+"""Tests for cfjax.chunking: geometry, weights, blend, executors (docs/design.md §1)."""
 
 import math
 
@@ -213,7 +213,7 @@ def test_blend_rejects_bad_frozen_from_and_spec():
 
 
 def _ref_weights(spec, schedule):
-  """Weight on the new chunk per position j < O, straight from DESIGN.md §1."""
+  """Weight on the new chunk per position j < O, straight from docs/design.md §1."""
   w = np.zeros(spec.O)
   for j in range(spec.d, spec.O):
     r = (j - spec.d) / (spec.O - 1 - spec.d) if spec.O - 1 - spec.d > 0 else 0.0
@@ -483,7 +483,7 @@ def test_executor_metadata():
   assert chunking.make_executor("temporal_ensemble", spec).m == 0.01  # ACT's default
   assert chunking.make_executor("ema", spec).alpha == chunking.DEFAULT_EMA_ALPHA
   assert hash(ex) == hash(chunking.make_executor("blend", spec))  # static-arg friendly
-  assert set(chunking.EXECUTOR_NAMES) == {
+  assert set(chunking.kind_names()) == {
     "none",
     "latest",
     "blend",

@@ -12,7 +12,9 @@ import pytest
 
 import envs
 from cfjax import config as config_lib
-from cfjax import errors, pipeline, train
+from cfjax import defaults_table
+from cfjax import executors as executors_lib
+from cfjax import errors, flags, pipeline, presets, train
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -33,7 +35,7 @@ def test_resolve_is_what_the_cli_builds():
   assert api == cli
   assert given == {"preset", "chunk_len", "overlap", "bc_steps", "env_options"}
   # The preset's sizes apply unless given; defaults otherwise.
-  assert api.num_demos == config_lib.PRESETS["smoke"]["num_demos"]
+  assert api.num_demos == presets.PRESETS["smoke"]["num_demos"]
   assert api.history_len == config_lib.TrainConfig().history_len
 
 
@@ -63,7 +65,7 @@ def test_builders_carry_the_run_config():
   assert config_lib.bc_config(c).history.warmup_steps == c.bc_steps // 5  # -1: 20%
   assert config_lib.awac_config(c).loss.w_max == 7.0
   assert config_lib.network_config(c).p == 2
-  ex = config_lib.executors(c, ["chunkflow", "none"])
+  ex = executors_lib.build(c, ["chunkflow", "none"])
   assert ex["chunkflow"].blend_against == c.blend_against
   assert ex["none"].spec.O == 0
 
@@ -114,25 +116,25 @@ def test_env_options_are_stored_and_restored_on_resume(tmp_path):
 
 def test_docs_defaults_table_is_the_code_s():
   text = (ROOT / "docs" / "design.md").read_text(encoding="utf-8")
-  assert config_lib.defaults_table() in text, (
-    "docs/design.md §9 is stale: paste the output of `python -m cfjax.config`"
+  assert defaults_table.defaults_table() in text, (
+    "docs/design.md §9 is stale: paste the output of `python -m cfjax.defaults_table`"
   )
   # Every field has a row.
   for field in config_lib.TrainConfig.__dataclass_fields__:
-    assert f"| `{config_lib.flag(field)}` |" in text
+    assert f"| `{flags.flag_name(field)}` |" in text
 
 
 def test_eval_delay_and_filters_build_the_evaluated_executors():
   c = config_lib.resolve(
     "smoke", eval_delay=2, eval_jitter=50.0, eval_executors="chunkflow,none,savgol,butterworth"
   )
-  ex = config_lib.executors(c)
+  ex = executors_lib.build(c)
   assert ex["chunkflow"].spec.d == 2 and ex["none"].spec.d == 0  # O = 0 keeps d = 0
   assert ex["savgol"].name == "latest" and ex["savgol"].post_filter.name == "savgol"
   assert ex["butterworth"].post_filter.a  # IIR
   # Training keeps the run's own delay (AWAC rollouts pass it explicitly).
-  assert config_lib.executors(c, ["chunkflow"], delay=c.delay)["chunkflow"].spec.d == c.delay
-  for bad, match in ((3, "--eval-delay=3"), (-2, "--eval-delay must be -1")):
+  assert executors_lib.build(c, ["chunkflow"], delay=c.delay)["chunkflow"].spec.d == c.delay
+  for bad, match in ((3, "--eval-delay=3"), (-2, "--eval-delay must be an int >= -1")):
     with pytest.raises(ValueError, match=match):
       config_lib.resolve("smoke", eval_delay=bad)
   with pytest.raises(ValueError, match="--eval_jitter must be|--eval-jitter must be"):

@@ -132,13 +132,13 @@ def test_paper_tables_run_end_to_end_in_quick_mode(tmp_path):
     )
     assert done.returncode == 0, done.stderr[-3000:]
   main = json.loads((out / "main.json").read_text())
-  from experiments import paper
+  from cfjax import executors
 
-  assert list(main["rows"]) == list(paper.MAIN_EXECUTORS)
+  assert list(main["rows"]) == list(executors.names(main_table=True))
   assert main["rows"]["chunkflow"]["success"]["n"] == 1
   text = (out / "main.md").read_text()
   assert "| savgol |" in text and "Command: `python -m experiments.paper main" in text
-  assert "--quick: smoke sizes" in text
+  assert "--quick: the quick preset" in text
   rl = json.loads((out / "rl.json").read_text())
   assert set(rl["rows"]) == {"BC only (no AWAC)", "AWAC (ours)", "AWAC w/o continuity & seam"}
   assert (out / "rl" / "AWAC_w_o_continuity___seam" / "s0" / "results.json").is_file()

@@ -1,5 +1,6 @@
 """The import graph of cfjax, envs and experiments: no cycles, and arrows point down only
-(DESIGN.md §7: envs -> cfjax core -> data -> stages -> config -> pipeline -> train/experiments).
+(docs/architecture.md: envs -> cfjax core -> data -> stages -> config -> pipeline ->
+train/experiments).
 
 Every import counts, also one inside a function (a lazy import is still a dependency).
 """
@@ -101,7 +102,7 @@ def test_envs_use_only_the_platform_set_up_of_cfjax(graph):
 
 
 # Modules above the stages; nothing below them may import one.
-TOP = {"cfjax.config", "cfjax.pipeline", "cfjax.train", "cfjax.report"}
+TOP = {"cfjax.config", "cfjax.defaults_table", "cfjax.pipeline", "cfjax.train", "cfjax.report"}
 
 
 def test_arrows_point_down(graph):

@@ -314,7 +314,7 @@ def test_history_is_last_p_executed_actions(env, reset_keys):
 
 
 def _bjump(chunks, spec):
-  """Mean over seams k >= 1 and j < O of ||c_k[j] - c_{k-1}[j+S]||_2 (DESIGN.md §4)."""
+  """Mean over seams k >= 1 and j < O of ||c_k[j] - c_{k-1}[j+S]||_2 (docs/design.md §4)."""
   delta = jax.vmap(jax.vmap(lambda a, b: chunking.seam_discrepancy(a, b, spec)))(
     chunks[:, :-1], chunks[:, 1:]
   )

@@ -22,7 +22,8 @@ import imageio.v3 as iio
 from cfjax import bc as bc_lib
 from cfjax import checkpoint as ckpt
 from cfjax import config as config_lib
-from cfjax import data, errors, evaluation, fileio, pipeline, train, video
+from cfjax import executors as executors_lib
+from cfjax import data, errors, evaluation, fileio, pipeline, run_folder, train, video
 
 SMOKE = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none"]
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -144,7 +145,7 @@ def test_smoke_run_beats_untrained_policy(smoke_run):
   demos = data.load_demos(pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5")
   policy, _ = pipeline.build_networks(config, env, demos)
   untrained = policy.init(jax.random.PRNGKey(123))
-  executors = config_lib.executors(config, ["chunkflow"])
+  executors = executors_lib.build(config, ["chunkflow"])
   baseline = evaluation.evaluate(
     env,
     policy,
@@ -166,17 +167,16 @@ def test_smoke_run_beats_untrained_policy(smoke_run):
 
 def test_smoke_run_folder(smoke_run):
   run_dir = pathlib.Path(smoke_run["run_dir"])
-  for name in (
-    "config.json",
-    "demos.hdf5",
-    "metrics.jsonl",
-    "report.md",
-    "results.json",
-    "psd.png",
-    "trace.png",
-  ):
-    assert (run_dir / name).is_file(), name
-  assert any((run_dir / "tb").iterdir())
+  folder = run_folder.RunFolder(run_dir)
+  files = (folder.config, folder.provenance, folder.demos, folder.metrics, folder.results)
+  for path in (*files, folder.report, folder.psd, folder.trace, folder.lock):
+    assert path.is_file(), path
+  assert any(folder.tensorboard.iterdir()) and any(folder.checkpoints.iterdir())
+  assert folder.has_run and folder.is_finished
+  # Everything the run wrote is in the documented layout (videos/ and caches on request).
+  documented = {name for entry, _ in run_folder.LAYOUT for name in entry.split(", ")}
+  for path in run_dir.iterdir():
+    assert path.name + ("/" if path.is_dir() else "") in documented, path.name
   report = (run_dir / "report.md").read_text()
   for header in (
     "Success",

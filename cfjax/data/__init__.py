@@ -1,5 +1,6 @@
 """Demonstrations and replay: in-memory padded arrays, an HDF5 file format, batched generation,
-chunk-pair sampling, and the AWAC stage's episodes and replay buffer (DESIGN.md §7).
+chunk-pair sampling, and the AWAC stage's episodes and replay buffer (the data layer of
+docs/architecture.md).
 
 * :mod:`cfjax.data.demos`: :class:`DemoSet` (N episodes padded to T steps, with a ``length``
   per episode), :func:`make_demo_set`, :func:`check_demos`, :func:`select_episodes`.
@@ -8,9 +9,9 @@ chunk-pair sampling, and the AWAC stage's episodes and replay buffer (DESIGN.md 
 * :mod:`cfjax.data.generation`: :func:`generate_demos` rolls out an env's scripted expert,
   batched by ``vmap`` inside one jitted ``lax.scan`` over ``env.horizon`` control steps.
 * :mod:`cfjax.data.pairs`: :func:`sample_chunk_pairs` cuts pairs of consecutive chunk windows
-  (starts ``t - S`` and ``t``) for the supervised objective (DESIGN.md §2).
+  (starts ``t - S`` and ``t``) for the supervised objective (docs/design.md §2).
 * :mod:`cfjax.data.replay`: ``Episodes`` of executed actions, the ``Replay`` ring buffer and
-  the AWAC samplers of transitions and chunk windows (DESIGN.md §3); used as a module
+  the AWAC samplers of transitions and chunk windows (docs/design.md §3); used as a module
   (``from cfjax.data import replay as replay_lib``), its names are not re-exported here.
 
 The names below are re-exported so that ``from cfjax import data; data.load_demos(...)`` works.

@@ -1,4 +1,4 @@
-"""Chunk-pair sampling for the supervised objective (DESIGN.md §2).
+"""Chunk-pair sampling for the supervised objective (docs/design.md §2).
 
 :func:`sample_chunk_pairs` cuts pairs of consecutive chunk windows (starts ``t - S`` and ``t``)
 of one episode of a :class:`cfjax.data.DemoSet`, uniformly over all valid pairs;

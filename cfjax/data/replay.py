@@ -1,5 +1,5 @@
 """The AWAC stage's data: episodes of executed actions, a ring buffer of online episodes, and
-the samplers of critic transitions and actor chunk windows (DESIGN.md §3).
+the samplers of critic transitions and actor chunk windows (docs/design.md §3).
 
 Data are *episodes* of executed (post-blend) actions: the demonstrations
 (:func:`episodes_from_demos`), and a ring buffer (:class:`Replay`) of the current policy's
@@ -15,7 +15,6 @@ query at multiples of S; demonstration steps are grouped into chunks the same wa
 
 from __future__ import annotations
 
-import cfjax  # noqa: F401  (XLA flags before jax)
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -238,7 +237,7 @@ def sample_chunk_windows(
     observation ``o_{t_k+j}``, the history of the chunk that committed it (``t_{k'} =
     S floor((t_k + j) / S)``) and its position ``(t_k + j) - t_{k'} < S`` there. Those are the
     inputs :func:`cfjax.awac.critic_loss` trains Q and V on, so the actor's advantages are read
-    where the critics were fitted (DESIGN.md §3), never at positions ``>= S`` the critics never
+    where the critics were fitted (docs/design.md §3), never at positions ``>= S`` the critics never
     see.
   """
   n, t, valid = _sample_steps(key, ep.length, count, batch_size, spec.S, spec.S)
