@@ -5,14 +5,15 @@ Restores ``bc_final`` or ``awac_final`` of a ``python -m cfjax.train`` run folde
 named executors on the run's held-out resets, side by side:
 
   python -m experiments.eval_checkpoint --run runs/arm_insert-cpu-s0 --stage bc_final \\
-      --executors "blend_raw:blend against=raw" "blend_plan:blend against=plan" \\
-      "latest:latest" "blend_O4:blend O=4"
+      --executors chunkflow "blend_raw:blend against=raw" "latest:latest" "blend_O4:blend O=4"
 
-Executor syntax: ``name:kind key=value ...`` with ``kind`` a ``cfjax.chunking`` executor and
-optional ``O=``, ``L=``, ``d=`` (chunk geometry; default the run's), ``against=`` (blend
-source), ``alpha=``, ``m=``. Prints a Markdown table and writes ``OUT.md`` and ``OUT.json``
-(``--out``). ``--video N`` also renders the first N evaluated episodes per executor into
-``OUT-videos/``.
+Executors (default: the run's ``--eval-executors``): a name of ``cfjax.executors`` (``chunkflow``,
+``temporal_ensemble``, ...), built from the run's config exactly as the run built it, or
+``name:kind key=value ...`` with ``kind`` a ``cfjax.chunking`` executor kind and optional
+``O=``, ``L=``, ``d=`` (chunk geometry; default the run's), ``against=`` (blend source;
+default the run's ``--blend-against``), ``alpha=``, ``m=``. Prints a Markdown table and
+writes ``OUT.md`` and ``OUT.json`` (``--out``). ``--video N`` also renders the first N evaluated
+episodes per executor into ``OUT-videos/``.
 """
 
 from __future__ import annotations
@@ -28,10 +29,16 @@ from cfjax import executors as executors_lib
 from experiments import common
 
 
-def parse_executor(text: str, base: chunking.ChunkSpec) -> tuple[str, chunking.Executor]:
-  """``"name:kind key=value ..."`` -> (name, Executor)."""
+def parse_executor(text: str, base: chunking.ChunkSpec, config) -> tuple[str, chunking.Executor]:
+  """``"name"`` (a ``cfjax.executors`` name) or ``"name:kind key=value ..."`` -> (name,
+  Executor), on the run's ``config`` (``base``: its geometry at the evaluated delay)."""
   if ":" not in text:
-    raise ValueError(f"executor must look like 'name:kind key=value ...', got {text!r}")
+    if text in executors_lib.REGISTRY:
+      return text, executors_lib.build(config, [text])[text]
+    raise ValueError(
+      f"executor {text!r} is neither a registered name ({', '.join(executors_lib.names())}) "
+      "nor 'name:kind key=value ...'"
+    )
   name, rest = text.split(":", 1)
   words = rest.split()
   if not name or not words:
@@ -41,6 +48,8 @@ def parse_executor(text: str, base: chunking.ChunkSpec) -> tuple[str, chunking.E
   kwargs = {}
   if "against" in options:
     kwargs["blend_against"] = options.pop("against")
+  elif kind in chunking.KINDS and "blend_against" in chunking.KINDS[kind].defaults:
+    kwargs["blend_against"] = config.blend_against  # the run's blend source
   for key in ("alpha", "m"):
     if key in options:
       kwargs[key] = float(options.pop(key))
@@ -55,7 +64,9 @@ def main(argv=None) -> int:
   )
   parser.add_argument("--run", required=True, help="run folder of python -m cfjax.train")
   parser.add_argument("--stage", default="bc_final", choices=("bc_final", "awac_final"))
-  parser.add_argument("--executors", nargs="+", required=True)
+  parser.add_argument(
+    "--executors", nargs="+", default=None, help="default: the run's --eval-executors"
+  )
   parser.add_argument("--eval-envs", type=int, default=0, help="default: the run's")
   parser.add_argument(
     "--jitter", type=float, default=0.0, help="control-delay jitter, ±ms (cfjax.rollouts)"
@@ -89,7 +100,8 @@ def main(argv=None) -> int:
     base = chunking.ChunkSpec(
       config.chunk_len, config.overlap, executors_lib.evaluated_delay(config)
     )
-    executors = dict(parse_executor(text, base) for text in args.executors)
+    texts = args.executors or list(config.eval_executor_names)
+    executors = dict(parse_executor(text, base, config) for text in texts)
   except ValueError as e:
     parser.error(str(e))
   result = pipeline.evaluate_run(

@@ -593,3 +593,24 @@ def test_video_without_a_gl_backend_stops_at_start(tmp_path, monkeypatch, capsys
   assert "OpenGL backend" in err and "MUJOCO_GL=egl: egl is missing" in err
   assert "libegl" in err and "libosmesa6" in err
   assert not out.exists()  # nothing was written
+
+
+def test_eval_checkpoint_reproduces_the_run_s_own_rows(smoke_run, tmp_path):
+  # A registered name is built from the run's config, and a bare 'blend' blends against the
+  # run's own source (--blend-against=plan by default), so both give the run's chunkflow row.
+  from experiments import eval_checkpoint  # pylint: disable=import-outside-toplevel
+
+  out = tmp_path / "ev"
+  argv = ["--run", smoke_run["run_dir"], "--stage", "awac_final", f"--out={out}"]
+  assert eval_checkpoint.main([*argv, "--executors", "chunkflow", "cf:blend", "none"]) == 0
+  table = fileio.read_json(out.with_suffix(".json"))["table"]
+
+  def same(row, want):  # every metric of the run's row but the timed ones (ARL)
+    keys = [k for k in want if not k.startswith("arl")]
+    assert keys and {k: row[k] for k in keys} == {k: want[k] for k in keys}
+
+  for name in ("chunkflow", "cf"):
+    same(table[name], smoke_run["results"]["chunkflow"])
+  same(table["none"], smoke_run["results"]["none"])
+  with pytest.raises(SystemExit):
+    eval_checkpoint.main([*argv, "--executors", "nope"])
