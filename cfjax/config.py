@@ -4,8 +4,8 @@
 :data:`PRESETS` size it for a machine; :func:`resolve` applies defaults <- preset <- overrides
 as the CLI does. The builders turn it into the components' own configs
 (:func:`bc_config`, :func:`awac_config`, :func:`history_config`, :func:`network_config`,
-:func:`make_env`; the executors: :func:`cfjax.executors.build`), and the seed streams
-(:func:`stream_key`, :func:`eval_seed`) say which key each stage draws.
+:func:`make_env`; the executors: :func:`cfjax.executors.build`), and :func:`plan` resolves
+each stage's part of the run (:class:`cfjax.plan.RunPlan`, with every key).
 
 The components' own config defaults (``NetworkConfig``, ``BCConfig``, ``make_executor``, ...)
 are the paper's or generic ones; the defaults here are cfjax's recommended recipe. The table in
@@ -24,6 +24,7 @@ from cfjax import bc as bc_lib
 from cfjax import chunking
 from cfjax import executors as executors_lib
 from cfjax import flags
+from cfjax import plan as plan_lib
 from cfjax.presets import PRESETS_ORDER, preset_values
 from cfjax import history as history_lib
 from cfjax import losses
@@ -473,27 +474,55 @@ def network_config(
 
 
 # ----------------------------------------------------------------------------------------------
-# Seed streams: which key each stage draws from the run's seed.
-
-# fold_in(PRNGKey(seed), STREAMS[name]); the numbers are fixed (changing one changes every run).
-STREAMS = {"demos": 1, "bc_init": 2, "bc": 3, "awac": 4}
-# Evaluation runs on seed + EVAL_SEED_OFFSET (cfjax.evaluation.eval_keys derives its episodes),
-# disjoint from every training stream and the same for every executor.
-EVAL_SEED_OFFSET = 1_000_003
+# The run's plan: each stage's part, resolved once.
 
 
-def stream_key(seed: int, name: str):
-  """The PRNG key of stream ``name`` (:data:`STREAMS`) of a run with seed ``seed``."""
-  import jax  # pylint: disable=import-outside-toplevel
-
-  if name not in STREAMS:
-    raise ValueError(f"unknown seed stream {name!r}; streams: {', '.join(STREAMS)}")
-  return jax.random.fold_in(jax.random.PRNGKey(seed), STREAMS[name])
-
-
-def eval_seed(seed: int) -> int:
-  """The evaluation seed of a run with training seed ``seed`` (held-out episodes)."""
-  return int(seed) + EVAL_SEED_OFFSET
+def plan(c: TrainConfig, backend: str | None = None) -> plan_lib.RunPlan:
+  """The :class:`cfjax.plan.RunPlan` of ``c``: the component configs, the executors, the
+  rollout loop (``backend`` as in :func:`rollout_loop`) and every key (:mod:`cfjax.plan`'s
+  streams)."""
+  loop = rollout_loop(c, backend)
+  final = plan_lib.EvalPlan(
+    executors=executors_lib.build(c),
+    num_envs=c.eval_envs,
+    seed=plan_lib.eval_seed(c.seed),
+    jitter=c.eval_jitter or None,  # --eval-jitter (ms); 0: none
+    loop=loop,
+  )
+  return plan_lib.RunPlan(
+    demos=plan_lib.DemoPlan(
+      env=c.env,
+      env_options=env_options(c),
+      file=c.demos,
+      num_episodes=c.num_demos,
+      batch_size=c.demo_batch,
+      action_noise=c.demo_action_noise,
+      loop="host" if loop == "host" else "scan",
+      key=plan_lib.stream_key(c.seed, "demos"),
+    ),
+    bc=plan_lib.BCPlan(
+      config=bc_config(c),
+      spec=c.spec,
+      steps=c.bc_steps,
+      ckpt_every=c.ckpt_every,
+      init_key=plan_lib.stream_key(c.seed, "bc_init"),
+      key=plan_lib.stream_key(c.seed, "bc"),
+    ),
+    awac=plan_lib.AWACPlan(
+      config=awac_config(c),
+      spec=c.spec,
+      iterations=c.awac_iters,
+      num_envs=c.num_envs,
+      replay_episodes=c.replay_episodes,
+      executor=executors_lib.build(c, ["chunkflow"], delay=c.delay)["chunkflow"],
+      noise_scale=c.awac_noise_scale,
+      loop=loop,
+      key=plan_lib.stream_key(c.seed, "awac"),
+    ),
+    eval=final,
+    bc_eval=final.replace(executors=executors_lib.build(c, ["chunkflow"])),
+    loop=loop,
+  )
 
 
 # ----------------------------------------------------------------------------------------------

@@ -29,11 +29,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import envs
 from cfjax import awac as awac_lib
 from cfjax import bc as bc_lib
 from cfjax import checkpoint as ckpt
 from cfjax import config as config_lib
-from cfjax import executors as executors_lib
 from cfjax import data as data_lib
 from cfjax.data import replay as replay_lib
 from cfjax import distributed
@@ -46,6 +46,7 @@ from cfjax import report as report_lib
 from cfjax import rollouts
 from cfjax import video as video_lib
 from cfjax.logging_utils import RunLogger
+from cfjax import plan as plan_lib
 from cfjax import run_folder
 
 LOG = logging.getLogger("cfjax.train")
@@ -264,32 +265,32 @@ class _NoBar:
 
 
 def demonstrations(
-  config,
+  plan: plan_lib.DemoPlan,
   env,
   run_dir: pathlib.Path | None,
   log: RunLogger | None = None,
   progress_fn: ProgressFn | None = None,
 ) -> data_lib.DemoSet:
-  """The demonstrations stage: ``run_dir/demos.hdf5`` if it exists, else ``--demos``, else the
-  expert's (:func:`generate`, seed stream ``demos``); saved to ``run_dir/demos.hdf5`` (when
+  """The demonstrations stage: ``run_dir``'s demos file if it exists, else ``plan.file``
+  (``--demos``), else the expert's (:func:`generate`); saved to the run folder (when
   ``run_dir`` is given). ``progress_fn("demos", 0, {"expert_success", "kept"})`` after the
   expert ran."""
   path = None if run_dir is None else run_folder.RunFolder(run_dir).demos
-  expect = dict(env_name=config.env, obs_size=env.observation_size, action_size=env.action_size)
+  expect = dict(env_name=plan.env, obs_size=env.observation_size, action_size=env.action_size)
   if path is not None and path.is_file():
     demos = data_lib.load_demos(path, **expect)
     _info(log, f"demos: {demos.num_episodes} episodes from {path}")
     return demos
-  if config.demos:
-    demos = data_lib.load_demos(config.demos, **expect)
-    _info(log, f"demos: {demos.num_episodes} episodes from {config.demos}")
+  if plan.file:
+    demos = data_lib.load_demos(plan.file, **expect)
+    _info(log, f"demos: {demos.num_episodes} episodes from {plan.file}")
   else:
     start = time.time()
-    demos = generate(config, env, config_lib.stream_key(config.seed, "demos"))
+    demos = generate(plan, env)
     attrs = demos.attrs
     _info(
       log,
-      f"demos: expert kept {demos.num_episodes}/{config.num_demos} episodes "
+      f"demos: expert kept {demos.num_episodes}/{plan.num_episodes} episodes "
       f"(success {attrs.get('success_rate', float('nan')):.1%}) in "
       f"{time.time() - start:.0f}s",
     )
@@ -307,24 +308,25 @@ def demonstrations(
   return demos
 
 
-def generate(config, env, key) -> data_lib.DemoSet:
-  """The expert's demonstrations for ``config`` (with ``--demo-action-noise`` the expert acts
-  in a copy of the env that perturbs its actions; the clean expert actions are recorded)."""
-  if config.demo_action_noise > 0:
-    env = config_lib.make_env(config, action_noise=config.demo_action_noise)
-  loop = "host" if config_lib.rollout_loop(config) == "host" else "scan"
+def generate(plan: plan_lib.DemoPlan, env) -> data_lib.DemoSet:
+  """The expert's demonstrations of ``plan`` (with an action noise the expert acts in a copy of
+  the env that perturbs its actions; the clean expert actions are recorded)."""
+  if plan.action_noise > 0:
+    env = envs.make(plan.env, **{**plan.env_options, "action_noise": plan.action_noise})
   return data_lib.generate_demos(
     env,
-    key,
-    config.num_demos,
-    batch_size=config.demo_batch,
-    env_name=config.env,
-    loop=loop,
-    attrs={"action_noise": config.demo_action_noise},
+    plan.key,
+    plan.num_episodes,
+    batch_size=plan.batch_size,
+    env_name=plan.env,
+    loop=plan.loop,
+    attrs={"action_noise": plan.action_noise},
   )
 
 
-def _meta(config, env, net_config, stage_extra: dict | None = None) -> dict:
+def run_meta(config, env, net_config, stage_extra: dict | None = None) -> dict:
+  """The checkpoint meta of a run (:func:`cfjax.checkpoint.make_meta`): what a checkpoint must
+  match to be restored, and the whole run config."""
   return ckpt.make_meta(
     env=config.env,
     observation_size=env.observation_size,
@@ -444,112 +446,111 @@ AWAC_LINE_KEYS = ("rollout/success", "awac/loss", "critic/q_loss", "awac/adv_mea
 
 
 def run_bc(
-  config,
-  env,
+  plan: plan_lib.BCPlan,
   policy,
   demos,
   manager=None,
+  meta: dict | None = None,
   log: RunLogger | None = None,
   mesh=None,
   progress_fn: ProgressFn | None = None,
 ):
-  """The BC stage (seed streams ``bc_init`` and ``bc``); returns the trained policy params.
+  """The BC stage of ``plan`` (:attr:`cfjax.plan.RunPlan.bc`); returns the trained params.
 
-  With a checkpoint ``manager`` it resumes from the stage's newest good checkpoint and saves
-  every ``--ckpt-every`` updates and at the end (``bc_final``). ``progress_fn("bc", step,
-  metrics)`` after every jitted call of ``--log-every`` updates.
+  With a checkpoint ``manager`` (and the run's ``meta``, :func:`run_meta`) it resumes from the
+  stage's newest good checkpoint and saves every ``plan.ckpt_every`` updates and at the end
+  (``bc_final``). ``progress_fn("bc", step, metrics)`` after every jitted call.
   """
-  bc_config = config_lib.bc_config(config)
-  meta = _meta(config, env, policy.config)
-  init_key = config_lib.stream_key(config.seed, "bc_init")
-  state = _on_mesh(bc_lib.init_bc_state(policy, init_key, bc_config), mesh)
-  state, _, finished = _resume_stage(manager, "bc", state, ckpt.expect_from(meta), log)
+  bc_config = plan.config
+  _check_meta(manager, meta)
+  state = _on_mesh(bc_lib.init_bc_state(policy, plan.init_key, bc_config), mesh)
+  state, _, finished = _resume_stage(manager, "bc", state, _expect(meta), log)
   if finished:
     return state.params
-  update = bc_lib.make_bc_update(policy, config.spec, bc_config, mesh=mesh)
+  update = bc_lib.make_bc_update(policy, plan.spec, bc_config, mesh=mesh)
   demos_jax = _on_mesh(demos.as_jax(), mesh)
   step = int(state.step)
-  key = config_lib.stream_key(config.seed, "bc")
-  with _bar(log, "bc", config.bc_steps, step) as bar:
-    while step < config.bc_steps:
-      state, metrics = update(state, demos_jax, _on_mesh(jax.random.fold_in(key, step), mesh))
+  with _bar(log, "bc", plan.steps, step) as bar:
+    while step < plan.steps:
+      state, metrics = update(state, demos_jax, _on_mesh(plan.update_key(step), mesh))
       step = int(state.step)
       metrics = {k: float(v) for k, v in metrics.items()}
       _check_finite("bc", step, metrics, manager)
       bar.update(bc_config.updates_per_call)
       _report(log, progress_fn, "bc", step, metrics, BC_LINE_KEYS)
-      if step % config.ckpt_every < bc_config.updates_per_call or step >= config.bc_steps:
+      if step % plan.ckpt_every < bc_config.updates_per_call or step >= plan.steps:
         _save(manager, step, "bc", state, meta)
   _save(manager, step, "bc_final", state, meta)
   return state.params
 
 
-def _awac_collect(config, env, policy):
-  """The AWAC stage's rollout: the chunkflow executor, sampled actions, observations kept."""
-  executor = executors_lib.build(config, ["chunkflow"], delay=config.delay)["chunkflow"]
+def _check_meta(manager, meta) -> None:
+  if manager is not None and meta is None:
+    raise ValueError("a stage with a checkpoint manager needs the run's meta (pipeline.run_meta)")
+
+
+def _expect(meta):
+  return None if meta is None else ckpt.expect_from(meta)
+
+
+def _awac_collect(plan: plan_lib.AWACPlan, env, policy):
+  """The AWAC stage's rollout: its executor, sampled actions, observations kept."""
   return rollouts.make_rollout(
     env,
     policy,
-    executor,
+    plan.executor,
     horizon=env.horizon,
-    history_len=config.history_len,
     deterministic=False,
     record_obs=True,
-    loop=config_lib.rollout_loop(config),
-    noise_scale=config.awac_noise_scale,
+    loop=plan.loop,
+    noise_scale=plan.noise_scale,
   )
 
 
 def run_awac(
-  config,
+  plan: plan_lib.AWACPlan,
   env,
   policy,
   critics,
   params,
   demos,
   manager=None,
+  meta: dict | None = None,
   log: RunLogger | None = None,
   mesh=None,
   progress_fn: ProgressFn | None = None,
 ):
-  """The AWAC stage from BC ``params`` (seed stream ``awac``); returns the fine-tuned params.
+  """The AWAC stage of ``plan`` (:attr:`cfjax.plan.RunPlan.awac`) from BC ``params``; returns
+  the fine-tuned params.
 
-  Each iteration rolls out ``--num-envs`` episodes of the current policy, adds them to the
-  online replay and runs ``--awac-updates`` updates; ``progress_fn("awac", iteration, metrics)``
-  after each (with ``rollout/success``). Checkpoints as in :func:`run_bc`, one per iteration.
+  Each iteration rolls out ``plan.num_envs`` episodes of the current policy, adds them to the
+  online replay and runs the updates; ``progress_fn("awac", iteration, metrics)`` after each
+  (with ``rollout/success``). Checkpoints as in :func:`run_bc`, one per iteration.
   """
-  if config.awac_iters == 0:
+  if plan.iterations == 0:
     return params
-  awac_config = config_lib.awac_config(config)
-  meta = _meta(config, env, policy.config)
-  key = config_lib.stream_key(config.seed, "awac")
-  state = _on_mesh(
-    awac_lib.init_awac_state(critics, params, jax.random.fold_in(key, 0), awac_config), mesh
-  )
-  state, iteration, finished = _resume_stage(manager, "awac", state, ckpt.expect_from(meta), log)
+  _check_meta(manager, meta)
+  state = _on_mesh(awac_lib.init_awac_state(critics, params, plan.init_key(), plan.config), mesh)
+  state, iteration, finished = _resume_stage(manager, "awac", state, _expect(meta), log)
   if finished:
     return state.params
-  collect = _awac_collect(config, env, policy)
+  collect = _awac_collect(plan, env, policy)
   demo_eps = _on_mesh(replay_lib.episodes_from_demos(demos), mesh)
   replay = None
-  update = awac_lib.make_awac_update(policy, critics, config.spec, awac_config, mesh=mesh)
-  with _bar(log, "awac", config.awac_iters, iteration) as bar:
-    while iteration < config.awac_iters:
+  update = awac_lib.make_awac_update(policy, critics, plan.spec, plan.config, mesh=mesh)
+  with _bar(log, "awac", plan.iterations, iteration) as bar:
+    while iteration < plan.iterations:
       iteration += 1
-      collect_key = jax.random.fold_in(key, iteration)
+      collect_key = plan.collect_key(iteration)
       if mesh is None:
-        traj = collect(state.params, collect_key, config.num_envs)
+        traj = collect(state.params, collect_key, plan.num_envs)
       else:  # the env batch split over the mesh; the replay is kept replicated
-        traj = distributed.sharded_rollout(
-          collect, state.params, collect_key, config.num_envs, mesh
-        )
+        traj = distributed.sharded_rollout(collect, state.params, collect_key, plan.num_envs, mesh)
       episodes = replay_lib.episodes_from_trajectory(traj)
       if replay is None:
-        replay = replay_lib.init_replay(config.replay_episodes, episodes)
+        replay = replay_lib.init_replay(plan.replay_episodes, episodes)
       replay = _on_mesh(replay_lib.add_episodes(replay, episodes), mesh)
-      state, metrics = update(
-        state, demo_eps, replay, _on_mesh(jax.random.fold_in(key, 10_000 + iteration), mesh)
-      )
+      state, metrics = update(state, demo_eps, replay, _on_mesh(plan.update_key(iteration), mesh))
       metrics = {k: float(v) for k, v in metrics.items()}
       metrics["rollout/success"] = float(jnp.mean(traj.success))
       _check_finite("awac", iteration, metrics, manager)
@@ -561,38 +562,32 @@ def run_awac(
 
 
 def evaluate_run(
-  config,
+  plan: plan_lib.EvalPlan,
   env,
   policy,
   params,
   *,
-  executors=None,
-  num_envs: int | None = None,
   stage: str = "eval",
   log: RunLogger | None = None,
   mesh=None,
   progress_fn: ProgressFn | None = None,
   **kwargs,
 ) -> evaluation.EvalResult:
-  """The evaluation stage: ``params`` under ``executors`` (default: the run's
-  ``--eval-executors``; names of :func:`cfjax.config.executors` or ``{name: Executor}``) on
-  ``num_envs`` (default ``--eval-envs``) held-out episodes of seed
-  :func:`cfjax.config.eval_seed`, with the run's rollout loop. ``kwargs`` go to
-  :func:`cfjax.evaluation.evaluate` (``return_trajectories``, ``measure_arl``, ``jitter``:
-  default ``--eval-jitter``, ...). Logs one
-  ``stage`` record (replacing an earlier one) and calls ``progress_fn(stage, 0, record)``."""
-  if executors is None or not isinstance(executors, Mapping):
-    executors = executors_lib.build(config, executors)
-  kwargs.setdefault("jitter", config.eval_jitter or None)  # --eval-jitter (ms); 0: none
+  """An evaluation stage: ``params`` under ``plan.executors`` on ``plan.num_envs`` held-out
+  episodes of ``plan.seed`` with ``plan.loop`` (other executors or sizes:
+  ``plan.replace(...)``). ``kwargs`` go to :func:`cfjax.evaluation.evaluate`
+  (``return_trajectories``, ``measure_arl``, ``jitter``: default ``plan.jitter``, ...). Logs
+  one ``stage`` record (replacing an earlier one) and calls ``progress_fn(stage, 0, record)``."""
+  kwargs.setdefault("jitter", plan.jitter)
   result = evaluation.evaluate(
     env,
     policy,
     params,
-    executors=executors,
-    num_envs=config.eval_envs if num_envs is None else num_envs,
-    seed=config_lib.eval_seed(config.seed),
+    executors=dict(plan.executors),
+    num_envs=plan.num_envs,
+    seed=plan.seed,
     horizon=env.horizon,
-    loop=config_lib.rollout_loop(config),
+    loop=plan.loop,
     mesh=mesh,
     **kwargs,
   )
@@ -631,39 +626,41 @@ def _run_locked(
   config, run_dir: pathlib.Path, progress_fn: ProgressFn | None, backend=None
 ) -> dict:
   mesh = make_run_mesh(config)
+  plan = config_lib.plan(config)
   started = time.time()
   origin = record_provenance(run_dir, config.resume)
   with RunLogger(run_dir, write_files=is_main_process()) as log:
     log.info(
       f"run folder {run_dir} ({'resumed' if config.resume else 'new'}); "
       f"devices {jax.devices()}; mesh {'none' if mesh is None else mesh.shape}; "
-      f"rollout loop {config_lib.rollout_loop(config)}; "
+      f"rollout loop {plan.loop}; "
       f"git {origin['git']['commit']}{' (dirty)' if origin['git']['dirty'] else ''}"
     )
     seconds: dict[str, float] = {}  # wall time per stage, compile included (this start's)
     env = config_lib.make_env(config)
     with _timed(seconds, "demos"):
-      demos = demonstrations(config, env, run_dir, log, progress_fn)
+      demos = demonstrations(plan.demos, env, run_dir, log, progress_fn)
     policy, critics = build_networks(config, env, demos)
+    meta = run_meta(config, env, policy.config)
     stage_kw = dict(log=log, mesh=mesh, progress_fn=progress_fn)
     with ckpt.open_run_checkpoints(run_dir, max_to_keep=config.keep) as manager:
       with _timed(seconds, "bc"):
-        bc_params = run_bc(config, env, policy, demos, manager, **stage_kw)
+        bc_params = run_bc(plan.bc, policy, demos, manager, meta, **stage_kw)
       # --awac-iters=0: the final policy is the BC policy, and the final evaluation's
       # chunkflow row (same episodes and keys) is its BC evaluation; none runs twice.
-      bc_is_final = config.awac_iters == 0
+      bc_is_final = plan.awac.iterations == 0
       if not bc_is_final:
         log.info("evaluating the BC policy")
         with _timed(seconds, "eval_bc"):
-          bc_eval = evaluate_run(
-            config, env, policy, bc_params, executors=["chunkflow"], stage="eval_bc", **stage_kw
-          )
+          bc_eval = evaluate_run(plan.bc_eval, env, policy, bc_params, stage="eval_bc", **stage_kw)
       with _timed(seconds, "awac"):
-        params = run_awac(config, env, policy, critics, bc_params, demos, manager, **stage_kw)
+        params = run_awac(
+          plan.awac, env, policy, critics, bc_params, demos, manager, meta, **stage_kw
+        )
       log.info("evaluating the final policy with every executor")
       with _timed(seconds, "eval"):
         final_eval = evaluate_run(
-          config,
+          plan.eval,
           env,
           policy,
           params,

@@ -11,8 +11,8 @@ demos.hdf5, checkpoints/, metrics.jsonl, results.json, report.md, figures, video
 
 Every flag is a field of :class:`cfjax.config.TrainConfig` (the one home of the settings, their
 defaults and presets); this module is the command line over it and :func:`cfjax.pipeline.run`.
-Seeds: each stage draws its own stream of ``--seed`` (``cfjax.config.STREAMS``); evaluation
-uses ``cfjax.config.eval_seed(seed)``, disjoint from training, the same for every executor.
+Seeds: each stage draws its own stream of ``--seed`` (``cfjax.plan.STREAMS``); evaluation
+uses ``cfjax.plan.eval_seed(seed)``, disjoint from training, the same for every executor.
 """
 
 from __future__ import annotations

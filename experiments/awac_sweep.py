@@ -25,6 +25,7 @@ import time
 
 import cfjax  # noqa: F401  (XLA flags before jax)
 
+from cfjax import config as config_lib
 from cfjax import pipeline
 from experiments import common
 
@@ -54,13 +55,9 @@ def main(argv=None) -> int:
     parser.error(str(e))
 
   def evaluate(config, params):
+    plan = config_lib.plan(config).bc_eval  # chunkflow on the run's held-out resets
     result = pipeline.evaluate_run(
-      config,
-      env,
-      policy,
-      params,
-      executors=["chunkflow"],
-      num_envs=args.eval_envs or config.eval_envs,
+      plan.replace(num_envs=args.eval_envs or config.eval_envs), env, policy, params
     )
     return {k: float(v) for k, v in result.table["chunkflow"].items()}
 
@@ -73,7 +70,9 @@ def main(argv=None) -> int:
       if stage == "awac":
         into.append(metrics["rollout/success"])
 
-    params = pipeline.run_awac(config, env, policy, critics, bc_params, demos, progress_fn=progress)
+    params = pipeline.run_awac(
+      config_lib.plan(config).awac, env, policy, critics, bc_params, demos, progress_fn=progress
+    )
     rows[name] = {
       "flags": variants[name],
       "awac_s": time.time() - start,

@@ -27,6 +27,7 @@ import time
 import cfjax  # noqa: F401  (XLA flags before jax)
 
 from cfjax import config as config_lib
+from cfjax import plan as plan_lib
 from cfjax import data as data_lib
 from cfjax import pipeline, presets
 from experiments import common
@@ -38,16 +39,15 @@ def train_and_eval(config: config_lib.TrainConfig, env, demos, eval_envs: int) -
   """The pipeline's BC stage on ``demos`` with ``config`` (its seed); its evaluation stage with
   the chunkflow executor on ``eval_envs`` held-out resets."""
   policy, _ = pipeline.build_networks(config, env, demos)
+  plan = config_lib.plan(config)
   last: dict = {}
   start = time.time()
   params = pipeline.run_bc(
-    config, env, policy, demos, progress_fn=lambda stage, step, metrics: last.update(metrics)
+    plan.bc, policy, demos, progress_fn=lambda stage, step, metrics: last.update(metrics)
   )
   bc_s = time.time() - start
   start = time.time()
-  result = pipeline.evaluate_run(
-    config, env, policy, params, executors=["chunkflow"], num_envs=eval_envs
-  )
+  result = pipeline.evaluate_run(plan.bc_eval.replace(num_envs=eval_envs), env, policy, params)
   row = result.table["chunkflow"]
   distance = next(
     (v for k, v in row.items() if k.startswith("final/") and k.endswith("_to_target")), float("nan")
@@ -105,7 +105,10 @@ def main(argv=None) -> int:
       if args.demos:
         demo_sets[token] = data_lib.load_demos(args.demos, env_name=args.env)
       else:
-        demo_sets[token] = pipeline.generate(config, env, config_lib.stream_key(0, "demos"))
+        seed0 = dataclasses.replace(
+          config_lib.plan(config).demos, key=plan_lib.stream_key(0, "demos")
+        )
+        demo_sets[token] = pipeline.generate(seed0, env)
       print(
         f"demos {token}: {demo_sets[token].num_episodes} episodes in {time.time() - start:.0f}s",
         flush=True,

@@ -25,6 +25,7 @@ import sys
 import cfjax  # noqa: F401  (XLA flags before jax)
 
 from cfjax import chunking, pipeline, video
+from cfjax import config as config_lib
 from cfjax import executors as executors_lib
 from experiments import common
 
@@ -104,13 +105,12 @@ def main(argv=None) -> int:
     executors = dict(parse_executor(text, base, config) for text in texts)
   except ValueError as e:
     parser.error(str(e))
+  plan = config_lib.plan(config).eval
   result = pipeline.evaluate_run(
-    config,
+    plan.replace(executors=executors, num_envs=args.eval_envs or config.eval_envs),
     env,
     policy,
     params,
-    executors=executors,
-    num_envs=args.eval_envs or config.eval_envs,
     jitter=args.jitter or None,
     return_trajectories=bool(args.video),
     record_qpos=bool(args.video),  # the videos are of these episodes

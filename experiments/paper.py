@@ -228,6 +228,7 @@ def evaluate_executors(ctx: Ctx, seed: int, make_executors, jitter=None) -> dict
   evaluated once per run folder (``paper-evals.json``, first filled from the run's own
   evaluation in results.json: same checkpoint, resets and code path), so the tables share
   their rows."""
+  from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
   from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
   from cfjax import fileio, pipeline  # pylint: disable=import-outside-toplevel
 
@@ -246,16 +247,8 @@ def evaluate_executors(ctx: Ctx, seed: int, make_executors, jitter=None) -> dict
   todo = {name: ex for name, ex in executors.items() if keys[name] not in cache}
   if todo:
     config, env, _, policy, _, params = ctx.restore(run_dir)
-    result = pipeline.evaluate_run(
-      config,
-      env,
-      policy,
-      params,
-      executors=todo,
-      num_envs=num_envs,
-      jitter=jitter,
-      measure_arl=True,
-    )
+    plan = config_lib.plan(config).eval.replace(executors=todo, num_envs=num_envs)
+    result = pipeline.evaluate_run(plan, env, policy, params, jitter=jitter, measure_arl=True)
     for name in todo:
       cache[keys[name]] = _jsonable_row(result.table[name])
     fileio.write_json_atomic(path, cache)
@@ -440,21 +433,16 @@ OFFLINE_FILTERS = {
 
 def _offline_rows(ctx: Ctx, seed: int) -> dict:
   """The recorded ``latest`` stream re-filtered offline (non-causal) and scored."""
+  from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
   from cfjax import evaluation, filters, metrics, pipeline  # pylint: disable=import-outside-toplevel
   from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
 
   def compute():
     config, env, _, policy, _, params = ctx.restore(ctx.base_dir(seed))
     ex = executors_lib.build(config, ["latest"])
-    result = pipeline.evaluate_run(
-      config,
-      env,
-      policy,
-      params,
-      executors=ex,
-      num_envs=ctx.args.eval_envs or config.eval_envs,
-      return_trajectories=True,
-    )
+    plan = config_lib.plan(config).eval
+    plan = plan.replace(executors=ex, num_envs=ctx.args.eval_envs or config.eval_envs)
+    result = pipeline.evaluate_run(plan, env, policy, params, return_trajectories=True)
     traj = result.trajectories["latest"]
     spec = evaluation.metrics_spec(ex["latest"])
     hz = float(env.control_hz)
@@ -582,6 +570,7 @@ def _paths(runs):
 
 def _rl_run(ctx: Ctx, seed: int, name: str, flags: list[str]) -> dict:
   """AWAC variant ``flags`` from seed's BC checkpoint of the base run (resumable folder)."""
+  from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
   from cfjax import checkpoint as ckpt  # pylint: disable=import-outside-toplevel
   from cfjax import fileio, pipeline  # pylint: disable=import-outside-toplevel
   from cfjax.logging_utils import RunLogger  # pylint: disable=import-outside-toplevel
@@ -596,16 +585,13 @@ def _rl_run(ctx: Ctx, seed: int, name: str, flags: list[str]) -> dict:
   config = common.train_config(flags, base=base)
   folder.mkdir(parents=True, exist_ok=True)
   with RunLogger(folder) as log, ckpt.open_run_checkpoints(folder, max_to_keep=1) as manager:
-    params = pipeline.run_awac(config, env, policy, critics, bc_params, demos, manager, log=log)
-    result = pipeline.evaluate_run(
-      config,
-      env,
-      policy,
-      params,
-      executors=["chunkflow"],
-      log=log,
-      num_envs=ctx.args.eval_envs or config.eval_envs,
+    plan = config_lib.plan(config)
+    meta = pipeline.run_meta(config, env, policy.config)
+    params = pipeline.run_awac(
+      plan.awac, env, policy, critics, bc_params, demos, manager, meta, log=log
     )
+    final = plan.bc_eval.replace(num_envs=ctx.args.eval_envs or config.eval_envs)
+    result = pipeline.evaluate_run(final, env, policy, params, log=log)
   row = _jsonable_row(result.table["chunkflow"])
   fileio.write_json_atomic(done, {"final": {"chunkflow": row}, "flags": flags})
   return row
@@ -639,19 +625,14 @@ def table_rl(ctx: Ctx) -> pathlib.Path:
 
 def _spectrum_and_seams(ctx: Ctx, run_dir: pathlib.Path) -> dict:
   """PSD of Δã (chunkflow) and the mean squared raw seam discrepancy ‖δ‖² of one run."""
+  from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
   from cfjax import chunking, pipeline, spectra  # pylint: disable=import-outside-toplevel
 
   def compute():
     config, env, _, policy, _, params = ctx.restore(run_dir)
-    result = pipeline.evaluate_run(
-      config,
-      env,
-      policy,
-      params,
-      executors=["chunkflow"],
-      return_trajectories=True,
-      num_envs=ctx.args.eval_envs or config.eval_envs,
-    )
+    plan = config_lib.plan(config).bc_eval  # chunkflow
+    plan = plan.replace(num_envs=ctx.args.eval_envs or config.eval_envs)
+    result = pipeline.evaluate_run(plan, env, policy, params, return_trajectories=True)
     traj = result.trajectories["chunkflow"]
     freqs, power = spectra.psd(
       np.asarray(traj.actions), float(env.control_hz), order=1, mask=np.asarray(traj.valid)

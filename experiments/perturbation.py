@@ -56,6 +56,7 @@ def evaluate_run(
   if config.env != "arm_insert":
     raise ValueError(f"the push exists on arm_insert only; {run_dir} trained {config.env!r}")
   executors = executors_lib.build(config, names)
+  plan = config_lib.plan(config).eval
   # The run's own evaluation (same checkpoint, resets and code path) gives the unpushed
   # success when it is there; only the executors it lacks are evaluated again.
   stored = {}
@@ -64,15 +65,14 @@ def evaluate_run(
     stored = json.loads(results.read_text(encoding="utf-8"))["final"]
   missing = {n: ex for n, ex in executors.items() if n not in stored}
   if missing:
-    plain = pipeline.evaluate_run(config, env, policy, params, executors=missing)
+    plain = pipeline.evaluate_run(plan.replace(executors=missing), env, policy, params)
     stored = {**stored, **plain.table}
   pushed_env = config_lib.make_env(config, push_step=push_step, push_distance=push_distance)
   pushed = pipeline.evaluate_run(
-    config,
+    plan.replace(executors=executors),
     pushed_env,
     policy,
     params,
-    executors=executors,
     return_trajectories=True,
     record_obs=True,
   )

@@ -14,6 +14,7 @@ import envs
 from cfjax import config as config_lib
 from cfjax import defaults_table
 from cfjax import executors as executors_lib
+from cfjax import plan as plan_lib
 from cfjax import errors, flags, pipeline, presets, train
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -50,10 +51,38 @@ def test_seed_streams_are_the_fixed_fold_ins():
   # The numbers are part of every run's identity: changing one changes every result.
   for name, number in (("demos", 1), ("bc_init", 2), ("bc", 3), ("awac", 4)):
     want = jax.random.fold_in(jax.random.PRNGKey(5), number)
-    np.testing.assert_array_equal(config_lib.stream_key(5, name), want)
-  assert config_lib.eval_seed(5) == 5 + 1_000_003
+    np.testing.assert_array_equal(plan_lib.stream_key(5, name), want)
+  assert plan_lib.eval_seed(5) == 5 + 1_000_003
   with pytest.raises(ValueError, match="unknown seed stream 'eval'"):
-    config_lib.stream_key(0, "eval")
+    plan_lib.stream_key(0, "eval")
+
+
+def test_the_plan_resolves_every_stage_and_key_once():
+  c = config_lib.resolve(
+    "smoke", seed=7, eval_executors="chunkflow,none", eval_jitter=20.0, delay=1, eval_delay=0
+  )
+  plan = config_lib.plan(c, backend="cpu")
+  stream = {name: plan_lib.stream_key(7, name) for name in plan_lib.STREAMS}
+  # The keys each stage draws: the named streams and the named in-stream offsets (the AWAC
+  # updates' 10_000 + iteration is the key every earlier run used).
+  np.testing.assert_array_equal(plan.demos.key, stream["demos"])
+  np.testing.assert_array_equal(plan.bc.init_key, stream["bc_init"])
+  np.testing.assert_array_equal(plan.bc.update_key(300), jax.random.fold_in(stream["bc"], 300))
+  np.testing.assert_array_equal(plan.awac.init_key(), jax.random.fold_in(stream["awac"], 0))
+  np.testing.assert_array_equal(plan.awac.collect_key(2), jax.random.fold_in(stream["awac"], 2))
+  np.testing.assert_array_equal(plan.awac.update_key(2), jax.random.fold_in(stream["awac"], 10_002))
+  assert plan.eval.seed == plan.bc_eval.seed == 7 + 1_000_003
+  # Each stage's part carries the config's values.
+  assert plan.bc.config == config_lib.bc_config(c) and plan.bc.steps == c.bc_steps
+  assert plan.awac.config == config_lib.awac_config(c) and plan.awac.iterations == c.awac_iters
+  assert plan.awac.executor.spec.d == 1  # AWAC rolls out at the run's own delay
+  assert list(plan.eval.executors) == ["chunkflow", "none"] and plan.eval.jitter == 20.0
+  assert plan.eval.executors["chunkflow"].spec.d == 0  # --eval-delay
+  assert list(plan.bc_eval.executors) == ["chunkflow"]
+  assert plan.loop == plan.eval.loop == plan.awac.loop == "host" and plan.demos.loop == "host"
+  assert config_lib.plan(c, backend="gpu").demos.loop == "scan"
+  with pytest.raises(ValueError, match="unknown step offset"):
+    plan_lib.step_key(stream["bc"], "bc/other", 0)
 
 
 def test_builders_carry_the_run_config():

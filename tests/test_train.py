@@ -23,6 +23,7 @@ from cfjax import bc as bc_lib
 from cfjax import checkpoint as ckpt
 from cfjax import config as config_lib
 from cfjax import executors as executors_lib
+from cfjax import plan as plan_lib
 from cfjax import data, errors, evaluation, fileio, pipeline, run_folder, train, video
 
 SMOKE = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none"]
@@ -152,7 +153,7 @@ def test_smoke_run_beats_untrained_policy(smoke_run):
     untrained,
     executors=executors,
     num_envs=config.eval_envs,
-    seed=config_lib.eval_seed(config.seed),
+    seed=plan_lib.eval_seed(config.seed),
   ).table["chunkflow"]
   trained = smoke_run["results"]["chunkflow"]
   # Final fingertip-to-target distance on the same held-out resets: the trained policy ends
