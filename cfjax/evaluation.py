@@ -135,7 +135,6 @@ def evaluate(
   num_envs: int,
   seed: int,
   horizon: int | None = None,
-  history_len: int | None = None,
   deterministic: bool = True,
   jitter: float | None = None,
   control_hz: float | None = None,
@@ -159,7 +158,6 @@ def evaluate(
     num_envs: episodes per executor.
     seed: evaluation seed (module docstring: held-out key derivation).
     horizon: control steps; default ``env.horizon``.
-    history_len: p; default ``policy.config.p``.
     deterministic: execute chunk means (default) or samples.
     jitter: control-delay jitter in ms (``cfjax.rollouts``), or None.
     control_hz: for the HF ratio; default ``env.control_hz`` (10 if the env has none).
@@ -191,7 +189,7 @@ def evaluate(
   reset_keys, key = eval_keys(int(seed), int(num_envs))
   call_times = None
   if measure_arl:  # batch-1 latency: one device, as deployed
-    p = history_len if history_len is not None else policy.config.p
+    p = rollouts.policy_history_len(policy)
     local = params if mesh is None else jax.device_get(params)
     call_times = _policy_call_times(policy, local, env, p, reset_keys, arl_calls)
   if mesh is not None:
@@ -207,7 +205,6 @@ def evaluate(
       key,
       executor=ex,
       horizon=horizon,
-      history_len=history_len,
       deterministic=deterministic,
       record_obs=record_obs and return_trajectories,
       record_qpos=record_qpos and return_trajectories,

@@ -156,6 +156,15 @@ def flag_name(name: str) -> str:
   return "--" + name.replace("_", "-")
 
 
+def as_flags(overrides: dict[str, Any]) -> list[str]:
+  """Field overrides as command-line flags: ``{"lambda_b": 0.1, "normalize": False}`` ->
+  ``["--lambda-b=0.1", "--normalize=false"]`` (for a run started as a process)."""
+  return [
+    f"{flag_name(name)}={str(value).lower() if isinstance(value, bool) else value}"
+    for name, value in overrides.items()
+  ]
+
+
 def parse_bool(text: str) -> bool:
   """A boolean flag value: 1/true/yes/on or 0/false/no/off (any case)."""
   low = text.lower()

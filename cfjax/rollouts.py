@@ -1,7 +1,8 @@
 """The jitted chunked-policy rollout (docs/design.md §1, §5).
 
-``make_rollout`` binds the static structure (env, policy, executor, horizon, history length,
-sampling mode, jitter, loop structure) and returns a :class:`RolloutFn`, one ``jax.jit`` over the
+``make_rollout`` binds the static structure (env, policy and a :class:`RolloutSpec`: executor,
+horizon, sampling mode, jitter, loop structure; the history length is the policy's) and
+returns a :class:`RolloutFn`, one ``jax.jit`` over the
 whole batched rollout: arrays (params, keys) flow through, nothing leaves the device until the
 :class:`Trajectory` is complete. ``rollout`` is a convenience that caches the compiled
 function on its static arguments.
@@ -50,6 +51,7 @@ those steps are marked invalid (``valid = 0``), rewards there are zeroed, and su
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any, Callable, NamedTuple
 
@@ -156,6 +158,64 @@ def raw_key(key, name: str = "key", batched: bool = False) -> jax.Array:
   return key
 
 
+@dataclasses.dataclass(frozen=True)
+class RolloutSpec:
+  """The static structure of a rollout besides its env and policy: frozen, validated and
+  hashable, so that ``(env, policy, spec)`` is the compiled rollout's cache key.
+
+  Attributes:
+    executor: a ``cfjax.chunking.Executor`` (any kind); its spec gives L, O, d.
+    horizon: control steps T.
+    deterministic: execute the chunk mean (True) or a sample (one key per env and query).
+    noise_scale: samples are ``mean + noise_scale * std * ε`` (1 = the policy's own
+      distribution; smaller explores less), when not deterministic.
+    record_obs: also return the observations.
+    record_qpos: also return the MJX ``qpos`` of every step (for videos).
+    jitter: control-delay jitter amplitude in ms (module docstring), or None.
+    loop: ``"flat"`` or ``"host"`` (module docstring, :data:`LOOPS`).
+  """
+
+  executor: chunking.Executor
+  horizon: int
+  deterministic: bool = True
+  noise_scale: float = 1.0
+  record_obs: bool = False
+  record_qpos: bool = False
+  jitter: float | None = None
+  loop: str = "flat"
+
+  def __post_init__(self):
+    if not isinstance(self.executor, chunking.Executor):
+      raise ValueError(
+        f"executor must come from cfjax.chunking.make_executor, got {type(self.executor).__name__}"
+      )
+    if self.loop not in LOOPS:
+      raise ValueError(f"loop must be one of {LOOPS}, got {self.loop!r}")
+    object.__setattr__(self, "horizon", _check_int("horizon", self.horizon, 1))
+    noise_scale = float(self.noise_scale)
+    if not noise_scale >= 0:
+      raise ValueError(f"noise_scale must be >= 0, got {self.noise_scale!r}")
+    object.__setattr__(self, "noise_scale", noise_scale)
+    for name in ("deterministic", "record_obs", "record_qpos"):
+      object.__setattr__(self, name, bool(getattr(self, name)))
+    if self.jitter is not None:
+      jitter = float(self.jitter)
+      if not jitter >= 0.0:
+        raise ValueError(f"jitter (ms) must be >= 0 or None, got {self.jitter!r}")
+      object.__setattr__(self, "jitter", jitter)
+
+
+def policy_history_len(policy) -> int:
+  """p, the executed-action history length the policy was built with (``policy.config.p``)."""
+  p = getattr(getattr(policy, "config", None), "p", None)
+  if isinstance(p, bool) or not isinstance(p, (int, np.integer)) or p < 0:
+    raise ValueError(
+      "the policy must say its history length as policy.config.p (an int >= 0, as "
+      f"cfjax.networks policies do), got {p!r}"
+    )
+  return int(p)
+
+
 class RolloutFn:
   """Jitted batched rollout with static structure bound (build with :func:`make_rollout`).
 
@@ -165,59 +225,29 @@ class RolloutFn:
   :class:`Trajectory`. ``trace_count`` counts how often the rollout was traced.
   """
 
-  def __init__(
-    self,
-    env,
-    policy,
-    executor,
-    *,
-    horizon,
-    history_len,
-    deterministic=True,
-    record_obs=False,
-    jitter=None,
-    loop="flat",
-    noise_scale=1.0,
-    record_qpos=False,
-  ):
-    if not isinstance(executor, chunking.Executor):
-      raise ValueError(
-        f"executor must come from cfjax.chunking.make_executor, got {type(executor).__name__}"
-      )
-    if loop not in LOOPS:
-      raise ValueError(f"loop must be one of {LOOPS}, got {loop!r}")
+  def __init__(self, env, policy, spec: RolloutSpec):
+    if not isinstance(spec, RolloutSpec):
+      raise ValueError(f"spec must be a RolloutSpec, got {type(spec).__name__}")
     self.env = env
     self.policy = policy
-    self.executor = executor
-    self.horizon = _check_int("horizon", horizon, 1)
-    self.history_len = _check_int("history_len", history_len, 0)
-    policy_p = getattr(getattr(policy, "config", None), "p", None)
-    if policy_p is not None and policy_p != self.history_len:
-      raise ValueError(
-        f"history_len={self.history_len} differs from the policy's history "
-        f"length p={policy_p} (its NetworkConfig.p); pass history_len={policy_p} "
-        "or leave it out"
-      )
-    self.deterministic = bool(deterministic)
-    noise_scale = float(noise_scale)
-    if not noise_scale >= 0:
-      raise ValueError(f"noise_scale must be >= 0, got {noise_scale!r}")
-    self.noise_scale = noise_scale
-    self.record_obs = bool(record_obs)
-    self.record_qpos = bool(record_qpos)
-    self.loop = loop
-    if jitter is not None:
-      jitter = float(jitter)
-      if not jitter >= 0.0:
-        raise ValueError(f"jitter (ms) must be >= 0 or None, got {jitter!r}")
+    self.rollout_spec = spec
+    self.executor = spec.executor
+    self.horizon = spec.horizon
+    self.history_len = policy_history_len(policy)
+    self.deterministic = spec.deterministic
+    self.noise_scale = spec.noise_scale
+    self.record_obs = spec.record_obs
+    self.record_qpos = spec.record_qpos
+    self.loop = spec.loop
+    if spec.jitter is not None:
       control_hz = getattr(env, "control_hz", None)
       if control_hz is None or not float(control_hz) > 0:
         raise ValueError(f"jitter needs env.control_hz > 0, got {control_hz!r}")
       self.control_period_ms = 1000.0 / float(control_hz)
-    self.jitter = jitter
-    self.spec = executor.spec
-    self.query_period = executor.query_period
-    self.num_queries = chunking.num_queries(executor, self.horizon)
+    self.jitter = spec.jitter
+    self.spec = spec.executor.spec
+    self.query_period = spec.executor.query_period
+    self.num_queries = chunking.num_queries(spec.executor, self.horizon)
     self.trace_count = 0
     self._jitted = jax.jit(self._run)
 
@@ -585,7 +615,6 @@ def make_rollout(
   executor,
   *,
   horizon: int,
-  history_len: int | None = None,
   deterministic: bool = True,
   record_obs: bool = False,
   jitter: float | None = None,
@@ -598,41 +627,27 @@ def make_rollout(
   Args:
     env: unbatched Brax-style env (``reset``, ``step``, ``action_size``; ``State.info`` with
       ``instruction [W]`` and ``success []``; ``control_hz`` when ``jitter`` is used).
-    policy: object with ``apply(params, obs [B, obs], history [B, p, A], history_mask [B, p],
-      instruction [B, W]) -> (mean [B, L, A], log_std [B, L, A])`` (``cfjax.networks``).
-    executor: a ``cfjax.chunking.Executor`` (any of them); its spec gives L, O, d.
-    horizon: control steps T.
-    history_len: p; defaults to ``policy.config.p``.
-    deterministic: execute the chunk mean (True) or a sample (one key per env and query).
-    noise_scale: samples are ``mean + noise_scale * std * ε`` (1 = the policy's own
-      distribution; smaller explores less), when not deterministic.
-    record_obs: also return the observations.
-    record_qpos: also return the MJX ``qpos`` of every step (for videos).
-    jitter: control-delay jitter amplitude in ms (module docstring), or None.
-    loop: ``"flat"`` (default) or ``"host"`` (module docstring).
+    policy: object with ``config.p`` (its history length) and ``apply(params, obs [B, obs],
+      history [B, p, A], history_mask [B, p], instruction [B, W]) -> (mean [B, L, A],
+      log_std [B, L, A])`` (``cfjax.networks``).
+    executor, horizon, deterministic, noise_scale, record_obs, record_qpos, jitter, loop: the
+      fields of :class:`RolloutSpec`.
 
   Returns:
     A :class:`RolloutFn`: ``fn(params, key, num_envs)`` or ``fn(params, key,
     reset_keys=[B, 2])`` -> :class:`Trajectory`.
   """
-  if history_len is None:
-    config = getattr(policy, "config", None)
-    if config is None or not hasattr(config, "p"):
-      raise ValueError("history_len is required when the policy has no config.p")
-    history_len = config.p
-  return RolloutFn(
-    env,
-    policy,
-    executor,
+  spec = RolloutSpec(
+    executor=executor,
     horizon=horizon,
-    history_len=history_len,
     deterministic=deterministic,
+    noise_scale=noise_scale,
     record_obs=record_obs,
+    record_qpos=record_qpos,
     jitter=jitter,
     loop=loop,
-    noise_scale=noise_scale,
-    record_qpos=record_qpos,
   )
+  return RolloutFn(env, policy, spec)
 
 
 _CACHE = compiled.Cache("rollouts.rollout", _CACHE_SIZE)
@@ -647,7 +662,6 @@ def rollout(
   executor,
   num_envs: int | None = None,
   horizon: int | None = None,
-  history_len: int | None = None,
   deterministic: bool = True,
   record_obs: bool = False,
   jitter: float | None = None,
@@ -656,7 +670,8 @@ def rollout(
   noise_scale: float = 1.0,
   record_qpos: bool = False,
 ) -> Trajectory:
-  """One-call rollout; caches the compiled :class:`RolloutFn` on its static arguments.
+  """One-call rollout; caches the compiled :class:`RolloutFn` on ``(env, policy,
+  RolloutSpec)``.
 
   ``horizon`` defaults to ``env.horizon``; other arguments as :func:`make_rollout` and
   :meth:`RolloutFn.__call__`.
@@ -665,35 +680,17 @@ def rollout(
     horizon = getattr(env, "horizon", None)
     if horizon is None:
       raise ValueError("horizon is required when the env has no .horizon")
-  static = (
-    env,
-    policy,
-    executor,
-    horizon,
-    history_len,
-    bool(deterministic),
-    bool(record_obs),
-    jitter,
-    loop,
-    float(noise_scale),
-    bool(record_qpos),
+  spec = RolloutSpec(
+    executor=executor,
+    horizon=horizon,
+    deterministic=deterministic,
+    noise_scale=noise_scale,
+    record_obs=record_obs,
+    record_qpos=record_qpos,
+    jitter=jitter,
+    loop=loop,
   )
-  fn = _CACHE.get(
-    static,
-    lambda: make_rollout(
-      env,
-      policy,
-      executor,
-      horizon=horizon,
-      history_len=history_len,
-      deterministic=deterministic,
-      record_obs=record_obs,
-      jitter=jitter,
-      loop=loop,
-      noise_scale=noise_scale,
-      record_qpos=record_qpos,
-    ),
-  )
+  fn = _CACHE.get((env, policy, spec), lambda: RolloutFn(env, policy, spec))
   return fn(params, key, num_envs, reset_keys=reset_keys)
 
 
@@ -730,6 +727,8 @@ def raw_env_rollout(env, horizon: int):
 __all__ = [
   "Trajectory",
   "RolloutFn",
+  "RolloutSpec",
+  "policy_history_len",
   "make_rollout",
   "rollout",
   "clear_cache",

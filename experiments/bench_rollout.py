@@ -102,16 +102,14 @@ def period_loop(rollout: rollouts.RolloutFn, params, carry, key, nested: bool):
   return carry, jax.tree.map(cat, *queries), jax.tree.map(cat, *step_outs)
 
 
-def make_period_rollout(env, policy, executor, *, horizon, history_len, nested, **kwargs):
+def make_period_rollout(env, policy, executor, *, horizon, nested, **kwargs):
   """A jitted rollout over query periods: ``fn(params, key, reset_keys=[B, 2]) -> Trajectory``.
 
   ``nested=False`` is the ``unrolled`` loop (no cond; the env step is traced ``query_period``
   times, so compile time grows with the stride), ``nested=True`` the ``nested`` one. Both give
   the trajectories of the library's loops; ``kwargs`` as :func:`cfjax.rollouts.make_rollout`.
   """
-  base = rollouts.make_rollout(
-    env, policy, executor, horizon=horizon, history_len=history_len, **kwargs
-  )
+  base = rollouts.make_rollout(env, policy, executor, horizon=horizon, **kwargs)
 
   @jax.jit
   def run(params, reset_keys, key):
@@ -246,8 +244,7 @@ def run_backend(args, physics: str):
   raw_fn = rollouts.raw_env_rollout(env, horizon)
   loops = tuple(x for x in args.loops.split(",") if x)
   rollout_fns = {
-    loop: make_loop_rollout(env, policy, executor, horizon=horizon, history_len=args.p, loop=loop)
-    for loop in loops
+    loop: make_loop_rollout(env, policy, executor, horizon=horizon, loop=loop) for loop in loops
   }
   arl_spec = evaluation.metrics_spec(executor)
   policy_call = jax.jit(policy.apply)

@@ -195,7 +195,6 @@ def bench_rollout(args, counts, policy, params, env, spec):
     policy,
     chunking.make_executor("blend", spec),
     horizon=args.horizon,
-    history_len=args.history,
   )
   rows = {}
   for n in counts:

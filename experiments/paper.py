@@ -33,6 +33,7 @@ import math
 import pathlib
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
@@ -59,10 +60,14 @@ COLUMNS = ("success", "msd1", "msd2", "msd3", "bjump", "bratio", "hf_ratio", "tv
 # The variants of each table.
 
 
-def _hyper_variants() -> dict[str, list[str]]:
-  """One factor at a time from the defaults (an empty flag list is the base run). The paper's
-  own L = 8, O = 8 row has S = 0 (no valid geometry): L = 8 runs with O = 6 (S = 2)."""
-  out: dict[str, list[str]] = {"default": []}
+# A variant is {name: config overrides} (TrainConfig fields); {} is the base run.
+Variants = dict[str, dict[str, Any]]
+
+
+def _hyper_variants() -> Variants:
+  """One factor at a time from the defaults. The paper's own L = 8, O = 8 row has S = 0 (no
+  valid geometry): L = 8 runs with O = 6 (S = 2)."""
+  out: Variants = {"default": {}}
   for name, values in (
     ("lambda_tv", ("0.008", "0.015")),
     ("lambda_d2", ("0.003", "0.007")),
@@ -70,33 +75,47 @@ def _hyper_variants() -> dict[str, list[str]]:
     ("lambda_prior", ("1e-4", "3e-4")),
   ):
     for v in values:
-      out[f"{name}={v}"] = [f"--{name.replace('_', '-')}={v}"]
+      out[f"{name}={v}"] = {name: float(v)}
   for o in (0, 2, 4):
-    out[f"O={o}"] = [f"--overlap={o}"]
-  out["L=8 (O=6)"] = ["--chunk-len=8", "--overlap=6"]
-  out["L=12"] = ["--chunk-len=12"]
+    out[f"O={o}"] = {"overlap": o}
+  out["L=8 (O=6)"] = {"chunk_len": 8, "overlap": 6}
+  out["L=12"] = {"chunk_len": 12}
   return out
 
 
-def _history_variants() -> dict[str, list[str]]:
+def _history_variants() -> Variants:
   """p in {0, 2, 4, 8}, each with and without history corruption and scheduled sampling."""
-  out: dict[str, list[str]] = {}
+  out: Variants = {}
   for p in (0, 2, 4, 8):
-    on = [] if p == 0 else [f"--history-len={p}"]
+    on = {} if p == 0 else {"history_len": p}
     out[f"p={p}"] = on
     if p > 0:
-      out[f"p={p}, no corruption/SS"] = on + ["--hist-drop=0", "--hist-noise=0", "--alpha-max=0"]
+      out[f"p={p}, no corruption/SS"] = {
+        **on,
+        "hist_drop": 0.0,
+        "hist_noise": 0.0,
+        "alpha_max": 0.0,
+      }
   return out
 
 
-RL_VARIANTS = {
-  "AWAC (ours)": [],
-  "AWAC w/o continuity & seam": ["--awac-smoothness=false"],
-  "AWAC w/o KL": ["--beta-kl=0"],
-  "AWAC + entropy (λ_H = 0.01)": ["--lambda-h=0.01"],
-  "AWAC, w_max = 5": ["--w-max=5"],
-  "AWAC, w_max = 100": ["--w-max=100"],
+RL_VARIANTS: Variants = {
+  "AWAC (ours)": {},
+  "AWAC w/o continuity & seam": {"awac_smoothness": False},
+  "AWAC w/o KL": {"beta_kl": 0.0},
+  "AWAC + entropy (λ_H = 0.01)": {"lambda_h": 0.01},
+  "AWAC, w_max = 5": {"w_max": 5.0},
+  "AWAC, w_max = 100": {"w_max": 100.0},
 }
+
+
+def _as_flags(overrides: dict[str, Any]) -> list[str]:
+  """``overrides`` as ``cfjax.train`` flags (for the runs started as processes)."""
+  from cfjax import flags  # pylint: disable=import-outside-toplevel
+
+  return flags.as_flags(overrides)
+
+
 TRAINED = {"hyper": _hyper_variants, "history": _history_variants}
 
 
@@ -161,7 +180,7 @@ def _base_demos(ctx: Ctx):
   return flags
 
 
-def train_runs(ctx: Ctx, group: str, variants: dict[str, list[str]]) -> dict[str, dict]:
+def train_runs(ctx: Ctx, group: str, variants: Variants) -> dict[str, dict]:
   """Runs (or resumes) ``python -m cfjax.train`` for every (variant, seed) not finished;
   returns ``{variant: {seed: run folder}}`` (a variant with no flags is the base run, which
   runs first; the others reuse its demonstrations, :func:`_base_demos`)."""
@@ -171,7 +190,7 @@ def train_runs(ctx: Ctx, group: str, variants: dict[str, list[str]]) -> dict[str
   if group == "base" or any(not flags for flags in variants.values()):
     seeds_lib.run_all(ctx.out, {"base": []}, ctx.seeds, ctx.flags, ctx.args.jobs, 0)
   if folders:
-    todo = {folders[name]: flags for name, flags in variants.items() if flags}
+    todo = {folders[name]: _as_flags(flags) for name, flags in variants.items() if flags}
     codes = seeds_lib.run_all(
       ctx.out / group, todo, ctx.seeds, ctx.flags, ctx.args.jobs, 0, _base_demos(ctx)
     )
@@ -523,7 +542,7 @@ def factors() -> list[str]:
   return list(dict.fromkeys(names))
 
 
-def _variants(ctx: Ctx, variants: dict[str, list[str]]) -> dict[str, list[str]]:
+def _variants(ctx: Ctx, variants: Variants) -> Variants:
   """The rows to run: the default (no flags) and, with ``--factors``, only those factors' rows;
   ``--quick``: the first two."""
   if ctx.args.factors:
@@ -568,8 +587,9 @@ def _paths(runs):
   return {name: {str(s): str(p) for s, p in by_seed.items()} for name, by_seed in runs.items()}
 
 
-def _rl_run(ctx: Ctx, seed: int, name: str, flags: list[str]) -> dict:
-  """AWAC variant ``flags`` from seed's BC checkpoint of the base run (resumable folder)."""
+def _rl_run(ctx: Ctx, seed: int, name: str, flags: dict[str, Any]) -> dict:
+  """AWAC variant ``flags`` (config overrides) from seed's BC checkpoint of the base run
+  (resumable folder)."""
   from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
   from cfjax import checkpoint as ckpt  # pylint: disable=import-outside-toplevel
   from cfjax import fileio, pipeline  # pylint: disable=import-outside-toplevel
@@ -582,7 +602,7 @@ def _rl_run(ctx: Ctx, seed: int, name: str, flags: list[str]) -> dict:
   if done.is_file():
     return json.loads(done.read_text(encoding="utf-8"))["final"]["chunkflow"]
   base, env, demos, policy, critics, bc_params = ctx.restore(ctx.base_dir(seed), "bc_final")
-  config = common.train_config(flags, base=base)
+  config = dataclasses.replace(base, **flags)
   folder.mkdir(parents=True, exist_ok=True)
   with RunLogger(folder) as log, ckpt.open_run_checkpoints(folder, max_to_keep=1) as manager:
     plan = config_lib.plan(config)
@@ -593,7 +613,7 @@ def _rl_run(ctx: Ctx, seed: int, name: str, flags: list[str]) -> dict:
     final = plan.bc_eval.replace(num_envs=ctx.args.eval_envs or config.eval_envs)
     result = pipeline.evaluate_run(final, env, policy, params, log=log)
   row = _jsonable_row(result.table["chunkflow"])
-  fileio.write_json_atomic(done, {"final": {"chunkflow": row}, "flags": flags})
+  fileio.write_json_atomic(done, {"final": {"chunkflow": row}, "flags": _as_flags(flags)})
   return row
 
 
@@ -659,7 +679,7 @@ def _spectrum_and_seams(ctx: Ctx, run_dir: pathlib.Path) -> dict:
   return _cached_eval(run_dir, "spectrum", compute)
 
 
-def _geometry_variants(ctx: Ctx) -> dict[str, list[str]]:
+def _geometry_variants(ctx: Ctx) -> Variants:
   keep = {
     k: v for k, v in _hyper_variants().items() if k == "default" or k.startswith(("O=", "L="))
   }

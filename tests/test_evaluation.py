@@ -36,7 +36,6 @@ def result(env):
     executors=executors,
     num_envs=N,
     seed=4,
-    history_len=P_HIST,
     return_trajectories=True,
     measure_arl=True,
     arl_calls=4,
@@ -99,7 +98,6 @@ def test_select_is_the_executor_evaluated_alone(result, env):
     executors={"latest": chunking.make_executor("latest", SPEC)},
     num_envs=N,
     seed=4,
-    history_len=P_HIST,
   )
   picked = evaluation.select(result, ["latest"])
   assert list(picked.table) == ["latest"] and list(picked.trajectories) == ["latest"]
@@ -119,19 +117,13 @@ def test_list_of_executors_and_errors(env):
     chunking.make_executor("blend", SPEC),
     chunking.make_executor("blend", SPEC, blend_against="plan"),
   ]
-  res = evaluation.evaluate(
-    env, ToyPolicy(SPEC.L), PARAMS, executors=exs, num_envs=2, seed=0, history_len=P_HIST
-  )
+  res = evaluation.evaluate(env, ToyPolicy(SPEC.L), PARAMS, executors=exs, num_envs=2, seed=0)
   assert list(res.table) == ["blend", "blend#1"] and res.trajectories is None
   assert res.config["executors"]["blend#1"]["blend_against"] == "plan"
   with pytest.raises(ValueError, match="executors"):
-    evaluation.evaluate(
-      env, ToyPolicy(SPEC.L), PARAMS, executors="blend", num_envs=2, seed=0, history_len=P_HIST
-    )
+    evaluation.evaluate(env, ToyPolicy(SPEC.L), PARAMS, executors="blend", num_envs=2, seed=0)
   with pytest.raises(ValueError, match="num_envs"):
-    evaluation.evaluate(
-      env, ToyPolicy(SPEC.L), PARAMS, executors=exs, num_envs=0, seed=0, history_len=P_HIST
-    )
+    evaluation.evaluate(env, ToyPolicy(SPEC.L), PARAMS, executors=exs, num_envs=0, seed=0)
 
 
 class ChainToyEnv(ToyEnv):
@@ -158,7 +150,6 @@ def test_chained_env_rows_have_avg_len_and_the_at_least_k_rates():
     executors=[chunking.make_executor("blend", SPEC)],
     num_envs=N,
     seed=4,
-    history_len=P_HIST,
   )
   # Episode i ends at min(stop_at_i, T) steps and has completed min(steps // 3, 3) subtasks.
   reset_keys, _ = evaluation.eval_keys(4, N)
@@ -179,6 +170,5 @@ def test_chained_env_rows_have_avg_len_and_the_at_least_k_rates():
     executors=[chunking.make_executor("blend", SPEC)],
     num_envs=N,
     seed=4,
-    history_len=P_HIST,
   )
   assert "avg_len" not in plain.table["blend"]

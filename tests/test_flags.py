@@ -70,3 +70,19 @@ def test_range_texts():
   assert flags.Range(high=0, high_open=True).text("an int") == "an int < 0"
   assert flags.ANY.text() == "a finite number"
   assert flags.Range(0.5, 2.5).contains(2.5) and not flags.Range(0.5, 2.5, True).contains(0.5)
+
+
+def test_overrides_round_trip_through_the_cli():
+  from cfjax import train  # pylint: disable=import-outside-toplevel
+
+  overrides = {"lambda_b": 1e-4, "awac_smoothness": False, "overlap": 4, "trunk": "transformer"}
+  argv = flags.as_flags(overrides)
+  assert argv == [
+    "--lambda-b=0.0001",
+    "--awac-smoothness=false",
+    "--overlap=4",
+    "--trunk=transformer",
+  ]
+  config, given = train.parse_args(["--preset=smoke", *argv])
+  assert given == {"preset", *overrides}
+  assert config == config_lib.resolve("smoke", **overrides)

@@ -8,6 +8,7 @@ exactly what the rollout must produce.
 
 from typing import Any
 import dataclasses
+import types
 
 import cfjax  # noqa: F401  (XLA flags before jax)
 
@@ -107,11 +108,17 @@ def toy_chunk_np(obs, hist, hmask, instr, L, scale, seamy):
 
 @dataclasses.dataclass(frozen=True)
 class ToyPolicy:
-  """Batched JAX twin of :func:`toy_chunk_np`; ``params = {"scale": []}``."""
+  """Batched JAX twin of :func:`toy_chunk_np`; ``params = {"scale": []}``; history length
+  ``config.p``."""
 
   L: int
   seamy: bool = True
   log_std: float = -1.0
+  p: int = P_HIST
+
+  @property
+  def config(self):
+    return types.SimpleNamespace(p=self.p)
 
   def apply(self, params, obs, history, history_mask, instruction):
     chex.assert_rank([obs, history, history_mask, instruction], [2, 3, 2, 2])
@@ -195,7 +202,7 @@ def reset_keys():
 
 def _run(env, executor, reset_keys, *, seamy=True, loop="flat", **kw):
   fn = rollouts.make_rollout(
-    env, ToyPolicy(executor.spec.L, seamy), executor, horizon=T, history_len=P_HIST, loop=loop, **kw
+    env, ToyPolicy(executor.spec.L, seamy), executor, horizon=T, loop=loop, **kw
   )
   return fn, fn(PARAMS, jax.random.PRNGKey(0), reset_keys=reset_keys)
 
@@ -239,7 +246,7 @@ def test_loop_structures_agree(env, reset_keys, name, spec):
   assert rollouts.LOOPS == ("flat", "host") and bench_rollout.LOOPS[:2] == rollouts.LOOPS
   for loop in bench_rollout.PERIOD_LOOPS:
     fn = bench_rollout.make_loop_rollout(
-      env, ToyPolicy(executor.spec.L), executor, horizon=T, history_len=P_HIST, loop=loop, **opts
+      env, ToyPolicy(executor.spec.L), executor, horizon=T, loop=loop, **opts
     )
     other = fn(PARAMS, jax.random.PRNGKey(0), reset_keys=reset_keys)
     chex.assert_trees_all_close(flat, other, rtol=1e-6, atol=1e-6)
@@ -282,9 +289,7 @@ def test_host_loop_compiles_the_env_step_once_for_committed_params(env, reset_ke
   rollouts.clear_cache()
   committed = jax.device_put(PARAMS, jax.devices()[0])
   executor = chunking.make_executor("blend", SPEC_D0)
-  fn = rollouts.make_rollout(
-    env, ToyPolicy(SPEC_D0.L), executor, horizon=T, history_len=P_HIST, loop="host"
-  )
+  fn = rollouts.make_rollout(env, ToyPolicy(SPEC_D0.L), executor, horizon=T, loop="host")
   for params, keys in (
     (PARAMS, reset_keys),
     (committed, reset_keys),
@@ -340,9 +345,7 @@ def test_blend_with_no_overlap_executes_raw_chunks(env, reset_keys):
 
 def test_compiles_once_for_new_keys_and_params(env, reset_keys):
   executor = chunking.make_executor("blend", SPEC_D0)
-  fn = rollouts.make_rollout(
-    env, ToyPolicy(SPEC_D0.L), executor, horizon=T, history_len=P_HIST, deterministic=False
-  )
+  fn = rollouts.make_rollout(env, ToyPolicy(SPEC_D0.L), executor, horizon=T, deterministic=False)
   traj_a = fn(PARAMS, jax.random.PRNGKey(1), B)
   traj_b = fn({"scale": jnp.float32(2.0)}, jax.random.PRNGKey(2), B)
   traj_c = fn(PARAMS, jax.random.PRNGKey(5), reset_keys=reset_keys)
@@ -360,7 +363,6 @@ def test_compiles_once_for_new_keys_and_params(env, reset_keys):
       jax.random.PRNGKey(seed),
       executor=executor,
       num_envs=B,
-      history_len=P_HIST,
     )
   (cached,) = rollouts._CACHE.values()  # pylint: disable=protected-access
   assert cached.trace_count == 1 and cached.horizon == env.horizon
@@ -424,25 +426,21 @@ def test_rejects_bad_arguments(env, reset_keys):
   executor = chunking.make_executor("blend", SPEC_D0)
   for loop in ("while", "unrolled", "nested"):  # the period loops live in the benchmark
     with pytest.raises(ValueError, match="loop"):
-      rollouts.make_rollout(env, ToyPolicy(5), executor, horizon=T, history_len=3, loop=loop)
-  with pytest.raises(ValueError, match="history_len"):
-    rollouts.make_rollout(env, ToyPolicy(5), executor, horizon=T)
+      rollouts.make_rollout(env, ToyPolicy(5), executor, horizon=T, loop=loop)
 
   class NoClock(ToyEnv):
     control_hz = None
 
   with pytest.raises(ValueError, match="control_hz"):
-    rollouts.make_rollout(NoClock(), ToyPolicy(5), executor, horizon=T, history_len=3, jitter=10.0)
-  fn = rollouts.make_rollout(env, ToyPolicy(4), executor, horizon=T, history_len=3)
+    rollouts.make_rollout(NoClock(), ToyPolicy(5), executor, horizon=T, jitter=10.0)
+  fn = rollouts.make_rollout(env, ToyPolicy(4), executor, horizon=T)
   with pytest.raises(ValueError, match="L=5"):
     fn(PARAMS, jax.random.PRNGKey(0), reset_keys=reset_keys)
 
 
 def test_keys_typed_or_raw_and_empty_batches(env, reset_keys):
   # Typed keys (jax.random.key) give the same trajectory as the raw uint32 keys they wrap.
-  fn = rollouts.make_rollout(
-    env, ToyPolicy(5), chunking.make_executor("blend", SPEC_D0), horizon=T, history_len=3
-  )
+  fn = rollouts.make_rollout(env, ToyPolicy(5), chunking.make_executor("blend", SPEC_D0), horizon=T)
   raw = fn(PARAMS, jax.random.PRNGKey(0), reset_keys=reset_keys)
   typed = fn(
     PARAMS,
@@ -457,18 +455,51 @@ def test_keys_typed_or_raw_and_empty_batches(env, reset_keys):
     fn(PARAMS, jnp.zeros(3), 2)
 
 
-def test_history_len_must_match_the_policy(env):
-  from cfjax import networks  # pylint: disable=import-outside-toplevel
+def test_the_history_length_is_the_policy_s_and_the_spec_is_the_cache_key(env, reset_keys):
+  class NoConfig(ToyPolicy):
+    config = None
 
-  policy = networks.make_policy(networks.NetworkConfig(L=5, p=2, hidden_sizes=(8,)), 3, A, 2)
-  with pytest.raises(
-    ValueError,
-    match=r"history_len=4 differs from the policy's history "
-    r"length p=2",
-  ):
-    rollouts.make_rollout(
-      env, policy, chunking.make_executor("blend", SPEC_D0), horizon=T, history_len=4
+  executor = chunking.make_executor("blend", SPEC_D0)
+  with pytest.raises(ValueError, match=r"policy.config.p \(an int >= 0"):
+    rollouts.make_rollout(env, NoConfig(5), executor, horizon=T)
+  assert rollouts.make_rollout(env, ToyPolicy(5, p=2), executor, horizon=T).history_len == 2
+  # Equal specs are one compiled rollout; any static difference is another.
+  spec = rollouts.RolloutSpec(executor=executor, horizon=T, jitter=0)
+  assert spec == rollouts.RolloutSpec(executor=executor, horizon=np.int64(T), jitter=0.0)
+  assert hash(spec) == hash(rollouts.RolloutSpec(executor=executor, horizon=T, jitter=0.0))
+  assert spec != dataclasses.replace(spec, deterministic=False)
+  rollouts.clear_cache()
+  policy = ToyPolicy(5)
+  for _ in range(2):
+    rollouts.rollout(
+      env,
+      policy,
+      PARAMS,
+      jax.random.PRNGKey(0),
+      executor=executor,
+      horizon=T,
+      reset_keys=reset_keys,
     )
+  rollouts.rollout(
+    env,
+    policy,
+    PARAMS,
+    jax.random.PRNGKey(0),
+    executor=executor,
+    horizon=T,
+    reset_keys=reset_keys,
+    deterministic=False,
+  )
+  assert len(rollouts._CACHE) == 2  # pylint: disable=protected-access
+  for bad, match in (
+    (dict(horizon=0), "horizon"),
+    (dict(noise_scale=-1.0), "noise_scale"),
+    (dict(jitter=-5.0), "jitter"),
+    (dict(loop="while"), "loop"),
+    (dict(executor="blend"), "executor"),
+  ):
+    with pytest.raises(ValueError, match=match):
+      rollouts.RolloutSpec(**{"executor": executor, "horizon": T, **bad})
 
 
 def test_arm_reach_rollout_is_finite():
