@@ -10,6 +10,7 @@ __version__ = "0.1.0"
 
 _SUBMODULES = (
   "chunking",
+  "geometry",
   "losses",
   "rl_losses",
   "loss_checks",
@@ -38,6 +39,9 @@ _SUBMODULES = (
   "presets",
   "run_folder",
   "defaults_table",
+  "plan",
+  "run_env",
+  "run_start",
 )
 
 

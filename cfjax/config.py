@@ -3,9 +3,9 @@
 :class:`TrainConfig` is the whole run (each field is a ``python -m cfjax.train`` flag);
 :data:`PRESETS` size it for a machine; :func:`resolve` applies defaults <- preset <- overrides
 as the CLI does. The builders turn it into the components' own configs
-(:func:`bc_config`, :func:`awac_config`, :func:`history_config`, :func:`network_config`,
-:func:`make_env`; the executors: :func:`cfjax.executors.build`), and :func:`plan` resolves
-each stage's part of the run (:class:`cfjax.plan.RunPlan`, with every key).
+(:func:`bc_config`, :func:`awac_config`, :func:`history_config`, :func:`network_config`; the
+env: :mod:`cfjax.run_env`; the executors: :func:`cfjax.executors.build`), and :func:`plan`
+resolves each stage's part of the run (:class:`cfjax.plan.RunPlan`, with every key).
 
 The components' own config defaults (``NetworkConfig``, ``BCConfig``, ``make_executor``, ...)
 are the paper's or generic ones; the defaults here are cfjax's recommended recipe. The table in
@@ -25,6 +25,7 @@ from cfjax import chunking
 from cfjax import executors as executors_lib
 from cfjax import flags
 from cfjax import plan as plan_lib
+from cfjax import run_env
 from cfjax.presets import PRESETS_ORDER, preset_values
 from cfjax import history as history_lib
 from cfjax import losses
@@ -371,7 +372,7 @@ def _validate(c: TrainConfig) -> None:
       f"chunkflow, got {c.eval_executors!r}"
     )
   if c.env_options:
-    env_options(c)  # the syntax here; names and values against the env's config: check_env
+    run_env.options(c)  # the syntax here; names and values against the env's config: check_env
   # The component configs validate the rest (λs, rates, τs, log-std) with their own messages.
   bc_config(c)
   awac_config(c)
@@ -492,7 +493,7 @@ def plan(c: TrainConfig, backend: str | None = None) -> plan_lib.RunPlan:
   return plan_lib.RunPlan(
     demos=plan_lib.DemoPlan(
       env=c.env,
-      env_options=env_options(c),
+      env_options=run_env.options(c),
       file=c.demos,
       num_episodes=c.num_demos,
       batch_size=c.demo_batch,
@@ -546,70 +547,3 @@ def resolve(preset: str = "cpu", **overrides) -> TrainConfig:
   if unknown:
     raise ValueError(f"unknown TrainConfig field(s) {unknown}; fields: {sorted(names)}")
   return TrainConfig(**{**values, **overrides, "preset": preset})
-
-
-def env_options(c: TrainConfig) -> dict[str, Any]:
-  """``--env-options`` as keyword arguments of ``envs.make``."""
-  import envs  # pylint: disable=import-outside-toplevel
-
-  try:
-    return envs.parse_options(c.env_options)
-  except ValueError as e:
-    raise ValueError(f"--env-options: {e}") from None
-
-
-def with_resolved_physics(c: TrainConfig, platform: str | None = None) -> TrainConfig:
-  """``c`` with ``--env-options`` naming the physics backend the run uses: ``physics=auto``
-  (or no ``physics``) resolved on this machine's JAX backend (``platform``, default
-  ``jax.default_backend()``; :func:`envs.host_physics.resolve`), the other options as given.
-  A new run stores this in config.json, so that its resume steps the same physics wherever it
-  runs."""
-  from envs import host_physics  # pylint: disable=import-outside-toplevel
-
-  return _with_physics(
-    c, host_physics.resolve(str(env_options(c).get("physics", "auto")), platform)
-  )
-
-
-def with_stored_physics(c: TrainConfig) -> TrainConfig:
-  """A stored run's config with its physics named: a config.json whose ``env_options`` name no
-  ``physics`` was written before cfjax had a C MuJoCo backend, so that run stepped MJX."""
-  return c if "physics" in env_options(c) else _with_physics(c, "mjx")
-
-
-def _with_physics(c: TrainConfig, physics: str) -> TrainConfig:
-  """``c`` with its ``--env-options``' physics item (if any) replaced by ``physics=PHYSICS``
-  at the end, the other items as given."""
-  items = [
-    item for item in envs_split(c.env_options) if item.partition("=")[0].strip() != "physics"
-  ]
-  return dataclasses.replace(c, env_options=",".join(items + [f"physics={physics}"]))
-
-
-def envs_split(text: str) -> list[str]:
-  """The items of an ``--env-options`` text (:func:`envs.split_options`)."""
-  import envs  # pylint: disable=import-outside-toplevel
-
-  return envs.split_options(text)
-
-
-def check_env(c: TrainConfig) -> None:
-  """Refuses an unknown ``--env`` or ``--env-options`` the env's config does not accept,
-  naming them, without building the env."""
-  import envs  # pylint: disable=import-outside-toplevel
-
-  if c.env not in envs.registered():
-    raise ValueError(
-      f"--env={c.env!r} is not a registered env; choose one of {', '.join(envs.registered())}"
-    )
-  try:
-    envs.config_with(c.env, **env_options(c))
-  except (TypeError, ValueError) as e:
-    raise ValueError(f"--env-options={c.env_options!r}: {e}") from None
-
-
-def make_env(c: TrainConfig, **extra):
-  """The run's env: ``envs.make(c.env, **env_options(c), **extra)`` (``extra`` wins)."""
-  import envs  # pylint: disable=import-outside-toplevel
-
-  return envs.make(c.env, **{**env_options(c), **extra})

@@ -21,6 +21,7 @@ import dataclasses
 from typing import Any, Callable, Sequence
 
 from cfjax import chunking
+from cfjax import run_env
 
 # A run's cfjax.config.TrainConfig (this module sits below cfjax.config, which reads it).
 TrainConfig = Any
@@ -148,7 +149,7 @@ def control_hz(c: TrainConfig) -> float:
   """The run's env's control rate (its config with ``--env-options``; no model is built)."""
   import envs  # pylint: disable=import-outside-toplevel
 
-  return float(envs.config_with(c.env, **envs.parse_options(c.env_options)).control_hz)
+  return float(envs.config_with(c.env, **run_env.options(c)).control_hz)
 
 
 # ----------------------------------------------------------------------------------------------

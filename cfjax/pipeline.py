@@ -1,6 +1,7 @@
-"""The stages behind ``python -m cfjax.train``: run folder, demos, BC, AWAC, evaluation.
+"""The stages behind ``python -m cfjax.train``: demos, BC, AWAC, evaluation, report (the
+run folder is opened by :mod:`cfjax.run_start`).
 
-Every stage takes the run's :class:`cfjax.config.TrainConfig` and an optional
+Every stage takes its part of the run's :class:`cfjax.plan.RunPlan` and an optional
 ``progress_fn(stage, step, metrics)`` (called with the same flat float metrics the stage logs,
 as Brax's ``train(progress_fn=...)``), so sweeps and the paper-table runner call the stages
 rather than re-implementing them. A stage given no checkpoint manager (``manager=None``) trains
@@ -17,13 +18,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import fcntl
 import logging
 import math
-import os
 import pathlib
 import time
-from typing import Any, Callable, Mapping
+from typing import Callable, Mapping
 
 import jax
 import jax.numpy as jnp
@@ -39,185 +38,21 @@ from cfjax.data import replay as replay_lib
 from cfjax import distributed
 from cfjax import errors
 from cfjax import evaluation
-from cfjax import fileio
 from cfjax import networks
-from cfjax import provenance
 from cfjax import report as report_lib
 from cfjax import rollouts
 from cfjax import video as video_lib
 from cfjax.logging_utils import RunLogger
 from cfjax import plan as plan_lib
 from cfjax import run_folder
+from cfjax import run_start
+from cfjax.run_start import is_main_process
+from cfjax import run_env
 
 LOG = logging.getLogger("cfjax.train")
 
 # progress_fn(stage, step, metrics): what every stage reports after each logged interval.
 ProgressFn = Callable[[str, int, Mapping[str, float]], None]
-
-
-def is_main_process() -> bool:
-  """Process 0 writes the run folder's files (config, demos, logs, report); with
-  ``--distributed`` every process runs the same program and Orbax coordinates checkpoints."""
-  return jax.process_index() == 0
-
-
-def default_out(config) -> str:
-  """The run folder when ``--out`` is not given: ``runs/<env>-<preset>-s<seed>`` (relative to
-  the working directory)."""
-  return str(pathlib.Path("runs") / f"{config.env}-{config.preset}-s{config.seed}")
-
-
-def _run_dir(config) -> pathlib.Path:
-  """``--out`` (or :func:`default_out`) resolved once to an absolute path: Orbax refuses
-  relative checkpoint paths, and a later ``chdir`` must not move the run."""
-  return run_folder.RunFolder(config.out or default_out(config)).root
-
-
-# Keys of config.json that describe the folder rather than configure the run.
-_FOLDER_KEYS = ("out_given",)
-
-
-def _resumed_config(config, run_dir: pathlib.Path, given) -> Any:
-  """The stored config of ``run_dir`` with the allowed flags of this call applied; refuses a
-  flag that conflicts with the stored run, naming it."""
-  config_path = run_folder.RunFolder(run_dir).config
-  if not config_path.is_file():
-    raise errors.RunFolderError(
-      f"--resume: no run to resume in {run_dir} (no config.json); start it without --resume"
-    )
-  try:
-    on_disk = fileio.read_json(config_path)
-    if not isinstance(on_disk, dict):
-      raise ValueError("it does not hold a JSON object")
-    stored = {k: v for k, v in on_disk.items() if k not in _FOLDER_KEYS}
-    stored.update(resume=True, out=str(run_dir))
-    resumed = config_lib.with_stored_physics(config_lib.TrainConfig(**stored))
-    stored["env_options"] = resumed.env_options
-  except (TypeError, ValueError, OSError) as e:
-    raise errors.RunFolderError(
-      f"--resume: {config_path} is not a valid run config ({e}); restore it or start a new "
-      "run in another --out"
-    ) from None
-  wanted = config_lib.with_resolved_physics(config).to_dict()
-  changed = {
-    k for k in frozenset(given or ()) - set(config_lib.RUN_LOCATION) if wanted[k] != stored[k]
-  }
-  conflicts = sorted(changed - set(config_lib.RESUME_MAY_CHANGE))
-  if conflicts:
-    listed = ", ".join(
-      f"--{k.replace('_', '-')}={wanted[k]} (the run has {stored[k]!r})" for k in conflicts
-    )
-    raise errors.RunConfigError(
-      f"--resume: {listed} conflict with the run in {run_dir}; drop them to resume it, or "
-      f"start a new run in another --out. Flags that may change on resume: "
-      + ", ".join("--" + k.replace("_", "-") for k in config_lib.RESUME_MAY_CHANGE)
-    )
-  if changed:
-    resumed = config_lib.TrainConfig(**{**resumed.to_dict(), **{k: wanted[k] for k in changed}})
-    if is_main_process():
-      fileio.write_json_atomic(config_path, {**on_disk, **{k: wanted[k] for k in changed}})
-  return resumed
-
-
-def check_startable(config) -> None:
-  """Refuses, before anything is written, a run that cannot start: an unknown env, env options
-  its config does not accept, or a ``--demos`` file that does not exist."""
-  try:
-    config_lib.check_env(config)
-  except ValueError as e:
-    raise errors.RunConfigError(str(e)) from None
-  if config.demos and not pathlib.Path(config.demos).expanduser().is_file():
-    raise errors.RunConfigError(f"--demos={config.demos!r}: no such file")
-
-
-def _is_failed_start(run_dir: pathlib.Path) -> bool:
-  """A folder whose start stopped before it made demos or checkpoints: safe to start over."""
-  folder = run_folder.RunFolder(run_dir)
-  has_checkpoint = folder.checkpoints.is_dir() and any(folder.checkpoints.glob("*/*"))
-  return not folder.demos.exists() and not has_checkpoint
-
-
-def prepare_run_dir(config, given=None) -> tuple[pathlib.Path, Any]:
-  """Creates or reopens the run folder; on --resume the stored config is the run's config.
-
-  A new run is checked (:func:`check_startable`) before its folder is written, and a folder
-  left by a start that failed before any demos or checkpoint were saved is started over.
-  ``given``: see :func:`cfjax.train.train`.
-  """
-  run_dir = _run_dir(config)
-  if config.resume:
-    config = _resumed_config(config, run_dir, given)
-    check_startable(config)
-    return run_dir, config
-  check_startable(config)
-  given_out = config.out
-  config = config_lib.with_resolved_physics(config)
-  config = config_lib.TrainConfig(**{**config.to_dict(), "out": str(run_dir)})
-  if not is_main_process():  # process 0 checks and writes the folder
-    return run_dir, config
-  config_path = run_folder.RunFolder(run_dir).config
-  if config_path.exists() and not _is_failed_start(run_dir):
-    raise errors.RunFolderError(
-      f"{run_dir} already holds a run; pass --resume to continue it or choose another --out"
-    )
-  try:
-    run_dir.mkdir(parents=True, exist_ok=True)
-    fileio.write_json_atomic(config_path, {**config.to_dict(), "out_given": given_out})
-  except OSError as e:
-    raise errors.RunFolderError(
-      f"cannot write the run folder {run_dir} (--out={given_out or default_out(config)!r}): "
-      f"{e.strerror or e}"
-    ) from None
-  return run_dir, config
-
-
-@contextlib.contextmanager
-def run_lock(run_dir: pathlib.Path):
-  """Holds an exclusive lock on ``run_dir/.lock`` for the run's life (``fcntl.flock``: the
-  kernel drops it when the holder dies, so a stale lock never blocks a resume). A second run
-  on the same folder stops at once, naming the holder's PID."""
-  if not is_main_process():
-    yield
-    return
-  path = run_folder.RunFolder(run_dir).lock
-  handle = open(path, "a+", encoding="utf-8")  # noqa: SIM115  (held for the run's life)
-  try:
-    try:
-      fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-      handle.seek(0)
-      holder = handle.read().strip() or "unknown"
-      raise errors.RunLockedError(
-        f"{run_dir} is in use by another run (PID {holder}); wait for it to finish or stop "
-        "it, then --resume"
-      ) from None
-    handle.seek(0)
-    handle.truncate()
-    handle.write(str(os.getpid()))
-    handle.flush()
-    yield
-  finally:
-    handle.close()  # releases the lock
-
-
-def record_provenance(run_dir: pathlib.Path, resumed: bool) -> dict:
-  """Appends this start's :func:`cfjax.provenance.describe` to ``provenance.json`` (a list,
-  one entry per start or resume) and returns it."""
-  record = {
-    "resumed": bool(resumed),
-    "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-    **provenance.describe(),
-  }
-  path = run_folder.RunFolder(run_dir).provenance
-  history = []
-  if path.is_file():
-    try:
-      history = list(fileio.read_json(path))
-    except (ValueError, TypeError):
-      history = []  # a garbled record is replaced, never a reason to stop the run
-  if is_main_process():
-    fileio.write_json_atomic(path, history + [record])
-  return record
 
 
 @contextlib.contextmanager
@@ -406,8 +241,8 @@ def restore_finished(run_dir, stage: str):
   """
   if stage not in ("bc_final", "awac_final"):
     raise ValueError(f"stage must be 'bc_final' or 'awac_final', got {stage!r}")
-  run_dir, config = prepare_run_dir(config_lib.TrainConfig(out=str(run_dir), resume=True))
-  env = config_lib.make_env(config)
+  run_dir, config = run_start.prepare_run_dir(config_lib.TrainConfig(out=str(run_dir), resume=True))
+  env = run_env.make(config)
   demos = data_lib.load_demos(run_folder.RunFolder(run_dir).demos, env_name=config.env)
   policy, critics = build_networks(config, env, demos)
   if stage == "bc_final":
@@ -617,8 +452,8 @@ def run(config, given=None, progress_fn: ProgressFn | None = None) -> dict:
     distributed.initialize_distributed()
   # --video: a GL backend must exist before anything is written (cfjax.video.gl_backend).
   backend = video_lib.gl_backend() if config.video > 0 and is_main_process() else None
-  run_dir, config = prepare_run_dir(config, given)
-  with run_lock(run_dir):
+  run_dir, config = run_start.prepare_run_dir(config, given)
+  with run_start.run_lock(run_dir):
     return _run_locked(config, run_dir, progress_fn, backend)
 
 
@@ -628,7 +463,7 @@ def _run_locked(
   mesh = make_run_mesh(config)
   plan = config_lib.plan(config)
   started = time.time()
-  origin = record_provenance(run_dir, config.resume)
+  origin = run_start.record_provenance(run_dir, config.resume)
   with RunLogger(run_dir, write_files=is_main_process()) as log:
     log.info(
       f"run folder {run_dir} ({'resumed' if config.resume else 'new'}); "
@@ -637,7 +472,7 @@ def _run_locked(
       f"git {origin['git']['commit']}{' (dirty)' if origin['git']['dirty'] else ''}"
     )
     seconds: dict[str, float] = {}  # wall time per stage, compile included (this start's)
-    env = config_lib.make_env(config)
+    env = run_env.make(config)
     with _timed(seconds, "demos"):
       demos = demonstrations(plan.demos, env, run_dir, log, progress_fn)
     policy, critics = build_networks(config, env, demos)

@@ -30,6 +30,7 @@ from cfjax import config as config_lib
 from cfjax import plan as plan_lib
 from cfjax import data as data_lib
 from cfjax import pipeline, presets
+from cfjax import run_env
 from experiments import common
 
 COLUMNS = ("success", "final_distance", "bc_mean_abs_err", "msd2", "bjump", "bc_s")
@@ -94,7 +95,7 @@ def main(argv=None) -> int:
     configs = {name: common.train_config(base_flags + flags) for name, flags in variants.items()}
   except ValueError as e:
     parser.error(str(e))
-  env = config_lib.make_env(next(iter(configs.values())))
+  env = run_env.make(next(iter(configs.values())))
   demo_sets: dict = {}
 
   def demos_for(config):

@@ -29,6 +29,7 @@ from cfjax import config as config_lib
 from cfjax import executors as executors_lib
 from cfjax import evaluation, fileio, pipeline
 from cfjax import run_folder
+from cfjax import run_env
 from experiments import common
 
 TCP_TO_BLOCK = slice(31, 34)  # arm_insert observation: block - tcp (docs/envs.md)
@@ -67,7 +68,7 @@ def evaluate_run(
   if missing:
     plain = pipeline.evaluate_run(plan.replace(executors=missing), env, policy, params)
     stored = {**stored, **plain.table}
-  pushed_env = config_lib.make_env(config, push_step=push_step, push_distance=push_distance)
+  pushed_env = run_env.make(config, push_step=push_step, push_distance=push_distance)
   pushed = pipeline.evaluate_run(
     plan.replace(executors=executors),
     pushed_env,

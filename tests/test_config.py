@@ -15,7 +15,8 @@ from cfjax import config as config_lib
 from cfjax import defaults_table
 from cfjax import executors as executors_lib
 from cfjax import plan as plan_lib
-from cfjax import errors, flags, pipeline, presets, train
+from cfjax import errors, flags, presets, run_start, train
+from cfjax import run_env
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -110,9 +111,9 @@ def test_env_options_parse_and_reach_the_env():
     "push_distance": 0.02,
   }
   c = config_lib.resolve("smoke", env="arm_reach", env_options="obs_noise=0.02")
-  assert config_lib.env_options(c) == {"obs_noise": 0.02}
-  assert config_lib.make_env(c).config.obs_noise == 0.02
-  assert config_lib.make_env(c, obs_noise=0.0).config.obs_noise == 0.0  # extra wins
+  assert run_env.options(c) == {"obs_noise": 0.02}
+  assert run_env.make(c).config.obs_noise == 0.02
+  assert run_env.make(c, obs_noise=0.0).config.obs_noise == 0.0  # extra wins
 
 
 def test_bad_env_options_are_refused_before_the_run_folder_is_written(tmp_path):
@@ -121,26 +122,26 @@ def test_bad_env_options_are_refused_before_the_run_folder_is_written(tmp_path):
   for options, named in (("obs_nois=0.1", "obs_nois"), ("timestep=0.003", "timestep")):
     c = config_lib.resolve("smoke", env="arm_reach", env_options=options, out=str(tmp_path / "run"))
     with pytest.raises(errors.RunConfigError, match=named):
-      pipeline.prepare_run_dir(c)
+      run_start.prepare_run_dir(c)
     assert not (tmp_path / "run").exists()
 
 
 def test_env_options_are_stored_and_restored_on_resume(tmp_path):
   base = ["--preset=smoke", "--env=arm_reach", f"--out={tmp_path / 'run'}"]
   config, given = train.parse_args([*base, "--env-options=obs_noise=0.01"])
-  run_dir, _ = pipeline.prepare_run_dir(config, given)
+  run_dir, _ = run_start.prepare_run_dir(config, given)
   stored = json.loads((run_dir / "config.json").read_text())
   # Stored with the physics the run steps ("auto" resolved: C MuJoCo on this CPU).
   assert stored["env_options"] == "obs_noise=0.01,physics=mujoco"
   config, given = train.parse_args([*base, "--resume"])
-  _, resumed = pipeline.prepare_run_dir(config, given)
+  _, resumed = run_start.prepare_run_dir(config, given)
   assert resumed.env_options == "obs_noise=0.01,physics=mujoco"
   # Giving the same options again on resume is no conflict.
   config, given = train.parse_args([*base, "--resume", "--env-options=obs_noise=0.01"])
-  assert pipeline.prepare_run_dir(config, given)[1].env_options == stored["env_options"]
+  assert run_start.prepare_run_dir(config, given)[1].env_options == stored["env_options"]
   config, given = train.parse_args([*base, "--resume", "--env-options=obs_noise=0.05"])
   with pytest.raises(errors.RunConfigError, match="--env_options=obs_noise=0.05|env-options"):
-    pipeline.prepare_run_dir(config, given)
+    run_start.prepare_run_dir(config, given)
 
 
 def test_docs_defaults_table_is_the_code_s():

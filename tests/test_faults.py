@@ -13,7 +13,7 @@ import sys
 import cfjax  # noqa: F401
 import pytest
 
-from cfjax import errors, pipeline, train
+from cfjax import errors, run_start, train
 from cfjax.logging_utils import RunLogger
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -72,50 +72,50 @@ def test_a_failed_start_can_be_started_again(tmp_path):
   # A folder with a config.json but no demos and no checkpoint (a start that stopped early)
   # is started over; one with demos is a run, and a plain start refuses it.
   config = train.config_from_args([*SMOKE, f"--out={tmp_path / 'run'}"])
-  run_dir, _ = pipeline.prepare_run_dir(config)
-  run_dir2, _ = pipeline.prepare_run_dir(config)
+  run_dir, _ = run_start.prepare_run_dir(config)
+  run_dir2, _ = run_start.prepare_run_dir(config)
   assert run_dir2 == run_dir
   (run_dir / "demos.hdf5").write_bytes(b"")
   with pytest.raises(errors.RunFolderError, match="already holds a run"):
-    pipeline.prepare_run_dir(config)
+    run_start.prepare_run_dir(config)
 
 
 def test_resume_refuses_conflicting_flags_and_records_allowed_ones(tmp_path):
   out = tmp_path / "run"
   base = [*SMOKE, f"--out={out}"]
-  pipeline.prepare_run_dir(train.config_from_args(base))
+  run_start.prepare_run_dir(train.config_from_args(base))
   config, given = train.parse_args([*base, "--resume", "--chunk-len=12", "--hidden=64,64"])
   with pytest.raises(
     errors.RunConfigError,
     match=r"--chunk-len=12 \(the run has 10\).*"
     r"--hidden=64,64 \(the run has '128,128'\)",
   ):
-    pipeline.prepare_run_dir(config, given)
+    run_start.prepare_run_dir(config, given)
   # Flags that may change on resume are applied and stored; the rest stays as stored.
   config, given = train.parse_args([*base, "--resume", "--eval-envs=8", "--log-every=25"])
-  _, resumed = pipeline.prepare_run_dir(config, given)
+  _, resumed = run_start.prepare_run_dir(config, given)
   assert (resumed.eval_envs, resumed.log_every, resumed.bc_steps) == (8, 25, 1000)
   stored = json.loads((out / "config.json").read_text())
   assert (stored["eval_envs"], stored["log_every"]) == (8, 25)
   # Given flags equal to the stored ones are no conflict (the preset's own values included).
   config, given = train.parse_args([*base, "--resume", "--bc-steps=1000"])
-  pipeline.prepare_run_dir(config, given)
+  run_start.prepare_run_dir(config, given)
 
 
 def test_run_lock_names_its_holder(tmp_path):
-  with pipeline.run_lock(tmp_path):
+  with run_start.run_lock(tmp_path):
     with pytest.raises(errors.RunLockedError, match=f"PID {os.getpid()}"):
-      with pipeline.run_lock(tmp_path):
+      with run_start.run_lock(tmp_path):
         pass
-  with pipeline.run_lock(tmp_path):  # released with its holder
+  with run_start.run_lock(tmp_path):  # released with its holder
     pass
 
 
 def test_a_second_process_cannot_take_a_held_lock(tmp_path):
-  with pipeline.run_lock(tmp_path):
+  with run_start.run_lock(tmp_path):
     code = (
-      "import sys, pathlib; from cfjax import pipeline, errors\n"
-      "try:\n  pipeline.run_lock(pathlib.Path(sys.argv[1])).__enter__()\n"
+      "import sys, pathlib; from cfjax import run_start, errors\n"
+      "try:\n  run_start.run_lock(pathlib.Path(sys.argv[1])).__enter__()\n"
       "except errors.RunLockedError as e:\n  print(e); sys.exit(3)\n"
     )
     done = subprocess.run(

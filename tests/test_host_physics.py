@@ -16,6 +16,7 @@ import pytest
 
 import envs
 from cfjax import config as config_lib
+from cfjax import run_env
 from envs import host_physics
 from experiments import physics_agreement
 
@@ -212,13 +213,11 @@ def test_backends_agree_over_one_control_step():
 
 def test_a_run_stores_its_resolved_physics():
   c = config_lib.resolve("smoke", env="arm_reach", env_options="obs_noise=0.01")
-  assert config_lib.with_resolved_physics(c, "cpu").env_options == ("obs_noise=0.01,physics=mujoco")
-  assert config_lib.with_resolved_physics(c, "gpu").env_options == "obs_noise=0.01,physics=mjx"
+  assert run_env.with_resolved_physics(c, "cpu").env_options == ("obs_noise=0.01,physics=mujoco")
+  assert run_env.with_resolved_physics(c, "gpu").env_options == "obs_noise=0.01,physics=mjx"
   named = config_lib.resolve("smoke", env="arm_reach", env_options="physics=mjx,obs_noise=0.01")
-  assert config_lib.with_resolved_physics(named, "cpu").env_options == (
-    "obs_noise=0.01,physics=mjx"
-  )
+  assert run_env.with_resolved_physics(named, "cpu").env_options == ("obs_noise=0.01,physics=mjx")
   # A config.json from before the C backend existed stepped MJX.
   old = config_lib.resolve("smoke", env="arm_reach", env_options="")
-  assert config_lib.with_stored_physics(old).env_options == "physics=mjx"
-  assert config_lib.with_stored_physics(named) == named
+  assert run_env.with_stored_physics(old).env_options == "physics=mjx"
+  assert run_env.with_stored_physics(named) == named

@@ -102,7 +102,14 @@ def test_envs_use_only_the_platform_set_up_of_cfjax(graph):
 
 
 # Modules above the stages; nothing below them may import one.
-TOP = {"cfjax.config", "cfjax.defaults_table", "cfjax.pipeline", "cfjax.train", "cfjax.report"}
+TOP = {
+  "cfjax.config",
+  "cfjax.defaults_table",
+  "cfjax.run_start",
+  "cfjax.pipeline",
+  "cfjax.train",
+  "cfjax.report",
+}
 
 
 def test_arrows_point_down(graph):

@@ -24,7 +24,7 @@ from cfjax import checkpoint as ckpt
 from cfjax import config as config_lib
 from cfjax import executors as executors_lib
 from cfjax import plan as plan_lib
-from cfjax import data, errors, evaluation, fileio, pipeline, run_folder, train, video
+from cfjax import data, errors, evaluation, fileio, pipeline, run_folder, run_start, train, video
 
 SMOKE = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none"]
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -115,7 +115,7 @@ def test_relative_out_is_resolved_once(tmp_path, monkeypatch):
   # A relative --out is made absolute against the working directory at the start; a later
   # chdir does not move the run (Orbax refuses relative checkpoint paths).
   monkeypatch.chdir(tmp_path)
-  run_dir, config = pipeline.prepare_run_dir(_config("rel/run"))
+  run_dir, config = run_start.prepare_run_dir(_config("rel/run"))
   assert run_dir == tmp_path / "rel" / "run" and config.out == str(run_dir)
   stored = json.loads((run_dir / "config.json").read_text())
   assert stored["out_given"] == "rel/run" and stored["out"] == str(run_dir)
@@ -214,10 +214,10 @@ def test_smoke_run_folder(smoke_run):
   # resume on another machine steps the same; changing it on --resume is refused.
   assert stored["env_options"] == "physics=mujoco"
   with pytest.raises(errors.RunConfigError, match=r"--env-options=physics=mjx \(the run has"):
-    pipeline.prepare_run_dir(
+    run_start.prepare_run_dir(
       _config(run_dir, "--resume", "--env-options=physics=mjx"), given={"env_options"}
     )
-  _, same = pipeline.prepare_run_dir(
+  _, same = run_start.prepare_run_dir(
     _config(run_dir, "--resume", "--env-options=physics=auto"), given={"env_options"}
   )
   assert same.env_options == "physics=mujoco"
@@ -326,16 +326,16 @@ def test_run_on_4_devices_equals_1_device(smoke_run, tmp_path):
 def test_only_process_0_writes_the_run_folder(tmp_path, monkeypatch):
   # In a multi-process run (--distributed) the other processes neither check nor write the
   # folder, and their logger prints without files.
-  monkeypatch.setattr(pipeline.jax, "process_index", lambda: 1)
-  run_dir, config = pipeline.prepare_run_dir(_config(tmp_path / "run"))
+  monkeypatch.setattr(run_start.jax, "process_index", lambda: 1)
+  run_dir, config = run_start.prepare_run_dir(_config(tmp_path / "run"))
   assert config.out == str(run_dir) and not run_dir.exists()
   console = io.StringIO()
-  with pipeline.RunLogger(run_dir, write_files=pipeline.is_main_process(), stream=console) as log:
+  with pipeline.RunLogger(run_dir, write_files=run_start.is_main_process(), stream=console) as log:
     log.scalars("bc", 1, {"bc/loss": 0.5})
   assert not run_dir.exists()
   assert "bc/loss=0.5000" in console.getvalue()
-  monkeypatch.setattr(pipeline.jax, "process_index", lambda: 0)
-  run_dir, _ = pipeline.prepare_run_dir(_config(tmp_path / "run"))
+  monkeypatch.setattr(run_start.jax, "process_index", lambda: 0)
+  run_dir, _ = run_start.prepare_run_dir(_config(tmp_path / "run"))
   assert (run_dir / "config.json").is_file()
 
 
