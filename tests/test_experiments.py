@@ -207,7 +207,7 @@ def test_paper_variants_reuse_the_base_runs_demonstrations(tmp_path, monkeypatch
   resumed = tmp_path / "hyper" / "O-2" / "s1"
   resumed.mkdir(parents=True)
   (resumed / "config.json").write_text("{}")
-  runs = paper.train_runs(ctx, "hyper", {"default": [], "O=2": ["--overlap=2"]})
+  runs = paper.train_runs(ctx, "hyper", {"default": {}, "O=2": {"overlap": 2}})
   assert runs == {
     "default": {0: ctx.base_dir(0), 1: ctx.base_dir(1)},
     "O=2": {0: tmp_path / "hyper" / "O-2" / "s0", 1: resumed},
@@ -226,13 +226,13 @@ def test_paper_factors_pick_the_rows_of_a_retraining_table(capsys):
 
   def rows(factors, quick=False):
     ctx = paper.Ctx(argparse.Namespace(factors=factors, quick=quick), pathlib.Path(), [], [])
-    return list(paper._variants(ctx, paper._hyper_variants()))
+    return list(paper.base._variants(ctx, paper.trained_tables._hyper_variants()))
 
   assert rows("O,L") == ["default", "O=0", "O=2", "O=4", "L=8 (O=6)", "L=12"]
   assert rows("lambda_b") == ["default", "lambda_b=0.02", "lambda_b=0.04"]
   assert len(rows("")) == 14 and rows("", quick=True) == ["default", "lambda_tv=0.008"]
   history = paper.Ctx(argparse.Namespace(factors="p", quick=False), pathlib.Path(), [], [])
-  assert len(paper._variants(history, paper._history_variants())) == 7
+  assert len(paper.base._variants(history, paper.trained_tables._history_variants())) == 7
   assert paper.factors() == ["lambda_tv", "lambda_d2", "lambda_b", "lambda_prior", "O", "L", "p"]
   with pytest.raises(SystemExit):
     paper.main(["hyper", "--factors", "O,overlap"])
@@ -252,13 +252,13 @@ def test_paper_spectrum_averages_seeds_whose_welch_grids_differ(tmp_path, monkey
 
   curves = {tmp_path / "s0": curve(24), tmp_path / "s1": curve(26)}
   monkeypatch.setattr(
-    paper,
+    paper.figures,
     "train_runs",
     lambda ctx, group, variants: {"default": {0: tmp_path / "s0", 1: tmp_path / "s1"}},
   )
-  monkeypatch.setattr(paper, "_spectrum_and_seams", lambda ctx, run_dir: curves[run_dir])
+  monkeypatch.setattr(paper.figures, "_spectrum_and_seams", lambda ctx, run_dir: curves[run_dir])
   args = argparse.Namespace(quick=False, factors="", argv=["spectrum"])
-  paper.table_spectrum(paper.Ctx(args=args, out=tmp_path, seeds=[0, 1], flags=[]))
+  paper.figures.table_spectrum(paper.Ctx(args=args, out=tmp_path, seeds=[0, 1], flags=[]))
   got = json.loads((tmp_path / "spectrum.json").read_text())["curves"]["default"]
   assert len(got["freqs"]) == 24 and np.array(got["per_seed"]).shape == (2, 24)
   np.testing.assert_allclose(got["mean"], 2 * np.linspace(0.0, 5.0, 24) + 1, rtol=1e-12)
@@ -279,10 +279,10 @@ def test_paper_seam_theory_compares_the_per_position_discrepancy_with_s_squared(
     tmp_path / name: {"L": L, "O": O, "S": L - O, "seam_sq": sq}
     for name, (L, O, sq) in geometry.items()
   }
-  monkeypatch.setattr(paper, "train_runs", lambda ctx, group, variants: runs)
-  monkeypatch.setattr(paper, "_spectrum_and_seams", lambda ctx, run_dir: cached[run_dir])
+  monkeypatch.setattr(paper.figures, "train_runs", lambda ctx, group, variants: runs)
+  monkeypatch.setattr(paper.figures, "_spectrum_and_seams", lambda ctx, run_dir: cached[run_dir])
   args = argparse.Namespace(quick=False, factors="", argv=["seam_theory"])
-  paper.table_seam_theory(paper.Ctx(args=args, out=tmp_path, seeds=[0], flags=[]))
+  paper.figures.table_seam_theory(paper.Ctx(args=args, out=tmp_path, seeds=[0], flags=[]))
   got = json.loads((tmp_path / "seam_theory.json").read_text())
   assert set(got["rows"]) == {"default", "O=4"}  # O = 0 has no overlap
   per = {k: r["seam_sq_per_position"]["mean"] for k, r in got["rows"].items()}

@@ -1,0 +1,119 @@
+"""The ChunkFlow paper's tables and figures, each as one command over cfjax's envs.
+
+  python -m experiments.paper TABLE [--env arm_insert] [--seeds 0,1,2] [--preset cpu|gpu]
+      [--quick] [--out DIR] [--jobs N] [--eval-envs N]
+
+TABLE is one of :data:`TABLES` (after the paper's labels):
+
+* ``main`` (tab:main_results), ``stabilizers`` (tab:abl_infer_stab A1/A2), ``jitter``
+  (tab:abl_infer_stab B) and ``filters`` (tab:ablation_filter_main) evaluate the ``awac_final``
+  checkpoints of the base runs ``DIR/base/s<seed>`` (one ``python -m cfjax.train`` run per
+  seed, trained first if missing) under other executors: no retraining.
+* ``hyper`` (tab:ablation_hyper), ``history`` (tab:ablation_historylen) retrain one variant
+  per row (``DIR/<table>/<variant>/s<seed>``, whole pipeline runs); ``rl``
+  (tab:ablation_rl_merged) fine-tunes each seed's BC checkpoint of the base run again per
+  variant (``DIR/rl/<variant>/s<seed>``).
+* ``spectrum`` (fig:hf_plot), ``pareto`` (fig:pareto) and ``seam_theory`` are read from the
+  ``hyper`` runs (trained first if missing).
+
+Every run is a folder: a finished one is reused, a killed one resumed, so a killed table
+continues where it stopped. Every cell is mean ± 95% CI over seeds (Student t); the command,
+machine and versions are printed under each table. ``--quick`` shrinks everything to the
+``quick`` preset (tiny networks, a few episodes, the first variants of each table, seed 0 unless
+``--seeds`` says otherwise) to check the path end to end; its numbers mean nothing. Writes
+``DIR/TABLE.md``, ``DIR/TABLE.json`` (and PNGs).
+
+The package: :mod:`~experiments.paper.base` (the context, the runs, cached evaluations,
+aggregation, Markdown), one module per kind of table (:mod:`~experiments.paper.eval_tables`,
+:mod:`~experiments.paper.trained_tables`, :mod:`~experiments.paper.figures`), and the command
+line here (``python -m experiments.paper``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+import time
+
+from experiments import common
+from experiments.paper.base import TABLES, Ctx, aggregate, markdown_table, train_runs
+from experiments.paper.eval_tables import table_filters, table_jitter, table_main
+from experiments.paper.eval_tables import table_stabilizers
+from experiments.paper.figures import table_pareto, table_seam_theory, table_spectrum
+from experiments.paper.trained_tables import factors, table_rl, table_trained
+
+__all__ = ["TABLES", "Ctx", "aggregate", "markdown_table", "train_runs", "main", "build_parser"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+  parser = argparse.ArgumentParser(
+    prog="python -m experiments.paper", description=__doc__.split("\n")[0]
+  )
+  parser.add_argument("table", choices=TABLES)
+  parser.add_argument("--env", default="arm_insert")
+  parser.add_argument("--seeds", default="", help="default 0,1,2 (with --quick: 0)")
+  parser.add_argument("--preset", default="cpu", choices=("cpu", "gpu"))
+  parser.add_argument(
+    "--quick", action="store_true", help="the quick preset (cfjax.presets): checks the path only"
+  )
+  parser.add_argument("--out", default="", help="default runs/paper-<env>-<preset>[-quick]")
+  parser.add_argument("--jobs", type=int, default=1, help="training runs at once (processes)")
+  parser.add_argument("--eval-envs", type=int, default=0, help="default: each run's")
+  parser.add_argument("--flags", default="", help="more cfjax.train flags for every run")
+  parser.add_argument(
+    "--factors",
+    default="",
+    help="retraining tables (hyper, history, pareto, spectrum, seam_theory): only the default "
+    f"row and these factors' rows, comma-separated, from {','.join(factors())}; default all",
+  )
+  return parser
+
+
+def seeds_of(args: argparse.Namespace) -> list[int]:
+  """``--seeds``, or its default: 0, 1, 2 (seed 0 alone with ``--quick``, which checks a path)."""
+  return common.parse_seeds(args.seeds or ("0" if args.quick else "0,1,2"))
+
+
+RUNNERS = {
+  "main": table_main,
+  "stabilizers": table_stabilizers,
+  "jitter": table_jitter,
+  "filters": table_filters,
+  "hyper": lambda ctx: table_trained(ctx, "hyper"),
+  "history": lambda ctx: table_trained(ctx, "history"),
+  "rl": table_rl,
+  "spectrum": table_spectrum,
+  "pareto": table_pareto,
+  "seam_theory": table_seam_theory,
+}
+
+
+def main(argv=None) -> int:
+  parser = build_parser()
+  args = parser.parse_args(argv)
+  args.argv = list(sys.argv[1:] if argv is None else argv)
+  try:
+    seeds = seeds_of(args)
+  except ValueError as e:
+    parser.error(str(e))
+  if args.jobs < 1:
+    parser.error(f"--jobs must be >= 1, got {args.jobs}")
+  unknown = sorted(set(filter(None, args.factors.split(","))) - set(factors()))
+  if unknown:
+    parser.error(f"--factors: unknown {unknown}; choose from {factors()}")
+  default = f"runs/paper-{args.env}-{args.preset}" + ("-quick" if args.quick else "")
+  out = pathlib.Path(args.out or default).absolute()
+  out.mkdir(parents=True, exist_ok=True)
+  # The table and its runs share one compilation cache (they compile the same programs).
+  common.share_compilation_cache(out / ".jax_cache")
+  preset = "quick" if args.quick else args.preset  # cfjax.presets
+  flags = [f"--env={args.env}", f"--preset={preset}", *common.as_flags(args.flags)]
+  try:
+    common.train_config(flags)  # refuse bad flags before any run starts
+  except (ValueError, SystemExit) as e:
+    parser.error(f"bad run flags {flags}: {e}")
+  start = time.time()
+  path = RUNNERS[args.table](Ctx(args=args, out=out, seeds=seeds, flags=flags))
+  print(f"[paper] {args.table}: {path} in {time.time() - start:.0f} s", flush=True)
+  return 0

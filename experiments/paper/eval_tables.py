@@ -1,0 +1,211 @@
+"""The evaluation-only tables: ``main``, ``stabilizers``, ``jitter`` and ``filters`` evaluate
+the base runs' final checkpoints under other executors (no retraining)."""
+
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+
+from experiments.paper.base import (
+  Ctx,
+  _cached_eval,
+  _write,
+  aggregate,
+  evaluate_executors,
+  markdown_table,
+  train_runs,
+)
+
+
+# ----------------------------------------------------------------------------------------------
+# The evaluation-only tables.
+
+
+def table_main(ctx: Ctx) -> pathlib.Path:
+  """tab:main_results: the executors on one trained policy per seed."""
+  from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
+
+  train_runs(ctx, "base", {"base": []})
+  per_seed = {
+    seed: evaluate_executors(
+      ctx, seed, lambda c: executors_lib.build(c, executors_lib.names(main_table=True))
+    )
+    for seed in ctx.seeds
+  }
+  table = aggregate(per_seed)
+  body = [
+    "Executors on each seed's final (AWAC) policy, the same held-out resets for every row. "
+    "`savgol`, `butterworth` and `spline` run the `latest` stream through a causal filter "
+    "online (closed loop); `none` executes raw chunks back to back (O = 0).",
+    "",
+    markdown_table(table, first="executor"),
+  ]
+  return _write(ctx, "main", "Main results (tab:main_results)", body, {"rows": table})
+
+
+def _stabilizer_executors(config) -> dict:
+  from cfjax import chunking  # pylint: disable=import-outside-toplevel
+
+  L, O = config.chunk_len, config.overlap
+  spec = chunking.ChunkSpec(L, O, 0)
+  out = {"A1: O=0 (none)": chunking.make_executor("none", chunking.ChunkSpec(L, 0, 0))}
+  for o in (2, 4, 8):
+    if o < L and o <= L - 1:
+      out[f"A1: naive overlap O={o} (latest)"] = chunking.make_executor(
+        "latest", chunking.ChunkSpec(L, o, 0)
+      )
+  out["A2: no smoothing (latest, run's O)"] = chunking.make_executor("latest", spec)
+  out["A2: + blend (O=2)"] = chunking.make_executor(
+    "blend", chunking.ChunkSpec(L, min(2, L - 1), 0), blend_against=config.blend_against
+  )
+  for alpha in (0.1, 0.3):
+    out[f"A2: + EMA (α={alpha})"] = chunking.make_executor("ema", spec, alpha=alpha)
+  out["A2: blend (run's O) + EMA (α=0.3)"] = chunking.make_executor(
+    "blend_ema", spec, alpha=0.3, blend_against=config.blend_against
+  )
+  out["chunkflow (blend, run's O)"] = chunking.make_executor(
+    "blend", spec, blend_against=config.blend_against
+  )
+  return out
+
+
+def table_stabilizers(ctx: Ctx) -> pathlib.Path:
+  """tab:abl_infer_stab A1/A2: inference-time stabilisers, no retraining."""
+  train_runs(ctx, "base", {"base": []})
+  per_seed = {s: evaluate_executors(ctx, s, _stabilizer_executors) for s in ctx.seeds}
+  table = aggregate(per_seed)
+  body = [
+    "A1: the trained policy executed with a naive overlap (the newest chunk wins) at O = 0, 2, "
+    "4, 8. A2: lightweight smoothing on top. **Warm start** (re-using the previous chunk's "
+    "latent as the next query's initialisation) is not defined for cfjax's policy head: a "
+    "Gaussian MLP/transformer head maps (observation, history) to the chunk in one pass and "
+    "has no latent or iterative decoder to warm-start, so that row is absent.",
+    "",
+    markdown_table(table, first="executor"),
+  ]
+  return _write(
+    ctx,
+    "stabilizers",
+    "Inference-time stabilisers (tab:abl_infer_stab A1/A2)",
+    body,
+    {"rows": table},
+  )
+
+
+def table_jitter(ctx: Ctx) -> pathlib.Path:
+  """tab:abl_infer_stab B: control-delay jitter ±j ms and inference delay d, chunkflow."""
+  from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
+
+  train_runs(ctx, "base", {"base": []})
+  per_seed: dict[int, dict] = {}
+  for seed in ctx.seeds:
+    rows = {}
+    for j in (0, 10, 50, 100):
+      got = evaluate_executors(
+        ctx,
+        seed,
+        lambda c: executors_lib.build(c, ["chunkflow"], delay=c.delay),
+        jitter=float(j) or None,
+      )
+      rows[f"jitter ±{j} ms"] = got["chunkflow"]
+    for d in (0, 1, 2):
+      got = evaluate_executors(
+        ctx, seed, lambda c, d=d: executors_lib.build(c, ["chunkflow"], delay=d)
+      )
+      rows[f"inference delay d={d}"] = got["chunkflow"]
+    per_seed[seed] = rows
+  table = aggregate(per_seed)
+  body = [
+    "ChunkFlow's executor on each seed's final policy. Jitter: each control step's action "
+    "is applied late by a delay drawn uniformly in ±j ms (the previous action holds meanwhile; "
+    "cfjax.rollouts). Inference delay d: the chunk queried at t_k arrives at t_k + d and its "
+    "first d steps are frozen (the policy was trained with the run's d).",
+    "",
+    markdown_table(table, first="condition"),
+  ]
+  return _write(ctx, "jitter", "Delay robustness (tab:abl_infer_stab B)", body, {"rows": table})
+
+
+OFFLINE_FILTERS = {
+  "savgol": {},
+  "butterworth": {},
+  "smoothing_spline": {"lam": 0.01},
+}
+
+
+def _offline_rows(ctx: Ctx, seed: int) -> dict:
+  """The recorded ``latest`` stream re-filtered offline (non-causal) and scored."""
+  from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import evaluation, filters, metrics, pipeline  # pylint: disable=import-outside-toplevel
+  from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
+
+  def compute():
+    config, env, _, policy, _, params = ctx.restore(ctx.base_dir(seed))
+    ex = executors_lib.build(config, ["latest"])
+    plan = config_lib.plan(config).eval
+    plan = plan.replace(executors=ex, num_envs=ctx.args.eval_envs or config.eval_envs)
+    result = pipeline.evaluate_run(plan, env, policy, params, return_trajectories=True)
+    traj = result.trajectories["latest"]
+    spec = evaluation.metrics_spec(ex["latest"])
+    hz = float(env.control_hz)
+    rows = {}
+    for name, params_ in OFFLINE_FILTERS.items():
+      smoothed = filters.apply_filter(name, traj.actions, traj.valid, hz, **params_)
+      scored = metrics.compute(
+        np.asarray(smoothed, np.float32),
+        traj.chunks,
+        spec,
+        mask=traj.valid,
+        chunk_mask=traj.chunk_valid,
+        control_hz=hz,
+      )
+      rows[f"offline {name} (latest)"] = {
+        k: float(v) for k, v in scored.items() if np.isscalar(v) or np.ndim(v) == 0
+      }
+    return rows
+
+  return _cached_eval(ctx.base_dir(seed), "filters-offline", compute)
+
+
+def _filter_executors(config) -> dict:
+  from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
+
+  return executors_lib.build(config, ["latest", "savgol", "butterworth", "spline", "chunkflow"])
+
+
+def table_filters(ctx: Ctx) -> pathlib.Path:
+  """tab:ablation_filter_main: causal filters in closed loop against the blend, and the same
+  filters offline on a recorded stream (labelled)."""
+
+  train_runs(ctx, "base", {"base": []})
+  per_seed = {}
+  for seed in ctx.seeds:
+    closed = evaluate_executors(ctx, seed, _filter_executors)
+    rows = {
+      "no smoothing (latest)": closed["latest"],
+      "Savitzky–Golay, causal, closed loop": closed["savgol"],
+      "Butterworth 2.5 Hz, causal, closed loop": closed["butterworth"],
+      "smoothing spline, causal, closed loop": closed["spline"],
+      "chunkflow (blend)": closed["chunkflow"],
+    }
+    rows.update(_offline_rows(ctx, seed))
+    per_seed[seed] = rows
+  table = aggregate(per_seed)
+  body = [
+    "Closed loop: the filter runs inside the rollout on the `latest` stream (what the robot "
+    "executes is the filtered action; cfjax.filters.causal_filter: Savitzky–Golay 5/2 at the "
+    "newest sample, Butterworth order 2 at 2.5 Hz, a cubic smoothing spline over the last 8 "
+    "actions). **Offline** rows re-filter the recorded `latest` stream afterwards with the "
+    "zero-phase (non-causal) filters of cfjax.filters; the episode is not re-simulated, so "
+    "their Success is the unfiltered stream's and only the smoothness columns change.",
+    "",
+    markdown_table(table, first="method"),
+  ]
+  return _write(
+    ctx,
+    "filters",
+    "Post-hoc filters against the blend (tab:ablation_filter_main)",
+    body,
+    {"rows": table},
+  )
