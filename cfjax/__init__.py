@@ -42,6 +42,7 @@ _SUBMODULES = (
   "plan",
   "run_env",
   "run_start",
+  "env_steps",
 )
 
 

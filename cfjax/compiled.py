@@ -1,7 +1,7 @@
 """One small LRU cache for functions that are expensive to compile (jitted rollouts, env steps).
 
 ``jax.jit`` caches compilations per function object, so code that *builds* jitted functions on
-demand (:func:`cfjax.rollouts.rollout`, :func:`cfjax.rollouts.batched_env`, the demo rollouts
+demand (:func:`cfjax.rollouts.rollout`, :func:`cfjax.env_steps.batched_env`, the demo rollouts
 of :mod:`cfjax.data`, the reset-key splitter of :mod:`cfjax.distributed`) keeps what it built in
 a :class:`Cache`, keyed by the :func:`token` of each static argument: hashable objects by value,
 unhashable ones by identity. An entry keeps its arguments alive while it lives, so an identity

@@ -31,6 +31,7 @@ from cfjax import metrics as metrics_lib
 from cfjax import rollouts
 from cfjax import tables
 from cfjax import timing
+from cfjax import env_steps
 
 EVAL_STREAM = 0x5EED_E7A1 & 0x7FFFFFFF
 
@@ -117,8 +118,8 @@ def _named_executors(executors) -> dict[str, chunking.Executor]:
 def _policy_call_times(policy, params, env, history_len, reset_keys, n):
   """Wall seconds ``[n]`` of the jitted policy call at batch 1 (timing.arl input), on the
   first episode's initial observation. ``reset_keys`` ``[B, 2]``: the evaluation's own, so the
-  reset is the rollouts' compiled one (:func:`cfjax.rollouts.batched_env`)."""
-  state = rollouts.batched_env(env).reset(reset_keys)
+  reset is the rollouts' compiled one (:func:`cfjax.env_steps.batched_env`)."""
+  state = env_steps.batched_env(env).reset(reset_keys)
   obs, instruction = state.obs[:1], state.info["instruction"][:1]
   history = jax.numpy.zeros((1, history_len, env.action_size), obs.dtype)
   mask = jax.numpy.ones((1, history_len), obs.dtype)

@@ -25,10 +25,10 @@ predicate is the *unbatched* step counter (``vmap`` is applied inside the scan b
 stays a real branch and does not become a select that runs the policy every step); the env step
 is traced once. ``"host"``: the control steps run from Python, the env's batched
 ``reset``/``step`` are jitted once per env and batch size and shared by every rollout over that
-env (:func:`batched_env`), the policy query, executor and bookkeeping are small jits of their
-own. On CPU, where compiling an MJX env costs far more than dispatching its steps, this compiles
-the env once for all executors, the expert and the training rollouts; it is not itself traceable
-(no ``jax.jit`` around it). The loops over query periods that the benchmark profiles
+env (``cfjax.env_steps.batched_env``), the policy query, executor and bookkeeping are small
+jits of their own. On CPU, where compiling an MJX env costs far more than dispatching its
+steps, this compiles the env once for all executors, the expert and the training rollouts; it
+is not itself traceable (no ``jax.jit`` around it). The loops over query periods that the benchmark profiles
 (``experiments/bench_rollout.py``) are built from the public step pieces of :class:`RolloutFn`
 (:meth:`~RolloutFn.init_carry`, :meth:`~RolloutFn.query`, :meth:`~RolloutFn.act_and_step`,
 :meth:`~RolloutFn.trajectory`). docs/rollout.md has the profile.
@@ -53,7 +53,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Callable, NamedTuple
+from typing import Any
 
 import chex
 from flax import struct
@@ -63,6 +63,7 @@ import numpy as np
 
 from cfjax import chunking
 from cfjax import compiled
+from cfjax import env_steps
 
 LOOPS = ("flat", "host")
 
@@ -534,12 +535,12 @@ class RolloutFn:
     """``loop="host"``: the control steps run from Python; each piece is its own jit.
 
     The batched env ``reset``/``step`` are compiled once per env and batch size and shared
-    by every rollout, executor and policy over that env (:func:`batched_env`), so evaluating
-    several executors compiles the env once; the per-step dispatch is small against an MJX
-    step on CPU (docs/rollout.md). Same trajectories as the jitted loop.
+    by every rollout, executor and policy over that env (``env_steps.batched_env``), so
+    evaluating several executors compiles the env once; the per-step dispatch is small against
+    an MJX step on CPU (docs/rollout.md). Same trajectories as the jitted loop.
     """
     chex.assert_rank(reset_keys, 2)
-    env_fns = batched_env(self.env)
+    env_fns = env_steps.batched_env(self.env)
     init, query, act, record, before = self._host_pieces
     env_state = env_fns.reset(reset_keys)
     carry = init(env_state)
@@ -566,47 +567,6 @@ class RolloutFn:
 def _stepped(env_state):
   """What the bookkeeping reads of a stepped (batched) env state."""
   return (env_state.reward, env_state.done, env_state.info["success"], env_state.metrics)
-
-
-class BatchedEnv(NamedTuple):
-  """Jitted batched ``reset(keys [B, 2])`` and ``step(state, action [B, A])`` of one env.
-
-  ``reset`` commits its keys to the device they are on before calling ``reset_jit``: a jit
-  compiles one program per placement of its inputs (committed or not), and a committed input
-  commits every output, so every ``step`` then sees committed states and actions whether the
-  caller's params were restored (committed) or freshly made (not). The step is then one
-  program, and one persistent-cache entry, in every process.
-  """
-
-  reset_jit: Callable
-  step: Callable
-
-  def reset(self, keys) -> Any:
-    keys = jnp.asarray(keys)
-    return self.reset_jit(keys if keys.committed else jax.device_put(keys, keys.sharding))
-
-
-_CACHE_SIZE = 32
-_ENV_CACHE = compiled.Cache("rollouts.batched_env", _CACHE_SIZE)
-
-
-def batched_env(env) -> BatchedEnv:
-  """The env's jitted, vmapped ``reset`` and ``step``, cached per env (hashable envs by value).
-
-  Everything that steps an env from Python (``loop="host"`` rollouts, host-loop demo
-  generation) goes through these, so an env is compiled once per batch size per process.
-  """
-  return _ENV_CACHE.get((env,), lambda: BatchedEnv(jax.jit(jax.vmap(env.reset)), _host_step(env)))
-
-
-def _host_step(env) -> Callable:
-  """The batched step a Python loop calls: ``jit(vmap(env.step))``, or for an env whose physics
-  runs on the host (``physics="mujoco"``: ``env.host_step()``) two jitted halves around the
-  host physics, which JAX's persistent compilation cache keeps (it skips programs with host
-  callbacks, so each process would compile the callback step again)."""
-  host_step = getattr(env, "host_step", None)
-  step = host_step() if host_step is not None else None
-  return step if step is not None else jax.jit(jax.vmap(env.step))
 
 
 def make_rollout(
@@ -650,7 +610,7 @@ def make_rollout(
   return RolloutFn(env, policy, spec)
 
 
-_CACHE = compiled.Cache("rollouts.rollout", _CACHE_SIZE)
+_CACHE = compiled.Cache("rollouts.rollout", 32)
 
 
 def rollout(
@@ -695,33 +655,10 @@ def rollout(
 
 
 def clear_cache() -> None:
-  """Drops the compiled functions cached by :func:`rollout` and :func:`batched_env`."""
+  """Drops the compiled functions cached by :func:`rollout` and
+  :func:`cfjax.env_steps.batched_env`."""
   _CACHE.clear()
-  _ENV_CACHE.clear()
-
-
-def raw_env_rollout(env, horizon: int):
-  """Jitted baseline: raw env stepping with a fixed action sequence in one flat scan.
-
-  Returns ``fn(reset_keys [B, 2], actions [T, B, A]) -> rewards [T, B]`` (the benchmark's
-  reference for what the env alone costs at the same batch size).
-  """
-  horizon = _check_int("horizon", horizon, 1)
-
-  @jax.jit
-  def run(reset_keys, actions):
-    chex.assert_rank([reset_keys, actions], [2, 3])
-    chex.assert_shape(actions, (horizon, reset_keys.shape[0], env.action_size))
-    state = jax.vmap(env.reset)(reset_keys)
-
-    def body(state, action):
-      state = jax.vmap(env.step)(state, action)
-      return state, state.reward
-
-    _, rewards = jax.lax.scan(body, state, actions)
-    return rewards
-
-  return run
+  env_steps._ENV_CACHE.clear()  # pylint: disable=protected-access
 
 
 __all__ = [
@@ -732,8 +669,5 @@ __all__ = [
   "make_rollout",
   "rollout",
   "clear_cache",
-  "raw_env_rollout",
   "LOOPS",
-  "BatchedEnv",
-  "batched_env",
 ]

@@ -5,7 +5,7 @@ For each batch size B it measures, in one run on one machine:
 * per physics backend (``--physics``: MJX, or C MuJoCo through the env's host callback; a
   column of the table), everything below;
 * raw env stepping: ``vmap(env.step)`` with a fixed action sequence in one flat ``lax.scan``
-  (``cfjax.rollouts.raw_env_rollout``), env steps/s = B * T / wall. The fixed sequence is the
+  (``cfjax.env_steps.raw_env_rollout``), env steps/s = B * T / wall. The fixed sequence is the
   one the (first) rollout applied, replayed from the same reset keys, so that both runs
   integrate the same trajectory (MJX's solver cost depends on the state);
 * the full rollout (policy + executor + env) for each loop structure asked for, env steps/s and
@@ -41,6 +41,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from cfjax import chunking, evaluation, networks, rollouts, timing
+from cfjax import env_steps
 from experiments import common
 
 PERIOD_LOOPS = ("unrolled", "nested")  # profiling only: built here, not in the library
@@ -241,7 +242,7 @@ def run_backend(args, physics: str):
   )
   policy = networks.make_policy(config, env.observation_size, env.action_size, env.vocab)
   params = policy.init(jax.random.PRNGKey(0))
-  raw_fn = rollouts.raw_env_rollout(env, horizon)
+  raw_fn = env_steps.raw_env_rollout(env, horizon)
   loops = tuple(x for x in args.loops.split(",") if x)
   rollout_fns = {
     loop: make_loop_rollout(env, policy, executor, horizon=horizon, loop=loop) for loop in loops

@@ -21,6 +21,7 @@ import pytest
 
 from cfjax import chunking
 from cfjax import rollouts
+from cfjax import env_steps
 from experiments import bench_rollout
 
 T, B, P_HIST, A = 11, 3, 3, 2
@@ -273,8 +274,8 @@ def test_host_loop_shares_the_env_step_across_executors(env, reset_keys):
   rollouts.clear_cache()
   for name, spec in (("blend", SPEC_D0), ("none", SPEC_O0)):
     _run(env, chunking.make_executor(name, spec), reset_keys, loop="host")
-  fns = rollouts.batched_env(env)
-  assert fns is rollouts.batched_env(env)
+  fns = env_steps.batched_env(env)
+  assert fns is env_steps.batched_env(env)
   assert fns.step._cache_size() == 1 and fns.reset_jit._cache_size() == 1
   with pytest.raises(ValueError, match="host"):
     fn, _ = _run(env, chunking.make_executor("blend", SPEC_D0), reset_keys, loop="host")
@@ -296,7 +297,7 @@ def test_host_loop_compiles_the_env_step_once_for_committed_params(env, reset_ke
     (committed, np.asarray(reset_keys)),
   ):
     fn(params, jax.random.PRNGKey(0), reset_keys=keys)
-  fns = rollouts.batched_env(env)
+  fns = env_steps.batched_env(env)
   assert fns.step._cache_size() == 1 and fns.reset_jit._cache_size() == 1
 
 

@@ -23,6 +23,7 @@ import numpy as np
 
 from cfjax import compiled
 from cfjax.data.demos import DemoSet, make_demo_set
+from cfjax import env_steps
 
 __all__ = ["DEMO_LOOPS", "make_demo_rollout", "generate_demos"]
 
@@ -83,7 +84,7 @@ def make_demo_rollout(env, batch_size: int, loop: str = "scan"):
 
   ``loop="scan"``: one jitted ``lax.scan`` over ``env.horizon`` control steps of
   ``B = batch_size`` envs batched by ``vmap``. ``loop="host"``: the steps run from Python
-  over the env's shared jitted batched step (``cfjax.rollouts.batched_env``) and a jitted
+  over the env's shared jitted batched step (``cfjax.env_steps.batched_env``) and a jitted
   expert, so on CPU the env is compiled once for demos, training rollouts and evaluation
   alike. Both give the same result. An episode is recorded until ``state.done`` is set (that
   step included), after which its state is frozen. The result holds ``obs [B, T, obs]`` and
@@ -100,9 +101,7 @@ def make_demo_rollout(env, batch_size: int, loop: str = "scan"):
     return jax.vmap(jax.random.fold_in, (0, None))(expert_keys, t)
 
   if loop == "host":
-    from cfjax import rollouts  # pylint: disable=import-outside-toplevel
-
-    env_fns = rollouts.batched_env(env)
+    env_fns = env_steps.batched_env(env)
     expert = jax.jit(lambda state, keys, t: expert_step(state, expert_keys_at(keys, t)))
     record, result = jax.jit(_demo_record), jax.jit(_demo_result)
 
