@@ -25,10 +25,10 @@ predicate is the *unbatched* step counter (``vmap`` is applied inside the scan b
 stays a real branch and does not become a select that runs the policy every step); the env step
 is traced once. ``"host"``: the control steps run from Python, the env's batched
 ``reset``/``step`` are jitted once per env and batch size and shared by every rollout over that
-env (``cfjax.env_steps.batched_env``), the policy query, executor and bookkeeping are small
-jits of their own. On CPU, where compiling an MJX env costs far more than dispatching its
-steps, this compiles the env once for all executors, the expert and the training rollouts; it
-is not itself traceable (no ``jax.jit`` around it). The loops over query periods that the benchmark profiles
+env (``cfjax.env_steps.batched_env``), the policy query, executor and bookkeeping are small jits
+of their own. On CPU, where compiling an MJX env costs far more than dispatching its steps, this
+compiles the env once for all executors, the expert and the training rollouts; it is not itself
+traceable (no ``jax.jit`` around it). The loops over query periods that the benchmark profiles
 (``experiments/bench_rollout.py``) are built from the public step pieces of :class:`RolloutFn`
 (:meth:`~RolloutFn.init_carry`, :meth:`~RolloutFn.query`, :meth:`~RolloutFn.act_and_step`,
 :meth:`~RolloutFn.trajectory`). docs/rollout.md has the profile.
