@@ -569,19 +569,7 @@ def _stepped(env_state):
   return (env_state.reward, env_state.done, env_state.info["success"], env_state.metrics)
 
 
-def make_rollout(
-  env,
-  policy,
-  executor,
-  *,
-  horizon: int,
-  deterministic: bool = True,
-  record_obs: bool = False,
-  jitter: float | None = None,
-  loop: str = "flat",
-  noise_scale: float = 1.0,
-  record_qpos: bool = False,
-) -> RolloutFn:
+def make_rollout(env, policy, executor, *, horizon: int, **options) -> RolloutFn:
   """Builds the jitted batched rollout.
 
   Args:
@@ -590,24 +578,16 @@ def make_rollout(
     policy: object with ``config.p`` (its history length) and ``apply(params, obs [B, obs],
       history [B, p, A], history_mask [B, p], instruction [B, W]) -> (mean [B, L, A],
       log_std [B, L, A])`` (``cfjax.networks``).
-    executor, horizon, deterministic, noise_scale, record_obs, record_qpos, jitter, loop: the
-      fields of :class:`RolloutSpec`.
+    executor: a ``cfjax.chunking.Executor``.
+    horizon: control steps T.
+    **options: the other fields of :class:`RolloutSpec` (``deterministic``, ``noise_scale``,
+      ``record_obs``, ``record_qpos``, ``jitter``, ``loop``).
 
   Returns:
     A :class:`RolloutFn`: ``fn(params, key, num_envs)`` or ``fn(params, key,
     reset_keys=[B, 2])`` -> :class:`Trajectory`.
   """
-  spec = RolloutSpec(
-    executor=executor,
-    horizon=horizon,
-    deterministic=deterministic,
-    noise_scale=noise_scale,
-    record_obs=record_obs,
-    record_qpos=record_qpos,
-    jitter=jitter,
-    loop=loop,
-  )
-  return RolloutFn(env, policy, spec)
+  return RolloutFn(env, policy, RolloutSpec(executor=executor, horizon=horizon, **options))
 
 
 _CACHE = compiled.Cache("rollouts.rollout", 32)
@@ -622,34 +602,20 @@ def rollout(
   executor,
   num_envs: int | None = None,
   horizon: int | None = None,
-  deterministic: bool = True,
-  record_obs: bool = False,
-  jitter: float | None = None,
-  loop: str = "flat",
   reset_keys=None,
-  noise_scale: float = 1.0,
-  record_qpos: bool = False,
+  **options,
 ) -> Trajectory:
   """One-call rollout; caches the compiled :class:`RolloutFn` on ``(env, policy,
   RolloutSpec)``.
 
-  ``horizon`` defaults to ``env.horizon``; other arguments as :func:`make_rollout` and
-  :meth:`RolloutFn.__call__`.
+  ``horizon`` defaults to ``env.horizon``; ``options`` are the other fields of
+  :class:`RolloutSpec`; the rest as :meth:`RolloutFn.__call__`.
   """
   if horizon is None:
     horizon = getattr(env, "horizon", None)
     if horizon is None:
       raise ValueError("horizon is required when the env has no .horizon")
-  spec = RolloutSpec(
-    executor=executor,
-    horizon=horizon,
-    deterministic=deterministic,
-    noise_scale=noise_scale,
-    record_obs=record_obs,
-    record_qpos=record_qpos,
-    jitter=jitter,
-    loop=loop,
-  )
+  spec = RolloutSpec(executor=executor, horizon=horizon, **options)
   fn = _CACHE.get((env, policy, spec), lambda: RolloutFn(env, policy, spec))
   return fn(params, key, num_envs, reset_keys=reset_keys)
 

@@ -471,7 +471,7 @@ def test_the_history_length_is_the_policy_s_and_the_spec_is_the_cache_key(env, r
   assert spec != dataclasses.replace(spec, deterministic=False)
   rollouts.clear_cache()
   policy = ToyPolicy(5)
-  for _ in range(2):
+  for deterministic in (True, True, False):
     rollouts.rollout(
       env,
       policy,
@@ -480,17 +480,8 @@ def test_the_history_length_is_the_policy_s_and_the_spec_is_the_cache_key(env, r
       executor=executor,
       horizon=T,
       reset_keys=reset_keys,
+      deterministic=deterministic,
     )
-  rollouts.rollout(
-    env,
-    policy,
-    PARAMS,
-    jax.random.PRNGKey(0),
-    executor=executor,
-    horizon=T,
-    reset_keys=reset_keys,
-    deterministic=False,
-  )
   assert len(rollouts._CACHE) == 2  # pylint: disable=protected-access
   for bad, match in (
     (dict(horizon=0), "horizon"),
