@@ -43,6 +43,7 @@ _SUBMODULES = (
   "run_env",
   "run_start",
   "env_steps",
+  "interrupts",
 )
 
 

@@ -146,6 +146,35 @@ def check_ranges(config: Any) -> None:
       )
 
 
+_JSON_TYPES = {"bool": "true or false", "int": "an integer", "float": "a number", "str": "a string"}
+
+
+def check_stored(cls: type, values: dict[str, Any]) -> None:
+  """A stored config (a run's config.json) checked field by field against ``cls``: every
+  field present, no unknown key, and each value of its field's JSON type (booleans strictly
+  ``true``/``false``, an int field an integer, a float field a number, a string a string).
+  ``ValueError`` naming the fields otherwise; ranges are :func:`check_ranges`' (the config's
+  own validation)."""
+  fields = {f.name: f for f in dataclasses.fields(cls)}
+  missing = sorted(set(fields) - set(values))
+  unknown = sorted(set(values) - set(fields))
+  if missing or unknown:
+    parts = ([f"missing {missing}"] if missing else []) + (
+      [f"unknown {unknown}"] if unknown else []
+    )
+    raise ValueError(f"its fields do not match this cfjax's: {'; '.join(parts)}")
+  for name, value in values.items():
+    kind = fields[name].type if isinstance(fields[name].type, str) else fields[name].type.__name__
+    ok = {
+      "bool": isinstance(value, bool),
+      "int": isinstance(value, int) and not isinstance(value, bool),
+      "float": isinstance(value, (int, float)) and not isinstance(value, bool),
+      "str": isinstance(value, str),
+    }.get(kind, True)
+    if not ok:
+      raise ValueError(f'"{name}" must be {_JSON_TYPES[kind]}, got {value!r}')
+
+
 def names_with(cls: type, resume: str) -> tuple[str, ...]:
   """The fields of ``cls`` whose resume policy is ``resume``, in declaration order."""
   return tuple(f.name for f in dataclasses.fields(cls) if f.metadata["resume"] == resume)

@@ -38,6 +38,7 @@ from cfjax.data import replay as replay_lib
 from cfjax import distributed
 from cfjax import errors
 from cfjax import evaluation
+from cfjax import interrupts
 from cfjax import networks
 from cfjax import report as report_lib
 from cfjax import rollouts
@@ -305,7 +306,7 @@ def run_bc(
   update = bc_lib.make_bc_update(policy, plan.spec, bc_config, mesh=mesh)
   demos_jax = _on_mesh(demos.as_jax(), mesh)
   step = int(state.step)
-  with _bar(log, "bc", plan.steps, step) as bar:
+  with _bar(log, "bc", plan.steps, step) as bar, interrupts.deferred():
     while step < plan.steps:
       state, metrics = update(state, demos_jax, _on_mesh(plan.update_key(step), mesh))
       step = int(state.step)
@@ -313,10 +314,21 @@ def run_bc(
       _check_finite("bc", step, metrics, manager)
       bar.update(bc_config.updates_per_call)
       _report(log, progress_fn, "bc", step, metrics, BC_LINE_KEYS)
-      if step % plan.ckpt_every < bc_config.updates_per_call or step >= plan.steps:
+      stop = interrupts.requested() is not None and step < plan.steps
+      if stop or step % plan.ckpt_every < bc_config.updates_per_call or step >= plan.steps:
         _save(manager, step, "bc", state, meta)
-  _save(manager, step, "bc_final", state, meta)
+      if stop:
+        _stop(manager, f"BC step {step} of {plan.steps}")
+    _save(manager, step, "bc_final", state, meta)
+    if interrupts.requested():
+      _stop(manager, "the finished BC stage (bc_final)")
   return state.params
+
+
+def _stop(manager, what: str) -> None:
+  """Raises :class:`cfjax.interrupts.RunInterrupted` naming what the stage saved."""
+  saved = f"saved {what}" if manager is not None else f"stopped at {what}, nothing saved"
+  raise interrupts.RunInterrupted(saved, interrupts.requested())
 
 
 def _check_meta(manager, meta) -> None:
@@ -373,7 +385,7 @@ def run_awac(
   demo_eps = _on_mesh(replay_lib.episodes_from_demos(demos), mesh)
   replay = None
   update = awac_lib.make_awac_update(policy, critics, plan.spec, plan.config, mesh=mesh)
-  with _bar(log, "awac", plan.iterations, iteration) as bar:
+  with _bar(log, "awac", plan.iterations, iteration) as bar, interrupts.deferred():
     while iteration < plan.iterations:
       iteration += 1
       collect_key = plan.collect_key(iteration)
@@ -392,7 +404,13 @@ def run_awac(
       bar.update(1)
       _report(log, progress_fn, "awac", iteration, metrics, AWAC_LINE_KEYS)
       _save(manager, iteration, "awac", state, meta)
-  _save(manager, iteration, "awac_final", state, meta)
+      if interrupts.requested() and iteration < plan.iterations:
+        # The online replay is not checkpointed: a resume refills it from fresh rollouts of
+        # the restored policy (docs/design.md §8).
+        _stop(manager, f"AWAC iteration {iteration} of {plan.iterations} (not its replay)")
+    _save(manager, iteration, "awac_final", state, meta)
+    if interrupts.requested():
+      _stop(manager, "the finished AWAC stage (awac_final)")
   return state.params
 
 
@@ -452,9 +470,17 @@ def run(config, given=None, progress_fn: ProgressFn | None = None) -> dict:
     distributed.initialize_distributed()
   # --video: a GL backend must exist before anything is written (cfjax.video.gl_backend).
   backend = video_lib.gl_backend() if config.video > 0 and is_main_process() else None
-  run_dir, config = run_start.prepare_run_dir(config, given)
-  with run_start.run_lock(run_dir):
-    return _run_locked(config, run_dir, progress_fn, backend)
+  with interrupts.handled():
+    run_dir, config = run_start.prepare_run_dir(config, given)
+    try:
+      with run_start.run_lock(run_dir):
+        return _run_locked(config, run_dir, progress_fn, backend)
+    except interrupts.RunInterrupted as e:
+      raise interrupts.RunInterrupted(
+        f"interrupted by {e.signal_name}: {e}; resume with: python -m cfjax.train "
+        f"--out={run_dir} --resume",
+        e.signal_name,
+      ) from None
 
 
 def _run_locked(

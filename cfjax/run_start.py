@@ -17,6 +17,7 @@ import jax
 from cfjax import config as config_lib
 from cfjax import errors
 from cfjax import fileio
+from cfjax import flags
 from cfjax import provenance
 from cfjax import run_folder
 from cfjax import run_env
@@ -57,6 +58,7 @@ def _resumed_config(config, run_dir: pathlib.Path, given) -> Any:
     if not isinstance(on_disk, dict):
       raise ValueError("it does not hold a JSON object")
     stored = {k: v for k, v in on_disk.items() if k not in _FOLDER_KEYS}
+    flags.check_stored(config_lib.TrainConfig, stored)  # field by field, types strict
     stored.update(resume=True, out=str(run_dir))
     resumed = run_env.with_stored_physics(config_lib.TrainConfig(**stored))
     stored["env_options"] = resumed.env_options

@@ -27,6 +27,7 @@ from cfjax import config as config_lib
 from cfjax import data as data_lib
 from cfjax import errors
 from cfjax import flags
+from cfjax import interrupts
 from cfjax import presets
 from cfjax import run_folder
 from cfjax import video as video_lib
@@ -113,6 +114,9 @@ def main(argv: Sequence[str] | None = None) -> int:
   except USER_ERRORS as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
+  except interrupts.RunInterrupted as e:
+    print(f"stopped: {e}", file=sys.stderr)
+    return interrupts.EXIT_CODE
   print(f"report: {result['report']}")
   return 0
 

@@ -80,6 +80,37 @@ def test_a_failed_start_can_be_started_again(tmp_path):
     run_start.prepare_run_dir(config)
 
 
+@pytest.mark.parametrize(
+  "change,message",
+  [
+    ({"hidden": 128}, '"hidden" must be a string, got 128'),
+    ({"eval_executors": 5}, '"eval_executors" must be a string, got 5'),
+    ({"seed": "abc"}, "\"seed\" must be an integer, got 'abc'"),
+    ({"normalize": "false"}, "\"normalize\" must be true or false, got 'false'"),
+    ({"awac_iters": "1"}, "\"awac_iters\" must be an integer, got '1'"),
+    ({"bc_lr": True}, '"bc_lr" must be a number, got True'),
+    ({"bc_steps": None}, "missing ['bc_steps']"),
+    ({"colour": "red"}, "unknown ['colour']"),
+    ({"bc_lr": -1.0}, "--bc-lr must be a finite number > 0, got -1.0"),
+  ],
+)
+def test_resume_checks_the_stored_config_field_by_field(tmp_path, change, message):
+  out = tmp_path / "run"
+  run_start.prepare_run_dir(train.config_from_args([*SMOKE, f"--out={out}"]))
+  stored = json.loads((out / "config.json").read_text())
+  for key, value in change.items():
+    if value is None:
+      del stored[key]
+    else:
+      stored[key] = value
+  (out / "config.json").write_text(json.dumps(stored))
+  config, given = train.parse_args([*SMOKE, f"--out={out}", "--resume"])
+  with pytest.raises(errors.RunFolderError) as info:
+    run_start.prepare_run_dir(config, given)
+  assert message in str(info.value) and "is not a valid run config" in str(info.value)
+  assert "\n" not in str(info.value)
+
+
 def test_resume_refuses_conflicting_flags_and_records_allowed_ones(tmp_path):
   out = tmp_path / "run"
   base = [*SMOKE, f"--out={out}"]

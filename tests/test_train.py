@@ -615,3 +615,64 @@ def test_eval_checkpoint_reproduces_the_run_s_own_rows(smoke_run, tmp_path):
   same(table["none"], smoke_run["results"]["none"])
   with pytest.raises(SystemExit):
     eval_checkpoint.main([*argv, "--executors", "nope"])
+
+
+def test_sigterm_and_sigint_save_stop_in_one_line_and_resume_to_the_same_metrics(
+  smoke_run, tmp_path
+):
+  # A preempted run (SIGTERM during BC) and a Ctrl-C (SIGINT during AWAC) each finish the
+  # update in flight, save a checkpoint of where they are, print one line naming it and the
+  # resume command, and exit 75; resumed, the run ends with the uninterrupted run's metrics.
+  import signal  # pylint: disable=import-outside-toplevel
+  import threading  # pylint: disable=import-outside-toplevel
+
+  out = tmp_path / "stopped"
+  env = dict(
+    os.environ,
+    JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+    PYTHONUNBUFFERED="1",
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
+    PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
+  )
+  demos = pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5"
+  argv = [sys.executable, "-m", "cfjax.train", *SMOKE, f"--out={out}", f"--demos={demos}"]
+  stops = []
+  for marker, sig in (("bc step 300", signal.SIGTERM), ("awac", signal.SIGINT)):
+    cmd = argv + (["--resume"] if (out / "config.json").is_file() else [])
+    proc = subprocess.Popen(
+      cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    seen = []
+    for line in proc.stdout:
+      seen.append(line)
+      if marker in line:
+        break
+    proc.send_signal(sig)
+    rest: list[str] = []
+    reader = threading.Thread(target=rest.extend, args=(proc.stdout,), daemon=True)
+    reader.start()
+    proc.wait(timeout=600)
+    reader.join(timeout=60)
+    text = "".join(seen + rest)
+    stopped = [line for line in text.splitlines() if line.startswith("stopped:")]
+    stops.append((sig.name, proc.returncode, stopped))
+    assert proc.returncode == 75, (stops, text[-3000:])
+    assert len(stopped) == 1 and "Traceback" not in text, text[-3000:]
+    assert f"interrupted by {sig.name}" in stopped[0], stopped
+    assert f"python -m cfjax.train --out={out} --resume" in stopped[0], stopped
+    if sig == signal.SIGTERM:  # it landed inside BC: the checkpoint of the step it names exists
+      step = int(stopped[0].split("saved BC step ")[1].split(" ")[0])
+      assert 300 <= step < 1000 and step % 50 == 0, stops
+      assert (out / "checkpoints" / "bc" / str(step)).is_dir(), stops
+  done = subprocess.run(
+    argv + ["--resume"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900
+  )
+  assert done.returncode == 0, (stops, done.stdout[-2000:], done.stderr[-2000:])
+  results = json.loads((out / "results.json").read_text())
+  for stage, key in (("bc_results", "bc"), ("results", "final")):
+    for name, row in smoke_run[stage].items():
+      for metric, value in row.items():
+        if metric != "arl":
+          assert results[key][name][metric] == pytest.approx(
+            value, rel=1e-6, abs=1e-9, nan_ok=True
+          ), (stops, stage, metric)
