@@ -20,6 +20,11 @@
   XLA's multi-threaded Eigen did not help (batch-4096 stepping still hung), so cfjax leaves it.
 * ``mujoco.mjx`` prints "Failed to import warp" on import when NVIDIA warp is absent.
   :func:`import_mjx` imports it with that chatter swallowed so cfjax's output stays clean.
+* ``import mujoco`` raises (a 36-line traceback) when ``MUJOCO_GL`` names no backend, though
+  cfjax renders only in child processes and only for ``--video``. :func:`set_aside_bad_mujoco_gl`
+  moves such a value to ``CFJAX_REQUESTED_MUJOCO_GL`` (``MUJOCO_GL=disable`` for this process
+  and its children), so every run without video works, and ``cfjax.video.gl_backend`` reports
+  the value in one line where rendering is asked for.
 """
 
 from __future__ import annotations
@@ -110,4 +115,26 @@ def import_mjx():
   return mjx
 
 
+# mujoco's own list (mujoco/rendering/classic/gl_context.py) for Linux, Windows and macOS.
+VALID_MUJOCO_GL = (
+  *("disable", "disabled", "off", "false", "0", "enable", "enabled", "on", "true", "1", ""),
+  *("glfw", "glx", "egl", "osmesa", "wgl", "cgl"),
+)
+REQUESTED_MUJOCO_GL = "CFJAX_REQUESTED_MUJOCO_GL"
+
+
+def set_aside_bad_mujoco_gl(environ: dict | None = None) -> str | None:
+  """If ``MUJOCO_GL`` names no backend mujoco knows, moves it to ``CFJAX_REQUESTED_MUJOCO_GL``
+  and sets ``MUJOCO_GL=disable`` (before ``mujoco`` is imported); returns the bad value, or
+  None when there was nothing to do."""
+  environ = os.environ if environ is None else environ
+  value = environ.get("MUJOCO_GL")
+  if value is None or value.strip().lower() in VALID_MUJOCO_GL or "mujoco" in sys.modules:
+    return None
+  environ[REQUESTED_MUJOCO_GL] = value
+  environ["MUJOCO_GL"] = "disable"
+  return value
+
+
 configure_xla_flags()
+set_aside_bad_mujoco_gl()

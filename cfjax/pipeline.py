@@ -468,10 +468,13 @@ def run(config, given=None, progress_fn: ProgressFn | None = None) -> dict:
   ``eval_bc``, ``awac``, ``eval``)."""
   if config.distributed:
     distributed.initialize_distributed()
-  # --video: a GL backend must exist before anything is written (cfjax.video.gl_backend).
-  backend = video_lib.gl_backend() if config.video > 0 and is_main_process() else None
   with interrupts.handled():
+    # --video: a GL backend must exist before anything is written or computed
+    # (cfjax.video.gl_backend); a resumed run's --video is the stored one (or the new value).
+    backend = None if config.resume else _gl_backend(config)
     run_dir, config = run_start.prepare_run_dir(config, given)
+    if config.resume:
+      backend = _gl_backend(config)
     try:
       with run_start.run_lock(run_dir):
         return _run_locked(config, run_dir, progress_fn, backend)
@@ -481,6 +484,10 @@ def run(config, given=None, progress_fn: ProgressFn | None = None) -> dict:
         f"--out={run_dir} --resume",
         e.signal_name,
       ) from None
+
+
+def _gl_backend(config) -> str | None:
+  return video_lib.gl_backend() if config.video > 0 and is_main_process() else None
 
 
 def _run_locked(

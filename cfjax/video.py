@@ -30,6 +30,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from cfjax import _platform
+
 FORMATS = ("auto", "mp4", "gif")
 BACKENDS = ("egl", "osmesa")
 _PROBE = (
@@ -68,6 +70,13 @@ def _probe(backend: str, timeout: float = 120.0) -> str:
 def gl_backend() -> str:
   """The ``MUJOCO_GL`` value videos render with; raises :class:`VideoBackendError` if none
   works (``MUJOCO_GL`` when set, else EGL, then OSMesa)."""
+  # A MUJOCO_GL that names no backend was set aside at import (cfjax._platform).
+  requested = os.environ.get(_platform.REQUESTED_MUJOCO_GL)
+  if requested is not None:
+    raise VideoBackendError(
+      f"--video: MUJOCO_GL={requested!r} names no OpenGL backend; set it to egl, osmesa or "
+      "glx (or unset it to let cfjax pick one)"
+    )
   chosen = os.environ.get("MUJOCO_GL", "").strip().lower()
   candidates = (chosen,) if chosen else BACKENDS
   tried = {}

@@ -596,6 +596,47 @@ def test_video_without_a_gl_backend_stops_at_start(tmp_path, monkeypatch, capsys
   assert not out.exists()  # nothing was written
 
 
+def test_a_resumed_video_run_checks_its_stored_video_at_start(tmp_path, monkeypatch, capsys):
+  # --video=1 is stored; a plain --resume on a node without GL stops before any work.
+  monkeypatch.delenv("MUJOCO_GL", raising=False)
+  out = tmp_path / "run"
+  run_start.prepare_run_dir(train.config_from_args([*SMOKE, f"--out={out}", "--video=1"]))
+  monkeypatch.setattr(video, "_probe", lambda backend: f"{backend} is missing")
+  monkeypatch.setattr(pipeline, "_run_locked", lambda *a: pytest.fail("the run went on"))
+  assert train.main([*SMOKE, f"--out={out}", "--resume"]) == 2
+  assert "OpenGL backend" in capsys.readouterr().err
+  assert not (out / "demos.hdf5").exists()
+
+
+def test_a_bad_mujoco_gl_is_one_line_and_only_where_rendering_is_asked_for(tmp_path):
+  env = dict(os.environ, MUJOCO_GL="bogus")
+  plain = subprocess.run(
+    [sys.executable, "-c", "import envs; envs.make('arm_reach'); print('ok')"],
+    cwd=ROOT,
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=300,
+    check=False,
+  )
+  assert plain.returncode == 0 and plain.stdout.strip().endswith("ok"), plain.stderr[-2000:]
+  done = subprocess.run(
+    [sys.executable, "-m", "cfjax.train", *SMOKE, f"--out={tmp_path / 'v'}", "--video=1"],
+    cwd=ROOT,
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=300,
+    check=False,
+  )
+  assert done.returncode == 2, done.stderr[-2000:]
+  assert done.stderr.strip().splitlines() == [
+    "error: --video: MUJOCO_GL='bogus' names no OpenGL backend; set it to egl, osmesa or glx "
+    "(or unset it to let cfjax pick one)"
+  ]
+  assert not (tmp_path / "v").exists()
+
+
 def test_eval_checkpoint_reproduces_the_run_s_own_rows(smoke_run, tmp_path):
   # A registered name is built from the run's config, and a bare 'blend' blends against the
   # run's own source (--blend-against=plan by default), so both give the run's chunkflow row.
