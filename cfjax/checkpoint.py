@@ -70,6 +70,7 @@ re-exported here); the atomic file writes in :mod:`cfjax.fileio`.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import pathlib
@@ -82,6 +83,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from cfjax import errors
 from cfjax import fileio
 from cfjax import run_folder
 from cfjax.checkpoint_meta import (
@@ -538,6 +540,19 @@ def _collect_garbage(manager: RunCheckpoints, stage: str, newest: int) -> None:
   manager.orbax_manager(stage).reload()
 
 
+@contextlib.contextmanager
+def _quiet_absl():
+  """Orbax's worker threads log each failed write at ERROR through absl; the caller reports
+  the failure itself."""
+  logger = logging.getLogger("absl")
+  level = logger.level
+  logger.setLevel(logging.CRITICAL)
+  try:
+    yield
+  finally:
+    logger.setLevel(level)
+
+
 def save(
   manager: RunCheckpoints, step: int, *, stage: str, state_pytree: Any, meta: Mapping[str, Any]
 ) -> pathlib.Path:
@@ -586,15 +601,28 @@ def save(
   if moved:
     mgr.reload()
 
-  saved = mgr.save(
-    step,
-    args=ocp.args.Composite(
-      state=ocp.args.StandardSave(state_pytree),
-      meta=ocp.args.JsonSave(meta),
-      layout=ocp.args.JsonSave(layout),
-    ),
-  )
-  mgr.wait_until_finished()
+  try:
+    with _quiet_absl():  # a failed write is one error below, not a log line per thread
+      saved = mgr.save(
+        step,
+        args=ocp.args.Composite(
+          state=ocp.args.StandardSave(state_pytree),
+          meta=ocp.args.JsonSave(meta),
+          layout=ocp.args.JsonSave(layout),
+        ),
+      )
+      mgr.wait_until_finished()
+  except Exception as e:  # noqa: BLE001  (Orbax wraps OS errors in ValueError and others)
+    reason = fileio.write_failure(e)
+    if reason is None:
+      raise
+    for leftover in manager.stage_dir(stage).glob(f"{step}.orbax-checkpoint-tmp*"):
+      shutil.rmtree(leftover, ignore_errors=True)
+    raise errors.WriteError(
+      f"cannot write the {stage} checkpoint of step {step} in {manager.stage_dir(stage)}: "
+      f"{reason}; free space there (or lower --keep, or fix its permissions), then --resume "
+      "(the checkpoints already written stay)"
+    ) from None
   step_dir = manager.step_dir(stage, step)
   if not saved or not step_dir.is_dir():
     raise RuntimeError(

@@ -21,3 +21,9 @@ class RunConfigError(ValueError):
 
 class RunLockedError(RuntimeError):
   """Another live process holds the run folder."""
+
+
+class WriteError(RuntimeError):
+  """A file of the run could not be written (a full disk, a quota, permissions, a read-only
+  file system); the message names the path and what to free. Everything already written
+  stays, and the half-written file is removed."""

@@ -14,6 +14,7 @@ naming where it sits.
 from __future__ import annotations
 
 import contextlib
+import errno
 import dataclasses
 import json
 import os
@@ -189,3 +190,33 @@ def read_json(path: os.PathLike | str) -> Any:
     return json.loads(text)
   except json.JSONDecodeError as e:
     raise ValueError(f"{path} is not valid JSON: {e}") from None
+
+
+# errno of the write failures a run reports as one line (cfjax.errors.WriteError).
+WRITE_ERRNOS = {
+  errno.ENOSPC: "no space left on the device",
+  errno.EDQUOT: "the disk quota is exceeded",
+  errno.EACCES: "permission denied",
+  errno.EPERM: "permission denied",
+  errno.EROFS: "the file system is read-only",
+}
+# How the same failures read inside the messages of libraries that wrap them (TensorStore's,
+# under Orbax: "... No space left on device [os_error_code='28']").
+_WRITE_TEXTS = {
+  "No space left on device": errno.ENOSPC,
+  "Disk quota exceeded": errno.EDQUOT,
+  "Permission denied": errno.EACCES,
+  "Read-only file system": errno.EROFS,
+}
+
+
+def write_failure(error: BaseException) -> str | None:
+  """What kind of write failure ``error`` is (``"no space left on the device"``, ...), or None
+  when it is not one (an ``OSError`` by its errno, another error by its message)."""
+  if isinstance(error, OSError) and error.errno in WRITE_ERRNOS:
+    return WRITE_ERRNOS[error.errno]
+  text = str(error)
+  for needle, number in _WRITE_TEXTS.items():
+    if needle in text:
+      return WRITE_ERRNOS[number]
+  return None

@@ -43,9 +43,20 @@ class RunLogger:
     self.close()
 
   def close(self) -> None:
-    if self._jsonl is not None:
-      self._jsonl.close()
-      self._tb.close()
+    """Closes the files. A file that cannot be flushed (a full disk) is closed without it:
+    the error that stops the run is reported once, by whoever hit it first; metrics.jsonl
+    keeps every line written before."""
+    if self._jsonl is None:
+      return
+    jsonl, tb, self._jsonl, self._tb = self._jsonl, self._tb, None, None
+    try:
+      jsonl.close()
+    except OSError:
+      pass
+    try:
+      tb.close()
+    except OSError:
+      _abandon(tb)
 
   def drop(self, stage: str, after_step: int = -1) -> int:
     """Removes the metrics.jsonl records of ``stage`` with ``step > after_step`` (all of the
@@ -118,3 +129,12 @@ def _fmt(value: float) -> str:
   if value != 0 and (abs(value) >= 1e4 or abs(value) < 1e-3):
     return f"{value:.3e}"
   return f"{value:.4f}"
+
+
+def _abandon(writer) -> None:
+  """Marks a tensorboardX writer whose flush failed as closed, so that its exit hook does not
+  flush (and fail) again; its worker thread is a daemon and ends with the process."""
+  for file_writer in getattr(writer, "all_writers", {}).values():
+    event_writer = getattr(file_writer, "event_writer", None)
+    if event_writer is not None:
+      event_writer._closed = True  # pylint: disable=protected-access

@@ -38,6 +38,7 @@ from cfjax.data import replay as replay_lib
 from cfjax import distributed
 from cfjax import errors
 from cfjax import evaluation
+from cfjax import fileio
 from cfjax import interrupts
 from cfjax import networks
 from cfjax import report as report_lib
@@ -478,6 +479,14 @@ def run(config, given=None, progress_fn: ProgressFn | None = None) -> dict:
     try:
       with run_start.run_lock(run_dir):
         return _run_locked(config, run_dir, progress_fn, backend)
+    except OSError as e:
+      reason = fileio.write_failure(e)
+      if reason is None:
+        raise
+      raise errors.WriteError(
+        f"cannot write {e.filename or run_dir}: {reason}; free space there (or fix its "
+        "permissions), then --resume (everything already written stays)"
+      ) from None
     except interrupts.RunInterrupted as e:
       raise interrupts.RunInterrupted(
         f"interrupted by {e.signal_name}: {e}; resume with: python -m cfjax.train "

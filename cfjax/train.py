@@ -100,6 +100,7 @@ USER_ERRORS = (
   errors.RunFolderError,
   errors.RunConfigError,
   errors.RunLockedError,
+  errors.WriteError,
   ckpt.CheckpointMismatchError,
   ckpt.CheckpointCorruptError,
   data_lib.DemoFormatError,

@@ -212,6 +212,50 @@ def test_interrupted_save_inside_orbax_keeps_previous(tmp_path, state, monkeypat
   ck.close(restarted)
 
 
+@pytest.mark.parametrize(
+  "error,reason",
+  [
+    (
+      ValueError(
+        'RESOURCE_EXHAUSTED: Error writing local file "x/_sharding": Failed to write 4837 '
+        "bytes to file 17: No space left on device [os_error_code='28']"
+      ),
+      "no space left on the device",
+    ),
+    (PermissionError(13, "Permission denied", "x"), "permission denied"),
+  ],
+)
+def test_a_failed_write_is_one_error_removes_the_half_made_step_and_keeps_the_rest(
+  tmp_path, state, monkeypatch, error, reason
+):
+  # Orbax reports a full disk as a ValueError from TensorStore (what a 300 kB tmpfs gave).
+  from cfjax import errors  # pylint: disable=import-outside-toplevel
+
+  meta = _meta()
+  manager = ck.open_run_checkpoints(tmp_path, max_to_keep=2)
+  ck.save(manager, 1, stage="bc", state_pytree=state, meta=meta)
+  orbax = manager.orbax_manager("bc")
+
+  def full(step, *args, **kwargs):
+    (manager.stage_dir("bc") / f"{step}.orbax-checkpoint-tmp").mkdir()
+    raise error
+
+  monkeypatch.setattr(orbax, "save", full)
+  with pytest.raises(errors.WriteError) as info:
+    ck.save(manager, 2, stage="bc", state_pytree=_state(seed=5), meta=meta)
+  message = str(info.value)
+  assert "\n" not in message and reason in message and str(manager.stage_dir("bc")) in message
+  assert "--resume" in message
+  monkeypatch.undo()
+  assert sorted(os.listdir(manager.stage_dir("bc"))) == ["1"]  # the half-made step is gone
+  _assert_trees_equal(ck.restore(manager, 1, state, expect=ck.expect_from(meta))[0], state)
+  monkeypatch.setattr(orbax, "save", lambda *a, **k: (_ for _ in ()).throw(KeyError("other")))
+  with pytest.raises(KeyError):  # any other error is not dressed up as a write failure
+    ck.save(manager, 3, stage="bc", state_pytree=state, meta=meta)
+  monkeypatch.undo()
+  ck.close(manager)
+
+
 @pytest.mark.parametrize("drop", ["commit_success.txt", "state", "meta/metadata"])
 def test_incomplete_step_folder_is_ignored_and_replaced(run, state, drop):
   meta = _meta()

@@ -250,6 +250,40 @@ def good_file(tmp_path_factory):
   return path
 
 
+def test_a_full_disk_while_saving_demos_is_an_oserror_and_leaves_nothing(tmp_path, monkeypatch):
+  # The file is built in memory and written by one Python write: a full disk is an OSError of
+  # that write (h5py writing to a full tmpfs itself crashed the process), the temporary file
+  # is removed and an existing file is untouched.
+  import errno  # pylint: disable=import-outside-toplevel
+
+  from cfjax.data import hdf5  # pylint: disable=import-outside-toplevel
+
+  path = tmp_path / "d.h5"
+  path.write_bytes(b"the old file")
+
+  class FullDisk:
+    def __init__(self, name, mode):
+      self.name = name
+
+    def __enter__(self):
+      return self
+
+    def __exit__(self, *exc):
+      return False
+
+    def write(self, data):
+      raise OSError(errno.ENOSPC, "No space left on device", self.name)
+
+  monkeypatch.setattr(hdf5, "open", FullDisk, raising=False)
+  with pytest.raises(OSError) as info:
+    data.save_demos(path, _hand_demos())
+  assert info.value.errno == errno.ENOSPC
+  assert sorted(os.listdir(tmp_path)) == ["d.h5"] and path.read_bytes() == b"the old file"
+  monkeypatch.undo()
+  data.save_demos(path, _hand_demos())  # the in-memory file is the same file on disk
+  chex.assert_trees_all_equal(data.load_demos(path), _hand_demos())
+
+
 def test_round_trip(hand_demos, good_file):
   loaded = data.load_demos(good_file, env_name="toy", obs_size=OBS, action_size=A)
   chex.assert_trees_all_equal(loaded, hand_demos)  # arrays and static metadata alike

@@ -13,7 +13,7 @@ import sys
 import cfjax  # noqa: F401
 import pytest
 
-from cfjax import errors, run_start, train
+from cfjax import errors, pipeline, run_start, train
 from cfjax.logging_utils import RunLogger
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -173,3 +173,26 @@ def test_metrics_rows_logged_again_after_a_resume_are_dropped(tmp_path):
   keys = [(r["stage"], r["step"]) for r in records]
   assert keys == [("bc", 50), ("bc", 100), ("bc", 150), ("eval_bc", 0)]
   assert records[2]["bc/loss"] == -1.0 and records[3]["chunkflow/success"] == 0.7
+
+
+def test_a_write_failure_anywhere_in_the_run_is_one_error_line(tmp_path, monkeypatch, capsys):
+  # Any OSError of a full disk (or permissions) in the stages is one line naming the file.
+  import errno  # pylint: disable=import-outside-toplevel
+
+  def full(*args):
+    raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "r" / "x.json"))
+
+  monkeypatch.setattr(pipeline, "_run_locked", full)
+  assert train.main([*SMOKE, f"--out={tmp_path / 'r'}"]) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert err == [
+    f"error: cannot write {tmp_path / 'r' / 'x.json'}: no space left on the device; free space "
+    "there (or fix its permissions), then --resume (everything already written stays)"
+  ]
+
+  def other(*args):
+    raise OSError(errno.EIO, "Input/output error")
+
+  monkeypatch.setattr(pipeline, "_run_locked", other)
+  with pytest.raises(OSError):  # not a write failure of the run: not dressed up
+    train.main([*SMOKE, f"--out={tmp_path / 'r2'}"])

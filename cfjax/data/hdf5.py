@@ -32,6 +32,7 @@ expected.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import re
@@ -85,8 +86,10 @@ def _episode_digest(arrays: dict) -> str:
 def save_demos(path, demos: DemoSet) -> None:
   """Writes ``demos`` to an HDF5 file at ``path`` (layout in the module docstring), atomically.
 
-  The file is written to a temporary file in the same folder, fsynced, then moved over
-  ``path`` with ``os.replace``; an existing file at ``path`` is untouched if anything fails.
+  The HDF5 file is built in memory, then written to a temporary file in the same folder by a
+  plain Python write, fsynced and moved over ``path`` with ``os.replace``: a full disk is an
+  ``OSError`` of that write (h5py writing to a full disk itself crashed the process), the
+  temporary file is removed, and an existing file at ``path`` is untouched.
 
   Args:
     path: destination file path; its folder must exist.
@@ -94,10 +97,12 @@ def save_demos(path, demos: DemoSet) -> None:
   """
   demos = demos.as_numpy()
   check_demos(demos)
+  buffer = io.BytesIO()
+  with h5py.File(buffer, "w") as f:
+    _write_demos(f, demos)
   # mkstemp makes 0600; the file gets the usual permissions (0666 less the umask).
-  with fileio.atomic_path(path, mode=0o666) as tmp:
-    with h5py.File(tmp, "w") as f:
-      _write_demos(f, demos)
+  with fileio.atomic_path(path, mode=0o666) as tmp, open(tmp, "wb") as out:
+    out.write(buffer.getbuffer())
 
 
 def _write_demos(f, demos: DemoSet) -> None:
