@@ -22,11 +22,9 @@ import logging
 import math
 import pathlib
 import time
-from typing import Callable, Mapping
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 import envs
 from cfjax import awac as awac_lib
@@ -48,13 +46,11 @@ from cfjax.logging_utils import RunLogger
 from cfjax import plan as plan_lib
 from cfjax import run_folder
 from cfjax import run_start
+from cfjax import stage_report
 from cfjax.run_start import is_main_process
 from cfjax import run_env
 
 LOG = logging.getLogger("cfjax.train")
-
-# progress_fn(stage, step, metrics): what every stage reports after each logged interval.
-ProgressFn = Callable[[str, int, Mapping[str, float]], None]
 
 
 @contextlib.contextmanager
@@ -67,46 +63,12 @@ def _timed(into: dict[str, float], name: str):
     into[name] = into.get(name, 0.0) + time.time() - start
 
 
-def _report(
-  log: RunLogger | None,
-  progress_fn: ProgressFn | None,
-  stage: str,
-  step: int,
-  metrics: Mapping[str, float],
-  line_keys=None,
-) -> None:
-  """Logs one interval's ``metrics`` (console, metrics.jsonl, TensorBoard) and calls
-  ``progress_fn`` with them."""
-  if log is not None:
-    log.scalars(stage, step, metrics, line_keys=line_keys)
-  if progress_fn is not None:
-    progress_fn(stage, int(step), dict(metrics))
-
-
-def _info(log: RunLogger | None, text: str) -> None:
-  if log is not None:
-    log.info(text)
-
-
-def _bar(log: RunLogger | None, stage: str, total: int, initial: int):
-  return (
-    log.progress(stage, total=total, initial=initial)
-    if log is not None
-    else (contextlib.nullcontext(_NoBar()))
-  )
-
-
-class _NoBar:
-  def update(self, n: int) -> None:  # pylint: disable=unused-argument
-    return None
-
-
 def demonstrations(
   plan: plan_lib.DemoPlan,
   env,
   run_dir: pathlib.Path | None,
   log: RunLogger | None = None,
-  progress_fn: ProgressFn | None = None,
+  progress_fn: stage_report.ProgressFn | None = None,
 ) -> data_lib.DemoSet:
   """The demonstrations stage: ``run_dir``'s demos file if it exists, else ``plan.file``
   (``--demos``), else the expert's (:func:`generate`); saved to the run folder (when
@@ -116,22 +78,22 @@ def demonstrations(
   expect = dict(env_name=plan.env, obs_size=env.observation_size, action_size=env.action_size)
   if path is not None and path.is_file():
     demos = data_lib.load_demos(path, **expect)
-    _info(log, f"demos: {demos.num_episodes} episodes from {path}")
+    stage_report.info(log, f"demos: {demos.num_episodes} episodes from {path}")
     return demos
   if plan.file:
     demos = data_lib.load_demos(plan.file, **expect)
-    _info(log, f"demos: {demos.num_episodes} episodes from {plan.file}")
+    stage_report.info(log, f"demos: {demos.num_episodes} episodes from {plan.file}")
   else:
     start = time.time()
     demos = generate(plan, env)
     attrs = demos.attrs
-    _info(
+    stage_report.info(
       log,
       f"demos: expert kept {demos.num_episodes}/{plan.num_episodes} episodes "
       f"(success {attrs.get('success_rate', float('nan')):.1%}) in "
       f"{time.time() - start:.0f}s",
     )
-    _report(
+    stage_report.report(
       log,
       progress_fn,
       "demos",
@@ -206,7 +168,7 @@ def _resume_stage(manager, stage: str, state, expect: dict, log: RunLogger | Non
     return state, 0, False
   final = ckpt.restore_latest(manager, state, expect=expect, stage=f"{stage}_final")
   if final is not None:  # (an unreadable final is set aside; the stage's own ones follow)
-    _info(log, f"{stage}: finished earlier (step {final[0]}); using {stage}_final")
+    stage_report.info(log, f"{stage}: finished earlier (step {final[0]}); using {stage}_final")
     return final[1], final[0], True
   found = ckpt.restore_latest(manager, state, expect=expect, stage=stage)
   if found is None:
@@ -215,7 +177,7 @@ def _resume_stage(manager, stage: str, state, expect: dict, log: RunLogger | Non
     return state, 0, False
   step, state, _ = found
   dropped = log.drop(stage, after_step=step) if log is not None else 0
-  _info(
+  stage_report.info(
     log,
     f"{stage}: resumed from step {step}"
     + (f" (dropped {dropped} metrics.jsonl rows logged after it)" if dropped else ""),
@@ -290,7 +252,7 @@ def run_bc(
   meta: dict | None = None,
   log: RunLogger | None = None,
   mesh=None,
-  progress_fn: ProgressFn | None = None,
+  progress_fn: stage_report.ProgressFn | None = None,
 ):
   """The BC stage of ``plan`` (:attr:`cfjax.plan.RunPlan.bc`); returns the trained params.
 
@@ -307,14 +269,14 @@ def run_bc(
   update = bc_lib.make_bc_update(policy, plan.spec, bc_config, mesh=mesh)
   demos_jax = _on_mesh(demos.as_jax(), mesh)
   step = int(state.step)
-  with _bar(log, "bc", plan.steps, step) as bar, interrupts.deferred():
+  with stage_report.progress_bar(log, "bc", plan.steps, step) as bar, interrupts.deferred():
     while step < plan.steps:
       state, metrics = update(state, demos_jax, _on_mesh(plan.update_key(step), mesh))
       step = int(state.step)
       metrics = {k: float(v) for k, v in metrics.items()}
       _check_finite("bc", step, metrics, manager)
       bar.update(bc_config.updates_per_call)
-      _report(log, progress_fn, "bc", step, metrics, BC_LINE_KEYS)
+      stage_report.report(log, progress_fn, "bc", step, metrics, BC_LINE_KEYS)
       stop = interrupts.requested() is not None and step < plan.steps
       if stop or step % plan.ckpt_every < bc_config.updates_per_call or step >= plan.steps:
         _save(manager, step, "bc", state, meta)
@@ -366,7 +328,7 @@ def run_awac(
   meta: dict | None = None,
   log: RunLogger | None = None,
   mesh=None,
-  progress_fn: ProgressFn | None = None,
+  progress_fn: stage_report.ProgressFn | None = None,
 ):
   """The AWAC stage of ``plan`` (:attr:`cfjax.plan.RunPlan.awac`) from BC ``params``; returns
   the fine-tuned params.
@@ -386,7 +348,10 @@ def run_awac(
   demo_eps = _on_mesh(replay_lib.episodes_from_demos(demos), mesh)
   replay = None
   update = awac_lib.make_awac_update(policy, critics, plan.spec, plan.config, mesh=mesh)
-  with _bar(log, "awac", plan.iterations, iteration) as bar, interrupts.deferred():
+  with (
+    stage_report.progress_bar(log, "awac", plan.iterations, iteration) as bar,
+    interrupts.deferred(),
+  ):
     while iteration < plan.iterations:
       iteration += 1
       collect_key = plan.collect_key(iteration)
@@ -403,7 +368,7 @@ def run_awac(
       metrics["rollout/success"] = float(jnp.mean(traj.success))
       _check_finite("awac", iteration, metrics, manager)
       bar.update(1)
-      _report(log, progress_fn, "awac", iteration, metrics, AWAC_LINE_KEYS)
+      stage_report.report(log, progress_fn, "awac", iteration, metrics, AWAC_LINE_KEYS)
       _save(manager, iteration, "awac", state, meta)
       if interrupts.requested() and iteration < plan.iterations:
         # The online replay is not checkpointed: a resume refills it from fresh rollouts of
@@ -424,7 +389,7 @@ def evaluate_run(
   stage: str = "eval",
   log: RunLogger | None = None,
   mesh=None,
-  progress_fn: ProgressFn | None = None,
+  progress_fn: stage_report.ProgressFn | None = None,
   **kwargs,
 ) -> evaluation.EvalResult:
   """An evaluation stage: ``params`` under ``plan.executors`` on ``plan.num_envs`` held-out
@@ -445,25 +410,11 @@ def evaluate_run(
     mesh=mesh,
     **kwargs,
   )
-  _report_eval(log, progress_fn, stage, result)
+  stage_report.report_eval(log, progress_fn, stage, result)
   return result
 
 
-def _report_eval(log, progress_fn, stage: str, result: evaluation.EvalResult) -> None:
-  """One ``stage`` record of an evaluation (replacing an earlier one) and its progress call."""
-  if log is not None:
-    log.drop(stage)  # one evaluation record per run, the newest
-  _report(
-    log,
-    progress_fn,
-    stage,
-    0,
-    flat_eval_record(result),
-    [f"{name}/success" for name in result.table],
-  )
-
-
-def run(config, given=None, progress_fn: ProgressFn | None = None) -> dict:
+def run(config, given=None, progress_fn: stage_report.ProgressFn | None = None) -> dict:
   """The whole pipeline (see :mod:`cfjax.train`); ``given`` as in :func:`cfjax.train.train`;
   ``progress_fn(stage, step, metrics)`` is called by every stage (``demos``, ``bc``,
   ``eval_bc``, ``awac``, ``eval``)."""
@@ -500,7 +451,7 @@ def _gl_backend(config) -> str | None:
 
 
 def _run_locked(
-  config, run_dir: pathlib.Path, progress_fn: ProgressFn | None, backend=None
+  config, run_dir: pathlib.Path, progress_fn: stage_report.ProgressFn | None, backend=None
 ) -> dict:
   mesh = make_run_mesh(config)
   plan = config_lib.plan(config)
@@ -550,7 +501,7 @@ def _run_locked(
         bc_eval = dataclasses.replace(
           evaluation.select(final_eval, ["chunkflow"]), trajectories=None
         )
-        _report_eval(log, progress_fn, "eval_bc", bc_eval)
+        stage_report.report_eval(log, progress_fn, "eval_bc", bc_eval)
     if config.video > 0 and is_main_process():
       videos = run_folder.RunFolder(run_dir).videos
       log.info(f"rendering {config.video} episode(s) per executor into {videos}")
@@ -565,7 +516,7 @@ def _run_locked(
         )
       log.info(f"videos: {', '.join(p.name for p in paths)}")
     log.drop("timing")
-    _report(log, progress_fn, "timing", 0, {f"{k}_s": v for k, v in seconds.items()})
+    stage_report.report(log, progress_fn, "timing", 0, {f"{k}_s": v for k, v in seconds.items()})
     elapsed = time.time() - started
     report = run_folder.RunFolder(run_dir).report
     if is_main_process():
@@ -589,19 +540,3 @@ def _run_locked(
     "stage_seconds": seconds,
     "config": config,
   }
-
-
-def flat_eval_record(result: evaluation.EvalResult) -> dict:
-  """One flat metrics.jsonl record of an evaluation: ``<executor>/<metric>`` (the mean),
-  ``<executor>/<metric>/sem``, ``<executor>/<metric>/ci95`` (half-width) and
-  ``<executor>/<metric>/n`` (episodes where the value is defined)."""
-  out = {}
-  for name, row in result.table.items():
-    for metric, value in row.items():
-      if not np.isscalar(value):
-        continue
-      out[f"{name}/{metric}"] = float(value)
-      for part, source in (("sem", result.spread), ("ci95", result.ci95), ("n", result.counts)):
-        if metric in source.get(name, {}):
-          out[f"{name}/{metric}/{part}"] = float(source[name][metric])
-  return out
