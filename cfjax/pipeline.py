@@ -207,7 +207,13 @@ def restore_finished(run_dir, stage: str):
     raise ValueError(f"stage must be 'bc_final' or 'awac_final', got {stage!r}")
   run_dir, config = run_start.prepare_run_dir(config_lib.TrainConfig(out=str(run_dir), resume=True))
   env = run_env.make(config)
-  demos = data_lib.load_demos(run_folder.RunFolder(run_dir).demos, env_name=config.env)
+  demos_path = run_folder.RunFolder(run_dir).demos
+  if not demos_path.is_file():
+    raise errors.RunFolderError(
+      f"{run_dir} has no {demos_path.name} (the networks' normalisers are built from it); "
+      "restore it or --resume the run"
+    )
+  demos = data_lib.load_demos(demos_path, env_name=config.env)
   policy, critics = build_networks(config, env, demos)
   if stage == "bc_final":
     target = bc_lib.init_bc_state(policy, jax.random.PRNGKey(0), config_lib.bc_config(config))
@@ -221,7 +227,10 @@ def restore_finished(run_dir, stage: str):
   with ckpt.open_run_checkpoints(run_dir, create=False) as manager:
     found = ckpt.latest(manager, stage)
     if found is None:
-      raise errors.RunFolderError(f"{run_dir} has no {stage} checkpoint")
+      raise errors.RunFolderError(
+        f"{run_dir} has no {stage} checkpoint (a run finishes its stages in order; one with "
+        "--awac-iters=0 has bc_final only); --resume it or choose the other stage"
+      )
     state, _ = ckpt.restore(manager, found[0], target, stage=stage)
   return config, env, demos, policy, critics, state.params
 

@@ -15,7 +15,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import math
 import os
 import pathlib
@@ -49,10 +51,17 @@ def as_flags(text: str) -> list[str]:
 
 def train_config(flags: Sequence[str], base: TrainConfig | None = None) -> TrainConfig:
   """The config of ``cfjax.train`` ``flags``: defaults <- preset <- flags, as the CLI builds
-  it; with ``base`` (a run's stored config), only the flags given replace its fields."""
+  it; with ``base`` (a run's stored config), only the flags given replace its fields. A bad
+  flag is a ``ValueError`` with the CLI's message."""
   from cfjax import train  # pylint: disable=import-outside-toplevel  (the CLI's parser)
 
-  config, given = train.parse_args(list(flags))
+  captured = io.StringIO()
+  try:
+    with contextlib.redirect_stderr(captured):
+      config, given = train.parse_args(list(flags))
+  except SystemExit:  # argparse's own message (its last line), as a ValueError
+    lines = captured.getvalue().strip().splitlines() or ["bad flags"]
+    raise ValueError(lines[-1].split("error: ", 1)[-1]) from None
   if base is None:
     return config
   return dataclasses.replace(base, **{name: getattr(config, name) for name in given})

@@ -24,7 +24,7 @@ import sys
 
 import cfjax  # noqa: F401  (XLA flags before jax)
 
-from cfjax import chunking, pipeline, video
+from cfjax import chunking, pipeline, run_folder, train, video
 from cfjax import config as config_lib
 from cfjax import executors as executors_lib
 from experiments import common
@@ -59,6 +59,12 @@ def parse_executor(text: str, base: chunking.ChunkSpec, config) -> tuple[str, ch
   return name, chunking.make_executor(kind, chunking.ChunkSpec(**geometry), **kwargs)
 
 
+def _error(text: str) -> int:
+  """The training CLI's contract: one ``error:`` line, exit code 2."""
+  print(f"error: {text}", file=sys.stderr)
+  return 2
+
+
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(
     prog="python -m experiments.eval_checkpoint", description=__doc__.split("\n")[0]
@@ -89,12 +95,15 @@ def main(argv=None) -> int:
   args = parser.parse_args(argv)
   if args.video < 0:
     parser.error(f"--video must be >= 0, got {args.video}")
+  if args.eval_envs < 0:
+    parser.error(f"--eval-envs must be >= 1 (or 0: the run's), got {args.eval_envs}")
+  if not run_folder.RunFolder(args.run).has_run:
+    return _error(f"--run {args.run}: no run there (no config.json of python -m cfjax.train)")
   try:
     backend = video.gl_backend() if args.video else None  # before any work
-  except video.VideoBackendError as e:
-    parser.error(str(e))
-
-  config, env, _, policy, _, params = pipeline.restore_finished(args.run, args.stage)
+    config, env, _, policy, _, params = pipeline.restore_finished(args.run, args.stage)
+  except train.USER_ERRORS as e:
+    return _error(str(e))
   try:
     if args.delay >= 0:
       config = dataclasses.replace(config, eval_delay=args.delay)

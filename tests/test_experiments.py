@@ -354,3 +354,27 @@ def test_paper_quick_defaults_to_one_seed():
   assert seeds() == [0, 1, 2]
   assert seeds("--quick") == [0]
   assert seeds("--quick", "--seeds", "0,2") == [0, 2]
+
+
+def test_eval_checkpoint_faults_are_one_error_line(tmp_path, capsys):
+  from cfjax import run_start, train  # pylint: disable=import-outside-toplevel
+  from experiments import eval_checkpoint  # pylint: disable=import-outside-toplevel
+
+  missing = tmp_path / "nope"
+  assert eval_checkpoint.main(["--run", str(missing)]) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert err == [f"error: --run {missing}: no run there (no config.json of python -m cfjax.train)"]
+  with pytest.raises(SystemExit):
+    eval_checkpoint.main(["--run", str(missing), "--eval-envs=-1"])
+  assert "--eval-envs must be >= 1" in capsys.readouterr().err
+  # A run folder whose start stopped before its demos: named, one line.
+  run = tmp_path / "run"
+  run_start.prepare_run_dir(train.config_from_args(["--preset=smoke", f"--out={run}"]))
+  assert eval_checkpoint.main(["--run", str(run), "--stage", "awac_final"]) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and "has no demos.hdf5" in err[0], err
+
+
+def test_train_config_reports_the_cli_s_reason():
+  with pytest.raises(ValueError, match="argument --bc-steps: invalid int value: 'abc'"):
+    common.train_config(["--bc-steps=abc"])

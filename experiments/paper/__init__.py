@@ -102,17 +102,23 @@ def main(argv=None) -> int:
   unknown = sorted(set(filter(None, args.factors.split(","))) - set(factors()))
   if unknown:
     parser.error(f"--factors: unknown {unknown}; choose from {factors()}")
+  if args.eval_envs < 0:
+    parser.error(f"--eval-envs must be >= 1 (or 0: each run's), got {args.eval_envs}")
   default = f"runs/paper-{args.env}-{args.preset}" + ("-quick" if args.quick else "")
   out = pathlib.Path(args.out or default).absolute()
+  if out.exists() and not out.is_dir():
+    parser.error(f"--out={out} is a file; give a folder for the table and its runs")
+  preset = "quick" if args.quick else args.preset  # cfjax.presets
+  flags = [f"--env={args.env}", f"--preset={preset}", *common.as_flags(args.flags)]
+  try:  # refuse bad flags and an unknown env before any run starts
+    from cfjax import run_env  # pylint: disable=import-outside-toplevel
+
+    run_env.check_env(common.train_config(flags))
+  except ValueError as e:
+    parser.error(f"bad run flags {flags}: {e}")
   out.mkdir(parents=True, exist_ok=True)
   # The table and its runs share one compilation cache (they compile the same programs).
   common.share_compilation_cache(out / ".jax_cache")
-  preset = "quick" if args.quick else args.preset  # cfjax.presets
-  flags = [f"--env={args.env}", f"--preset={preset}", *common.as_flags(args.flags)]
-  try:
-    common.train_config(flags)  # refuse bad flags before any run starts
-  except (ValueError, SystemExit) as e:
-    parser.error(f"bad run flags {flags}: {e}")
   start = time.time()
   path = RUNNERS[args.table](Ctx(args=args, out=out, seeds=seeds, flags=flags))
   print(f"[paper] {args.table}: {path} in {time.time() - start:.0f} s", flush=True)
