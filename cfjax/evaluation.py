@@ -127,6 +127,37 @@ def _policy_call_times(policy, params, env, history_len, reset_keys, n):
   return timing.time_policy_calls(fn, (params, obs, history, mask, instruction), n=n, warmup=2)
 
 
+def check_params(policy, params) -> None:
+  """Refuses ``params`` that are not the policy's: None, or a tree of other structure or leaf
+  shapes than ``policy.init`` makes (params of another network, e.g. other hidden sizes),
+  naming the first difference. A policy without ``init`` is taken at its word."""
+  if params is None:
+    raise ValueError(
+      "params is None: pass the policy's parameters (policy.init(key), or a finished run's: "
+      "cfjax.pipeline.restore_finished)"
+    )
+  init = getattr(policy, "init", None)
+  if init is None:
+    return
+  paths = jax.tree_util.tree_flatten_with_path
+  want = {
+    jax.tree_util.keystr(k): v.shape
+    for k, v in paths(jax.eval_shape(init, jax.random.PRNGKey(0)))[0]
+  }
+  got = {jax.tree_util.keystr(k): tuple(np.shape(v)) for k, v in paths(params)[0]}
+  if set(got) != set(want):
+    raise ValueError(
+      "params do not fit the policy (another network?): missing "
+      f"{sorted(set(want) - set(got))[:3]}, unexpected {sorted(set(got) - set(want))[:3]}"
+    )
+  for name, shape in want.items():
+    if got[name] != tuple(shape):
+      raise ValueError(
+        f"params do not fit the policy (another network?): {name} has shape {got[name]}, "
+        f"the policy's is {tuple(shape)}"
+      )
+
+
 def evaluate(
   env,
   policy,
@@ -177,6 +208,7 @@ def evaluate(
     :class:`EvalResult`.
   """
   named = _named_executors(executors)
+  check_params(policy, params)
   if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
     raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
   if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):

@@ -107,6 +107,10 @@ def _fsync_file(path: os.PathLike | str) -> None:
     os.close(fd)
 
 
+# The permissions of every file a run writes, before the umask (what open() gives).
+FILE_MODE = 0o666
+
+
 @contextlib.contextmanager
 def atomic_path(path: os.PathLike | str, *, mode: int | None = None) -> Iterator[str]:
   """Yields a temporary path next to ``path``; on success moves it over ``path``, durably.
@@ -167,11 +171,13 @@ def write_text_atomic(path: os.PathLike | str, text: str) -> pathlib.Path:
   """Writes ``text`` (UTF-8) to ``path`` atomically: temp file, fsync, ``os.replace``.
 
   Readers see either the old file or the complete new one, never a partial write. The parent
-  folder is created if needed and fsynced after the rename. Returns the destination path.
+  folder is created if needed and fsynced after the rename. The file gets the usual
+  permissions (``0666`` less the umask), as every file of a run does. Returns the destination
+  path.
   """
   path = pathlib.Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
-  with atomic_path(path) as tmp:
+  with atomic_path(path, mode=FILE_MODE) as tmp:
     with open(tmp, "w", encoding="utf-8") as f:
       f.write(text)
   return path

@@ -434,6 +434,9 @@ def run(config, given=None, progress_fn: stage_report.ProgressFn | None = None) 
     # (cfjax.video.gl_backend); a resumed run's --video is the stored one (or the new value).
     backend = None if config.resume else _gl_backend(config)
     run_dir, config = run_start.prepare_run_dir(config, given)
+    finished = _finished(run_dir, config) if config.resume else None
+    if finished is not None:  # nothing to do: the run's own results, not a re-evaluation
+      return finished
     if config.resume:
       backend = _gl_backend(config)
     try:
@@ -453,6 +456,36 @@ def run(config, given=None, progress_fn: stage_report.ProgressFn | None = None) 
         f"--out={run_dir} --resume",
         e.signal_name,
       ) from None
+
+
+def _finished(run_dir: pathlib.Path, config) -> dict | None:
+  """A finished run's results as :func:`run` returns them (its report and results.json as
+  they were), or None when there is something to do: the run has not finished, or this
+  resume changes what is evaluated (``--eval-envs``, ``--eval-executors``, ...: its results
+  were made with another config)."""
+  folder = run_folder.RunFolder(run_dir)
+  if not (folder.is_finished and folder.report.is_file()):
+    return None
+  try:
+    stored = fileio.read_json(folder.results)
+  except (OSError, ValueError):
+    return None  # an unreadable results.json is made again
+
+  def what(values) -> dict:  # the config but where the run lives and whether it resumed
+    return {k: v for k, v in dict(values).items() if k not in config_lib.RUN_LOCATION}
+
+  if not isinstance(stored, dict) or what(stored.get("config") or {}) != what(config.to_dict()):
+    return None
+  print(f"{run_dir} finished earlier (nothing to resume); its report: {folder.report}")
+  return {
+    "run_dir": str(run_dir),
+    "report": str(folder.report),
+    "results": stored["final"],
+    "bc_results": stored["bc"],
+    "elapsed_s": stored.get("elapsed_s"),
+    "stage_seconds": stored.get("stage_seconds", {}),
+    "config": config,
+  }
 
 
 def _gl_backend(config) -> str | None:

@@ -178,6 +178,7 @@ def write_report(
       "stage_seconds": stage_seconds or {},
       "machine": record.get("device"),
       "provenance": provenance,
+      "config": config.to_dict(),  # what these results are of (a resume compares it)
     },
   )
   return path

@@ -172,3 +172,19 @@ def test_chained_env_rows_have_avg_len_and_the_at_least_k_rates():
     seed=4,
   )
   assert "avg_len" not in plain.table["blend"]
+
+
+def test_params_that_are_not_the_policy_s_are_refused_naming_the_difference():
+  from cfjax import networks  # pylint: disable=import-outside-toplevel
+
+  env = ToyEnv()
+  policy = networks.make_policy(networks.NetworkConfig(L=SPEC.L, hidden_sizes=(8,)), 3, 2, 2)
+  other = networks.make_policy(networks.NetworkConfig(L=SPEC.L, hidden_sizes=(16,)), 3, 2, 2)
+  blend = chunking.make_executor("blend", SPEC)
+  for params, match in (
+    (None, "params is None"),
+    (other.init(jax.random.PRNGKey(0)), r"has shape \(.*16.*\), the policy's is \(.*8.*\)"),
+    ({"scale": jnp.ones(())}, "missing"),
+  ):
+    with pytest.raises(ValueError, match=match):
+      evaluation.evaluate(env, policy, params, executors=[blend], num_envs=2, seed=0)

@@ -88,9 +88,17 @@ def test_default_relative_run_folder_from_the_cli(smoke_cwd):
   assert f"report: {run_dir / 'report.md'}" in done.stdout
   stored = json.loads((run_dir / "config.json").read_text())
   assert stored["out"] == str(run_dir) and stored["out_given"] == ""
-  # --resume there (still no --out) reopens the finished run: both stages are skipped, the
-  # evaluation and report are made again, and the provenance gains a second entry.
+  # --resume there (still no --out) of the finished run does nothing: the report and results
+  # stay as they were (the wall time included), and nothing is recomputed.
+  results = (run_dir / "results.json").read_bytes()
   again = _cli(cwd, *SMOKE, "--resume")
+  assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+  assert "finished earlier (nothing to resume)" in again.stdout, again.stdout[-3000:]
+  assert f"report: {run_dir / 'report.md'}" in again.stdout
+  assert (run_dir / "results.json").read_bytes() == results
+  # With a changed flag that may change on resume (here the log interval) it re-evaluates:
+  # both training stages are skipped, and the provenance gains a second entry.
+  again = _cli(cwd, *SMOKE, "--resume", "--log-every=25")
   assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
   assert "bc: finished earlier" in again.stdout and "awac: finished earlier" in again.stdout
   origin = json.loads((run_dir / "provenance.json").read_text())

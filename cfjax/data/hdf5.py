@@ -101,7 +101,7 @@ def save_demos(path, demos: DemoSet) -> None:
   with h5py.File(buffer, "w") as f:
     _write_demos(f, demos)
   # mkstemp makes 0600; the file gets the usual permissions (0666 less the umask).
-  with fileio.atomic_path(path, mode=0o666) as tmp, open(tmp, "wb") as out:
+  with fileio.atomic_path(path, mode=fileio.FILE_MODE) as tmp, open(tmp, "wb") as out:
     out.write(buffer.getbuffer())
 
 
