@@ -540,6 +540,24 @@ def _collect_garbage(manager: RunCheckpoints, stage: str, newest: int) -> None:
   manager.orbax_manager(stage).reload()
 
 
+def _check_free_space(manager: RunCheckpoints, stage: str, step: int, state_pytree) -> None:
+  """Refuses a save the disk has no room for, before Orbax starts: TensorStore's asynchronous
+  writers report a full disk as a burst of tracebacks from their threads. A step folder takes
+  about the state's raw size plus ~30 kB (measured: 745 kB for a 721 kB smoke BC state), and
+  the writers need room for their temporary files too: 1.5 times the raw size plus 256 kB must
+  be free."""
+  sizes = (getattr(leaf, "nbytes", None) for leaf in jax.tree.leaves(state_pytree))
+  need = int(1.5 * sum(int(n) for n in sizes if n is not None)) + (1 << 18)
+  folder = manager.stage_dir(stage)
+  free = shutil.disk_usage(folder).free
+  if free < need:
+    raise errors.WriteError(
+      f"cannot write the {stage} checkpoint of step {step} in {folder}: no space left on the "
+      f"device (it needs about {need / 1e6:.1f} MB, {free / 1e6:.1f} MB are free); free space "
+      "there (or lower --keep), then --resume (the checkpoints already written stay)"
+    )
+
+
 @contextlib.contextmanager
 def _quiet_absl():
   """Orbax's worker threads log each failed write at ERROR through absl; the caller reports
@@ -601,6 +619,7 @@ def save(
   if moved:
     mgr.reload()
 
+  _check_free_space(manager, stage, step, state_pytree)
   try:
     with _quiet_absl():  # a failed write is one error below, not a log line per thread
       saved = mgr.save(
@@ -616,6 +635,9 @@ def save(
     reason = fileio.write_failure(e)
     if reason is None:
       raise
+    # The writers' orphaned tasks would each log "Task exception was never retrieved" as the
+    # process ends; the error below says it once.
+    logging.getLogger("asyncio").setLevel(logging.CRITICAL)
     for leftover in manager.stage_dir(stage).glob(f"{step}.orbax-checkpoint-tmp*"):
       shutil.rmtree(leftover, ignore_errors=True)
     raise errors.WriteError(

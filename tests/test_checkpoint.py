@@ -256,6 +256,22 @@ def test_a_failed_write_is_one_error_removes_the_half_made_step_and_keeps_the_re
   ck.close(manager)
 
 
+def test_a_save_the_disk_has_no_room_for_is_refused_before_orbax_starts(
+  tmp_path, state, monkeypatch
+):
+  import collections  # pylint: disable=import-outside-toplevel
+
+  from cfjax import errors  # pylint: disable=import-outside-toplevel
+
+  manager = ck.open_run_checkpoints(tmp_path, max_to_keep=2)
+  usage = collections.namedtuple("usage", "total used free")
+  monkeypatch.setattr(ck.shutil, "disk_usage", lambda path: usage(10**6, 10**6 - 1000, 1000))
+  with pytest.raises(errors.WriteError, match=r"no space left.*MB are free.*--resume"):
+    ck.save(manager, 1, stage="bc", state_pytree=state, meta=_meta())
+  assert not any(manager.stage_dir("bc").iterdir())  # nothing was started
+  ck.close(manager)
+
+
 @pytest.mark.parametrize("drop", ["commit_success.txt", "state", "meta/metadata"])
 def test_incomplete_step_folder_is_ignored_and_replaced(run, state, drop):
   meta = _meta()
