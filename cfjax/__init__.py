@@ -44,6 +44,8 @@ _SUBMODULES = (
   "run_start",
   "env_steps",
   "interrupts",
+  "critics",
+  "stage_report",
 )
 
 

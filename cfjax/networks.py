@@ -1,4 +1,5 @@
-"""Chunked Gaussian policy and twin-Q / V critics (docs/design.md §1-§3).
+"""The chunked Gaussian policy, its configuration and state encoder (docs/design.md §1-§3);
+the critics built on the same encoder are :mod:`cfjax.critics`.
 
 The policy is ``π(c | o, h, l)``: a diagonal Gaussian over an ``[L, A]`` action chunk,
 conditioned on the observation ``o``, the ``p``-step executed-action history ``h`` with its
@@ -6,12 +7,12 @@ validity mask, and the instruction tokens ``l`` (embedded, masked mean over non-
 token id 0 is padding). The log-std is state dependent and bounded:
 ``log_std = lo + (hi - lo) * (tanh(x) + 1) / 2``.
 
-The critics act on the paper's decision state ``s = (o, h̃, l)``. ``Q(s, a, j)`` scores one
-executed action ``a [A]`` together with ``j``, the step's position inside the plan of the
-chunk that produced it (one-hot over ``L``); twin Q heads with independent parameters.
-``V(s)`` scores the state only.
+The critics (:mod:`cfjax.critics`) act on the paper's decision state ``s = (o, h̃, l)``.
+``Q(s, a, j)`` scores one executed action ``a [A]`` together with ``j``, the step's position
+inside the plan of the chunk that produced it (one-hot over ``L``); twin Q heads with
+independent parameters. ``V(s)`` scores the state only.
 
-Factories ``make_policy`` / ``make_critics`` close over a frozen :class:`NetworkConfig`
+Factories ``make_policy`` / ``critics.make_critics`` close over a frozen :class:`NetworkConfig`
 and return frozen, hashable objects with ``init(key) -> params`` and pure ``apply``
 functions (batched inputs, leading axis ``B``), so they can be static jit arguments.
 
@@ -216,7 +217,7 @@ def pool_instruction(embeddings: jax.Array, tokens: jax.Array) -> jax.Array:
   return (embeddings * mask).sum(axis=-2) / count
 
 
-class _MLP(nn.Module):
+class MLP(nn.Module):
   hidden_sizes: tuple[int, ...]
   activation: str
   layer_norm: bool = False
@@ -240,7 +241,7 @@ def _normalise_obs(cfg: NetworkConfig, obs: jax.Array) -> jax.Array:
   return jnp.clip(z, -cfg.obs_clip, cfg.obs_clip)
 
 
-class _StateEncoder(nn.Module):
+class StateEncoder(nn.Module):
   """Flattens the decision state (normalised o, h (masked), mask, pooled instruction) to
   ``[B, F]``."""
 
@@ -293,10 +294,10 @@ class _PolicyModule(nn.Module):
     cfg = self.config
     L, A = cfg.L, self.action_size
     if cfg.trunk == "mlp":
-      x = _StateEncoder(cfg, self.vocab_size, name="encoder")(
+      x = StateEncoder(cfg, self.vocab_size, name="encoder")(
         obs, history, history_mask, instruction
       )
-      x = _MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="trunk")(x)
+      x = MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="trunk")(x)
       mean = nn.Dense(L * A, name="mean")(x).reshape(-1, L, A)
       raw_log_std = nn.Dense(L * A, name="log_std")(x).reshape(-1, L, A)
     else:
@@ -324,7 +325,7 @@ class _PolicyModule(nn.Module):
     hm = history_mask.astype(obs.dtype)
     emb = nn.Embed(self.vocab_size, cfg.embed_size, name="instruction_embed")(instruction)
     lang = pool_instruction(emb, instruction)
-    context = _MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="context_mlp")(
+    context = MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="context_mlp")(
       jnp.concatenate([_normalise_obs(cfg, obs), lang], axis=-1)
     )
     context = nn.Dense(D, name="context_proj")(context)[:, None, :]  # [B,1,D]
@@ -347,41 +348,12 @@ class _PolicyModule(nn.Module):
     return mean, raw_log_std
 
 
-class _QModule(nn.Module):
-  config: NetworkConfig
-  vocab_size: int
-
-  @nn.compact
-  def __call__(self, obs, history, history_mask, instruction, action, position):
-    cfg = self.config
-    s = _StateEncoder(cfg, self.vocab_size, name="encoder")(obs, history, history_mask, instruction)
-    pos = jax.nn.one_hot(position, cfg.L, dtype=obs.dtype)
-    x = jnp.concatenate([s, action, pos], axis=-1)
-    qs = []
-    for i in range(cfg.num_q):
-      h = _MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name=f"q{i}_trunk")(x)
-      qs.append(nn.Dense(1, name=f"q{i}_out")(h)[:, 0])
-    return jnp.stack(qs, axis=-1)
-
-
-class _VModule(nn.Module):
-  config: NetworkConfig
-  vocab_size: int
-
-  @nn.compact
-  def __call__(self, obs, history, history_mask, instruction):
-    cfg = self.config
-    s = _StateEncoder(cfg, self.vocab_size, name="encoder")(obs, history, history_mask, instruction)
-    h = _MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="trunk")(s)
-    return nn.Dense(1, name="out")(h)[:, 0]
-
-
 # ----------------------------------------------------------------------------------------
 # Public objects
 # ----------------------------------------------------------------------------------------
 
 
-def _vocab_size(instruction_vocab) -> int:
+def vocab_size_of(instruction_vocab) -> int:
   if isinstance(instruction_vocab, bool):
     raise ValueError(
       f"instruction_vocab must be an int >= 1 or a sequence of words, got {instruction_vocab!r}"
@@ -401,12 +373,12 @@ def _vocab_size(instruction_vocab) -> int:
   return size
 
 
-def _check_size(name, value):
+def check_size(name, value):
   if isinstance(value, bool) or not isinstance(value, int) or value < 1:
     raise ValueError(f"{name} must be an int >= 1, got {value!r}")
 
 
-def _check_state(obs, history, history_mask, instruction, obs_size, action_size, p):
+def check_state(obs, history, history_mask, instruction, obs_size, action_size, p):
   chex.assert_rank([obs, history, history_mask, instruction], [2, 3, 2, 2])
   B = obs.shape[0]
   chex.assert_shape(obs, (B, obs_size))
@@ -453,95 +425,13 @@ class Policy:
 
   def apply(self, params, obs, history, history_mask, instruction):
     """``-> (mean [B, L, A], log_std [B, L, A])``; see the class docstring."""
-    _check_state(
+    check_state(
       obs, history, history_mask, instruction, self.obs_size, self.action_size, self.config.p
     )
     return self.module.apply(params, obs, history, history_mask, instruction)
 
 
-@dataclasses.dataclass(frozen=True)
-class QNetwork:
-  """Twin Q on the decision state and one executed action.
-
-  ``apply(params, obs [B, obs], history [B, p, A], history_mask [B, p], instruction [B, W],
-  action [B, A], position [B] int) -> q [B, num_q]``; ``position`` is the step's index
-  ``j`` within its chunk's plan (``0 <= j < L``; ``t - t_k`` for the step at time ``t``).
-  """
-
-  config: NetworkConfig
-  obs_size: int
-  action_size: int
-  vocab_size: int
-
-  @functools.cached_property
-  def module(self) -> nn.Module:
-    return _QModule(self.config, self.vocab_size)
-
-  def init(self, key: jax.Array):
-    p, A = self.config.p, self.action_size
-    return self.module.init(
-      key,
-      jnp.zeros((1, self.obs_size)),
-      jnp.zeros((1, p, A)),
-      jnp.zeros((1, p)),
-      jnp.zeros((1, 1), jnp.int32),
-      jnp.zeros((1, A)),
-      jnp.zeros((1,), jnp.int32),
-    )
-
-  def apply(self, params, obs, history, history_mask, instruction, action, position):
-    _check_state(
-      obs, history, history_mask, instruction, self.obs_size, self.action_size, self.config.p
-    )
-    chex.assert_shape(action, (obs.shape[0], self.action_size))
-    chex.assert_shape(position, (obs.shape[0],))
-    return self.module.apply(params, obs, history, history_mask, instruction, action, position)
-
-
-@dataclasses.dataclass(frozen=True)
-class VNetwork:
-  """State value. ``apply(params, obs [B, obs], history [B, p, A], history_mask [B, p],
-  instruction [B, W]) -> v [B]``."""
-
-  config: NetworkConfig
-  obs_size: int
-  action_size: int
-  vocab_size: int
-
-  @functools.cached_property
-  def module(self) -> nn.Module:
-    return _VModule(self.config, self.vocab_size)
-
-  def init(self, key: jax.Array):
-    p, A = self.config.p, self.action_size
-    return self.module.init(
-      key,
-      jnp.zeros((1, self.obs_size)),
-      jnp.zeros((1, p, A)),
-      jnp.zeros((1, p)),
-      jnp.zeros((1, 1), jnp.int32),
-    )
-
-  def apply(self, params, obs, history, history_mask, instruction):
-    _check_state(
-      obs, history, history_mask, instruction, self.obs_size, self.action_size, self.config.p
-    )
-    return self.module.apply(params, obs, history, history_mask, instruction)
-
-
-@dataclasses.dataclass(frozen=True)
-class Critics:
-  """The critic pair. ``init(key) -> {"q": q_params, "v": v_params}``."""
-
-  q: QNetwork
-  v: VNetwork
-
-  def init(self, key: jax.Array):
-    key_q, key_v = jax.random.split(key)
-    return {"q": self.q.init(key_q), "v": self.v.init(key_v)}
-
-
-def _check_normaliser(config: NetworkConfig, obs_size: int, action_size: int) -> None:
+def check_normaliser(config: NetworkConfig, obs_size: int, action_size: int) -> None:
   for kind, size in (("obs", obs_size), ("action", action_size)):
     shift = getattr(config, f"{kind}_shift")
     if shift and len(shift) != size:
@@ -602,8 +492,8 @@ def make_policy(
   """
   if not isinstance(config, NetworkConfig):
     raise ValueError(f"config must be a NetworkConfig, got {type(config).__name__}")
-  _check_size("obs_size", obs_size)
-  _check_size("action_size", action_size)
+  check_size("obs_size", obs_size)
+  check_size("action_size", action_size)
   index = config.residual_obs_index
   if index and (len(index) != action_size or max(index) >= obs_size):
     raise ValueError(
@@ -611,24 +501,8 @@ def make_policy(
       f"({action_size}), each -1 or an observation index < {obs_size}; "
       f"got {index}"
     )
-  _check_normaliser(config, obs_size, action_size)
-  return Policy(config, obs_size, action_size, _vocab_size(instruction_vocab))
-
-
-def make_critics(
-  config: NetworkConfig, obs_size: int, action_size: int, instruction_vocab
-) -> Critics:
-  """Builds the twin-Q and V critics (arguments as :func:`make_policy`)."""
-  if not isinstance(config, NetworkConfig):
-    raise ValueError(f"config must be a NetworkConfig, got {type(config).__name__}")
-  _check_size("obs_size", obs_size)
-  _check_size("action_size", action_size)
-  _check_normaliser(config, obs_size, action_size)
-  vocab = _vocab_size(instruction_vocab)
-  return Critics(
-    q=QNetwork(config, obs_size, action_size, vocab),
-    v=VNetwork(config, obs_size, action_size, vocab),
-  )
+  check_normaliser(config, obs_size, action_size)
+  return Policy(config, obs_size, action_size, vocab_size_of(instruction_vocab))
 
 
 def param_count(params) -> int:
@@ -655,7 +529,7 @@ class RunningStats:
 
 
 def init_running_stats(obs_size: int) -> RunningStats:
-  _check_size("obs_size", obs_size)
+  check_size("obs_size", obs_size)
   return RunningStats(
     mean=jnp.zeros((obs_size,)), summed_var=jnp.zeros((obs_size,)), count=jnp.zeros(())
   )

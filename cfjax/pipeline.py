@@ -49,6 +49,7 @@ from cfjax import run_start
 from cfjax import stage_report
 from cfjax.run_start import is_main_process
 from cfjax import run_env
+from cfjax import critics as critics_lib
 
 LOG = logging.getLogger("cfjax.train")
 
@@ -194,7 +195,7 @@ def build_networks(config, env, demos: data_lib.DemoSet):
   """``(policy, critics)`` of the run (``config.network_config``: normalisers from ``demos``)."""
   net_config = config_lib.network_config(config, demos, env)
   sizes = (env.observation_size, env.action_size, env.vocab)
-  return networks.make_policy(net_config, *sizes), networks.make_critics(net_config, *sizes)
+  return networks.make_policy(net_config, *sizes), critics_lib.make_critics(net_config, *sizes)
 
 
 def restore_finished(run_dir, stage: str):

@@ -9,6 +9,7 @@ import pytest
 from cfjax import awac, data, networks, rl_losses
 from cfjax.chunking import ChunkSpec
 from cfjax.data import replay as replay_lib
+from cfjax import critics as critics_lib
 
 SPEC = ChunkSpec(4, 2)  # S = 2
 T, OBS, A = 8, 3, 2
@@ -178,7 +179,7 @@ def test_awac_update_runs_and_improves_critic():
   ep = _episodes()
   config_net = networks.NetworkConfig(L=SPEC.L, p=2, hidden_sizes=(32, 32))
   policy = networks.make_policy(config_net, OBS, A, 2)
-  critics = networks.make_critics(config_net, OBS, A, 2)
+  critics = critics_lib.make_critics(config_net, OBS, A, 2)
   config = awac.AWACConfig(batch_size=32, updates_per_call=30, critic_lr=3e-3)
   state = awac.init_awac_state(
     critics, policy.init(jax.random.PRNGKey(0)), jax.random.PRNGKey(1), config
@@ -211,7 +212,7 @@ def test_log_std_floor_is_the_clamped_policy():
     L=SPEC.L, p=2, hidden_sizes=(16,), action_shift=(0.0, 1.0), action_scale=(0.5, 2.0)
   )
   policy = networks.make_policy(net, OBS, A, 2)
-  critics = networks.make_critics(net, OBS, A, 2)
+  critics = critics_lib.make_critics(net, OBS, A, 2)
   params = policy.init(jax.random.PRNGKey(0))
   cparams = critics.init(jax.random.PRNGKey(1))
   batch, steps = replay_lib.sample_chunk_windows(jax.random.PRNGKey(2), ep, ep.capacity, 8, SPEC, 2)
@@ -271,7 +272,7 @@ def test_likelihood_positions_chunk_adds_the_later_positions():
   ep = _episodes()
   net = networks.NetworkConfig(L=SPEC.L, p=2, hidden_sizes=(16,))
   policy = networks.make_policy(net, OBS, A, 2)
-  critics = networks.make_critics(net, OBS, A, 2)
+  critics = critics_lib.make_critics(net, OBS, A, 2)
   params = policy.init(jax.random.PRNGKey(0))
   cparams = critics.init(jax.random.PRNGKey(1))
   batch, steps = replay_lib.sample_chunk_windows(jax.random.PRNGKey(2), ep, ep.capacity, 8, SPEC, 2)
@@ -314,7 +315,7 @@ def test_advantages_without_history():
   # p = 0: the transitions carry [B, L, 0, A] histories; the flattening must not infer sizes.
   ep = _episodes()
   net = networks.NetworkConfig(L=SPEC.L, p=0, hidden_sizes=(8,))
-  critics = networks.make_critics(net, OBS, A, 2)
+  critics = critics_lib.make_critics(net, OBS, A, 2)
   _, steps = replay_lib.sample_chunk_windows(jax.random.PRNGKey(0), ep, ep.capacity, 5, SPEC, 0)
   cparams = critics.init(jax.random.PRNGKey(1))
   adv = awac.advantages(cparams, cparams["q"], steps, critics=critics)

@@ -25,6 +25,7 @@ import pytest
 from cfjax import awac, bc, chunking, data, distributed, networks
 from cfjax.data import replay as replay_lib
 from cfjax.chunking import ChunkSpec
+from cfjax import critics as critics_lib
 
 NUM_DEVICES = 4
 # A string condition: evaluated when the test runs, not on import (the 2-process worker below
@@ -424,7 +425,7 @@ def test_bc_and_awac_reject_indivisible_batch(mesh):
     ValueError, match="BCConfig.batch_size size 6 does not divide by the device count 4"
   ):
     bc.make_bc_update(policy, SPEC, bc.BCConfig(batch_size=6), mesh=mesh)
-  critics = networks.make_critics(policy.config, OBS_DEMO, A, VOCAB)
+  critics = critics_lib.make_critics(policy.config, OBS_DEMO, A, VOCAB)
   with pytest.raises(ValueError, match="AWACConfig.batch_size size 10 does not divide"):
     awac.make_awac_update(policy, critics, SPEC, awac.AWACConfig(batch_size=10), mesh=mesh)
 
@@ -432,7 +433,7 @@ def test_bc_and_awac_reject_indivisible_batch(mesh):
 @needs_4
 def test_awac_update_on_4_devices_equals_1_device(mesh):
   policy = _demo_policy()
-  critics = networks.make_critics(policy.config, OBS_DEMO, A, VOCAB)
+  critics = critics_lib.make_critics(policy.config, OBS_DEMO, A, VOCAB)
   episodes = replay_lib.episodes_from_demos(_toy_demos())
   replay = replay_lib.add_episodes(replay_lib.init_replay(8, episodes), episodes)
   config = awac.AWACConfig(batch_size=8, updates_per_call=2, critic_lr=3e-3, actor_lr=1e-3)

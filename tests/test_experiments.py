@@ -378,3 +378,41 @@ def test_eval_checkpoint_faults_are_one_error_line(tmp_path, capsys):
 def test_train_config_reports_the_cli_s_reason():
   with pytest.raises(ValueError, match="argument --bc-steps: invalid int value: 'abc'"):
     common.train_config(["--bc-steps=abc"])
+
+
+@pytest.mark.parametrize(
+  "argv,message",
+  [
+    (["main", "--env=nope"], "--env='nope' is not a registered env"),
+    (["main", "--eval-envs=-1"], "--eval-envs must be >= 1"),
+    (["main", "--flags", "bc-steps=abc"], "argument --bc-steps: invalid int value: 'abc'"),
+  ],
+)
+def test_paper_checks_its_flags_before_any_run(tmp_path, argv, message, capsys):
+  from experiments import paper  # pylint: disable=import-outside-toplevel
+
+  out = tmp_path / "tables"
+  with pytest.raises(SystemExit) as info:
+    paper.main([*argv, f"--out={out}"])
+  assert info.value.code == 2 and message in capsys.readouterr().err
+  assert not out.exists()  # nothing was started
+  afile = tmp_path / "afile"
+  afile.write_text("")
+  with pytest.raises(SystemExit):
+    paper.main(["main", f"--out={afile}"])
+  assert "is a file; give a folder" in capsys.readouterr().err
+
+
+def test_experiments_run_from_any_folder(tmp_path):
+  # They are installed with the package (pyproject), not only importable from the repository.
+  env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+  done = subprocess.run(
+    [sys.executable, "-m", "experiments.seeds", "--help"],
+    cwd=tmp_path,
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=300,
+    check=False,
+  )
+  assert done.returncode == 0 and "usage" in done.stdout, done.stderr[-2000:]

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from cfjax import networks
+from cfjax import critics as critics_lib
 
 OBS, A, P, L, VOCAB, W, B = 7, 2, 3, 5, 6, 4, 3
 
@@ -109,7 +110,7 @@ def test_mlp_param_count_by_hand():
 
 
 def test_critics_shapes_and_counts():
-  critics = networks.make_critics(_config(), OBS, A, VOCAB)
+  critics = critics_lib.make_critics(_config(), OBS, A, VOCAB)
   params = critics.init(jax.random.PRNGKey(1))
   obs, hist, mask, tokens = _inputs()
   action = jnp.ones((B, A))
@@ -226,7 +227,10 @@ def test_obs_and_action_normalisation_in_the_policy():
   )
   np.testing.assert_allclose(log_std_n, log_std_p + jnp.log(jnp.array(a_scale)), rtol=1e-5)
   # The critics read the same normalised observation.
-  crit_p, crit_n = networks.make_critics(plain, 4, 2, 5), networks.make_critics(normed, 4, 2, 5)
+  crit_p, crit_n = (
+    critics_lib.make_critics(plain, 4, 2, 5),
+    critics_lib.make_critics(normed, 4, 2, 5),
+  )
   cparams = crit_p.init(jax.random.PRNGKey(1))
   np.testing.assert_allclose(
     crit_n.v.apply(cparams["v"], obs, *rest), crit_p.v.apply(cparams["v"], z, *rest), rtol=1e-5

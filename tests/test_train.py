@@ -9,6 +9,7 @@ import io
 import json
 import os
 import pathlib
+import stat
 import subprocess
 import sys
 
@@ -186,6 +187,11 @@ def test_smoke_run_folder(smoke_run):
   documented = {name for entry, _ in run_folder.LAYOUT for name in entry.split(", ")}
   for path in run_dir.iterdir():
     assert path.name + ("/" if path.is_dir() else "") in documented, path.name
+  # One permission policy for every file the run writes: what open() gives (0666 less umask).
+  umask = os.umask(0)
+  os.umask(umask)
+  for path in (*files, folder.report, folder.psd, folder.trace):
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask, path
   report = (run_dir / "report.md").read_text()
   for header in (
     "Success",
