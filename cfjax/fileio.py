@@ -143,7 +143,7 @@ def atomic_path(path: os.PathLike | str, *, mode: int | None = None) -> Iterator
   except BaseException as e:
     if os.path.exists(tmp):
       os.unlink(tmp)
-    if isinstance(e, OSError) and e.filename in (None, tmp):
+    if isinstance(e, OSError) and e.errno is not None and e.filename in (None, tmp):
       e.filename = path  # name the file being written, not its temporary twin
     raise
   fsync_dir(folder)  # make the rename itself durable
