@@ -559,16 +559,16 @@ def _check_free_space(manager: RunCheckpoints, stage: str, step: int, state_pytr
 
 
 @contextlib.contextmanager
-def _quiet_absl():
+def _orbax_silenced():
   """Orbax's worker threads log each failed write at ERROR through absl; the caller reports
-  the failure itself."""
-  logger = logging.getLogger("absl")
-  level = logger.level
-  logger.setLevel(logging.CRITICAL)
+  the failure itself, so for the block :data:`_LOG_FILTER` drops every orbax record (other
+  absl records still pass)."""
+  level = _LOG_FILTER.level
+  _LOG_FILTER.level = logging.CRITICAL + 1
   try:
     yield
   finally:
-    logger.setLevel(level)
+    _LOG_FILTER.level = level
 
 
 def save(
@@ -621,7 +621,7 @@ def save(
 
   _check_free_space(manager, stage, step, state_pytree)
   try:
-    with _quiet_absl():  # a failed write is one error below, not a log line per thread
+    with _orbax_silenced():  # a failed write is one error below, not a log line per thread
       saved = mgr.save(
         step,
         args=ocp.args.Composite(

@@ -103,8 +103,13 @@ def flag_field(
   return dataclasses.field(default=default, metadata=metadata)
 
 
+def _type_name(field: dataclasses.Field) -> str:
+  """``"float"``, ``"int"``, ``"bool"``, ``"str"``, ...: the field's annotation by name."""
+  return field.type if isinstance(field.type, str) else getattr(field.type, "__name__", "")
+
+
 def _numeric_kind(field: dataclasses.Field) -> str | None:
-  kind = field.type if isinstance(field.type, str) else getattr(field.type, "__name__", "")
+  kind = _type_name(field)
   return kind if kind in ("float", "int") else None
 
 
@@ -164,7 +169,7 @@ def check_stored(cls: type, values: dict[str, Any]) -> None:
     )
     raise ValueError(f"its fields do not match this cfjax's: {'; '.join(parts)}")
   for name, value in values.items():
-    kind = fields[name].type if isinstance(fields[name].type, str) else fields[name].type.__name__
+    kind = _type_name(fields[name])
     ok = {
       "bool": isinstance(value, bool),
       "int": isinstance(value, int) and not isinstance(value, bool),
