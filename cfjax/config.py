@@ -521,7 +521,8 @@ def plan(c: TrainConfig, backend: str | None = None) -> plan_lib.RunPlan:
       key=plan_lib.stream_key(c.seed, "awac"),
     ),
     eval=final,
-    bc_eval=final.replace(executors=executors_lib.build(c, ["chunkflow"])),
+    # chunkflow is always evaluated (_validate): the BC evaluation is its row, on the same resets.
+    bc_eval=final.replace(executors={"chunkflow": final.executors["chunkflow"]}),
     loop=loop,
   )
 
