@@ -35,19 +35,43 @@ def _config(out, *extra):
   return train.config_from_args([*SMOKE, f"--out={out}", *extra])
 
 
-def _cli(cwd, *argv, timeout=900):
-  """``python -m cfjax.train ARGV`` in a fresh process with working directory ``cwd``, as a
-  user runs it (the test's JAX compilation cache shared through the environment)."""
-  env = dict(
+def _cli_env(**extra) -> dict:
+  """The environment of a CLI subprocess: the test's JAX compilation cache shared, the
+  repository importable."""
+  return dict(
     os.environ,
     JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
     JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
     PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
+    **extra,
   )
+
+
+def _smoke_argv(smoke_run, out) -> list[str]:
+  """The smoke run's command into ``out``, on its demonstrations."""
+  demos = pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5"
+  return [sys.executable, "-m", "cfjax.train", *SMOKE, f"--out={out}", f"--demos={demos}"]
+
+
+def _assert_the_smoke_run_s_metrics(smoke_run, out, context) -> None:
+  """Every BC and final metric of the run in ``out`` equals the smoke run's (but ARL)."""
+  results = json.loads((out / "results.json").read_text())
+  for stage, key in (("bc_results", "bc"), ("results", "final")):
+    for name, row in smoke_run[stage].items():
+      for metric, value in row.items():
+        if metric != "arl":
+          assert results[key][name][metric] == pytest.approx(
+            value, rel=1e-6, abs=1e-9, nan_ok=True
+          ), (context, stage, metric)
+
+
+def _cli(cwd, *argv, timeout=900):
+  """``python -m cfjax.train ARGV`` in a fresh process with working directory ``cwd``, as a
+  user runs it (the test's JAX compilation cache shared through the environment)."""
   return subprocess.run(
     [sys.executable, "-m", "cfjax.train", *argv],
     cwd=cwd,
-    env=env,
+    env=_cli_env(),
     capture_output=True,
     text=True,
     timeout=timeout,
@@ -504,15 +528,8 @@ def test_sigkilled_run_resumes_to_the_same_metrics(smoke_run, tmp_path):
   import threading  # pylint: disable=import-outside-toplevel
 
   out = tmp_path / "killed"
-  env = dict(
-    os.environ,
-    JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
-    PYTHONUNBUFFERED="1",
-    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
-    PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
-  )
-  demos = pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5"
-  argv = [sys.executable, "-m", "cfjax.train", *SMOKE, f"--out={out}", f"--demos={demos}"]
+  env = _cli_env(PYTHONUNBUFFERED="1")
+  argv = _smoke_argv(smoke_run, out)
   rng = random.Random(11)
   kills = []
   for marker in ("bc step", "awac"):  # kill a random moment after this text appears
@@ -542,14 +559,7 @@ def test_sigkilled_run_resumes_to_the_same_metrics(smoke_run, tmp_path):
     check=False,
   )
   assert done.returncode == 0, (kills, done.stdout[-2000:], done.stderr[-2000:])
-  results = json.loads((out / "results.json").read_text())
-  for stage, key in (("bc_results", "bc"), ("results", "final")):
-    for name, row in smoke_run[stage].items():
-      for metric, value in row.items():
-        if metric != "arl":
-          assert results[key][name][metric] == pytest.approx(
-            value, rel=1e-6, abs=1e-9, nan_ok=True
-          ), (kills, stage, metric)
+  _assert_the_smoke_run_s_metrics(smoke_run, out, kills)
   records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
   bc_steps = [r["step"] for r in records if r["stage"] == "bc"]
   assert bc_steps == sorted(set(bc_steps)), (kills, bc_steps)  # no (stage, step) twice
@@ -682,15 +692,8 @@ def test_sigterm_and_sigint_save_stop_in_one_line_and_resume_to_the_same_metrics
   import threading  # pylint: disable=import-outside-toplevel
 
   out = tmp_path / "stopped"
-  env = dict(
-    os.environ,
-    JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
-    PYTHONUNBUFFERED="1",
-    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
-    PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
-  )
-  demos = pathlib.Path(smoke_run["run_dir"]) / "demos.hdf5"
-  argv = [sys.executable, "-m", "cfjax.train", *SMOKE, f"--out={out}", f"--demos={demos}"]
+  env = _cli_env(PYTHONUNBUFFERED="1")
+  argv = _smoke_argv(smoke_run, out)
   stops = []
   for marker, sig in (("bc step 300", signal.SIGTERM), ("awac", signal.SIGINT)):
     cmd = argv + (["--resume"] if (out / "config.json").is_file() else [])
@@ -723,11 +726,4 @@ def test_sigterm_and_sigint_save_stop_in_one_line_and_resume_to_the_same_metrics
     argv + ["--resume"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900
   )
   assert done.returncode == 0, (stops, done.stdout[-2000:], done.stderr[-2000:])
-  results = json.loads((out / "results.json").read_text())
-  for stage, key in (("bc_results", "bc"), ("results", "final")):
-    for name, row in smoke_run[stage].items():
-      for metric, value in row.items():
-        if metric != "arl":
-          assert results[key][name][metric] == pytest.approx(
-            value, rel=1e-6, abs=1e-9, nan_ok=True
-          ), (stops, stage, metric)
+  _assert_the_smoke_run_s_metrics(smoke_run, out, stops)
