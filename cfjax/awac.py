@@ -37,6 +37,7 @@ from flax import struct
 from cfjax import bc as bc_lib
 from cfjax import distributed
 from cfjax import losses
+from cfjax import networks
 from cfjax import rl_losses
 from cfjax.chunking import ChunkSpec
 from cfjax.data import replay as replay_lib
@@ -62,8 +63,8 @@ class AWACConfig:
     updates_per_call: updates fused in one jitted call.
     lambda_prior: L1 parameter prior on the actor.
     log_std_floor: if set, the actor loss reads the policy's log-std (current and old) as
-      ``max(log_std, log_std_floor)``, in the policy's normalised action units (``+
-      log(action_scale)`` per dim when it has an action normaliser). BC's NLL drives the
+      ``max(log_std, log_std_floor)``, in the policy's normalised action units (the units
+      every term of the actor loss is computed in). BC's NLL drives the
       log-std to its lower bound where the demos are precise; AWAC's ``log π`` of executed
       (blended, sampled) actions and the KL to the old policy would then scale as
       ``1 / σ²`` and swamp every other term. None: the policy's own log-std.
@@ -198,12 +199,16 @@ def actor_loss(
   )
   prev_mean = jax.lax.stop_gradient(prev_mean)
   mean_old, log_std_old = policy.apply(old_params, obs_k, hist_k, hmask_k, ins_k)
+  # Every term in normalised action units (docs/design.md §2): the likelihood, KL and entropy
+  # gradients do not depend on the units, the continuity and seam terms do.
+  net = policy.config
+  mean, mean_old, prev_mean, target = (
+    networks.normalized_actions(net, x) for x in (mean, mean_old, prev_mean, batch.target[:, 1])
+  )
+  log_std, log_std_old = (networks.normalized_log_std(net, x) for x in (log_std, log_std_old))
   if config.log_std_floor is not None:
-    floor = jnp.full((mean.shape[-1],), config.log_std_floor, mean.dtype)
-    scale = getattr(getattr(policy, "config", None), "action_scale", ())
-    if scale:
-      floor = floor + jnp.log(jnp.asarray(scale, mean.dtype))
-    log_std, log_std_old = jnp.maximum(log_std, floor), jnp.maximum(log_std_old, floor)
+    log_std = jnp.maximum(log_std, config.log_std_floor)
+    log_std_old = jnp.maximum(log_std_old, config.log_std_floor)
   adv = jax.lax.stop_gradient(
     advantages(critic_params, target_q_params, steps, critics=critics)
   )  # [B, L]
@@ -218,7 +223,7 @@ def actor_loss(
   loss, metrics = rl_losses.awac_policy_loss_batch(
     mean,
     log_std,
-    batch.target[:, 1],
+    target,
     adv,
     exec_mask,
     chunk_mask,

@@ -30,6 +30,7 @@ from cfjax import data as data_lib
 from cfjax import distributed
 from cfjax import history as history_lib
 from cfjax import losses
+from cfjax import networks
 from cfjax.chunking import ChunkSpec
 
 
@@ -127,46 +128,51 @@ def corrupted_histories(
   spec: ChunkSpec,
   alpha,
   config: history_lib.HistoryConfig,
+  net_config: networks.NetworkConfig | None = None,
 ):
-  """Corrupts both windows' histories.
+  """Corrupts both windows' histories, in the policy's normalised action coordinates.
+
+  Each window's history (and window k's covering prediction) is mapped by
+  :func:`cfjax.networks.normalized_history` of that window's observation, corrupted there
+  (drop to 0 = the demonstrations' mean action, noise σ per normalised dimension, the α mix)
+  and mapped back to raw actions, the units the policy takes. Without an action normaliser
+  (``net_config`` None or without one) the corruption acts on raw actions.
 
   Args:
     key: PRNG key for the whole batch.
-    batch: window pairs, ``history [B, 2, p, A]``, ``history_mask [B, 2, p]``.
-    prev_prediction: the EMA actor's chunk k-1 ``[B, L, A]``.
+    batch: window pairs, ``obs [B, 2, O]``, ``history [B, 2, p, A]``,
+      ``history_mask [B, 2, p]``.
+    prev_prediction: the EMA actor's raw chunk k-1 ``[B, L, A]``.
     spec: chunk geometry.
     alpha: scheduled-sampling ratio (scalar, may be traced).
     config: corruption rates.
+    net_config: the policy's network config (its action normaliser).
 
   Returns:
-    ``[B, 2, p, A]`` corrupted histories.
+    ``[B, 2, p, A]`` corrupted raw histories, 0 on padding.
   """
   chex.assert_rank([batch.history, prev_prediction], [4, 3])
   num, p = batch.history.shape[0], batch.history.shape[2]
   key_prev, key_new = jax.random.split(key)
   if p == 0:
     return batch.history
+  net_config = networks.NetworkConfig() if net_config is None else net_config
   pos, covered = covering_positions(spec, p)
   prediction = prev_prediction[:, pos]  # [B, p, A]
   prediction_valid = jnp.broadcast_to(covered, (num, p))
-  hist_prev = history_lib.corrupt_history_batch(
-    key_prev,
-    batch.history[:, 0],
-    batch.history_mask[:, 0],
-    q=config.q,
-    sigma=config.sigma,
-    alpha=0.0,
-  )
-  hist_new = history_lib.corrupt_history_batch(
-    key_new,
-    batch.history[:, 1],
-    batch.history_mask[:, 1],
-    prediction,
-    prediction_valid,
-    q=config.q,
-    sigma=config.sigma,
-    alpha=alpha,
-  )
+
+  def corrupt(k, window, extra, a):
+    obs, mask = batch.obs[:, window], batch.history_mask[:, window]
+    to_unit = lambda h: networks.normalized_history(net_config, obs, h)  # noqa: E731
+    extra = () if extra is None else (to_unit(extra), prediction_valid)
+    z = history_lib.corrupt_history_batch(
+      k, to_unit(batch.history[:, window]), mask, *extra, q=config.q, sigma=config.sigma, alpha=a
+    )
+    raw = networks.raw_history(net_config, obs, z)
+    return jnp.where(mask[..., None] > 0, raw, 0.0).astype(batch.history.dtype)
+
+  hist_prev = corrupt(key_prev, 0, None, 0.0)
+  hist_new = corrupt(key_new, 1, prediction, alpha)
   return jnp.stack([hist_prev, hist_new], axis=1)
 
 
@@ -205,16 +211,23 @@ def bc_loss(
   alpha = history_lib.alpha_schedule(
     step, warmup_steps=hc.warmup_steps, ramp_steps=hc.ramp_steps, alpha_max=hc.alpha_max
   )
-  history = corrupted_histories(key, batch, jax.lax.stop_gradient(mean_ema), spec, alpha, hc)
+  net = policy.config
+  history = corrupted_histories(
+    key, batch, jax.lax.stop_gradient(mean_ema), spec, alpha, hc, net
+  )
   mean, log_std = apply_pair(policy, params, batch, history)
+  # Every term in normalised action units (docs/design.md §2).
+  mean = networks.normalized_actions(net, mean)
+  log_std = networks.normalized_log_std(net, log_std)
+  target = networks.normalized_actions(net, batch.target)
   sup, metrics = losses.supervised_loss_batch(
     mean[:, 0],
     log_std[:, 0],
-    batch.target[:, 0],
+    target[:, 0],
     batch.target_mask[:, 0],
     mean[:, 1],
     log_std[:, 1],
-    batch.target[:, 1],
+    target[:, 1],
     batch.target_mask[:, 1],
     spec,
     config.loss,
@@ -224,10 +237,26 @@ def bc_loss(
   loss = sup + prior
   metrics["bc/loss"] = loss
   metrics["bc/alpha"] = alpha
-  metrics["bc/mean_abs_err"] = losses.masked_mean(
-    jnp.mean(jnp.abs(mean[:, 1] - batch.target[:, 1]), -1), batch.target_mask[:, 1]
-  )
+  metrics.update(fit_metrics(mean[:, 1], target[:, 1], batch.target_mask[:, 1]))
   return loss, metrics
+
+
+def fit_metrics(mean: jax.Array, target: jax.Array, mask: jax.Array) -> dict[str, jax.Array]:
+  """Mean absolute error of chunk means in normalised action units, per action dimension.
+
+  Args:
+    mean, target: ``[B, L, A]`` (normalised units).
+    mask: ``[B, L]``.
+
+  Returns:
+    ``bc/mae`` (mean over dimensions) and ``bc/mae/<a>`` for each dimension ``a``.
+  """
+  per_dim = jax.vmap(
+    lambda err: losses.masked_mean(err, mask), in_axes=-1
+  )(jnp.abs(mean - target))  # [A]
+  out = {"bc/mae": jnp.mean(per_dim)}
+  out.update({f"bc/mae/{a}": per_dim[a] for a in range(per_dim.shape[0])})
+  return out
 
 
 def make_bc_update(policy, spec: ChunkSpec, config: BCConfig, mesh=None):

@@ -94,7 +94,17 @@ class TrainConfig:
   )
   # Supervised objective.
   bc_loss: str = _flag(
-    "BC likelihood: nll (Gaussian) or mse (on the mean)", "nll", paper="not stated"
+    "BC likelihood, in normalised action units: nll (Gaussian), mse (on the mean) or "
+    "beta_nll (the NLL weighted by sg(σ^(2β)), Seitzer et al. 2022)",
+    "nll",
+    paper="not stated",
+    choices=losses.BC_KINDS,
+  )
+  bc_beta: float = _flag(
+    "β of --bc-loss=beta_nll (0 = the NLL; 1 = the mean gets the squared error's gradient)",
+    losses.BETA_NLL_DEFAULT,
+    range=flags.UNIT,
+    paper="not stated",
   )
   lambda_tv: float = _flag(
     "λ_TV, TV-L1 weight inside a chunk", losses.LAMBDA_TV, range=flags.NON_NEGATIVE, paper="0.005"
@@ -389,7 +399,11 @@ def history_config(c: TrainConfig) -> history_lib.HistoryConfig:
 
 def bc_config(c: TrainConfig) -> bc_lib.BCConfig:
   loss = losses.SupervisedLossConfig(
-    bc_kind=c.bc_loss, lambda_tv=c.lambda_tv, lambda_d2=c.lambda_d2, lambda_b=c.lambda_b
+    bc_kind=c.bc_loss,
+    bc_beta=c.bc_beta,
+    lambda_tv=c.lambda_tv,
+    lambda_d2=c.lambda_d2,
+    lambda_b=c.lambda_b,
   )
   return bc_lib.BCConfig(
     batch_size=c.bc_batch,

@@ -10,6 +10,9 @@ Conventions (one for the whole module):
   chunk's negative log-likelihood, not a per-step mean), so BC, AWAC and the regularizers keep
   the same relative scale from one stage to the next. Batch reductions are plain means over
   examples (``E[.]`` in the paper); critic losses are masked means over transitions.
+* Units: the functions are unit-free; the BC and AWAC stages pass chunks in the policy's
+  normalised action units (:func:`cfjax.networks.normalized_actions`, docs/design.md §2), so
+  the λ's weigh unit-variance actions and no dimension dominates by its raw scale.
 * Masks are 1 for valid entries and 0 for padding (bool or float). A difference (TV,
   curvature) counts only where all the entries it touches are valid. Masked means return 0 for
   an all-zero mask, with finite gradients.
@@ -46,8 +49,14 @@ LAMBDA_PRIOR = 2e-4
 # sign gradient dominates it and drives it to 0 at the learning rate. On arm_insert that erased
 # the instruction (the colour word; measured in docs/design.md §8).
 WEIGHT_LEAF_NAMES = ("kernel",)
+# Modules whose kernels the prior leaves alone: the Gaussian head's log-std layer. Under
+# ``mse`` it gets no other gradient, so the prior alone would drive it to 0 (a constant σ for
+# AWAC to start from); under the likelihoods it is the noise model, not the function the
+# sparsity prior is about.
+PRIOR_EXCLUDED_MODULES = ("log_std",)
 
-BC_KINDS = ("nll", "mse")
+BC_KINDS = ("nll", "mse", "beta_nll")
+BETA_NLL_DEFAULT = 0.5  # Seitzer et al. (2022)'s recommended β
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 _HALF_LOG_2PI_E = 0.5 * math.log(2.0 * math.pi * math.e)
@@ -80,8 +89,13 @@ def gaussian_log_prob(mean: jax.Array, log_std: jax.Array, x: jax.Array) -> jax.
     2,
   )
   checks.same_shape("gaussian_log_prob", ("mean", "log_std", "x"), (mean, log_std, x))
+  return -jnp.sum(_entry_nll(mean, log_std, x), axis=-1)
+
+
+def _entry_nll(mean: jax.Array, log_std: jax.Array, x: jax.Array) -> jax.Array:
+  """``-log N(x; mean, exp(log_std)²)`` per entry (same shape as the inputs)."""
   z = (x - mean) * jnp.exp(-log_std)
-  return jnp.sum(-0.5 * jnp.square(z) - log_std - _HALF_LOG_2PI, axis=-1)
+  return 0.5 * jnp.square(z) + log_std + _HALF_LOG_2PI
 
 
 def gaussian_nll(
@@ -99,6 +113,34 @@ def gaussian_nll(
   checks.chunk_and_mask("gaussian_nll", mean, mask, "mean")
   checks.same_shape("gaussian_nll", ("mean", "log_std", "target"), (mean, log_std, target))
   return -masked_sum(gaussian_log_prob(mean, log_std, target), mask)
+
+
+def beta_gaussian_nll(
+  mean: jax.Array, log_std: jax.Array, target: jax.Array, mask: jax.Array, beta: float
+) -> jax.Array:
+  """β-NLL (Seitzer et al., 2022): each entry's NLL weighted by ``sg(σ^(2β))``, summed.
+
+  ``Σ_{j valid} Σ_a sg(σ[j,a]^(2β)) · (½ z² + log σ + ½ log 2π)``, ``z = (target - mean)/σ``.
+  Its gradients are the NLL's times ``σ^(2β)``: ``∂/∂mean = -σ^(2β-2) (target - mean)`` and
+  ``∂/∂log σ = σ^(2β) (1 - z²)``. β = 0 is :func:`gaussian_nll`; β = 1 gives the mean the
+  squared error's gradient (halved) while σ is still learned. σ must be in normalised action
+  units (docs/design.md §2): the weight is not scale-free.
+
+  Args:
+    mean, log_std, target: ``[L, A]``.
+    mask: ``[L]``.
+    beta: β in [0, 1].
+
+  Returns:
+    scalar.
+  """
+  checks.chunk_and_mask("beta_gaussian_nll", mean, mask, "mean")
+  checks.same_shape(
+    "beta_gaussian_nll", ("mean", "log_std", "target"), (mean, log_std, target)
+  )
+  checks.check_real("beta_gaussian_nll", "beta", beta, low=0.0, high=1.0)
+  weight = jax.lax.stop_gradient(jnp.exp(2.0 * beta * log_std))
+  return masked_sum(jnp.sum(weight * _entry_nll(mean, log_std, target), axis=-1), mask)
 
 
 def squared_error(mean: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
@@ -162,15 +204,23 @@ def gaussian_entropy(log_std: jax.Array, mask: jax.Array) -> jax.Array:
 
 
 def bc_loss(
-  mean: jax.Array, log_std: jax.Array, target: jax.Array, mask: jax.Array, *, kind: str = "nll"
+  mean: jax.Array,
+  log_std: jax.Array,
+  target: jax.Array,
+  mask: jax.Array,
+  *,
+  kind: str = "nll",
+  beta: float = BETA_NLL_DEFAULT,
 ) -> tuple[jax.Array, Metrics]:
   """Behaviour-cloning loss of one expert chunk (docs/design.md §2 L_BC).
 
   Args:
-    mean, log_std, target: ``[L, A]``.
+    mean, log_std, target: ``[L, A]`` (normalised action units in the BC stage).
     mask: ``[L]``.
-    kind: ``"nll"`` (Gaussian NLL, :func:`gaussian_nll`) or ``"mse"`` (summed squared error of
-      the mean, :func:`squared_error`; ``log_std`` gets no gradient).
+    kind: ``"nll"`` (Gaussian NLL, :func:`gaussian_nll`), ``"mse"`` (summed squared error of
+      the mean, :func:`squared_error`; ``log_std`` gets no gradient) or ``"beta_nll"``
+      (:func:`beta_gaussian_nll` with ``beta``).
+    beta: β of ``"beta_nll"`` (unused otherwise).
 
   Returns:
     ``(loss, metrics)``: ``bc/nll``, ``bc/sq_err``, ``bc/mse_per_entry``, ``bc/log_std_mean``.
@@ -185,11 +235,19 @@ def bc_loss(
     "bc/mse_per_entry": masked_mean(jnp.square(mean - target), mask),
     "bc/log_std_mean": masked_mean(log_std, mask),
   }
+  if kind == "beta_nll":
+    return beta_gaussian_nll(mean, log_std, target, mask, beta), metrics
   return (nll if kind == "nll" else sq_err), metrics
 
 
 def bc_loss_batch(
-  mean: jax.Array, log_std: jax.Array, target: jax.Array, mask: jax.Array, *, kind: str = "nll"
+  mean: jax.Array,
+  log_std: jax.Array,
+  target: jax.Array,
+  mask: jax.Array,
+  *,
+  kind: str = "nll",
+  beta: float = BETA_NLL_DEFAULT,
 ) -> tuple[jax.Array, Metrics]:
   """:func:`bc_loss` over a batch: ``mean, log_std, target [B, L, A]``, ``mask [B, L]``."""
   checks.batch_dim(
@@ -199,7 +257,7 @@ def bc_loss_batch(
     (3, 3, 3, 2),
   )
   return checks.batch_mean(
-    lambda m, s, t, k: bc_loss(m, s, t, k, kind=kind), mean, log_std, target, mask
+    lambda m, s, t, k: bc_loss(m, s, t, k, kind=kind, beta=beta), mean, log_std, target, mask
   )
 
 
@@ -371,7 +429,8 @@ class SupervisedLossConfig:
   recipe is built by :mod:`cfjax.config` (the table in docs/design.md §9).
 
   Attributes:
-    bc_kind: ``"nll"`` or ``"mse"`` (see :func:`bc_loss`).
+    bc_kind: ``"nll"``, ``"mse"`` or ``"beta_nll"`` (see :func:`bc_loss`).
+    bc_beta: β of ``"beta_nll"``, in [0, 1].
     lambda_tv, lambda_d2, lambda_b: paper defaults 0.005, 0.005, 0.03.
     stop_gradient_prev: seam target ``sg(c_{k-1})`` (default) or gradient to both chunks.
     train_prev: the previous window is a demonstration window too: when True its BC and
@@ -380,6 +439,7 @@ class SupervisedLossConfig:
   """
 
   bc_kind: str = "nll"
+  bc_beta: float = BETA_NLL_DEFAULT
   lambda_tv: float = LAMBDA_TV
   lambda_d2: float = LAMBDA_D2
   lambda_b: float = LAMBDA_B
@@ -393,6 +453,7 @@ class SupervisedLossConfig:
       )
     for name in ("lambda_tv", "lambda_d2", "lambda_b"):
       checks.check_real("SupervisedLossConfig", name, getattr(self, name), low=0.0)
+    checks.check_real("SupervisedLossConfig", "bc_beta", self.bc_beta, low=0.0, high=1.0)
     for name in ("stop_gradient_prev", "train_prev"):
       if not isinstance(getattr(self, name), bool):
         raise ValueError(f"SupervisedLossConfig.{name} must be a bool, got {getattr(self, name)!r}")
@@ -412,7 +473,8 @@ def supervised_loss(
 ) -> tuple[jax.Array, Metrics]:
   """``L_sup`` of one pair of consecutive windows (start times ``t - S`` and ``t``).
 
-  The raw predicted chunks are the Gaussian means. The seam term compares ``mean[j]`` with
+  The raw predicted chunks are the Gaussian means (in the policy's normalised action units in
+  the BC stage, docs/design.md §2). The seam term compares ``mean[j]`` with
   ``mean_prev[j+S]``, valid where both windows are valid at that time.
 
   Args:
@@ -433,11 +495,12 @@ def supervised_loss(
   checks.chunk_and_mask("supervised_loss", mean, mask, "mean")
   checks.chunk_and_mask("supervised_loss", mean_prev, mask_prev, "mean_prev")
   checks.same_shape("supervised_loss", ("mean_prev", "mean"), (mean_prev, mean))
-  bc, metrics = bc_loss(mean, log_std, target, mask, kind=config.bc_kind)
+  bc_kw = dict(kind=config.bc_kind, beta=config.bc_beta)
+  bc, metrics = bc_loss(mean, log_std, target, mask, **bc_kw)
   cont, cont_metrics = continuity_loss(mean, mask, config.lambda_tv, config.lambda_d2)
   metrics.update(cont_metrics)
   if config.train_prev:
-    bc_prev, _ = bc_loss(mean_prev, log_std_prev, target_prev, mask_prev, kind=config.bc_kind)
+    bc_prev, _ = bc_loss(mean_prev, log_std_prev, target_prev, mask_prev, **bc_kw)
     cont_prev, _ = continuity_loss(mean_prev, mask_prev, config.lambda_tv, config.lambda_d2)
     bc = 0.5 * (bc + bc_prev)
     cont = 0.5 * (cont + cont_prev)
@@ -484,14 +547,15 @@ def supervised_loss_batch(
   return checks.batch_mean(lambda *a: supervised_loss(*a, spec, config), *arrays)
 
 
-def _leaf_name(path) -> str | None:
-  if not path:
-    return None
-  entry = path[-1]
+def _entry_name(entry) -> str | None:
   for attr in ("key", "name"):
     if hasattr(entry, attr):
       return str(getattr(entry, attr))
   return None
+
+
+def _leaf_name(path) -> str | None:
+  return _entry_name(path[-1]) if path else None
 
 
 def l1_prior(
@@ -503,8 +567,9 @@ def l1_prior(
     params: a pytree of arrays (e.g. flax ``params``).
     coef: λ >= 0 (paper default 2e-4).
     kernels_only: True (default): only leaves named in :data:`WEIGHT_LEAF_NAMES`
-      (``kernel``) count; biases, embeddings, norm scales and free log-std parameters are
-      left out. False: every leaf counts.
+      (``kernel``) outside :data:`PRIOR_EXCLUDED_MODULES` (the log-std head) count; biases,
+      embeddings, norm scales and free log-std parameters are left out. False: every leaf
+      counts.
 
   Returns:
     ``(loss, metrics)``: ``prior/loss``, ``prior/l1_norm`` (unweighted), ``prior/num_params``
@@ -513,7 +578,12 @@ def l1_prior(
   checks.check_real("l1_prior", "coef", coef, low=0.0)
   leaves = jax.tree_util.tree_flatten_with_path(params)[0]
   if kernels_only:
-    leaves = [(p, x) for p, x in leaves if _leaf_name(p) in WEIGHT_LEAF_NAMES]
+    leaves = [
+      (p, x)
+      for p, x in leaves
+      if _leaf_name(p) in WEIGHT_LEAF_NAMES
+      and not any(_entry_name(e) in PRIOR_EXCLUDED_MODULES for e in p[:-1])
+    ]
   norm = sum((jnp.sum(jnp.abs(x)) for _, x in leaves), jnp.zeros((), jnp.float32))
   count = sum(int(jnp.size(x)) for _, x in leaves)
   loss = coef * norm

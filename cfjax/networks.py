@@ -91,6 +91,11 @@ class NetworkConfig:
       mean is ``shift + scale * net`` (before the residual offset) and the log-std
       ``bounded + log(scale)``, so ``log_std_min/max`` bound it in normalised units. Computed
       from the training actions (:func:`action_normalizer`); empty = identity.
+    normalize_history: with an action normaliser, the networks read the executed-action
+      history in the same normalised coordinates as the chunk targets
+      (:func:`normalized_history`: relative to the residual offset, then ``(h - shift) /
+      scale``) instead of raw. Checkpoints written before this field read raw histories:
+      :meth:`from_dict` of a dict without it gives False.
   """
 
   L: int = 10
@@ -113,6 +118,7 @@ class NetworkConfig:
   obs_clip: float = 5.0
   action_shift: tuple[float, ...] = ()
   action_scale: tuple[float, ...] = ()
+  normalize_history: bool = True
 
   def __post_init__(self):
     for name in (
@@ -128,6 +134,10 @@ class NetworkConfig:
         raise ValueError(f"NetworkConfig.{name} must be an int >= 1, got {value!r}")
     if isinstance(self.p, bool) or not isinstance(self.p, int) or self.p < 0:
       raise ValueError(f"NetworkConfig.p must be an int >= 0, got {self.p!r}")
+    if not isinstance(self.normalize_history, bool):
+      raise ValueError(
+        f"NetworkConfig.normalize_history must be a bool, got {self.normalize_history!r}"
+      )
     if isinstance(self.hidden_sizes, list):
       object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
     for name in _TUPLE_FIELDS[1:]:  # float/int vectors, also from numpy
@@ -191,6 +201,7 @@ class NetworkConfig:
   @classmethod
   def from_dict(cls, d: dict[str, Any]) -> "NetworkConfig":
     d = dict(d)
+    d.setdefault("normalize_history", False)  # written before the field: raw histories
     for name in _TUPLE_FIELDS:
       if name in d:
         d[name] = tuple(d[name])
@@ -241,6 +252,66 @@ def _normalise_obs(cfg: NetworkConfig, obs: jax.Array) -> jax.Array:
   return jnp.clip(z, -cfg.obs_clip, cfg.obs_clip)
 
 
+def normalized_actions(cfg: NetworkConfig, actions: jax.Array) -> jax.Array:
+  """Actions ``[..., A]`` in the policy's normalised action units, ``(a - shift) / scale`` per
+  dimension (identity without an action normaliser).
+
+  The supervised and AWAC losses are computed on chunks mapped by this (docs/design.md §2):
+  every term is a difference of two actions (prediction and target, neighbouring steps, two
+  chunks' predictions of one step), so the shift (and the residual offset) cancels and each
+  dimension counts in units of its own demonstration spread.
+  """
+  if not cfg.action_shift:
+    return actions
+  shift = jnp.asarray(cfg.action_shift, actions.dtype)
+  return (actions - shift) / jnp.asarray(cfg.action_scale, actions.dtype)
+
+
+def normalized_log_std(cfg: NetworkConfig, log_std: jax.Array) -> jax.Array:
+  """The log-std ``[..., A]`` of :func:`normalized_actions`' units: ``log σ - log scale``."""
+  if not cfg.action_shift:
+    return log_std
+  return log_std - jnp.log(jnp.asarray(cfg.action_scale, log_std.dtype))
+
+
+def action_offset(cfg: NetworkConfig, obs: jax.Array) -> jax.Array:
+  """The residual offset of each action dimension, ``obs[:, index[a]]`` (0 where ``index[a]
+  = -1`` or without ``residual_obs_index``): ``obs [B, O] -> [B, A]`` (or a scalar 0)."""
+  if not cfg.residual_obs_index:
+    return jnp.zeros((), obs.dtype)
+  index = jnp.asarray(cfg.residual_obs_index)
+  return jnp.where(index >= 0, obs[:, jnp.maximum(index, 0)], 0.0)
+
+
+def normalized_history(cfg: NetworkConfig, obs: jax.Array, history: jax.Array) -> jax.Array:
+  """Executed actions ``history [B, p, A]`` in the chunk targets' normalised coordinates:
+  relative to the current residual offset (:func:`action_offset` of ``obs [B, O]``), then
+  ``(h - shift) / scale``. Identity without an action normaliser. Inverse:
+  :func:`raw_history`."""
+  if not cfg.action_shift:
+    return history
+  return normalized_actions(cfg, history - _offset_per_step(cfg, obs))
+
+
+def raw_history(cfg: NetworkConfig, obs: jax.Array, z: jax.Array) -> jax.Array:
+  """The inverse of :func:`normalized_history`: ``[B, p, A]`` normalised -> raw actions."""
+  if not cfg.action_shift:
+    return z
+  shift = jnp.asarray(cfg.action_shift, z.dtype)
+  scale = jnp.asarray(cfg.action_scale, z.dtype)
+  return shift + scale * z + _offset_per_step(cfg, obs)
+
+
+def _offset_per_step(cfg: NetworkConfig, obs: jax.Array) -> jax.Array:
+  offset = action_offset(cfg, obs)
+  return offset[:, None, :] if offset.ndim else offset
+
+
+def _history_input(cfg: NetworkConfig, obs: jax.Array, history: jax.Array) -> jax.Array:
+  """What the networks read of the history (see ``NetworkConfig.normalize_history``)."""
+  return normalized_history(cfg, obs, history) if cfg.normalize_history else history
+
+
 class StateEncoder(nn.Module):
   """Flattens the decision state (normalised o, h (masked), mask, pooled instruction) to
   ``[B, F]``."""
@@ -250,8 +321,9 @@ class StateEncoder(nn.Module):
 
   @nn.compact
   def __call__(self, obs, history, history_mask, instruction):
-    obs = _normalise_obs(self.config, obs)
     hm = history_mask.astype(obs.dtype)
+    history = _history_input(self.config, obs, history)
+    obs = _normalise_obs(self.config, obs)
     # Padded history entries are zeroed, so their values cannot reach the output.
     hist = (history * hm[..., None]).reshape(history.shape[0], -1)
     emb = nn.Embed(self.vocab_size, self.config.embed_size, name="instruction_embed")(instruction)
@@ -312,9 +384,7 @@ class _PolicyModule(nn.Module):
     if cfg.residual_obs_index:
       # Chunk means relative to observed quantities (e.g. the current joint positions, in the
       # action's normalisation): mean[:, :, a] += obs[:, index[a]] where index[a] >= 0.
-      index = jnp.asarray(cfg.residual_obs_index)
-      offset = jnp.where(index >= 0, obs[:, jnp.maximum(index, 0)], 0.0)
-      mean = mean + offset[:, None, :]
+      mean = mean + _offset_per_step(cfg, obs)
     return mean, log_std
 
   def _transformer(self, obs, history, history_mask, instruction):
@@ -330,6 +400,7 @@ class _PolicyModule(nn.Module):
     )
     context = nn.Dense(D, name="context_proj")(context)[:, None, :]  # [B,1,D]
     hist_pos = self.param("history_pos", nn.initializers.normal(0.02), (max(p, 1), D))[:p]
+    history = _history_input(cfg, obs, history)
     hist_tok = nn.Dense(D, name="history_proj")(history * hm[..., None]) + hist_pos
     query_pos = self.param("chunk_pos", nn.initializers.normal(0.02), (L, D))
     queries = jnp.broadcast_to(query_pos, (B, L, D)) + context  # [B,L,D]

@@ -250,7 +250,7 @@ def _on_mesh(tree, mesh):
   return tree if mesh is None else distributed.replicate(tree, mesh)
 
 
-BC_LINE_KEYS = ("bc/loss", "bc/mean_abs_err", "seam/loss", "bc/alpha")
+BC_LINE_KEYS = ("bc/loss", "bc/mae", "seam/loss", "bc/alpha")
 AWAC_LINE_KEYS = ("rollout/success", "awac/loss", "critic/q_loss", "awac/adv_mean", "awac/kl")
 
 

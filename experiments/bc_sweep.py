@@ -33,7 +33,7 @@ from cfjax import pipeline, presets
 from cfjax import run_env
 from experiments import common
 
-COLUMNS = ("success", "final_distance", "bc_mean_abs_err", "msd2", "bjump", "bc_s")
+COLUMNS = ("success", "final_distance", "bc_mae", "msd2", "bjump", "bc_s")
 
 
 def train_and_eval(config: config_lib.TrainConfig, env, demos, eval_envs: int) -> dict:
@@ -57,7 +57,7 @@ def train_and_eval(config: config_lib.TrainConfig, env, demos, eval_envs: int) -
     "seed": config.seed,
     "success": row["success"],
     "final_distance": distance,
-    "bc_mean_abs_err": last["bc/mean_abs_err"],
+    "bc_mae": last["bc/mae"],
     "msd2": row["msd2"],
     "bjump": row["bjump"],
     "bc_s": bc_s,

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cfjax import bc, data, history, networks
+from cfjax import bc, data, history, losses, networks
 from cfjax.chunking import ChunkSpec
 
 SPEC = ChunkSpec(10, 8)
@@ -79,7 +79,7 @@ def test_bc_update_learns_and_compiles_once(policy):
   errors = []
   for i in range(8):
     state, metrics = update(state, demos, jax.random.PRNGKey(i))
-    errors.append(float(metrics["bc/mean_abs_err"]))
+    errors.append(float(metrics["bc/mae"]))
     assert all(np.isfinite(float(v)) for v in metrics.values())
   assert int(state.step) == 200
   assert errors[-1] < 0.5 * errors[0], errors
@@ -105,3 +105,53 @@ def test_bc_config_rejects_bad_values(bad):
   name = next(iter(bad))
   with pytest.raises(ValueError, match=name):
     bc.BCConfig(**bad)
+
+
+TERMS = ("sup/bc", "sup/cont", "seam/loss", "prior/loss")
+
+
+@pytest.mark.parametrize("kind", losses.BC_KINDS)
+def test_every_term_is_blind_to_an_action_dimension_s_units(kind):
+  # docs/design.md §2: with the action normaliser, multiplying one action dimension of the
+  # demonstrations by 100 leaves every term of L_sup and each term's gradient unchanged (the
+  # same params, batch and corruption key; the normaliser is the demonstrations' own). Raw-unit
+  # terms (TV, curvature, seam, squared error, history noise) would be dominated by it.
+  demos = _toy_demos()
+  loss_config = losses.SupervisedLossConfig(
+    bc_kind=kind, bc_beta=1.0, lambda_tv=0.5, lambda_d2=0.5, lambda_b=1.0
+  )
+  hist = history.HistoryConfig(q=0.2, sigma=0.3, alpha_max=0.5, warmup_steps=0, ramp_steps=0)
+  config = bc.BCConfig(batch_size=16, lambda_prior=1e-3, loss=loss_config, history=hist)
+  key_batch, key_hist = jax.random.split(jax.random.PRNGKey(3))
+  results = []
+  with jax.enable_x64(True):
+    for factor in (1.0, 100.0):
+      actions = np.asarray(demos.actions, np.float64) * np.array([1.0, factor, 1.0])
+      scaled = demos.replace(actions=actions, obs=np.asarray(demos.obs, np.float64))
+      valid = np.ones(actions.shape[:2], bool)
+      cfg = networks.NetworkConfig(
+        L=10, p=4, hidden_sizes=(16,), **networks.action_normalizer(actions, valid)
+      )
+      policy = networks.make_policy(cfg, OBS, A, 4)
+      params = jax.tree_util.tree_map(
+        lambda x: np.asarray(x, np.float64), policy.init(jax.random.PRNGKey(0))
+      )
+      batch = data.sample_chunk_pairs(key_batch, scaled.as_jax(), SPEC, 4, 16)
+
+      def terms(params, batch=batch, policy=policy):
+        _, metrics = bc.bc_loss(
+          params, params, batch, key_hist, 5, policy=policy, spec=SPEC, config=config
+        )
+        return jnp.stack([metrics[t] for t in TERMS]), metrics
+
+      grads, metrics = jax.jit(jax.jacrev(terms, has_aux=True))(params)
+      norms = np.sqrt(
+        sum(np.sum(np.square(g.reshape(len(TERMS), -1)), -1) for g in jax.tree.leaves(grads))
+      )
+      results.append((metrics, norms))
+  (m1, g1), (m100, g100) = results
+  for name in ("bc/nll", "bc/sq_err", "cont/tv_l1", "cont/curvature", "seam/sq_err") + TERMS:
+    np.testing.assert_allclose(m100[name], m1[name], rtol=1e-9, err_msg=name)
+  assert np.all(g1 > 0), g1
+  np.testing.assert_allclose(g100, g1, rtol=1e-9, err_msg=str(TERMS))  # each term's gradient
+  np.testing.assert_allclose(m100["bc/mae/1"], m1["bc/mae/1"], rtol=1e-9)

@@ -187,6 +187,40 @@ class GaussianTest(chex.TestCase):
     )
     np.testing.assert_allclose(loss, 2.5 + math.log(2 * math.pi), rtol=1e-6)
 
+  @chex.variants(with_jit=True, without_jit=True)
+  def test_beta_nll_value_and_gradients_by_hand(self):
+    # One valid entry: mean 0.5, target 1.5, σ = 2 (z = -0.5); a padded step is ignored.
+    # β = 0.5: weight sg(σ^(2β)) = 2; value 2 (z²/2 + log 2 + ½ log 2π);
+    # ∂/∂mean = σ^(2β-2) (mean - target) = -0.5; ∂/∂log σ = σ^(2β) (1 - z²) = 1.5.
+    mean = jnp.array([[0.5], [9.0]])
+    log_std = jnp.full((2, 1), math.log(2.0))
+    target = jnp.array([[1.5], [0.0]])
+    mask = jnp.array([1.0, 0.0])
+
+    def loss(m, s, beta):
+      return losses.bc_loss(m, s, target, mask, kind="beta_nll", beta=beta)[0]
+
+    value, (g_mean, g_log_std) = self.variant(
+      jax.value_and_grad(loss, argnums=(0, 1)), static_argnums=2
+    )(mean, log_std, 0.5)
+    nll = 0.125 + math.log(2.0) + 0.5 * math.log(2 * math.pi)
+    np.testing.assert_allclose(value, 2.0 * nll, rtol=1e-6)
+    np.testing.assert_allclose(g_mean, [[-0.5], [0.0]], rtol=1e-6)
+    np.testing.assert_allclose(g_log_std, [[1.5], [0.0]], rtol=1e-6)
+    # β = 1: the mean's gradient is the squared error's, halved (mean - target = -1);
+    # ∂/∂log σ = σ² (1 - z²) = 3.
+    _, (g_mean, g_log_std) = jax.value_and_grad(loss, argnums=(0, 1))(mean, log_std, 1.0)
+    np.testing.assert_allclose(g_mean, [[-1.0], [0.0]], rtol=1e-6)
+    np.testing.assert_allclose(g_log_std, [[3.0], [0.0]], rtol=1e-6)
+    # β = 0 is the NLL, value and gradient.
+    nll_grad = jax.grad(lambda m: losses.gaussian_nll(m, log_std, target, mask))(mean)
+    np.testing.assert_allclose(loss(mean, log_std, 0.0), nll, rtol=1e-6)
+    np.testing.assert_allclose(jax.grad(loss)(mean, log_std, 0.0), nll_grad, rtol=1e-6)
+    with pytest.raises(ValueError, match="beta"):
+      losses.beta_gaussian_nll(mean, log_std, target, mask, 1.5)
+    with pytest.raises(ValueError, match="bc_beta"):
+      losses.SupervisedLossConfig(bc_kind="beta_nll", bc_beta=-0.1)
+
   def test_bc_batch_and_mse_ignores_log_std(self):
     mean = jnp.zeros((3, 2, 2))
     target = jnp.ones((3, 2, 2))
@@ -468,14 +502,16 @@ class CombinedTest(chex.TestCase):
       "embed": {"embedding": jnp.array([[0.25]])},
       "chunk_pos": jnp.array([4.0]),
     }
-    # kernels only: 1 + 2 + 0.5 = 3.5 ; everything: 3.5 + 0.25 + 3 + 4 = 10.75
+    # kernels outside the log-std head: 1 + 2 = 3 ; everything: 3 + 0.5 + 0.25 + 3 + 4 = 10.75
     loss, metrics = jax.jit(lambda p: losses.l1_prior(p, 0.1))(params)
-    np.testing.assert_allclose(loss, 0.35, rtol=1e-6)
-    np.testing.assert_allclose(metrics["prior/num_params"], 3)  # 2 + 1 entries
+    np.testing.assert_allclose(loss, 0.3, rtol=1e-6)
+    np.testing.assert_allclose(metrics["prior/num_params"], 2)
     loss_all, _ = losses.l1_prior(params, 0.1, kernels_only=False)
     np.testing.assert_allclose(loss_all, 1.075, rtol=1e-6)
     g = jax.grad(lambda p: losses.l1_prior(p, 1.0)[0])(params)
     np.testing.assert_allclose(g["dense"]["kernel"], [[1.0, -1.0]])
     np.testing.assert_array_equal(g["dense"]["bias"], 0.0)
+    # The log-std head is left alone (under mse nothing else moves it).
+    np.testing.assert_array_equal(g["log_std"]["kernel"], 0.0)
     with pytest.raises(ValueError, match="coef"):
       losses.l1_prior(params, -1.0)

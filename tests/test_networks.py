@@ -1,6 +1,7 @@
 """Tests for cfjax.networks: shapes, log-std bounds, instruction/mask handling, counts."""
 
 import cfjax  # noqa: F401  (XLA flags before jax)
+import dataclasses
 
 import chex
 import jax
@@ -161,6 +162,29 @@ class RunningStatsTest(chex.TestCase):
     np.testing.assert_allclose(networks.normalize(fresh, jnp.asarray([2.0, -3.0])), [2.0, -3.0])
 
 
+def test_normalised_action_and_history_coordinates_by_hand():
+  # Action dim 0 relative to obs[1], dim 1 absolute; shift (0.5, -1), scale (2, 0.25).
+  cfg = networks.NetworkConfig(
+    L=3, p=2, residual_obs_index=(1, -1), action_shift=(0.5, -1.0), action_scale=(2.0, 0.25)
+  )
+  obs = jnp.array([[9.0, 3.0], [0.0, -1.0]])  # [B=2, O=2]
+  history = jnp.array([[[4.5, -0.5], [3.5, -1.0]], [[0.0, 0.0], [-0.5, -1.25]]])
+  # (h - obs[1] - 0.5) / 2 for dim 0, (h + 1) / 0.25 for dim 1.
+  want = jnp.array([[[0.5, 2.0], [0.0, 0.0]], [[0.25, 4.0], [0.0, -1.0]]])
+  z = jax.jit(networks.normalized_history, static_argnums=0)(cfg, obs, history)
+  np.testing.assert_allclose(z, want, rtol=1e-6)
+  np.testing.assert_allclose(networks.raw_history(cfg, obs, z), history, rtol=1e-6)
+  # Chunks: (a - shift) / scale with no offset (it cancels in every loss term).
+  chunk = jnp.array([[1.5, -0.75]])
+  np.testing.assert_allclose(networks.normalized_actions(cfg, chunk), [[0.5, 1.0]])
+  np.testing.assert_allclose(
+    networks.normalized_log_std(cfg, jnp.zeros((1, 2))), [[-np.log(2.0), -np.log(0.25)]]
+  )
+  plain = networks.NetworkConfig()
+  np.testing.assert_array_equal(networks.normalized_history(plain, obs, history), history)
+  np.testing.assert_array_equal(networks.normalized_actions(plain, chunk), chunk)
+
+
 def test_residual_obs_index_offsets_the_chunk_mean():
   # With residual_obs_index = (2, -1), action dim 0 is predicted relative to obs[2] and dim 1
   # absolutely; the parameters are the same shapes, so one params tree serves both policies.
@@ -219,8 +243,12 @@ def test_obs_and_action_normalisation_in_the_policy():
   # obs[3] = 40 normalises to 10, beyond obs_clip = 5: the network sees 5.
   obs = jnp.array([[0.1, 0.2, 0.7, 40.0]])
   z = jnp.array([[(0.1 - 0.5) / 2.0, (0.2 + 1.0) / 0.5, (0.7 - 2.0) / 1.0, 5.0]])
-  rest = (jnp.zeros((1, 2, 2)), jnp.ones((1, 2)), jnp.ones((1, 3), jnp.int32))
-  mean_p, log_std_p = pol_p.apply(params, z, *rest)
+  # The history is read as normalised actions, (h - shift_a) / scale_a.
+  history = jnp.array([[[1.2, 1.0], [0.9, -2.0]]])
+  z_history = (history - jnp.array(a_shift)) / jnp.array(a_scale)
+  tail = (jnp.ones((1, 2)), jnp.ones((1, 3), jnp.int32))
+  rest, rest_z = (history,) + tail, (z_history,) + tail
+  mean_p, log_std_p = pol_p.apply(params, z, *rest_z)
   mean_n, log_std_n = jax.jit(pol_n.apply)(params, obs, *rest)
   np.testing.assert_allclose(
     mean_n, jnp.array(a_shift) + jnp.array(a_scale) * mean_p, rtol=1e-5, atol=1e-6
@@ -233,9 +261,21 @@ def test_obs_and_action_normalisation_in_the_policy():
   )
   cparams = crit_p.init(jax.random.PRNGKey(1))
   np.testing.assert_allclose(
-    crit_n.v.apply(cparams["v"], obs, *rest), crit_p.v.apply(cparams["v"], z, *rest), rtol=1e-5
+    crit_n.v.apply(cparams["v"], obs, *rest),
+    crit_p.v.apply(cparams["v"], z, *rest_z),
+    rtol=1e-5,
   )
   assert networks.NetworkConfig.from_dict(normed.to_dict()) == normed
+  # A config written before normalize_history existed read raw histories.
+  old = {k: v for k, v in normed.to_dict().items() if k != "normalize_history"}
+  assert networks.NetworkConfig.from_dict(old).normalize_history is False
+  raw_reader = networks.make_policy(dataclasses.replace(normed, normalize_history=False), 4, 2, 5)
+  np.testing.assert_allclose(
+    raw_reader.apply(params, obs, *rest)[0],
+    jnp.array(a_shift) + jnp.array(a_scale) * pol_p.apply(params, z, *rest)[0],
+    rtol=1e-5,
+    atol=1e-6,
+  )
   with pytest.raises(ValueError, match="observation has 5"):
     networks.make_policy(normed, 5, 2, 5)
   with pytest.raises(ValueError, match="action has 3"):
