@@ -18,6 +18,7 @@ One update on a batch of consecutive chunk-window pairs ``(k-1, k)`` (``cfjax.da
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import chex
@@ -212,9 +213,7 @@ def bc_loss(
     step, warmup_steps=hc.warmup_steps, ramp_steps=hc.ramp_steps, alpha_max=hc.alpha_max
   )
   net = policy.config
-  history = corrupted_histories(
-    key, batch, jax.lax.stop_gradient(mean_ema), spec, alpha, hc, net
-  )
+  history = corrupted_histories(key, batch, jax.lax.stop_gradient(mean_ema), spec, alpha, hc, net)
   mean, log_std = apply_pair(policy, params, batch, history)
   # Every term in normalised action units (docs/design.md §2).
   mean = networks.normalized_actions(net, mean)
@@ -251,9 +250,9 @@ def fit_metrics(mean: jax.Array, target: jax.Array, mask: jax.Array) -> dict[str
   Returns:
     ``bc/mae`` (mean over dimensions) and ``bc/mae/<a>`` for each dimension ``a``.
   """
-  per_dim = jax.vmap(
-    lambda err: losses.masked_mean(err, mask), in_axes=-1
-  )(jnp.abs(mean - target))  # [A]
+  per_dim = jax.vmap(lambda err: losses.masked_mean(err, mask), in_axes=-1)(
+    jnp.abs(mean - target)
+  )  # [A]
   out = {"bc/mae": jnp.mean(per_dim)}
   out.update({f"bc/mae/{a}": per_dim[a] for a in range(per_dim.shape[0])})
   return out
@@ -310,3 +309,32 @@ def make_bc_update(policy, spec: ChunkSpec, config: BCConfig, mesh=None):
     return state, jax.tree_util.tree_map(jnp.mean, metrics)
 
   return jax.jit(update, donate_argnums=(0,))
+
+
+FIT_WINDOWS = 1024  # demonstration windows of the reported BC fit
+
+
+def fit_errors(
+  policy, params, demos: data_lib.DemoSet, spec: ChunkSpec, key: jax.Array, num=FIT_WINDOWS
+) -> dict[str, float]:
+  """The BC fit of ``params``: :func:`fit_metrics` of the chunk means on ``num`` demonstration
+  windows (sampled with ``key``) with their clean histories, as Python floats.
+
+  What report.md shows for the final BC params (the training metric of the same name is on
+  corrupted histories, averaged over the last logged updates).
+  """
+  batch = data_lib.sample_chunk_pairs(key, demos, spec, policy.config.p, num)
+  return {k: float(v) for k, v in _fit(policy, params, batch).items()}
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _fit(policy, params, batch: data_lib.ChunkPairBatch):
+  mean, _ = policy.apply(
+    params, batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1], batch.instruction[:, 1]
+  )
+  net = policy.config
+  return fit_metrics(
+    networks.normalized_actions(net, mean),
+    networks.normalized_actions(net, batch.target[:, 1]),
+    batch.target_mask[:, 1],
+  )

@@ -522,6 +522,7 @@ def plan(c: TrainConfig, backend: str | None = None) -> plan_lib.RunPlan:
       ckpt_every=c.ckpt_every,
       init_key=plan_lib.stream_key(c.seed, "bc_init"),
       key=plan_lib.stream_key(c.seed, "bc"),
+      fit_key=plan_lib.stream_key(c.seed, "bc_fit"),
     ),
     awac=plan_lib.AWACPlan(
       config=awac_config(c),

@@ -135,9 +135,7 @@ def beta_gaussian_nll(
     scalar.
   """
   checks.chunk_and_mask("beta_gaussian_nll", mean, mask, "mean")
-  checks.same_shape(
-    "beta_gaussian_nll", ("mean", "log_std", "target"), (mean, log_std, target)
-  )
+  checks.same_shape("beta_gaussian_nll", ("mean", "log_std", "target"), (mean, log_std, target))
   checks.check_real("beta_gaussian_nll", "beta", beta, low=0.0, high=1.0)
   weight = jax.lax.stop_gradient(jnp.exp(2.0 * beta * log_std))
   return masked_sum(jnp.sum(weight * _entry_nll(mean, log_std, target), axis=-1), mask)

@@ -517,6 +517,9 @@ def _run_locked(
     with ckpt.open_run_checkpoints(run_dir, max_to_keep=config.keep) as manager:
       with _timed(seconds, "bc"):
         bc_params = run_bc(plan.bc, policy, demos, manager, meta, **stage_kw)
+      bc_fit = bc_lib.fit_errors(policy, bc_params, demos, plan.bc.spec, plan.bc.fit_key)
+      log.drop("bc_fit")
+      stage_report.report(log, progress_fn, "bc_fit", 0, bc_fit)
       # --awac-iters=0: the final policy is the BC policy, and the final evaluation's
       # chunkflow row (same episodes and keys) is its BC evaluation; none runs twice.
       bc_is_final = plan.awac.iterations == 0
@@ -572,6 +575,7 @@ def _run_locked(
         elapsed,
         provenance=origin,
         stage_seconds=seconds,
+        bc_fit=bc_fit,
       )
     log.info(f"done in {elapsed / 60:.1f} min; report {report}")
   return {

@@ -23,7 +23,7 @@ from cfjax import bc as bc_lib
 from cfjax import chunking
 
 # fold_in(PRNGKey(seed), STREAMS[name]).
-STREAMS = {"demos": 1, "bc_init": 2, "bc": 3, "awac": 4}
+STREAMS = {"demos": 1, "bc_init": 2, "bc": 3, "awac": 4, "bc_fit": 5}
 # Keys inside a stream: fold_in(stream key, STEP_OFFSETS[name] + step or iteration). AWAC's
 # init is iteration 0 of "awac/collect" (the first rollout is iteration 1).
 STEP_OFFSETS = {"bc/update": 0, "awac/init": 0, "awac/collect": 0, "awac/update": 10_000}
@@ -88,6 +88,8 @@ class BCPlan:
     ckpt_every: updates between checkpoints.
     init_key: stream ``bc_init`` (the networks' initialisation).
     key: stream ``bc``; update ``step`` draws :meth:`update_key`.
+    fit_key: stream ``bc_fit``: the demonstration windows of the reported BC fit
+      (:func:`cfjax.bc.fit_errors`).
   """
 
   config: bc_lib.BCConfig
@@ -96,6 +98,7 @@ class BCPlan:
   ckpt_every: int
   init_key: jax.Array
   key: jax.Array
+  fit_key: jax.Array
 
   def update_key(self, step: int) -> jax.Array:
     """The key of the jitted call that starts at update ``step``."""

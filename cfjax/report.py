@@ -17,6 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+from cfjax import bc as bc_lib  # noqa: E402
 from cfjax import fileio  # noqa: E402
 from cfjax import provenance as provenance_lib  # noqa: E402
 from cfjax import spectra  # noqa: E402
@@ -95,6 +96,25 @@ def _rows(final_eval, bc_eval, field: str) -> dict:
   }
 
 
+def _fit_lines(bc_fit: dict) -> list[str]:
+  """report.md's BC-fit table: normalised MAE per action dimension and their mean."""
+  dims = sorted(
+    (int(k.rsplit("/", 1)[1]) for k in bc_fit if k.startswith("bc/mae/")),
+  )
+  head = "| | " + " | ".join(f"a{a}" for a in dims) + " | mean |"
+  cells = " | ".join(f"{bc_fit[f'bc/mae/{a}']:.3f}" for a in dims)
+  return [
+    f"BC fit: mean absolute error of the BC policy's chunk means on {bc_lib.FIT_WINDOWS} "
+    "demonstration windows with clean histories, in normalised action units (per action "
+    "dimension, each in units of its demonstration std).",
+    "",
+    head,
+    "|---|" + "---:|" * (len(dims) + 1),
+    f"| MAE | {cells} | {bc_fit['bc/mae']:.3f} |",
+    "",
+  ]
+
+
 def write_report(
   run_dir: pathlib.Path,
   config,
@@ -104,13 +124,15 @@ def write_report(
   elapsed_s: float,
   provenance: dict | None = None,
   stage_seconds: dict | None = None,
+  bc_fit: dict | None = None,
 ):
   """Writes ``report.md`` (+ plots) and ``results.json``; returns the report's path.
 
   Every cell is the mean over the held-out episodes ± the half-width of its 95% confidence
   interval (Student t); ``n`` is the episodes per row. ``provenance`` (a
   :func:`cfjax.provenance.describe` record) names the code, device and versions;
-  ``stage_seconds`` the wall time of each stage of this start (compile included).
+  ``stage_seconds`` the wall time of each stage of this start (compile included); ``bc_fit``
+  the BC params' fit (:func:`cfjax.bc.fit_errors`: ``bc/mae`` and ``bc/mae/<a>``).
   """
   folder = run_folder.RunFolder(run_dir)
   control_hz = float(getattr(env, "control_hz", 10.0))
@@ -144,6 +166,8 @@ def write_report(
     tables.to_markdown(rows, spread=ci95),
     "",
   ]
+  if bc_fit:
+    lines += _fit_lines(bc_fit)
   if trajectories:
     lines += [
       f"![PSD of action differences]({folder.psd.name})",
@@ -176,6 +200,7 @@ def write_report(
       "bc_sem": bc_eval.spread,
       "elapsed_s": elapsed_s,
       "stage_seconds": stage_seconds or {},
+      "bc_fit": bc_fit or {},
       "machine": record.get("device"),
       "provenance": provenance,
       "config": config.to_dict(),  # what these results are of (a resume compares it)

@@ -69,6 +69,7 @@ def test_the_plan_resolves_every_stage_and_key_once():
   np.testing.assert_array_equal(plan.demos.key, stream["demos"])
   np.testing.assert_array_equal(plan.bc.init_key, stream["bc_init"])
   np.testing.assert_array_equal(plan.bc.update_key(300), jax.random.fold_in(stream["bc"], 300))
+  np.testing.assert_array_equal(plan.bc.fit_key, stream["bc_fit"])
   np.testing.assert_array_equal(plan.awac.init_key(), jax.random.fold_in(stream["awac"], 0))
   np.testing.assert_array_equal(plan.awac.collect_key(2), jax.random.fold_in(stream["awac"], 2))
   np.testing.assert_array_equal(plan.awac.update_key(2), jax.random.fold_in(stream["awac"], 10_002))
