@@ -112,7 +112,30 @@ def paired_difference(a: Mapping[Any, float], b: Mapping[Any, float], sense: int
     verdict = "second" if sense > 0 else "first"
   else:
     verdict = "no clear difference"
-  return {"diff_mean": mean, "diff_ci95": half, "n": stats["n"], "better": verdict}
+  return {
+    "diff_mean": mean,
+    "diff_ci95": half,
+    "diff_std": stats["std"],
+    "n": stats["n"],
+    "better": verdict,
+    "seeds_to_resolve": seeds_to_resolve(mean, stats["std"]),
+  }
+
+
+def seeds_to_resolve(mean: float, std: float, max_n: int = 10_000) -> float:
+  """The fewest paired seeds n whose 95% interval ``± t_{.975, n-1} · std / √n`` would exclude
+  0 if the paired differences kept this ``mean`` and ``std``; ``inf`` for a zero or undefined
+  mean (or beyond ``max_n``), 2 for a zero spread. An estimate from the measured variance."""
+  import scipy.stats  # pylint: disable=import-outside-toplevel
+
+  if any(math.isnan(x) for x in (mean, std)) or mean == 0:
+    return math.inf
+  if std == 0:
+    return 2.0
+  for n in range(2, max_n + 1):
+    if scipy.stats.t.ppf(0.975, n - 1) * std / math.sqrt(n) < abs(mean):
+      return float(n)
+  return math.inf
 
 
 def format_ci(stats: Mapping[str, float], precision: int = 3) -> str:

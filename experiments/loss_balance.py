@@ -35,7 +35,12 @@ def build_parser() -> argparse.ArgumentParser:
   )
   parser.add_argument("runs", nargs="+", help="run folders with a bc_final checkpoint")
   parser.add_argument(
-    "--bc-loss", default="", help="likelihoods, comma-separated (nll, mse); default: each run's own"
+    "--bc-loss",
+    default="",
+    help="likelihoods, comma-separated (nll, mse, beta_nll); default: each run's own",
+  )
+  parser.add_argument(
+    "--bc-beta", type=float, default=None, help="β of beta_nll (default: each run's own)"
   )
   parser.add_argument("--batches", type=int, default=4, help="batches averaged per cell")
   parser.add_argument("--seed", type=int, default=0, help="batch and corruption keys")
@@ -111,7 +116,14 @@ def as_float64(tree):
   return jax.tree_util.tree_map(cast, tree)
 
 
-def measure(run_dir: pathlib.Path, kinds: list[str], batches: int, seed: int, at_init: bool):
+def measure(
+  run_dir: pathlib.Path,
+  kinds: list[str],
+  batches: int,
+  seed: int,
+  at_init: bool,
+  beta: float | None = None,
+):
   """One row per (likelihood, params point) of ``run_dir``: mean norms and ratios."""
   import jax  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
@@ -129,7 +141,10 @@ def measure(run_dir: pathlib.Path, kinds: list[str], batches: int, seed: int, at
       points["init"] = as_float64(policy.init(jax.random.PRNGKey(seed)))
     demos64 = as_float64(demos.as_jax())
     for kind in kinds or [base.loss.bc_kind]:
-      bc_config = dataclasses.replace(base, loss=dataclasses.replace(base.loss, bc_kind=kind))
+      loss = dataclasses.replace(
+        base.loss, bc_kind=kind, bc_beta=base.loss.bc_beta if beta is None else beta
+      )
+      bc_config = dataclasses.replace(base, loss=loss)
       for point, p in points.items():
         step = config.bc_steps if point == "checkpoint" else 0  # the α of scheduled sampling
         per = []
@@ -141,7 +156,8 @@ def measure(run_dir: pathlib.Path, kinds: list[str], batches: int, seed: int, at
           per.append(term_gradients(policy, config.spec, bc_config, p, batch, key_hist, step))
         mean = {k: float(np.mean([g[k] for g in per])) for k in per[0]}
         ratio = {f"{t}/bc": float(np.mean([g[t] / g["bc"] for g in per])) for t in TERMS}
-        rows.append({"run": str(run_dir), "bc_loss": kind, "params": point, **mean, **ratio})
+        name = f"{kind} (β={loss.bc_beta:g})" if kind == "beta_nll" else kind
+        rows.append({"run": str(run_dir), "bc_loss": name, "params": point, **mean, **ratio})
   return rows
 
 
@@ -168,9 +184,11 @@ def main(argv=None) -> int:
     parser.error(f"--bc-loss: unknown {bad}; choose from {list(losses.BC_KINDS)}")
   if args.batches < 1:
     parser.error(f"--batches must be >= 1, got {args.batches}")
+  if args.bc_beta is not None and not 0.0 <= args.bc_beta <= 1.0:
+    parser.error(f"--bc-beta must be in [0, 1], got {args.bc_beta}")
   rows = []
   for run in args.runs:
-    rows += measure(pathlib.Path(run), kinds, args.batches, args.seed, args.at_init)
+    rows += measure(pathlib.Path(run), kinds, args.batches, args.seed, args.at_init, args.bc_beta)
   text = "\n".join(
     [
       "# Each term's share of the BC gradient (global norms, float64)",

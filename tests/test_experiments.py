@@ -87,6 +87,10 @@ def test_paired_difference_by_hand():
   assert res["diff_mean"] == pytest.approx(2.0)
   assert res["diff_ci95"] == pytest.approx(4.302653 / math.sqrt(3), rel=1e-5)
   assert res["better"] == "no clear difference"  # 2 - 2.48 < 0
+  # Seeds that would resolve it at this mean and std: t_{.975, n-1} / sqrt(n) < 2 first at
+  # n = 4 (3.182 / 2 = 1.59; n = 3 gives 2.48).
+  assert res["seeds_to_resolve"] == 4
+  assert common.seeds_to_resolve(0.0, 1.0) == math.inf
   tight = common.paired_difference({0: 3.0, 1: 3.1, 2: 2.9}, {0: 1.0, 1: 1.0, 2: 1.0}, -1)
   assert tight["better"] == "second"  # a is higher, lower is better
   assert common.paired_difference({0: 1.0}, {0: 0.0}, +1)["better"] == "undetermined"
@@ -217,6 +221,59 @@ def test_paper_variants_reuse_the_base_runs_demonstrations(tmp_path, monkeypatch
   demos = f"--demos={(ctx.base_dir(0) / 'demos.hdf5').absolute()}"
   assert by_folder[tmp_path / "hyper" / "O-2" / "s0"][-3:] == ["--x=1", "--overlap=2", demos]
   assert by_folder[resumed][-3:] == ["--x=1", "--overlap=2", "--resume"]
+
+
+def test_paper_factorial_pairs_training_within_executor_and_executor_within_training(
+  tmp_path, monkeypatch
+):
+  # Three seeds of each training with every executor's row; success of seam-aware chunkflow is
+  # plain's + 0.1, 0.2, 0.3 (paired diff mean 0.2, std 0.1: the 3-seed half-width 0.248 holds 0;
+  # 4 seeds would give 0.159), and
+  # temporal_ensemble's equals chunkflow's in plain (a zero difference: no seeds resolve it).
+  import argparse
+
+  from experiments import paper
+  from experiments.paper import trained_tables as tt
+
+  runs = {"seam-aware": {}, "plain": {}}
+  for name in runs:
+    for seed in range(3):
+      folder = tmp_path / name / f"s{seed}"
+      folder.mkdir(parents=True)
+      final = {}
+      for i, ex in enumerate(tt.FACTORIAL_EXECUTORS):
+        success = 0.5 + 0.01 * seed - 0.05 * i
+        if ex == "temporal_ensemble" and name == "plain":
+          success = 0.5 + 0.01 * seed
+        if name == "seam-aware" and ex == "chunkflow":
+          success += 0.1 * (seed + 1)
+        final[ex] = {"success": success, "msd2": 1.0, "bjump": 0.1 * seed, "tv_l1": 1.0}
+      (folder / "results.json").write_text(json.dumps({"final": final}))
+      runs[name][seed] = folder
+  monkeypatch.setattr(tt, "train_runs", lambda ctx, group, variants: runs)
+  ctx = paper.Ctx(
+    args=argparse.Namespace(quick=False, factors="", argv=["factorial"]),
+    out=tmp_path,
+    seeds=[0, 1, 2],
+    flags=[],
+  )
+  tt.table_factorial(ctx)
+  result = json.loads((tmp_path / "factorial.json").read_text())
+  assert len(result["rows"]) == 2 * len(tt.FACTORIAL_EXECUTORS)
+  training = result["effects"]["training"]["chunkflow"]["success"]
+  assert training["diff_mean"] == pytest.approx(0.2)
+  assert training["diff_ci95"] == pytest.approx(4.302653 * 0.1 / math.sqrt(3), rel=1e-5)
+  assert training["better"] == "no clear difference" and training["seeds_to_resolve"] == 4
+  same = result["effects"]["executor"]["plain: chunkflow - temporal_ensemble"]["success"]
+  assert same["diff_mean"] == 0.0 and same["better"] == "no clear difference"
+  text = (tmp_path / "factorial.md").read_text()
+  assert "| seam-aware, chunkflow |" in text and "Training effect" in text
+  # A run evaluated without one of the executors is refused, naming it.
+  final = json.loads((runs["plain"][0] / "results.json").read_text())["final"]
+  del final["latest"]
+  (runs["plain"][0] / "results.json").write_text(json.dumps({"final": final}))
+  with pytest.raises(ValueError, match="without the executors \\['latest'\\]"):
+    tt.table_factorial(ctx)
 
 
 def test_paper_factors_pick_the_rows_of_a_retraining_table(capsys):

@@ -12,7 +12,9 @@ TABLE is one of :data:`TABLES` (after the paper's labels):
 * ``hyper`` (tab:ablation_hyper), ``history`` (tab:ablation_historylen) retrain one variant
   per row (``DIR/<table>/<variant>/s<seed>``, whole pipeline runs); ``rl``
   (tab:ablation_rl_merged) fine-tunes each seed's BC checkpoint of the base run again per
-  variant (``DIR/rl/<variant>/s<seed>``).
+  variant (``DIR/rl/<variant>/s<seed>``); ``factorial`` crosses training (the base run's
+  seam-aware recipe, and ``DIR/factorial/plain/s<seed>`` without λ_TV, λ_D2, λ_B and history
+  corruption) with five executors, paired over seeds.
 * ``spectrum`` (fig:hf_plot), ``pareto`` (fig:pareto) and ``seam_theory`` are read from the
   ``hyper`` runs (trained first if missing).
 
@@ -41,7 +43,7 @@ from experiments.paper.base import TABLES, Ctx, aggregate, markdown_table, train
 from experiments.paper.eval_tables import table_filters, table_jitter, table_main
 from experiments.paper.eval_tables import table_stabilizers
 from experiments.paper.figures import table_pareto, table_seam_theory, table_spectrum
-from experiments.paper.trained_tables import factors, table_rl, table_trained
+from experiments.paper.trained_tables import factors, table_factorial, table_rl, table_trained
 
 __all__ = ["TABLES", "Ctx", "aggregate", "markdown_table", "train_runs", "main", "build_parser"]
 
@@ -83,6 +85,7 @@ RUNNERS = {
   "hyper": lambda ctx: table_trained(ctx, "hyper"),
   "history": lambda ctx: table_trained(ctx, "history"),
   "rl": table_rl,
+  "factorial": table_factorial,
   "spectrum": table_spectrum,
   "pareto": table_pareto,
   "seam_theory": table_seam_theory,

@@ -23,6 +23,7 @@ TABLES = (
   "hyper",
   "history",
   "rl",
+  "factorial",
   "spectrum",
   "pareto",
   "seam_theory",

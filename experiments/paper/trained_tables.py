@@ -153,3 +153,119 @@ def table_rl(ctx: Ctx) -> pathlib.Path:
     markdown_table(agg, first="variant"),
   ]
   return _write(ctx, "rl", "RL fine-tuning ablation (tab:ablation_rl_merged)", body, {"rows": agg})
+
+
+# The factorial: ChunkFlow's training-side terms × the executors (docs/results.md).
+FACTORIAL_TRAINING: Variants = {
+  "seam-aware": {},  # the defaults: the paper's λ's and history corruption
+  "plain": {
+    "lambda_tv": 0.0,
+    "lambda_d2": 0.0,
+    "lambda_b": 0.0,
+    "hist_drop": 0.0,
+    "hist_noise": 0.0,
+    "alpha_max": 0.0,
+  },
+}
+FACTORIAL_EXECUTORS = (
+  "chunkflow",
+  "temporal_ensemble_stride",
+  "temporal_ensemble",
+  "latest",
+  "none",
+)
+# (metric, +1 higher is better / -1 lower is better) of the effect tables.
+FACTORIAL_METRICS = (("success", +1), ("msd2", -1), ("bjump", -1), ("tv_l1", -1))
+
+
+def factorial_effects(agg: dict) -> dict:
+  """Paired differences over seeds (:func:`experiments.common.paired_difference`) of
+  :func:`aggregate`'s factorial rows (``"<training>, <executor>"``): ``training`` is
+  seam-aware - plain within each executor, ``executor`` is chunkflow - each other executor
+  within each training; ``{effect: {row: {metric: difference}}}``."""
+  from experiments import common  # pylint: disable=import-outside-toplevel
+
+  def diff(first: str, second: str) -> dict:
+    return {
+      m: common.paired_difference(agg[first][m]["per_seed"], agg[second][m]["per_seed"], sense)
+      for m, sense in FACTORIAL_METRICS
+      if m in agg[first] and m in agg[second]
+    }
+
+  first, second = FACTORIAL_TRAINING
+  training = {ex: diff(f"{first}, {ex}", f"{second}, {ex}") for ex in FACTORIAL_EXECUTORS}
+  executor = {
+    f"{t}: chunkflow - {ex}": diff(f"{t}, chunkflow", f"{t}, {ex}")
+    for t in FACTORIAL_TRAINING
+    for ex in FACTORIAL_EXECUTORS[1:]
+  }
+  return {"training": training, "executor": executor}
+
+
+def _effects_markdown(effects: dict, first: str) -> str:
+  """One effect table: each cell ``diff ± CI``, the better side, and (where the interval holds
+  0) the paired seeds that would resolve the measured mean difference."""
+  metrics = [m for m, _ in FACTORIAL_METRICS]
+  lines = [f"| {first} | " + " | ".join(metrics) + " |", "|---|" + "---|" * len(metrics)]
+  for row, by_metric in effects.items():
+    cells = []
+    for m in metrics:
+      d = by_metric.get(m)
+      if d is None:
+        cells.append("n/a")
+        continue
+      cell = f"{d['diff_mean']:+.3g} ± {d['diff_ci95']:.2g} ({d['better']}"
+      if d["better"] == "no clear difference":
+        n = d["seeds_to_resolve"]
+        cell += f"; ~{n:.0f} seeds" if n != float("inf") else "; no difference measured"
+      cells.append(cell + ")")
+    lines.append(f"| {row} | " + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
+def table_factorial(ctx: Ctx) -> pathlib.Path:
+  """Training {seam-aware, plain} × execution (:data:`FACTORIAL_EXECUTORS`) after AWAC, paired
+  over seeds: whether seam-aware training matters, within each executor."""
+  variants = _variants(ctx, FACTORIAL_TRAINING)
+  runs = train_runs(ctx, "factorial", variants)
+  per_seed: dict[int, dict] = {}
+  for name, by_seed in runs.items():
+    for seed, folder in by_seed.items():
+      final = _results(folder)["final"]
+      missing = [ex for ex in FACTORIAL_EXECUTORS if ex not in final]
+      if missing:
+        raise ValueError(
+          f"factorial: {folder} was evaluated without the executors {missing}; run it with "
+          f"--eval-executors including {','.join(FACTORIAL_EXECUTORS)}"
+        )
+      for ex in FACTORIAL_EXECUTORS:
+        per_seed.setdefault(seed, {})[f"{name}, {ex}"] = _jsonable_row(final[ex])
+  agg = aggregate(per_seed)
+  effects = factorial_effects(agg) if len(variants) == len(FACTORIAL_TRAINING) else {}
+  plain = ", ".join(f"{k}={v:g}" for k, v in FACTORIAL_TRAINING["plain"].items())
+  body = [
+    "Training: 'seam-aware' is the base run (the defaults: the paper's λ_TV, λ_D2, λ_B and "
+    f"history corruption with scheduled sampling); 'plain' retrains with {plain} (so AWAC's "
+    "continuity and seam terms are 0 too). Both after AWAC, the same demonstrations and "
+    "held-out resets per seed; every executor runs on the same final policy of each run.",
+    "",
+    markdown_table(agg, first="training, executor"),
+    "",
+  ]
+  if effects:
+    body += [
+      "Training effect (seam-aware - plain) within each executor, paired over seeds (95% CI; "
+      "'first' = seam-aware better; where the interval holds 0, about how many paired seeds "
+      "would resolve the measured mean difference at the measured spread):",
+      "",
+      _effects_markdown(effects["training"], "executor"),
+      "",
+      "Executor effect (chunkflow - other) within each training, paired over seeds ('first' = "
+      "chunkflow better):",
+      "",
+      _effects_markdown(effects["executor"], "training: pair"),
+    ]
+  payload = {"rows": agg, "effects": effects, "runs": _paths(runs)}
+  return _write(
+    ctx, "factorial", "Seam-aware training × executor (the paper's claim)", body, payload
+  )
