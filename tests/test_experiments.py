@@ -473,3 +473,18 @@ def test_experiments_run_from_any_folder(tmp_path):
     check=False,
   )
   assert done.returncode == 0 and "usage" in done.stdout, done.stderr[-2000:]
+
+
+def test_fit_by_precision_bins_errors_at_the_reference_sigma_quantiles():
+  # Two steps × two dims, the second step padded; reference σ 0.1, 0.2 on the valid step, so
+  # two bins split them: the precise bin holds dim 0, the loose one dim 1.
+  from experiments import fit_by_precision as fbp
+
+  sigma = np.array([[[0.1, 0.2], [9.0, 9.0]]])
+  mask = np.array([[True, False]])
+  errors = {"a": np.array([[[1.0, 3.0], [50.0, 50.0]]]), "b": np.array([[[2.0, 2.0], [0.0, 0.0]]])}
+  table = fbp.binned(errors, sigma, mask, 2)
+  assert table["share"] == [0.5, 0.5]
+  np.testing.assert_allclose(table["sigma"], [0.1, 0.2])
+  assert table["a"] == [1.0, 3.0, 2.0] and table["b"] == [2.0, 2.0, 2.0]
+  assert "| a | 1.0000 | 3.0000 | 2.0000 |" in fbp.markdown(table, ["a", "b"], 2)

@@ -1,0 +1,126 @@
+"""Where each BC likelihood fits the demonstrations: the error binned by the expert's precision.
+
+A mean absolute error averaged over every step and dimension (``bc/mae``) weighs the long,
+loose phases of an episode (transport) like the short, precise ones (grasp, insertion). The
+Gaussian NLL instead weights each entry by its learned precision 1/σ²; the squared error and
+β-NLL at β = 1 weight all entries alike. This measures the difference: for runs of one seed
+(the same demonstrations), on the same demonstration windows with clean histories, each run's
+normalised absolute error ``|μ - y| / scale`` binned by the quantiles of a reference run's σ
+(by default the first run: an NLL policy's estimate of how precise the expert is at that step
+and dimension). Each row also gives the bin's share of the entries and its mean reference σ.
+
+  python -m experiments.fit_by_precision runs/bc/nll/s0 runs/bc/mse/s0 runs/bc/beta1/s0
+
+Prints a Markdown table and writes ``OUT.{json,md}`` naming the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+from experiments import common
+
+
+def build_parser() -> argparse.ArgumentParser:
+  parser = argparse.ArgumentParser(
+    prog="python -m experiments.fit_by_precision", description=__doc__.split("\n")[0]
+  )
+  parser.add_argument(
+    "runs", nargs="+", help="BC run folders of one seed (bc_final); the first is the reference"
+  )
+  parser.add_argument("--windows", type=int, default=4096, help="demonstration windows")
+  parser.add_argument("--bins", type=int, default=4, help="quantile bins of the reference σ")
+  parser.add_argument("--seed", type=int, default=0, help="the windows' sampling key")
+  parser.add_argument("--out", default="runs/fit_by_precision", help="OUT.json / OUT.md")
+  return parser
+
+
+def chunk_errors(run_dir: pathlib.Path, windows: int, seed: int):
+  """``(|μ - y| / scale, σ / scale, mask)`` of ``run_dir``'s bc_final policy on ``windows``
+  demonstration windows (clean histories): ``[N, L, A]``, ``[N, L, A]``, ``[N, L]`` numpy."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import numpy as np  # pylint: disable=import-outside-toplevel
+
+  from cfjax import data as data_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import networks, pipeline  # pylint: disable=import-outside-toplevel
+
+  config, _, demos, policy, _, params = pipeline.restore_finished(run_dir, "bc_final")
+  batch = data_lib.sample_chunk_pairs(
+    jax.random.PRNGKey(seed), demos.as_jax(), config.spec, policy.config.p, windows
+  )
+  mean, log_std = jax.jit(policy.apply)(
+    params, batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1], batch.instruction[:, 1]
+  )
+  net = policy.config
+  err = networks.normalized_actions(net, mean) - networks.normalized_actions(
+    net, batch.target[:, 1]
+  )
+  sigma = np.exp(np.asarray(networks.normalized_log_std(net, log_std)))
+  return np.abs(np.asarray(err)), sigma, np.asarray(batch.target_mask[:, 1]) > 0
+
+
+def binned(errors: dict, reference_sigma, mask, bins: int) -> dict:
+  """``{run: [MAE of each σ bin]}`` plus ``"share"`` and ``"sigma"`` per bin: the entries
+  (valid steps × dimensions) split at the quantiles of ``reference_sigma``."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+
+  valid = np.broadcast_to(mask[..., None], reference_sigma.shape)
+  sigma = reference_sigma[valid]
+  edges = np.quantile(sigma, np.linspace(0.0, 1.0, bins + 1))
+  which = np.clip(np.searchsorted(edges, sigma, side="right") - 1, 0, bins - 1)
+  out = {
+    "share": [float(np.mean(which == b)) for b in range(bins)],
+    "sigma": [float(sigma[which == b].mean()) for b in range(bins)],
+  }
+  for run, err in errors.items():
+    e = err[valid]
+    out[run] = [float(e[which == b].mean()) for b in range(bins)] + [float(e.mean())]
+  return out
+
+
+def markdown(table: dict, runs: list[str], bins: int) -> str:
+  head = "| run | " + " | ".join(f"σ bin {b + 1}" for b in range(bins)) + " | all |"
+  lines = [head, "|---|" + "---:|" * (bins + 1)]
+  lines.append("| reference σ (mean) | " + " | ".join(f"{s:.3f}" for s in table["sigma"]) + " | |")
+  for run in runs:
+    lines.append(f"| {run} | " + " | ".join(f"{v:.4f}" for v in table[run]) + " |")
+  return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+  parser = build_parser()
+  args = parser.parse_args(argv)
+  if args.windows < 1 or args.bins < 1:
+    parser.error(f"--windows and --bins must be >= 1, got {args.windows}, {args.bins}")
+  runs = [pathlib.Path(r) for r in args.runs]
+  errors, reference = {}, None
+  for run in runs:
+    err, sigma, mask = chunk_errors(run, args.windows, args.seed)
+    errors[str(run)] = err
+    if reference is None:
+      reference = (sigma, mask)
+  table = binned(errors, reference[0], reference[1], args.bins)
+  text = "\n".join(
+    [
+      "# BC fit binned by the expert's precision (normalised MAE per entry)",
+      "",
+      markdown(table, list(errors), args.bins),
+      "",
+      f"{args.windows} demonstration windows with clean histories; entries (valid steps × "
+      f"action dimensions) binned at the quantiles of {runs[0]}'s σ (bin 1: the most "
+      "precise); each cell the mean |μ - y| / scale of the bin.",
+      "",
+      f"Command: `{common.command_line('experiments.fit_by_precision', argv)}`",
+      "",
+      f"Device: {common.machine_line()}.",
+    ]
+  )
+  print(text, flush=True)
+  common.write_outputs(args.out, {"table": table, "args": vars(args)}, text + "\n")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
