@@ -74,22 +74,14 @@ def main(argv=None) -> int:
       if row["rc"]:
         print(row["tail"], flush=True)
       rows.append(row)
-  text = "\n".join(
-    [
-      "# `python -m experiments.paper TABLE --quick`, each from an empty folder",
-      "",
-      markdown(rows),
-      "",
-      "One run per table (a cold compilation cache each time).",
-      "",
-      f"Command: `{common.command_line('experiments.bench_paper_quick', argv)}`",
-      "",
-      f"Device: {common.machine_line()}.",
-    ]
+  common.publish(
+    out / "bench_paper_quick",
+    "experiments.bench_paper_quick",
+    argv,
+    "`python -m experiments.paper TABLE --quick`, each from an empty folder",
+    [markdown(rows), "", "One run per table (a cold compilation cache each time)."],
+    {"rows": rows, "machine": common.machine_info()},
   )
-  print(text, flush=True)
-  payload = {"rows": rows, "machine": common.machine_info()}
-  common.write_outputs(out / "bench_paper_quick", payload, text + "\n")
   return int(any(r["rc"] for r in rows))
 
 

@@ -10,7 +10,8 @@
 * :func:`share_compilation_cache`: one persistent JAX compilation cache for a process and the
   runs it starts.
 * :func:`machine_info` / :func:`machine_line`: the device and versions (``cfjax.provenance``);
-  :func:`write_outputs` writes ``OUT.md`` and ``OUT.json`` atomically, naming the command.
+  :func:`write_outputs` writes ``OUT.md`` and ``OUT.json`` atomically, naming the command;
+  :func:`publish` adds a table's title and its command-and-device footer.
 """
 
 from __future__ import annotations
@@ -187,6 +188,31 @@ def command_line(module: str, argv: Sequence[str] | None = None) -> str:
   """``python -m <module> <args>`` of this call (``argv`` default: ``sys.argv[1:]``)."""
   args = list(sys.argv[1:] if argv is None else argv)
   return " ".join(["python", "-m", module, shlex.join(args)]).strip()
+
+
+def publish(
+  out: pathlib.Path | str,
+  module: str,
+  argv: Sequence[str] | None,
+  title: str,
+  body: Sequence[str],
+  payload: Mapping[str, Any],
+) -> pathlib.Path:
+  """Prints ``# title``, ``body`` and the footer (the command and the device), and writes it
+  with ``payload`` as ``OUT.md`` / ``OUT.json`` (:func:`write_outputs`)."""
+  text = "\n".join(
+    [
+      f"# {title}",
+      "",
+      *body,
+      "",
+      f"Command: `{command_line(module, argv)}`",
+      "",
+      f"Device: {machine_line()}.",
+    ]
+  )
+  print(text, flush=True)
+  return write_outputs(out, payload, text + "\n")
 
 
 def write_outputs(out: pathlib.Path | str, payload: Mapping[str, Any], text: str) -> pathlib.Path:

@@ -102,23 +102,21 @@ def main(argv=None) -> int:
     if reference is None:
       reference = (sigma, mask)
   table = binned(errors, reference[0], reference[1], args.bins)
-  text = "\n".join(
-    [
-      "# BC fit binned by the expert's precision (normalised MAE per entry)",
-      "",
-      markdown(table, list(errors), args.bins),
-      "",
-      f"{args.windows} demonstration windows with clean histories; entries (valid steps × "
-      f"action dimensions) binned at the quantiles of {runs[0]}'s σ (bin 1: the most "
-      "precise); each cell the mean |μ - y| / scale of the bin.",
-      "",
-      f"Command: `{common.command_line('experiments.fit_by_precision', argv)}`",
-      "",
-      f"Device: {common.machine_line()}.",
-    ]
+  body = [
+    markdown(table, list(errors), args.bins),
+    "",
+    f"{args.windows} demonstration windows with clean histories; entries (valid steps × "
+    f"action dimensions) binned at the quantiles of {runs[0]}'s σ (bin 1: the most "
+    "precise); each cell the mean |μ - y| / scale of the bin.",
+  ]
+  common.publish(
+    args.out,
+    "experiments.fit_by_precision",
+    argv,
+    "BC fit binned by the expert's precision (normalised MAE per entry)",
+    body,
+    {"table": table, "args": vars(args)},
   )
-  print(text, flush=True)
-  common.write_outputs(args.out, {"table": table, "args": vars(args)}, text + "\n")
   return 0
 
 

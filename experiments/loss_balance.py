@@ -189,22 +189,20 @@ def main(argv=None) -> int:
   rows = []
   for run in args.runs:
     rows += measure(pathlib.Path(run), kinds, args.batches, args.seed, args.at_init, args.bc_beta)
-  text = "\n".join(
-    [
-      "# Each term's share of the BC gradient (global norms, float64)",
-      "",
-      markdown(rows),
-      "",
-      f"Mean over {args.batches} batches of each run's BC batch size; 'X / BC' is ‖∇(X term)‖ /"
-      " ‖∇L_BC‖ at the run's weights; cos is between ∇L_BC and the other terms' sum.",
-      "",
-      f"Command: `{common.command_line('experiments.loss_balance', argv)}`",
-      "",
-      f"Device: {common.machine_line()}.",
-    ]
+  body = [
+    markdown(rows),
+    "",
+    f"Mean over {args.batches} batches of each run's BC batch size; 'X / BC' is ‖∇(X term)‖ /"
+    " ‖∇L_BC‖ at the run's weights; cos is between ∇L_BC and the other terms' sum.",
+  ]
+  common.publish(
+    args.out,
+    "experiments.loss_balance",
+    argv,
+    "Each term's share of the BC gradient (global norms, float64)",
+    body,
+    {"rows": rows, "args": vars(args)},
   )
-  print(text, flush=True)
-  common.write_outputs(args.out, {"rows": rows, "args": vars(args)}, text + "\n")
   return 0
 
 
