@@ -193,7 +193,11 @@ def _save(manager, step: int, stage: str, state, meta: dict) -> None:
 
 def build_networks(config, env, demos: data_lib.DemoSet):
   """``(policy, critics)`` of the run (``config.network_config``: normalisers from ``demos``)."""
-  net_config = config_lib.network_config(config, demos, env)
+  return networks_of(config_lib.network_config(config, demos, env), env)
+
+
+def networks_of(net_config: networks.NetworkConfig, env):
+  """``(policy, critics)`` with ``net_config`` for ``env``'s observation, action and vocabulary."""
   sizes = (env.observation_size, env.action_size, env.vocab)
   return networks.make_policy(net_config, *sizes), critics_lib.make_critics(net_config, *sizes)
 
@@ -202,7 +206,9 @@ def restore_finished(run_dir, stage: str):
   """Reopens a run folder and restores its ``bc_final`` or ``awac_final`` checkpoint.
 
   Returns ``(config, env, demos, policy, critics, params)``: the run's stored config, its
-  env, ``demos.hdf5``, the networks they rebuild and the stage's policy params.
+  env, ``demos.hdf5``, the networks the checkpoint was written with (its meta's network
+  config, so a checkpoint from before a network field existed keeps that field's old
+  behaviour) and the stage's policy params.
   """
   if stage not in ("bc_final", "awac_final"):
     raise ValueError(f"stage must be 'bc_final' or 'awac_final', got {stage!r}")
@@ -232,6 +238,9 @@ def restore_finished(run_dir, stage: str):
         f"{run_dir} has no {stage} checkpoint (a run finishes its stages in order; one with "
         "--awac-iters=0 has bc_final only); --resume it or choose the other stage"
       )
+    stored = found[1].get("network")
+    if stored is not None:
+      policy, critics = networks_of(networks.NetworkConfig.from_dict(stored), env)
     state, _ = ckpt.restore(manager, found[0], target, stage=stage)
   return config, env, demos, policy, critics, state.params
 

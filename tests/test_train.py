@@ -25,7 +25,8 @@ from cfjax import checkpoint as ckpt
 from cfjax import config as config_lib
 from cfjax import executors as executors_lib
 from cfjax import plan as plan_lib
-from cfjax import data, errors, evaluation, fileio, pipeline, run_folder, run_start, train, video
+from cfjax import data, errors, evaluation, fileio, networks, pipeline, run_folder, run_start
+from cfjax import train, video
 
 SMOKE = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none"]
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -296,6 +297,10 @@ def test_restore_finished_reopens_the_run(smoke_run):
     )
   with pytest.raises(ValueError, match="stage"):
     pipeline.restore_finished(run_dir, "bc")
+  # The networks are the checkpoint's own (its meta's network config).
+  with ckpt.open_run_checkpoints(run_dir, create=False) as manager:
+    stored = ckpt.latest(manager, "awac_final")[1]["network"]
+  assert policy.config == networks.NetworkConfig.from_dict(stored)
 
 
 def test_loss_balance_splits_the_bc_gradient_into_its_terms(smoke_run):
