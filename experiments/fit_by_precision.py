@@ -10,6 +10,11 @@ normalised absolute error ``|μ - y| / scale`` binned by the quantiles of a refe
 and dimension). Each row also gives the bin's share of the entries and its mean reference σ.
 
   python -m experiments.fit_by_precision runs/bc/nll/s0 runs/bc/mse/s0 runs/bc/beta1/s0
+  python -m experiments.fit_by_precision "runs/bc/nll/s{seed}" "runs/bc/mse/s{seed}" \\
+      --seeds 0,1,2,3,4
+
+With ``--seeds`` each run argument is a template with ``{seed}``: the table is computed per
+seed (each seed's own reference) and every cell is the mean ± 95% CI over the seeds.
 
 Prints a Markdown table and writes ``OUT.{json,md}`` naming the machine.
 """
@@ -33,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
   parser.add_argument("--windows", type=int, default=4096, help="demonstration windows")
   parser.add_argument("--bins", type=int, default=4, help="quantile bins of the reference σ")
   parser.add_argument("--seed", type=int, default=0, help="the windows' sampling key")
+  parser.add_argument(
+    "--seeds", default="", help="comma-separated seeds filling each run's {seed} (see above)"
+  )
   parser.add_argument("--out", default="runs/fit_by_precision", help="OUT.json / OUT.md")
   return parser
 
@@ -80,12 +88,36 @@ def binned(errors: dict, reference_sigma, mask, bins: int) -> dict:
   return out
 
 
+def seed_table(templates: list[str], seed: int | None, windows: int, bins: int, key: int) -> dict:
+  """:func:`binned` of one seed's runs (``templates`` with ``{seed}`` filled; the first run is
+  the reference), keyed by template."""
+  errors, reference = {}, None
+  for template in templates:
+    run = pathlib.Path(template if seed is None else template.format(seed=seed))
+    err, sigma, mask = chunk_errors(run, windows, key)
+    errors[template] = err
+    if reference is None:
+      reference = (sigma, mask)
+  return binned(errors, reference[0], reference[1], bins)
+
+
+def over_seeds(tables: list[dict]) -> dict:
+  """Each cell of per-seed :func:`binned` tables as :func:`experiments.common.summary` over
+  the seeds (mean, ci95, ...)."""
+  return {
+    key: [common.summary([t[key][i] for t in tables]) for i in range(len(tables[0][key]))]
+    for key in tables[0]
+  }
+
+
 def markdown(table: dict, runs: list[str], bins: int) -> str:
+  """:func:`over_seeds`' table as Markdown (mean ± 95% CI; the mean alone for one seed)."""
   head = "| run | " + " | ".join(f"σ bin {b + 1}" for b in range(bins)) + " | all |"
   lines = [head, "|---|" + "---:|" * (bins + 1)]
-  lines.append("| reference σ (mean) | " + " | ".join(f"{s:.3f}" for s in table["sigma"]) + " | |")
+  sigma = " | ".join(common.format_ci(c, 3) for c in table["sigma"])
+  lines.append(f"| reference σ (mean) | {sigma} | |")
   for run in runs:
-    lines.append(f"| {run} | " + " | ".join(f"{v:.4f}" for v in table[run]) + " |")
+    lines.append(f"| {run} | " + " | ".join(common.format_ci(c, 4) for c in table[run]) + " |")
   return "\n".join(lines)
 
 
@@ -94,20 +126,21 @@ def main(argv=None) -> int:
   args = parser.parse_args(argv)
   if args.windows < 1 or args.bins < 1:
     parser.error(f"--windows and --bins must be >= 1, got {args.windows}, {args.bins}")
-  runs = [pathlib.Path(r) for r in args.runs]
-  errors, reference = {}, None
-  for run in runs:
-    err, sigma, mask = chunk_errors(run, args.windows, args.seed)
-    errors[str(run)] = err
-    if reference is None:
-      reference = (sigma, mask)
-  table = binned(errors, reference[0], reference[1], args.bins)
+  try:
+    seeds = common.parse_seeds(args.seeds) if args.seeds else [None]
+  except ValueError as e:
+    parser.error(str(e))
+  if args.seeds and any("{seed}" not in r for r in args.runs):
+    parser.error("with --seeds every run argument needs a {seed} placeholder")
+  per_seed = [seed_table(args.runs, s, args.windows, args.bins, args.seed) for s in seeds]
+  table = over_seeds(per_seed)
   body = [
-    markdown(table, list(errors), args.bins),
+    markdown(table, list(args.runs), args.bins),
     "",
     f"{args.windows} demonstration windows with clean histories; entries (valid steps × "
-    f"action dimensions) binned at the quantiles of {runs[0]}'s σ (bin 1: the most "
-    "precise); each cell the mean |μ - y| / scale of the bin.",
+    f"action dimensions) binned at the quantiles of {args.runs[0]}'s σ (bin 1: the most "
+    "precise); each cell the mean |μ - y| / scale of the bin"
+    + (f", mean ± 95% CI over seeds {seeds}." if args.seeds else " (one seed)."),
   ]
   common.publish(
     args.out,
@@ -115,7 +148,7 @@ def main(argv=None) -> int:
     argv,
     "BC fit binned by the expert's precision (normalised MAE per entry)",
     body,
-    {"table": table, "args": vars(args)},
+    {"table": table, "per_seed": per_seed, "args": vars(args)},
   )
   return 0
 

@@ -487,4 +487,10 @@ def test_fit_by_precision_bins_errors_at_the_reference_sigma_quantiles():
   assert table["share"] == [0.5, 0.5]
   np.testing.assert_allclose(table["sigma"], [0.1, 0.2])
   assert table["a"] == [1.0, 3.0, 2.0] and table["b"] == [2.0, 2.0, 2.0]
-  assert "| a | 1.0000 | 3.0000 | 2.0000 |" in fbp.markdown(table, ["a", "b"], 2)
+  # Over two seeds (the second's errors doubled): mean 1.5, 4.5, 3 with Student-t intervals.
+  twice = {k: [2 * v for v in vals] if k in ("a", "b") else vals for k, vals in table.items()}
+  both = fbp.over_seeds([table, twice])
+  assert [c["mean"] for c in both["a"]] == [1.5, 4.5, 3.0]
+  # 1 and 2: sample std 1/sqrt(2), sem 0.5, half-width t_{.975, 1} * 0.5.
+  assert both["a"][0]["ci95"] == pytest.approx(12.706205 * 0.5, rel=1e-5)
+  assert "| a | 1.0000 | 3.0000 | 2.0000 |" in fbp.markdown(fbp.over_seeds([table]), ["a"], 2)
