@@ -127,9 +127,12 @@ def load_results(out: pathlib.Path, configs, seeds) -> dict:
 
 
 def rows_of(result: dict) -> dict[str, dict[str, float]]:
-  """``{row: {metric: value}}`` of one run: ``BC, chunkflow`` and each final executor."""
+  """``{row: {metric: value}}`` of one run: ``BC, chunkflow`` and each final executor
+  (``AWAC, <executor>``; ``BC, <executor>`` for a run with ``--awac-iters=0``, whose final
+  policy is the BC one)."""
+  bc_only = result.get("config", {}).get("awac_iters") == 0
   rows = {f"BC, {k}": v for k, v in result["bc"].items()}
-  rows.update({f"AWAC, {k}": v for k, v in result["final"].items()})
+  rows.update({f"{'BC' if bc_only else 'AWAC'}, {k}": v for k, v in result["final"].items()})
   return rows
 
 

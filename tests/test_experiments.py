@@ -494,3 +494,13 @@ def test_fit_by_precision_bins_errors_at_the_reference_sigma_quantiles():
   # 1 and 2: sample std 1/sqrt(2), sem 0.5, half-width t_{.975, 1} * 0.5.
   assert both["a"][0]["ci95"] == pytest.approx(12.706205 * 0.5, rel=1e-5)
   assert "| a | 1.0000 | 3.0000 | 2.0000 |" in fbp.markdown(fbp.over_seeds([table]), ["a"], 2)
+
+
+def test_seeds_rows_of_a_bc_only_run_are_bc_rows():
+  from experiments import seeds as seeds_lib
+
+  row = {"success": 0.5}
+  full = {"bc": {"chunkflow": row}, "final": {"chunkflow": row, "none": row}, "config": {}}
+  assert list(seeds_lib.rows_of(full)) == ["BC, chunkflow", "AWAC, chunkflow", "AWAC, none"]
+  bc_only = {**full, "final": {"chunkflow": row}, "config": {"awac_iters": 0}}
+  assert list(seeds_lib.rows_of(bc_only)) == ["BC, chunkflow"]
