@@ -96,8 +96,9 @@ class TrainConfig:
   bc_loss: str = _flag(
     "BC likelihood, in normalised action units: nll (Gaussian), mse (on the mean) or "
     "beta_nll (the NLL weighted by sg(σ^(2β)), Seitzer et al. 2022)",
-    "nll",
+    "beta_nll",
     paper="not stated",
+    note="chosen over nll, mse and β = 0.7, 1 on 5 seeds; docs/results.md",
     choices=losses.BC_KINDS,
   )
   bc_beta: float = _flag(
@@ -105,6 +106,7 @@ class TrainConfig:
     losses.BETA_NLL_DEFAULT,
     range=flags.UNIT,
     paper="not stated",
+    note="Seitzer et al.'s 0.5; measured against 0.7 and 1 in docs/results.md",
   )
   lambda_tv: float = _flag(
     "λ_TV, TV-L1 weight inside a chunk", losses.LAMBDA_TV, range=flags.NON_NEGATIVE, paper="0.005"
