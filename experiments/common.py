@@ -68,6 +68,14 @@ def train_config(flags: Sequence[str], base: TrainConfig | None = None) -> Train
   return dataclasses.replace(base, **{name: getattr(config, name) for name in given})
 
 
+def run_config(run_dir: pathlib.Path | str) -> TrainConfig:
+  """The stored config of a run folder, read and checked as ``--resume`` reads it."""
+  from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import run_start  # pylint: disable=import-outside-toplevel
+
+  return run_start.prepare_run_dir(config_lib.TrainConfig(out=str(run_dir), resume=True))[1]
+
+
 def parse_seeds(text: str) -> list[int]:
   """``"0,1,2"`` -> ``[0, 1, 2]``; distinct ints."""
   try:

@@ -504,3 +504,14 @@ def test_seeds_rows_of_a_bc_only_run_are_bc_rows():
   assert list(seeds_lib.rows_of(full)) == ["BC, chunkflow", "AWAC, chunkflow", "AWAC, none"]
   bc_only = {**full, "final": {"chunkflow": row}, "config": {"awac_iters": 0}}
   assert list(seeds_lib.rows_of(bc_only)) == ["BC, chunkflow"]
+
+
+def test_action_roughness_parts_sum_to_the_metric():
+  # One episode of 4 valid steps (a fifth padded): dim 0 ramps by 1 per step (Δ = 1, Δ² = 0),
+  # dim 1 switches once from 0 to 2 (Δ² = +2, -2 around the switch).
+  from experiments import action_roughness as ar
+
+  actions = np.array([[[0.0, 0.0], [1.0, 0.0], [2.0, 2.0], [3.0, 2.0], [99.0, 99.0]]])
+  valid = np.array([[True, True, True, True, False]])
+  np.testing.assert_allclose(ar.per_dimension(actions, valid, 1), [1.0, 4.0 / 3.0])
+  np.testing.assert_allclose(ar.per_dimension(actions, valid, 2), [0.0, 4.0])

@@ -159,11 +159,8 @@ def _eval_key(executor, jitter, num_envs: int) -> str:
 
 
 def _run_config(run_dir: pathlib.Path):
-  """The stored config of a run folder, read and checked as ``--resume`` reads it."""
-  from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
-  from cfjax import run_start  # pylint: disable=import-outside-toplevel
-
-  return run_start.prepare_run_dir(config_lib.TrainConfig(out=str(run_dir), resume=True))[1]
+  """The stored config of a run folder (:func:`experiments.common.run_config`)."""
+  return common.run_config(run_dir)
 
 
 def evaluate_executors(ctx: Ctx, seed: int, make_executors, jitter=None) -> dict:
