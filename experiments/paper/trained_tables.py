@@ -244,10 +244,12 @@ def table_factorial(ctx: Ctx) -> pathlib.Path:
   effects = factorial_effects(agg) if len(variants) == len(FACTORIAL_TRAINING) else {}
   plain = ", ".join(f"{k}={v:g}" for k, v in FACTORIAL_TRAINING["plain"].items())
   body = [
-    "Training: 'seam-aware' is the base run (the defaults: the paper's λ_TV, λ_D2, λ_B and "
-    f"history corruption with scheduled sampling); 'plain' retrains with {plain} (so AWAC's "
-    "continuity and seam terms are 0 too). Both after AWAC, the same demonstrations and "
-    "held-out resets per seed; every executor runs on the same final policy of each run.",
+    "Training: 'seam-aware' is the base run (the defaults: the paper's λ_TV, λ_D2, λ_B, and "
+    "history corruption with scheduled sampling where the run has a history, p > 0: the CLI "
+    "default is p = 0, `--flags history-len=4` gives the paper's); 'plain' retrains with "
+    f"{plain} (so AWAC's continuity and seam terms are 0 too). Both after AWAC, the same "
+    "demonstrations and held-out resets per seed; every executor runs on the same final "
+    "policy of each run.",
     "",
     markdown_table(agg, first="training, executor"),
     "",
