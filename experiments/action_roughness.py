@@ -93,11 +93,9 @@ def main(argv=None) -> int:
   if args.episodes < 1:
     parser.error(f"--episodes must be >= 1, got {args.episodes}")
   try:
-    seeds = common.parse_seeds(args.seeds) if args.seeds else [None]
+    seeds = common.template_seeds(args.seeds, args.runs)
   except ValueError as e:
     parser.error(str(e))
-  if args.seeds and any("{seed}" not in r for r in args.runs):
-    parser.error("with --seeds every run argument needs a {seed} placeholder")
   per_seed = {
     run: [
       run_parts(pathlib.Path(run if s is None else run.format(seed=s)), args.episodes, args.stage)

@@ -87,6 +87,18 @@ def parse_seeds(text: str) -> list[int]:
   return seeds
 
 
+def template_seeds(text: str, runs: Sequence[str]) -> list[int | None]:
+  """The seeds of ``--seeds`` for run arguments that are ``{seed}`` templates, or ``[None]``
+  (the runs as given) without it; a ValueError if a run lacks the placeholder."""
+  if not text:
+    return [None]
+  seeds = parse_seeds(text)
+  missing = [r for r in runs if "{seed}" not in r]
+  if missing:
+    raise ValueError(f"with --seeds every run argument needs a {{seed}} placeholder: {missing}")
+  return seeds
+
+
 def parse_ints(text: str) -> tuple[int, ...]:
   """``"1,256,1024"`` -> ``(1, 256, 1024)``; positive ints."""
   try:

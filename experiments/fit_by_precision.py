@@ -127,11 +127,9 @@ def main(argv=None) -> int:
   if args.windows < 1 or args.bins < 1:
     parser.error(f"--windows and --bins must be >= 1, got {args.windows}, {args.bins}")
   try:
-    seeds = common.parse_seeds(args.seeds) if args.seeds else [None]
+    seeds = common.template_seeds(args.seeds, args.runs)
   except ValueError as e:
     parser.error(str(e))
-  if args.seeds and any("{seed}" not in r for r in args.runs):
-    parser.error("with --seeds every run argument needs a {seed} placeholder")
   per_seed = [seed_table(args.runs, s, args.windows, args.bins, args.seed) for s in seeds]
   table = over_seeds(per_seed)
   body = [

@@ -515,3 +515,10 @@ def test_action_roughness_parts_sum_to_the_metric():
   valid = np.array([[True, True, True, True, False]])
   np.testing.assert_allclose(ar.per_dimension(actions, valid, 1), [1.0, 4.0 / 3.0])
   np.testing.assert_allclose(ar.per_dimension(actions, valid, 2), [0.0, 4.0])
+
+
+def test_template_seeds_fill_run_templates():
+  assert common.template_seeds("", ["runs/a"]) == [None]
+  assert common.template_seeds("0,2", ["runs/a/s{seed}"]) == [0, 2]
+  with pytest.raises(ValueError, match=r"placeholder: \['runs/b'\]"):
+    common.template_seeds("0", ["runs/a/s{seed}", "runs/b"])
