@@ -37,7 +37,7 @@ from flax import struct
 from cfjax import bc as bc_lib
 from cfjax import distributed
 from cfjax import losses
-from cfjax import networks
+from cfjax import normalization
 from cfjax import rl_losses
 from cfjax.chunking import ChunkSpec
 from cfjax.data import replay as replay_lib
@@ -203,9 +203,10 @@ def actor_loss(
   # gradients do not depend on the units, the continuity and seam terms do.
   net = policy.config
   mean, mean_old, prev_mean, target = (
-    networks.normalized_actions(net, x) for x in (mean, mean_old, prev_mean, batch.target[:, 1])
+    normalization.normalized_actions(net, x)
+    for x in (mean, mean_old, prev_mean, batch.target[:, 1])
   )
-  log_std, log_std_old = (networks.normalized_log_std(net, x) for x in (log_std, log_std_old))
+  log_std, log_std_old = (normalization.normalized_log_std(net, x) for x in (log_std, log_std_old))
   if config.log_std_floor is not None:
     log_std = jnp.maximum(log_std, config.log_std_floor)
     log_std_old = jnp.maximum(log_std_old, config.log_std_floor)

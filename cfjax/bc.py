@@ -32,6 +32,7 @@ from cfjax import distributed
 from cfjax import history as history_lib
 from cfjax import losses
 from cfjax import networks
+from cfjax import normalization
 from cfjax.chunking import ChunkSpec
 
 
@@ -134,7 +135,7 @@ def corrupted_histories(
   """Corrupts both windows' histories, in the policy's normalised action coordinates.
 
   Each window's history (and window k's covering prediction) is mapped by
-  :func:`cfjax.networks.normalized_history` of that window's observation, corrupted there
+  :func:`cfjax.normalization.normalized_history` of that window's observation, corrupted there
   (drop to 0 = the demonstrations' mean action, noise σ per normalised dimension, the α mix)
   and mapped back to raw actions, the units the policy takes. Without an action normaliser
   (``net_config`` None or without one) the corruption acts on raw actions.
@@ -164,12 +165,12 @@ def corrupted_histories(
 
   def corrupt(k, window, extra, a):
     obs, mask = batch.obs[:, window], batch.history_mask[:, window]
-    to_unit = lambda h: networks.normalized_history(net_config, obs, h)  # noqa: E731
+    to_unit = lambda h: normalization.normalized_history(net_config, obs, h)  # noqa: E731
     extra = () if extra is None else (to_unit(extra), prediction_valid)
     z = history_lib.corrupt_history_batch(
       k, to_unit(batch.history[:, window]), mask, *extra, q=config.q, sigma=config.sigma, alpha=a
     )
-    raw = networks.raw_history(net_config, obs, z)
+    raw = normalization.raw_history(net_config, obs, z)
     return jnp.where(mask[..., None] > 0, raw, 0.0).astype(batch.history.dtype)
 
   hist_prev = corrupt(key_prev, 0, None, 0.0)
@@ -216,9 +217,9 @@ def bc_loss(
   history = corrupted_histories(key, batch, jax.lax.stop_gradient(mean_ema), spec, alpha, hc, net)
   mean, log_std = apply_pair(policy, params, batch, history)
   # Every term in normalised action units (docs/design.md §2).
-  mean = networks.normalized_actions(net, mean)
-  log_std = networks.normalized_log_std(net, log_std)
-  target = networks.normalized_actions(net, batch.target)
+  mean = normalization.normalized_actions(net, mean)
+  log_std = normalization.normalized_log_std(net, log_std)
+  target = normalization.normalized_actions(net, batch.target)
   sup, metrics = losses.supervised_loss_batch(
     mean[:, 0],
     log_std[:, 0],
@@ -334,7 +335,7 @@ def _fit(policy, params, batch: data_lib.ChunkPairBatch):
   )
   net = policy.config
   return fit_metrics(
-    networks.normalized_actions(net, mean),
-    networks.normalized_actions(net, batch.target[:, 1]),
+    normalization.normalized_actions(net, mean),
+    normalization.normalized_actions(net, batch.target[:, 1]),
     batch.target_mask[:, 1],
   )

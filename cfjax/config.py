@@ -32,6 +32,7 @@ from cfjax import losses
 from cfjax import video as video_lib
 from cfjax import rl_losses
 from cfjax import networks
+from cfjax import normalization
 from cfjax import rollouts
 
 if TYPE_CHECKING:
@@ -478,8 +479,8 @@ def network_config(
     for a, i in enumerate(extra.get("residual_obs_index", ())):
       if i >= 0:
         targets[..., a] -= obs[..., i]
-    extra.update(networks.obs_normalizer(obs, valid))
-    extra.update(networks.action_normalizer(targets, valid))
+    extra.update(normalization.obs_normalizer(obs, valid))
+    extra.update(normalization.action_normalizer(targets, valid))
   return networks.NetworkConfig(
     L=c.chunk_len,
     p=c.history_len,

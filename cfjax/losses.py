@@ -11,7 +11,7 @@ Conventions (one for the whole module):
   the same relative scale from one stage to the next. Batch reductions are plain means over
   examples (``E[.]`` in the paper); critic losses are masked means over transitions.
 * Units: the functions are unit-free; the BC and AWAC stages pass chunks in the policy's
-  normalised action units (:func:`cfjax.networks.normalized_actions`, docs/design.md §2), so
+  normalised action units (:func:`cfjax.normalization.normalized_actions`, docs/design.md §2), so
   the λ's weigh unit-variance actions and no dimension dominates by its raw scale.
 * Masks are 1 for valid entries and 0 for padding (bool or float). A difference (TV,
   curvature) counts only where all the entries it touches are valid. Masked means return 0 for

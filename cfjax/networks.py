@@ -16,7 +16,9 @@ Factories ``make_policy`` / ``critics.make_critics`` close over a frozen :class:
 and return frozen, hashable objects with ``init(key) -> params`` and pure ``apply``
 functions (batched inputs, leading axis ``B``), so they can be static jit arguments.
 
-Observation normalisation is a separate pure piece (:class:`RunningStats`,
+The fixed normalisers the config stores (observation and action shift/scale, and the maps
+into and out of the normalised action units the losses use) are :mod:`cfjax.normalization`.
+Running observation statistics are a separate pure piece (:class:`RunningStats`,
 :func:`init_running_stats`, :func:`update_running_stats`, :func:`normalize`) in the style of
 Brax's running statistics; the networks take whatever observation they are given.
 """
@@ -36,6 +38,8 @@ from flax import struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from cfjax import normalization
 
 _ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
   "relu": nn.relu,
@@ -244,74 +248,6 @@ class MLP(nn.Module):
     return x
 
 
-def _normalise_obs(cfg: NetworkConfig, obs: jax.Array) -> jax.Array:
-  """``clip((obs - obs_shift) / obs_scale, ±obs_clip)`` (identity without a normaliser)."""
-  if not cfg.obs_shift:
-    return obs
-  z = (obs - jnp.asarray(cfg.obs_shift, obs.dtype)) / jnp.asarray(cfg.obs_scale, obs.dtype)
-  return jnp.clip(z, -cfg.obs_clip, cfg.obs_clip)
-
-
-def normalized_actions(cfg: NetworkConfig, actions: jax.Array) -> jax.Array:
-  """Actions ``[..., A]`` in the policy's normalised action units, ``(a - shift) / scale`` per
-  dimension (identity without an action normaliser).
-
-  The supervised and AWAC losses are computed on chunks mapped by this (docs/design.md §2):
-  every term is a difference of two actions (prediction and target, neighbouring steps, two
-  chunks' predictions of one step), so the shift (and the residual offset) cancels and each
-  dimension counts in units of its own demonstration spread.
-  """
-  if not cfg.action_shift:
-    return actions
-  shift = jnp.asarray(cfg.action_shift, actions.dtype)
-  return (actions - shift) / jnp.asarray(cfg.action_scale, actions.dtype)
-
-
-def normalized_log_std(cfg: NetworkConfig, log_std: jax.Array) -> jax.Array:
-  """The log-std ``[..., A]`` of :func:`normalized_actions`' units: ``log σ - log scale``."""
-  if not cfg.action_shift:
-    return log_std
-  return log_std - jnp.log(jnp.asarray(cfg.action_scale, log_std.dtype))
-
-
-def action_offset(cfg: NetworkConfig, obs: jax.Array) -> jax.Array:
-  """The residual offset of each action dimension, ``obs[:, index[a]]`` (0 where ``index[a]
-  = -1`` or without ``residual_obs_index``): ``obs [B, O] -> [B, A]`` (or a scalar 0)."""
-  if not cfg.residual_obs_index:
-    return jnp.zeros((), obs.dtype)
-  index = jnp.asarray(cfg.residual_obs_index)
-  return jnp.where(index >= 0, obs[:, jnp.maximum(index, 0)], 0.0)
-
-
-def normalized_history(cfg: NetworkConfig, obs: jax.Array, history: jax.Array) -> jax.Array:
-  """Executed actions ``history [B, p, A]`` in the chunk targets' normalised coordinates:
-  relative to the current residual offset (:func:`action_offset` of ``obs [B, O]``), then
-  ``(h - shift) / scale``. Identity without an action normaliser. Inverse:
-  :func:`raw_history`."""
-  if not cfg.action_shift:
-    return history
-  return normalized_actions(cfg, history - _offset_per_step(cfg, obs))
-
-
-def raw_history(cfg: NetworkConfig, obs: jax.Array, z: jax.Array) -> jax.Array:
-  """The inverse of :func:`normalized_history`: ``[B, p, A]`` normalised -> raw actions."""
-  if not cfg.action_shift:
-    return z
-  shift = jnp.asarray(cfg.action_shift, z.dtype)
-  scale = jnp.asarray(cfg.action_scale, z.dtype)
-  return shift + scale * z + _offset_per_step(cfg, obs)
-
-
-def _offset_per_step(cfg: NetworkConfig, obs: jax.Array) -> jax.Array:
-  offset = action_offset(cfg, obs)
-  return offset[:, None, :] if offset.ndim else offset
-
-
-def _history_input(cfg: NetworkConfig, obs: jax.Array, history: jax.Array) -> jax.Array:
-  """What the networks read of the history (see ``NetworkConfig.normalize_history``)."""
-  return normalized_history(cfg, obs, history) if cfg.normalize_history else history
-
-
 class StateEncoder(nn.Module):
   """Flattens the decision state (normalised o, h (masked), mask, pooled instruction) to
   ``[B, F]``."""
@@ -322,8 +258,8 @@ class StateEncoder(nn.Module):
   @nn.compact
   def __call__(self, obs, history, history_mask, instruction):
     hm = history_mask.astype(obs.dtype)
-    history = _history_input(self.config, obs, history)
-    obs = _normalise_obs(self.config, obs)
+    history = normalization.history_input(self.config, obs, history)
+    obs = normalization.normalized_obs(self.config, obs)
     # Padded history entries are zeroed, so their values cannot reach the output.
     hist = (history * hm[..., None]).reshape(history.shape[0], -1)
     emb = nn.Embed(self.vocab_size, self.config.embed_size, name="instruction_embed")(instruction)
@@ -377,15 +313,10 @@ class _PolicyModule(nn.Module):
     if cfg.squash_mean:
       mean = jnp.tanh(mean)
     log_std = _bounded_log_std(raw_log_std, cfg.log_std_min, cfg.log_std_max)
-    if cfg.action_shift:
-      scale = jnp.asarray(cfg.action_scale, mean.dtype)
-      mean = jnp.asarray(cfg.action_shift, mean.dtype) + scale * mean
-      log_std = log_std + jnp.log(scale)
-    if cfg.residual_obs_index:
-      # Chunk means relative to observed quantities (e.g. the current joint positions, in the
-      # action's normalisation): mean[:, :, a] += obs[:, index[a]] where index[a] >= 0.
-      mean = mean + _offset_per_step(cfg, obs)
-    return mean, log_std
+    mean, log_std = normalization.raw_actions(cfg, mean), normalization.raw_log_std(cfg, log_std)
+    # Chunk means relative to observed quantities (e.g. the current joint positions, in the
+    # action's normalisation): mean[:, :, a] += obs[:, index[a]] where index[a] >= 0.
+    return mean + normalization.residual_offset(cfg, obs), log_std
 
   def _transformer(self, obs, history, history_mask, instruction):
     """Tokens: [context, p history actions, L chunk queries]; outputs read off the queries."""
@@ -396,11 +327,11 @@ class _PolicyModule(nn.Module):
     emb = nn.Embed(self.vocab_size, cfg.embed_size, name="instruction_embed")(instruction)
     lang = pool_instruction(emb, instruction)
     context = MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="context_mlp")(
-      jnp.concatenate([_normalise_obs(cfg, obs), lang], axis=-1)
+      jnp.concatenate([normalization.normalized_obs(cfg, obs), lang], axis=-1)
     )
     context = nn.Dense(D, name="context_proj")(context)[:, None, :]  # [B,1,D]
     hist_pos = self.param("history_pos", nn.initializers.normal(0.02), (max(p, 1), D))[:p]
-    history = _history_input(cfg, obs, history)
+    history = normalization.history_input(cfg, obs, history)
     hist_tok = nn.Dense(D, name="history_proj")(history * hm[..., None]) + hist_pos
     query_pos = self.param("chunk_pos", nn.initializers.normal(0.02), (L, D))
     queries = jnp.broadcast_to(query_pos, (B, L, D)) + context  # [B,L,D]
@@ -510,43 +441,6 @@ def check_normaliser(config: NetworkConfig, obs_size: int, action_size: int) -> 
         f"NetworkConfig.{kind}_shift / {kind}_scale have {len(shift)} entries "
         f"but the {'observation' if kind == 'obs' else 'action'} has {size}"
       )
-
-
-def obs_normalizer(obs, mask=None, *, min_scale: float = 1e-2) -> dict[str, tuple[float, ...]]:
-  """Per-entry normalisation of observations ``obs [..., obs]`` (``mask [...]`` selects the
-  valid ones): ``{"obs_shift": mean, "obs_scale": max(std, min_scale)}``, as tuples for
-  ``NetworkConfig(**...)``. ``min_scale`` keeps constant entries (fixed fixture poses, say)
-  from being blown up."""
-  return _normalizer("obs", obs, mask, min_scale)
-
-
-def action_normalizer(
-  actions, mask=None, *, min_scale: float = 1e-2
-) -> dict[str, tuple[float, ...]]:
-  """As :func:`obs_normalizer` for the policy's targets ``actions [..., A]``:
-  ``{"action_shift", "action_scale"}``. With ``residual_obs_index``, pass the targets
-  relative to their observed offsets."""
-  return _normalizer("action", actions, mask, min_scale)
-
-
-def _normalizer(kind: str, x, mask, min_scale: float) -> dict[str, tuple[float, ...]]:
-  obs = np.asarray(x, np.float64)
-  if obs.ndim < 1 or obs.shape[-1] < 1:
-    raise ValueError(f"{kind} must be [..., size] with size >= 1, got shape {obs.shape}")
-  flat = obs.reshape(-1, obs.shape[-1])
-  if mask is not None:
-    mask = np.asarray(mask, bool)
-    if mask.shape != obs.shape[:-1]:
-      raise ValueError(
-        f"mask must have shape {obs.shape[:-1]} ({kind} without its last axis), got {mask.shape}"
-      )
-    flat = flat[mask.reshape(-1)]
-  if flat.shape[0] == 0 or not np.all(np.isfinite(flat)):
-    raise ValueError(f"{kind}_normalizer needs at least one valid, finite entry")
-  if not min_scale > 0:
-    raise ValueError(f"min_scale must be > 0, got {min_scale!r}")
-  scale = np.maximum(flat.std(0), min_scale)
-  return {f"{kind}_shift": tuple(flat.mean(0).tolist()), f"{kind}_scale": tuple(scale.tolist())}
 
 
 def make_policy(

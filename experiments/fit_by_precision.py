@@ -52,7 +52,7 @@ def chunk_errors(run_dir: pathlib.Path, windows: int, seed: int):
   import numpy as np  # pylint: disable=import-outside-toplevel
 
   from cfjax import data as data_lib  # pylint: disable=import-outside-toplevel
-  from cfjax import networks, pipeline  # pylint: disable=import-outside-toplevel
+  from cfjax import normalization, pipeline  # pylint: disable=import-outside-toplevel
 
   config, _, demos, policy, _, params = pipeline.restore_finished(run_dir, "bc_final")
   batch = data_lib.sample_chunk_pairs(
@@ -62,10 +62,10 @@ def chunk_errors(run_dir: pathlib.Path, windows: int, seed: int):
     params, batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1], batch.instruction[:, 1]
   )
   net = policy.config
-  err = networks.normalized_actions(net, mean) - networks.normalized_actions(
+  err = normalization.normalized_actions(net, mean) - normalization.normalized_actions(
     net, batch.target[:, 1]
   )
-  sigma = np.exp(np.asarray(networks.normalized_log_std(net, log_std)))
+  sigma = np.exp(np.asarray(normalization.normalized_log_std(net, log_std)))
   return np.abs(np.asarray(err)), sigma, np.asarray(batch.target_mask[:, 1]) > 0
 
 

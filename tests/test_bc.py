@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cfjax import bc, data, history, losses, networks
+from cfjax import bc, data, history, losses, networks, normalization
 from cfjax.chunking import ChunkSpec
 
 SPEC = ChunkSpec(10, 8)
@@ -130,7 +130,7 @@ def test_every_term_is_blind_to_an_action_dimension_s_units(kind):
       scaled = demos.replace(actions=actions, obs=np.asarray(demos.obs, np.float64))
       valid = np.ones(actions.shape[:2], bool)
       cfg = networks.NetworkConfig(
-        L=10, p=4, hidden_sizes=(16,), **networks.action_normalizer(actions, valid)
+        L=10, p=4, hidden_sizes=(16,), **normalization.action_normalizer(actions, valid)
       )
       policy = networks.make_policy(cfg, OBS, A, 4)
       params = jax.tree_util.tree_map(

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cfjax import networks
+from cfjax import networks, normalization
 from cfjax import critics as critics_lib
 
 OBS, A, P, L, VOCAB, W, B = 7, 2, 3, 5, 6, 4, 3
@@ -171,18 +171,18 @@ def test_normalised_action_and_history_coordinates_by_hand():
   history = jnp.array([[[4.5, -0.5], [3.5, -1.0]], [[0.0, 0.0], [-0.5, -1.25]]])
   # (h - obs[1] - 0.5) / 2 for dim 0, (h + 1) / 0.25 for dim 1.
   want = jnp.array([[[0.5, 2.0], [0.0, 0.0]], [[0.25, 4.0], [0.0, -1.0]]])
-  z = jax.jit(networks.normalized_history, static_argnums=0)(cfg, obs, history)
+  z = jax.jit(normalization.normalized_history, static_argnums=0)(cfg, obs, history)
   np.testing.assert_allclose(z, want, rtol=1e-6)
-  np.testing.assert_allclose(networks.raw_history(cfg, obs, z), history, rtol=1e-6)
+  np.testing.assert_allclose(normalization.raw_history(cfg, obs, z), history, rtol=1e-6)
   # Chunks: (a - shift) / scale with no offset (it cancels in every loss term).
   chunk = jnp.array([[1.5, -0.75]])
-  np.testing.assert_allclose(networks.normalized_actions(cfg, chunk), [[0.5, 1.0]])
+  np.testing.assert_allclose(normalization.normalized_actions(cfg, chunk), [[0.5, 1.0]])
   np.testing.assert_allclose(
-    networks.normalized_log_std(cfg, jnp.zeros((1, 2))), [[-np.log(2.0), -np.log(0.25)]]
+    normalization.normalized_log_std(cfg, jnp.zeros((1, 2))), [[-np.log(2.0), -np.log(0.25)]]
   )
   plain = networks.NetworkConfig()
-  np.testing.assert_array_equal(networks.normalized_history(plain, obs, history), history)
-  np.testing.assert_array_equal(networks.normalized_actions(plain, chunk), chunk)
+  np.testing.assert_array_equal(normalization.normalized_history(plain, obs, history), history)
+  np.testing.assert_array_equal(normalization.normalized_actions(plain, chunk), chunk)
 
 
 def test_residual_obs_index_offsets_the_chunk_mean():
@@ -212,15 +212,15 @@ def test_normalizers_by_hand():
   # -> std 0, floored at min_scale; the masked row (100, 100) is ignored.
   obs = np.array([[[1.0, 5.0], [3.0, 5.0], [100.0, 100.0]]])
   mask = np.array([[True, True, False]])
-  norm = networks.obs_normalizer(obs, mask, min_scale=0.5)
+  norm = normalization.obs_normalizer(obs, mask, min_scale=0.5)
   np.testing.assert_allclose(norm["obs_shift"], [2.0, 5.0])
   np.testing.assert_allclose(norm["obs_scale"], [1.0, 0.5])
-  act = networks.action_normalizer(obs[0, :2], min_scale=0.5)
+  act = normalization.action_normalizer(obs[0, :2], min_scale=0.5)
   assert set(act) == {"action_shift", "action_scale"}
   with pytest.raises(ValueError, match="mask must have shape"):
-    networks.obs_normalizer(obs, mask[0])
+    normalization.obs_normalizer(obs, mask[0])
   with pytest.raises(ValueError, match="finite"):
-    networks.obs_normalizer(obs, np.zeros_like(mask))
+    normalization.obs_normalizer(obs, np.zeros_like(mask))
 
 
 def test_obs_and_action_normalisation_in_the_policy():
