@@ -68,16 +68,9 @@ class QNetwork:
     return _QModule(self.config, self.vocab_size)
 
   def init(self, key: jax.Array):
-    p, A = self.config.p, self.action_size
-    return self.module.init(
-      key,
-      jnp.zeros((1, self.obs_size)),
-      jnp.zeros((1, p, A)),
-      jnp.zeros((1, p)),
-      jnp.zeros((1, 1), jnp.int32),
-      jnp.zeros((1, A)),
-      jnp.zeros((1,), jnp.int32),
-    )
+    state = networks.dummy_state(self.obs_size, self.config.p, self.action_size)
+    action, position = jnp.zeros((1, self.action_size)), jnp.zeros((1,), jnp.int32)
+    return self.module.init(key, *state, action, position)
 
   def apply(self, params, obs, history, history_mask, instruction, action, position):
     networks.check_state(
@@ -103,13 +96,8 @@ class VNetwork:
     return _VModule(self.config, self.vocab_size)
 
   def init(self, key: jax.Array):
-    p, A = self.config.p, self.action_size
     return self.module.init(
-      key,
-      jnp.zeros((1, self.obs_size)),
-      jnp.zeros((1, p, A)),
-      jnp.zeros((1, p)),
-      jnp.zeros((1, 1), jnp.int32),
+      key, *networks.dummy_state(self.obs_size, self.config.p, self.action_size)
     )
 
   def apply(self, params, obs, history, history_mask, instruction):

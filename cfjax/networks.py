@@ -389,6 +389,19 @@ def check_state(obs, history, history_mask, instruction, obs_size, action_size, 
   chex.assert_shape(instruction, (B, None))
 
 
+def dummy_state(
+  obs_size: int, p: int, action_size: int, batch_size: int = 1, instruction_length: int = 1
+):
+  """Zero decision-state inputs ``(obs [B, O], history [B, p, A], history_mask [B, p],
+  instruction [B, W] int32)``, what the policy and the critics are initialised on."""
+  return (
+    jnp.zeros((batch_size, obs_size)),
+    jnp.zeros((batch_size, p, action_size)),
+    jnp.zeros((batch_size, p)),
+    jnp.zeros((batch_size, instruction_length), jnp.int32),
+  )
+
+
 @dataclasses.dataclass(frozen=True)
 class Policy:
   """Chunked Gaussian policy. Hashable: a valid static jit argument.
@@ -413,12 +426,8 @@ class Policy:
 
   def dummy_inputs(self, batch_size: int = 1, instruction_length: int = 1):
     """Zero inputs of the right shapes: ``(obs, history, history_mask, instruction)``."""
-    p, A = self.config.p, self.action_size
-    return (
-      jnp.zeros((batch_size, self.obs_size)),
-      jnp.zeros((batch_size, p, A)),
-      jnp.zeros((batch_size, p)),
-      jnp.zeros((batch_size, instruction_length), jnp.int32),
+    return dummy_state(
+      self.obs_size, self.config.p, self.action_size, batch_size, instruction_length
     )
 
   def init(self, key: jax.Array):

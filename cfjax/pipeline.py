@@ -221,16 +221,6 @@ def restore_finished(run_dir, stage: str):
       "restore it or --resume the run"
     )
   demos = data_lib.load_demos(demos_path, env_name=config.env)
-  policy, critics = build_networks(config, env, demos)
-  if stage == "bc_final":
-    target = bc_lib.init_bc_state(policy, jax.random.PRNGKey(0), config_lib.bc_config(config))
-  else:
-    target = awac_lib.init_awac_state(
-      critics,
-      policy.init(jax.random.PRNGKey(0)),
-      jax.random.PRNGKey(1),
-      config_lib.awac_config(config),
-    )
   with ckpt.open_run_checkpoints(run_dir, create=False) as manager:
     found = ckpt.latest(manager, stage)
     if found is None:
@@ -239,8 +229,19 @@ def restore_finished(run_dir, stage: str):
         "--awac-iters=0 has bc_final only); --resume it or choose the other stage"
       )
     stored = found[1].get("network")
-    if stored is not None:
+    if stored is None:
+      policy, critics = build_networks(config, env, demos)
+    else:
       policy, critics = networks_of(networks.NetworkConfig.from_dict(stored), env)
+    if stage == "bc_final":
+      target = bc_lib.init_bc_state(policy, jax.random.PRNGKey(0), config_lib.bc_config(config))
+    else:
+      target = awac_lib.init_awac_state(
+        critics,
+        policy.init(jax.random.PRNGKey(0)),
+        jax.random.PRNGKey(1),
+        config_lib.awac_config(config),
+      )
     state, _ = ckpt.restore(manager, found[0], target, stage=stage)
   return config, env, demos, policy, critics, state.params
 
