@@ -330,12 +330,19 @@ def fit_errors(
 
 @functools.partial(jax.jit, static_argnums=0)
 def _fit(policy, params, batch: data_lib.ChunkPairBatch):
-  mean, _ = policy.apply(
+  mean, _, target = clean_window_chunks(policy, params, batch)
+  return fit_metrics(mean, target, batch.target_mask[:, 1])
+
+
+def clean_window_chunks(policy, params, batch: data_lib.ChunkPairBatch):
+  """The policy on window k of ``batch`` with its clean history, in normalised action units:
+  ``(mean, log_std, target)``, each ``[B, L, A]`` (the BC fit's inputs)."""
+  mean, log_std = policy.apply(
     params, batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1], batch.instruction[:, 1]
   )
   net = policy.config
-  return fit_metrics(
+  return (
     normalization.normalized_actions(net, mean),
+    normalization.normalized_log_std(net, log_std),
     normalization.normalized_actions(net, batch.target[:, 1]),
-    batch.target_mask[:, 1],
   )

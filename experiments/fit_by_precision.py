@@ -51,22 +51,18 @@ def chunk_errors(run_dir: pathlib.Path, windows: int, seed: int):
   import jax  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
 
+  from cfjax import bc as bc_lib  # pylint: disable=import-outside-toplevel
   from cfjax import data as data_lib  # pylint: disable=import-outside-toplevel
-  from cfjax import normalization, pipeline  # pylint: disable=import-outside-toplevel
+  from cfjax import pipeline  # pylint: disable=import-outside-toplevel
 
   config, _, demos, policy, _, params = pipeline.restore_finished(run_dir, "bc_final")
   batch = data_lib.sample_chunk_pairs(
     jax.random.PRNGKey(seed), demos.as_jax(), config.spec, policy.config.p, windows
   )
-  mean, log_std = jax.jit(policy.apply)(
-    params, batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1], batch.instruction[:, 1]
-  )
-  net = policy.config
-  err = normalization.normalized_actions(net, mean) - normalization.normalized_actions(
-    net, batch.target[:, 1]
-  )
-  sigma = np.exp(np.asarray(normalization.normalized_log_std(net, log_std)))
-  return np.abs(np.asarray(err)), sigma, np.asarray(batch.target_mask[:, 1]) > 0
+  chunks = jax.jit(bc_lib.clean_window_chunks, static_argnums=0)
+  mean, log_std, target = chunks(policy, params, batch)
+  err = np.abs(np.asarray(mean) - np.asarray(target))
+  return err, np.exp(np.asarray(log_std)), np.asarray(batch.target_mask[:, 1]) > 0
 
 
 def binned(errors: dict, reference_sigma, mask, bins: int) -> dict:
