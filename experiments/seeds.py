@@ -75,11 +75,23 @@ def run_all(
   """Runs every unfinished (config, seed); returns ``{(config, seed): exit code}``.
   ``seed_flags(seed, folder)``: more flags for one run (after ``base`` and the config's)."""
   # Seed-major order: a sweep cut short still has every configuration on its first seeds.
+  queue = [(name, seed, configs[name]) for seed in seeds for name in configs]
+  return run_queue(out, queue, base, jobs, cores_per_job, seed_flags)
+
+
+def run_queue(
+  out: pathlib.Path,
+  queue: list[tuple[str, int, list[str]]],
+  base: list[str],
+  jobs: int,
+  cores_per_job: int,
+  seed_flags: Callable[[int, pathlib.Path], list[str]] | None = None,
+) -> dict[tuple[str, int], int]:
+  """Runs each unfinished ``(name, seed, flags)`` of ``queue`` in its order, ``jobs`` at a time
+  (``cores_per_job`` > 0: each pinned to its own cores), in ``out/<name>/s<seed>``; returns
+  ``{(name, seed): exit code}``. ``name`` may hold ``/`` (``"hyper/lambda_b-0.02"``)."""
   todo = [
-    (name, seed)
-    for seed in seeds
-    for name in configs
-    if not run_folder.RunFolder(out / name / f"s{seed}").is_finished
+    item for item in queue if not run_folder.RunFolder(out / item[0] / f"s{item[1]}").is_finished
   ]
   codes: dict[tuple[str, int], int] = {}
   running: list[tuple[tuple[str, int], subprocess.Popen, object, int]] = []
@@ -87,12 +99,12 @@ def run_all(
   taskset = shutil.which("taskset") if cores_per_job > 0 else None
   while todo or running:
     while todo and free_slots:
-      name, seed = todo.pop(0)
+      name, seed, flags = todo.pop(0)
       slot = free_slots.pop(0)
       folder = out / name / f"s{seed}"
       folder.parent.mkdir(parents=True, exist_ok=True)
       more = [] if seed_flags is None else seed_flags(seed, folder)
-      cmd = run_command(folder, seed, base + configs[name] + more)
+      cmd = run_command(folder, seed, base + flags + more)
       if taskset:
         first = slot * cores_per_job
         cmd = [taskset, "-c", f"{first}-{first + cores_per_job - 1}", *cmd]

@@ -207,7 +207,8 @@ def test_paper_variants_reuse_the_base_runs_demonstrations(tmp_path, monkeypatch
 
   monkeypatch.setattr(seeds_lib.subprocess, "Popen", FakeRun)
   monkeypatch.setattr(seeds_lib.time, "sleep", lambda _: None)
-  ctx = paper.Ctx(args=argparse.Namespace(jobs=2), out=tmp_path, seeds=[0, 1], flags=["--x=1"])
+  args = argparse.Namespace(jobs=2, cores_per_job=0)
+  ctx = paper.Ctx(args=args, out=tmp_path, seeds=[0, 1], flags=["--x=1"])
   resumed = tmp_path / "hyper" / "O-2" / "s1"
   resumed.mkdir(parents=True)
   (resumed / "config.json").write_text("{}")
@@ -276,6 +277,56 @@ def test_paper_factorial_pairs_training_within_executor_and_executor_within_trai
     tt.table_factorial(ctx)
 
 
+def test_several_paper_tables_train_their_runs_in_one_pool_base_runs_first(tmp_path, monkeypatch):
+  # `experiments.paper factorial,hyper` queues every run the two tables read, in one pool: the
+  # base run of each seed, then factorial's, then hyper's variants, seed by seed; each table's
+  # own train_runs call asks for exactly the groups training_groups names.
+  import argparse
+
+  from experiments import paper
+  from experiments import seeds as seeds_lib
+
+  queued = []
+  monkeypatch.setattr(
+    seeds_lib, "run_queue", lambda out, queue, *a, **k: queued.extend(queue) or {}
+  )
+  args = argparse.Namespace(factors="lambda_b", quick=False, jobs=8, cores_per_job=2)
+  ctx = paper.Ctx(args=args, out=tmp_path, seeds=[0, 1], flags=["--x=1"])
+  groups = [g for t in ("factorial", "hyper") for g in paper.training_groups(ctx, t)]
+  paper.run_groups(ctx, groups)
+  assert [(name, seed) for name, seed, _ in queued] == [
+    ("base", 0),
+    ("base", 1),
+    ("factorial/plain", 0),
+    ("factorial/plain", 1),
+    ("hyper/lambda_b-0.02", 0),
+    ("hyper/lambda_b-0.04", 0),
+    ("hyper/lambda_b-0.02", 1),
+    ("hyper/lambda_b-0.04", 1),
+  ]
+  assert queued[-1][2] == ["--lambda-b=0.04"]
+
+  class Asked(Exception):
+    pass
+
+  args.factors = "lambda_b,O"
+  for table in paper.TABLES:
+    asked = []
+
+    def record(ctx, group, variants, asked=asked):
+      asked.append((group, variants))
+      raise Asked
+
+    for module in (paper.trained_tables, paper.figures, paper.eval_tables):
+      monkeypatch.setattr(module, "train_runs", record)
+    with pytest.raises(Asked):
+      paper.RUNNERS[table](ctx)
+    def retrained(groups):
+      return [(g, v) for g, v in groups if any(v.values())]
+
+    assert retrained(asked) == retrained(paper.training_groups(ctx, table)), table
+
+
 def test_paper_factors_pick_the_rows_of_a_retraining_table(capsys):
   import argparse
 
@@ -290,7 +341,14 @@ def test_paper_factors_pick_the_rows_of_a_retraining_table(capsys):
   assert len(rows("")) == 14 and rows("", quick=True) == ["default", "lambda_tv=0.008"]
   history = paper.Ctx(argparse.Namespace(factors="p", quick=False), pathlib.Path(), [], [])
   assert len(paper.base._variants(history, paper.trained_tables._history_variants())) == 7
-  assert paper.factors() == ["lambda_tv", "lambda_d2", "lambda_b", "lambda_prior", "O", "L", "p"]
+  assert paper.factors()[:6] == ["lambda_tv", "lambda_d2", "lambda_b", "lambda_prior", "O", "L"]
+  assert paper.factors()[6:] == ["p", "awac_smoothness", "beta_kl", "lambda_h", "w_max"]
+  # rl's rows are picked by the config field they set.
+  rl = paper.Ctx(argparse.Namespace(factors="awac_smoothness", quick=False), pathlib.Path(), [], [])
+  assert list(paper.base._variants(rl, paper.trained_tables.RL_VARIANTS)) == [
+    "AWAC (ours)",
+    "AWAC w/o continuity & seam",
+  ]
   with pytest.raises(SystemExit):
     paper.main(["hyper", "--factors", "O,overlap"])
   assert "--factors: unknown ['overlap']" in capsys.readouterr().err

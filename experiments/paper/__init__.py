@@ -1,9 +1,11 @@
 """The ChunkFlow paper's tables and figures, each as one command over cfjax's envs.
 
-  python -m experiments.paper TABLE [--env arm_insert] [--seeds 0,1,2] [--preset cpu|gpu]
-      [--quick] [--out DIR] [--jobs N] [--eval-envs N]
+  python -m experiments.paper TABLE[,TABLE...] [--env arm_insert] [--seeds 0,1,2]
+      [--preset cpu|gpu] [--quick] [--out DIR] [--jobs N] [--cores-per-job K] [--eval-envs N]
 
-TABLE is one of :data:`TABLES` (after the paper's labels):
+TABLE is one of :data:`TABLES` (after the paper's labels); several, comma-separated, train
+every run they need in one pool of ``--jobs`` processes first (:func:`training_groups`; each
+pinned to its own ``K`` cores with ``--cores-per-job``), then write each table:
 
 * ``main`` (tab:main_results), ``stabilizers`` (tab:abl_infer_stab A1/A2), ``jitter``
   (tab:abl_infer_stab B) and ``filters`` (tab:ablation_filter_main) evaluate the ``awac_final``
@@ -39,10 +41,13 @@ import sys
 import time
 
 from experiments import common
-from experiments.paper.base import TABLES, Ctx, aggregate, markdown_table, train_runs
+from experiments.paper.base import TABLES, Ctx, Variants, _variants, aggregate, markdown_table
+from experiments.paper.base import run_groups, train_runs
 from experiments.paper.eval_tables import table_filters, table_jitter, table_main
 from experiments.paper.eval_tables import table_stabilizers
-from experiments.paper.figures import table_pareto, table_seam_theory, table_spectrum
+from experiments.paper.figures import _geometry_variants, table_pareto, table_seam_theory
+from experiments.paper.figures import table_spectrum
+from experiments.paper.trained_tables import FACTORIAL_TRAINING, TRAINED, _hyper_variants
 from experiments.paper.trained_tables import factors, table_factorial, table_rl, table_trained
 
 __all__ = ["TABLES", "Ctx", "aggregate", "markdown_table", "train_runs", "main", "build_parser"]
@@ -52,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(
     prog="python -m experiments.paper", description=__doc__.split("\n")[0]
   )
-  parser.add_argument("table", choices=TABLES)
+  parser.add_argument("table", help=f"one or several, comma-separated, of {', '.join(TABLES)}")
   parser.add_argument("--env", default="arm_insert")
   parser.add_argument("--seeds", default="", help="default 0,1,2 (with --quick: 0)")
   parser.add_argument("--preset", default="cpu", choices=("cpu", "gpu"))
@@ -61,6 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
   )
   parser.add_argument("--out", default="", help="default runs/paper-<env>-<preset>[-quick]")
   parser.add_argument("--jobs", type=int, default=1, help="training runs at once (processes)")
+  parser.add_argument(
+    "--cores-per-job", type=int, default=0, help="pin each training run to K cores (0: no pinning)"
+  )
   parser.add_argument("--eval-envs", type=int, default=0, help="default: each run's")
   parser.add_argument("--flags", default="", help="more cfjax.train flags for every run")
   parser.add_argument(
@@ -92,6 +100,20 @@ RUNNERS = {
 }
 
 
+def training_groups(ctx: Ctx, table: str) -> list[tuple[str, Variants]]:
+  """``[(group, variants)]``: the retrained runs ``table`` reads besides the base runs (the
+  ones its :func:`train_runs` call asks for), so that several tables share one pool."""
+  if table in TRAINED:
+    return [(table, _variants(ctx, TRAINED[table]()))]
+  if table == "factorial":
+    return [("factorial", FACTORIAL_TRAINING)]
+  if table in ("spectrum", "seam_theory"):
+    return [("hyper", _geometry_variants(ctx))]
+  if table == "pareto":
+    return [("hyper", _variants(ctx, _hyper_variants()))]
+  return []
+
+
 def main(argv=None) -> int:
   parser = build_parser()
   args = parser.parse_args(argv)
@@ -100,8 +122,16 @@ def main(argv=None) -> int:
     seeds = seeds_of(args)
   except ValueError as e:
     parser.error(str(e))
-  if args.jobs < 1:
-    parser.error(f"--jobs must be >= 1, got {args.jobs}")
+  tables = args.table.split(",")
+  unknown_tables = [t for t in tables if t not in TABLES]
+  if unknown_tables or not tables:
+    parser.error(
+      f"table: unknown {unknown_tables or [args.table]}; choose from {', '.join(TABLES)}"
+    )
+  if args.jobs < 1 or args.cores_per_job < 0:
+    parser.error(
+      f"--jobs must be >= 1 and --cores-per-job >= 0, got {args.jobs}, {args.cores_per_job}"
+    )
   unknown = sorted(set(filter(None, args.factors.split(","))) - set(factors()))
   if unknown:
     parser.error(f"--factors: unknown {unknown}; choose from {factors()}")
@@ -122,7 +152,11 @@ def main(argv=None) -> int:
   out.mkdir(parents=True, exist_ok=True)
   # The table and its runs share one compilation cache (they compile the same programs).
   common.share_compilation_cache(out / ".jax_cache")
-  start = time.time()
-  path = RUNNERS[args.table](Ctx(args=args, out=out, seeds=seeds, flags=flags))
-  print(f"[paper] {args.table}: {path} in {time.time() - start:.0f} s", flush=True)
+  ctx = Ctx(args=args, out=out, seeds=seeds, flags=flags)
+  if len(tables) > 1:
+    run_groups(ctx, [group for t in tables for group in training_groups(ctx, t)])
+  for table in tables:
+    start = time.time()
+    path = RUNNERS[table](ctx)
+    print(f"[paper] {table}: {path} in {time.time() - start:.0f} s", flush=True)
   return 0

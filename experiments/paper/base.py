@@ -105,26 +105,38 @@ def _base_demos(ctx: Ctx):
   return flags
 
 
-def train_runs(ctx: Ctx, group: str, variants: Variants) -> dict[str, dict]:
-  """Runs (or resumes) ``python -m cfjax.train`` for every (variant, seed) not finished;
-  returns ``{variant: {seed: run folder}}`` (a variant with no flags is the base run, which
-  runs first; the others reuse its demonstrations, :func:`_base_demos`)."""
+def run_groups(ctx: Ctx, groups: list[tuple[str, Variants]]) -> None:
+  """Runs (or resumes) in one pool of ``--jobs`` processes every unfinished run of ``groups``
+  (``[(group, variants)]``): each seed's base run first, then each group's variants in the
+  given order, seed by seed. A variant started once its seed's base run has demonstrations
+  reuses them (:func:`_base_demos`). Raises naming the runs that failed."""
   from experiments import seeds as seeds_lib  # pylint: disable=import-outside-toplevel
 
-  folders = {name: _file_name(name) for name, flags in variants.items() if flags}
-  if group == "base" or any(not flags for flags in variants.values()):
-    seeds_lib.run_all(ctx.out, {"base": []}, ctx.seeds, ctx.flags, ctx.args.jobs, 0)
-  if folders:
-    todo = {folders[name]: _as_flags(flags) for name, flags in variants.items() if flags}
-    codes = seeds_lib.run_all(
-      ctx.out / group, todo, ctx.seeds, ctx.flags, ctx.args.jobs, 0, _base_demos(ctx)
-    )
-    failed = {k: c for k, c in codes.items() if c}
-    if failed:
-      raise RuntimeError(f"{group}: runs failed {failed}; their logs are in {ctx.out / group}")
+  queue = [("base", s, []) for s in ctx.seeds]
+  for group, variants in groups:
+    queue += [
+      (f"{group}/{_file_name(name)}", s, _as_flags(flags))
+      for s in ctx.seeds
+      for name, flags in variants.items()
+      if flags
+    ]
+  queue = list({(name, s): (name, s, f) for name, s, f in queue}.values())
+  codes = seeds_lib.run_queue(
+    ctx.out, queue, ctx.flags, ctx.args.jobs, ctx.args.cores_per_job, _base_demos(ctx)
+  )
+  failed = {f"{name} s{s}": c for (name, s), c in codes.items() if c}
+  if failed:
+    raise RuntimeError(f"runs failed {failed}; their logs are in {ctx.out}")
+
+
+def train_runs(ctx: Ctx, group: str, variants: Variants) -> dict[str, dict]:
+  """Runs (or resumes) ``python -m cfjax.train`` for every (variant, seed) not finished
+  (:func:`run_groups`); returns ``{variant: {seed: run folder}}`` (a variant with no flags is
+  the base run)."""
+  run_groups(ctx, [(group, variants)])
   return {
     name: {
-      s: (ctx.base_dir(s) if not flags else ctx.out / group / folders[name] / f"s{s}")
+      s: (ctx.base_dir(s) if not flags else ctx.out / group / _file_name(name) / f"s{s}")
       for s in ctx.seeds
     }
     for name, flags in variants.items()
@@ -260,9 +272,11 @@ def _write(ctx: Ctx, table: str, title: str, body: list[str], payload: dict) -> 
 # Rows of the tables.
 
 
-def _factor(variant: str) -> str:
-  """The flag a variant changes, from its row name: ``"L=8 (O=6)"`` -> ``"L"``."""
-  return variant.split("=")[0]
+def _factor(variant: str, flags: dict[str, Any]) -> str:
+  """The factor a variant changes: the name before ``=`` where that is one word (``"L=8
+  (O=6)"`` -> ``"L"``), else the config fields it sets (``"AWAC w/o KL"`` -> ``"beta_kl"``)."""
+  head = variant.split("=")[0]
+  return head if head.isidentifier() else ",".join(flags)
 
 
 def _variants(ctx: Ctx, variants: Variants) -> Variants:
@@ -270,7 +284,7 @@ def _variants(ctx: Ctx, variants: Variants) -> Variants:
   ``--quick``: the first two."""
   if ctx.args.factors:
     keep = set(ctx.args.factors.split(","))
-    variants = {k: v for k, v in variants.items() if not v or _factor(k) in keep}
+    variants = {k: v for k, v in variants.items() if not v or _factor(k, v) in keep}
   if not ctx.args.quick:
     return variants
   return dict(list(variants.items())[:2])

@@ -77,8 +77,9 @@ TRAINED = {"hyper": _hyper_variants, "history": _history_variants}
 
 
 def factors() -> list[str]:
-  """Every factor the retraining tables vary (``--factors`` picks among them)."""
-  names = [_factor(n) for make in TRAINED.values() for n, flags in make().items() if flags]
+  """Every factor the retraining tables and ``rl`` vary (``--factors`` picks among them)."""
+  tables = [make() for make in TRAINED.values()] + [RL_VARIANTS]
+  names = [_factor(n, flags) for rows in tables for n, flags in rows.items() if flags]
   return list(dict.fromkeys(names))
 
 
@@ -226,8 +227,7 @@ def _effects_markdown(effects: dict, first: str) -> str:
 def table_factorial(ctx: Ctx) -> pathlib.Path:
   """Training {seam-aware, plain} × execution (:data:`FACTORIAL_EXECUTORS`) after AWAC, paired
   over seeds: whether seam-aware training matters, within each executor."""
-  variants = _variants(ctx, FACTORIAL_TRAINING)
-  runs = train_runs(ctx, "factorial", variants)
+  runs = train_runs(ctx, "factorial", FACTORIAL_TRAINING)  # both trainings (--factors aside)
   per_seed: dict[int, dict] = {}
   for name, by_seed in runs.items():
     for seed, folder in by_seed.items():
@@ -241,7 +241,7 @@ def table_factorial(ctx: Ctx) -> pathlib.Path:
       for ex in FACTORIAL_EXECUTORS:
         per_seed.setdefault(seed, {})[f"{name}, {ex}"] = _jsonable_row(final[ex])
   agg = aggregate(per_seed)
-  effects = factorial_effects(agg) if len(variants) == len(FACTORIAL_TRAINING) else {}
+  effects = factorial_effects(agg)
   plain = ", ".join(f"{k}={v:g}" for k, v in FACTORIAL_TRAINING["plain"].items())
   body = [
     "Training: 'seam-aware' is the base run (the defaults: the paper's λ_TV, λ_D2, λ_B, and "
