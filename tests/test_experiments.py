@@ -321,6 +321,7 @@ def test_several_paper_tables_train_their_runs_in_one_pool_base_runs_first(tmp_p
       monkeypatch.setattr(module, "train_runs", record)
     with pytest.raises(Asked):
       paper.RUNNERS[table](ctx)
+
     def retrained(groups):
       return [(g, v) for g, v in groups if any(v.values())]
 
@@ -580,3 +581,41 @@ def test_template_seeds_fill_run_templates():
   assert common.template_seeds("0,2", ["runs/a/s{seed}"]) == [0, 2]
   with pytest.raises(ValueError, match=r"placeholder: \['runs/b'\]"):
     common.template_seeds("0", ["runs/a/s{seed}", "runs/b"])
+
+
+def test_awac_sensitivity_perturbs_each_float_entry_by_its_relative_step_and_pairs_rows(
+  tmp_path, capsys
+):
+  import jax
+  import jax.numpy as jnp
+
+  from experiments import awac_sensitivity as sens
+
+  params = {"w": jnp.full((3, 2), 2.0), "b": jnp.array([-4.0, 0.0]), "n": jnp.array([3])}
+  key = jax.random.PRNGKey(0)
+  out = jax.jit(lambda p: sens.perturbed(p, key, 1e-3))(params)
+  leaves, _ = jax.tree_util.tree_flatten(params)
+  for i, (name, leaf) in enumerate(zip(sorted(params), leaves)):
+    if name == "n":
+      assert out["n"].dtype == params["n"].dtype and int(out["n"][0]) == 3
+      continue
+    eps = jax.random.normal(jax.random.fold_in(key, i), leaf.shape)
+    np.testing.assert_allclose(out[name], leaf * (1 + 1e-3 * eps), rtol=1e-6)
+  assert float(out["b"][1]) == 0.0  # a zero entry stays zero: the step is relative
+  # Per-seed successes: recorded 0.9, 0.8; rerun equal; perturbed 0.8, 0.9 -> diff 0, |diff| 0.1.
+  agg = {
+    row: {m: {"per_seed": dict(enumerate(v))} for m in ("success", "msd2", "bjump")}
+    for row, v in {
+      "recorded": (0.9, 0.8),
+      "rerun": (0.9, 0.8),
+      "perturbed 1e-07": (0.8, 0.9),
+    }.items()
+  }
+  diffs = sens.effects(agg, 1e-7)
+  assert diffs["rerun - recorded"]["success"]["diff_mean"] == 0.0
+  moved = diffs["perturbed - rerun"]["success"]
+  assert moved["diff_mean"] == pytest.approx(0.0) and moved["mean_abs"] == pytest.approx(0.1)
+  # A folder without finished base runs is one error naming the seeds.
+  with pytest.raises(SystemExit):
+    sens.main([str(tmp_path), "--seeds", "0,3"])
+  assert "no finished base run for seeds [0, 3]" in capsys.readouterr().err

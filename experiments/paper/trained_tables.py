@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+from collections.abc import Callable
 from typing import Any
 
 
@@ -107,18 +108,32 @@ def table_trained(ctx: Ctx, table: str) -> pathlib.Path:
 def _rl_run(ctx: Ctx, seed: int, name: str, flags: dict[str, Any]) -> dict:
   """AWAC variant ``flags`` (config overrides) from seed's BC checkpoint of the base run
   (resumable folder)."""
+  if not flags:
+    return _jsonable_row(_results(ctx.base_dir(seed))["final"]["chunkflow"])
+  return awac_from_bc(ctx, seed, ctx.out / "rl" / _file_name(name) / f"s{seed}", flags)
+
+
+def awac_from_bc(
+  ctx: Ctx,
+  seed: int,
+  folder: pathlib.Path,
+  flags: dict[str, Any],
+  params_fn: Callable[[Any], Any] | None = None,
+) -> dict:
+  """The chunkflow row of AWAC (config overrides ``flags``) fine-tuning seed's ``bc_final``
+  of the base run, its params first passed through ``params_fn``; computed once into
+  ``folder`` (its ``results.json`` is reused)."""
   from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
   from cfjax import checkpoint as ckpt  # pylint: disable=import-outside-toplevel
   from cfjax import fileio, pipeline  # pylint: disable=import-outside-toplevel
   from cfjax.logging_utils import RunLogger  # pylint: disable=import-outside-toplevel
 
-  if not flags:
-    return _jsonable_row(_results(ctx.base_dir(seed))["final"]["chunkflow"])
-  folder = ctx.out / "rl" / _file_name(name) / f"s{seed}"
   done = _folder(folder).results
   if done.is_file():
     return json.loads(done.read_text(encoding="utf-8"))["final"]["chunkflow"]
   base, env, demos, policy, critics, bc_params = ctx.restore(ctx.base_dir(seed), "bc_final")
+  if params_fn is not None:
+    bc_params = params_fn(bc_params)
   config = dataclasses.replace(base, **flags)
   folder.mkdir(parents=True, exist_ok=True)
   with RunLogger(folder) as log, ckpt.open_run_checkpoints(folder, max_to_keep=1) as manager:
