@@ -29,7 +29,10 @@ from flax import struct
 
 from cfjax import data as data_lib
 from cfjax import distributed
+from cfjax import flow
+from cfjax import heads
 from cfjax import history as history_lib
+from cfjax import loss_checks
 from cfjax import losses
 from cfjax import networks
 from cfjax import normalization
@@ -201,7 +204,12 @@ def bc_loss(
   spec: ChunkSpec,
   config: BCConfig,
 ):
-  """``L_sup`` + prior on one batch of window pairs; returns ``(loss, metrics)``."""
+  """``L_sup`` + prior on one batch of window pairs; returns ``(loss, metrics)`` (the flow
+  head's: :func:`flow_bc_loss`)."""
+  if heads.head_of(policy) == "flow":
+    return flow_bc_loss(
+      params, ema_params, batch, key, step, policy=policy, spec=spec, config=config
+    )
   mean_ema, _ = policy.apply(
     ema_params,
     batch.obs[:, 0],
@@ -238,6 +246,79 @@ def bc_loss(
   metrics["bc/loss"] = loss
   metrics["bc/alpha"] = alpha
   metrics.update(fit_metrics(mean[:, 1], target[:, 1], batch.target_mask[:, 1]))
+  return loss, metrics
+
+
+def flow_bc_loss(
+  params,
+  ema_params,
+  batch: data_lib.ChunkPairBatch,
+  key: jax.Array,
+  step,
+  *,
+  policy,
+  spec: ChunkSpec,
+  config: BCConfig,
+):
+  """The flow head's ``L_sup`` + prior (docs/design.md §10); returns ``(loss, metrics)``.
+
+  Each window's target chunk, in the head's data space (:meth:`FlowPolicy.normalized_chunk`),
+  gets its own noise ε and flow time ``t ~ U[0, 1]``; the likelihood term is the
+  flow-matching loss (``bc/flow``). The continuity and seam terms act on the head's clean-chunk
+  estimates ``ĉ = x_t + (1 - t) v`` of both windows, mapped to the normalised action units
+  the Gaussian head's terms use (so the seam compares one absolute time under both windows'
+  residual offsets). Scheduled sampling reads the EMA actor's deterministic chunk
+  (:meth:`FlowPolicy.draw` at temperature 0, K Euler steps), drawn only when there is a
+  history to corrupt.
+  """
+  num = batch.obs.shape[0]
+  net = policy.config
+  key_hist, key_noise, key_time = jax.random.split(key, 3)
+  hc = config.history
+  alpha = history_lib.alpha_schedule(
+    step, warmup_steps=hc.warmup_steps, ramp_steps=hc.ramp_steps, alpha_max=hc.alpha_max
+  )
+  prev_prediction = jnp.zeros_like(batch.target[:, 0])
+  if net.p > 0:
+    state0 = (batch.obs[:, 0], batch.history[:, 0], batch.history_mask[:, 0])
+    prev_prediction = policy.draw(ema_params, *state0, batch.instruction[:, 0], key, 0.0)
+  history = corrupted_histories(
+    key_hist, batch, jax.lax.stop_gradient(prev_prediction), spec, alpha, hc, net
+  )
+  flat = lambda x: x.reshape((num * 2,) + x.shape[2:])  # noqa: E731
+  unflat = lambda x: x.reshape((num, 2) + x.shape[1:])  # noqa: E731
+  obs = flat(batch.obs)
+  z = policy.normalized_chunk(obs, flat(batch.target))
+  noise = jax.random.normal(key_noise, z.shape, z.dtype)
+  t = jax.random.uniform(key_time, (num * 2,), z.dtype)
+  x_t = flow.interpolate(noise, z, t)
+  v = policy.velocity(
+    params, obs, flat(history), flat(batch.history_mask), flat(batch.instruction), x_t, t
+  )
+  estimate = flow.clean_estimate(x_t, v, t)
+  chunk = unflat(normalization.normalized_actions(net, policy.raw_chunk(obs, estimate)))
+  mask = batch.target_mask
+  fm = jax.vmap(flow.flow_matching_loss)(v, noise, z, flat(mask)).reshape(num, 2)
+
+  def per_example(fm_pair, chunk_pair, mask_pair):
+    return losses.structured_loss(
+      fm_pair[1],
+      fm_pair[0],
+      chunk_pair[0],
+      mask_pair[0],
+      chunk_pair[1],
+      mask_pair[1],
+      spec,
+      config.loss,
+      {"bc/flow": fm_pair[1]},
+    )
+
+  sup, metrics = loss_checks.batch_mean(per_example, fm, chunk, mask)
+  prior, prior_metrics = losses.l1_prior(params, config.lambda_prior)
+  metrics.update(prior_metrics)
+  loss = sup + prior
+  metrics["bc/loss"] = loss
+  metrics["bc/alpha"] = alpha
   return loss, metrics
 
 
@@ -336,11 +417,15 @@ def _fit(policy, params, batch: data_lib.ChunkPairBatch):
 
 def clean_window_chunks(policy, params, batch: data_lib.ChunkPairBatch):
   """The policy on window k of ``batch`` with its clean history, in normalised action units:
-  ``(mean, log_std, target)``, each ``[B, L, A]`` (the BC fit's inputs)."""
-  mean, log_std = policy.apply(
-    params, batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1], batch.instruction[:, 1]
-  )
+  ``(mean, log_std, target)``, each ``[B, L, A]`` (the BC fit's inputs). The flow head has no
+  mean: its deterministic chunk (temperature 0) stands in, with ``log_std`` None."""
+  state = (batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1], batch.instruction[:, 1])
   net = policy.config
+  if heads.head_of(policy) == "flow":
+    chunk = policy.draw(params, *state, jax.random.PRNGKey(0), 0.0)
+    target = normalization.normalized_actions(net, batch.target[:, 1])
+    return normalization.normalized_actions(net, chunk), None, target
+  mean, log_std = policy.apply(params, *state)
   return (
     normalization.normalized_actions(net, mean),
     normalization.normalized_log_std(net, log_std),

@@ -95,8 +95,9 @@ class TrainConfig:
   )
   # Supervised objective.
   bc_loss: str = _flag(
-    "BC likelihood, in normalised action units: nll (Gaussian), mse (on the mean) or "
-    "beta_nll (the NLL weighted by sg(σ^(2β)), Seitzer et al. 2022)",
+    "BC likelihood of the Gaussian head, in normalised action units: nll, mse (on the mean) or "
+    "beta_nll (the NLL weighted by sg(σ^(2β)), Seitzer et al. 2022); the flow head's is "
+    "flow matching",
     "beta_nll",
     paper="not stated",
     note="chosen over nll, mse and β = 0.7, 1 on 5 seeds; docs/results.md",
@@ -148,6 +149,15 @@ class TrainConfig:
   # Networks.
   hidden: str = _flag("hidden sizes of policy and critics, comma separated", "512,512,512")
   trunk: str = _flag("policy trunk: mlp or transformer", "mlp")
+  policy_head: str = _flag(
+    "the chunk head: gaussian (a mean and state-dependent std per entry) or flow (flow "
+    "matching over the normalised chunk, drawn by --flow-steps Euler steps; BC only for now)",
+    "gaussian",
+    choices=networks.HEADS,
+  )
+  flow_steps: int = _flag(
+    "Euler steps per chunk of --policy-head=flow", 10, range=flags.AT_LEAST_ONE
+  )
   log_std_min: float = _flag(
     "lower bound of the policy's log-std (normalised action units with --normalize)",
     -5.0,
@@ -384,6 +394,11 @@ def _validate(c: TrainConfig) -> None:
       f"--eval-executors must list names from {executors_lib.names()} including "
       f"chunkflow, got {c.eval_executors!r}"
     )
+  if c.policy_head == "flow" and c.awac_iters > 0:
+    raise ValueError(
+      f"--policy-head=flow with --awac-iters={c.awac_iters}: AWAC has no flow-head objective "
+      "yet (advantage-weighted flow matching is not implemented); pass --awac-iters=0"
+    )
   if c.env_options:
     run_env.options(c)  # the syntax here; names and values against the env's config: check_env
   # The component configs validate the rest (λs, rates, τs, log-std) with their own messages.
@@ -486,6 +501,8 @@ def network_config(
     p=c.history_len,
     hidden_sizes=c.hidden_sizes,
     trunk=c.trunk,
+    head=c.policy_head,
+    flow_steps=c.flow_steps,
     log_std_min=c.log_std_min,
     **extra,
   )

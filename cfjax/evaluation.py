@@ -27,6 +27,7 @@ import numpy as np
 
 from cfjax import chunking
 from cfjax import distributed
+from cfjax import heads
 from cfjax import metrics as metrics_lib
 from cfjax import rollouts
 from cfjax import tables
@@ -123,8 +124,9 @@ def _policy_call_times(policy, params, env, history_len, reset_keys, n):
   obs, instruction = state.obs[:1], state.info["instruction"][:1]
   history = jax.numpy.zeros((1, history_len, env.action_size), obs.dtype)
   mask = jax.numpy.ones((1, history_len), obs.dtype)
-  fn = jax.jit(policy.apply)
-  return timing.time_policy_calls(fn, (params, obs, history, mask, instruction), n=n, warmup=2)
+  fn = jax.jit(lambda *a: heads.draw(policy, *a, 0.0))  # the deterministic chunk, any head
+  key = jax.random.PRNGKey(0)
+  return timing.time_policy_calls(fn, (params, obs, history, mask, instruction, key), n=n, warmup=2)
 
 
 def check_params(policy, params) -> None:

@@ -495,20 +495,40 @@ def supervised_loss(
   checks.same_shape("supervised_loss", ("mean_prev", "mean"), (mean_prev, mean))
   bc_kw = dict(kind=config.bc_kind, beta=config.bc_beta)
   bc, metrics = bc_loss(mean, log_std, target, mask, **bc_kw)
-  cont, cont_metrics = continuity_loss(mean, mask, config.lambda_tv, config.lambda_d2)
+  bc_prev = bc_loss(mean_prev, log_std_prev, target_prev, mask_prev, **bc_kw)[0]
+  return structured_loss(bc, bc_prev, mean_prev, mask_prev, mean, mask, spec, config, metrics)
+
+
+def structured_loss(
+  bc: jax.Array,
+  bc_prev: jax.Array,
+  chunk_prev: jax.Array,
+  mask_prev: jax.Array,
+  chunk: jax.Array,
+  mask: jax.Array,
+  spec: ChunkSpec,
+  config: SupervisedLossConfig,
+  metrics: Metrics,
+) -> tuple[jax.Array, Metrics]:
+  """``L_sup`` from a head's likelihood terms ``bc`` (window k) and ``bc_prev`` (window k-1,
+  averaged in with ``config.train_prev``) and its raw chunks ``chunk_prev, chunk [L, A]`` with
+  masks ``[L]``: the continuity terms on each chunk and the seam term between them (the
+  Gaussian head's means, :func:`supervised_loss`; the flow head's clean-chunk estimates).
+  ``metrics`` (the likelihood's) gets ``cont/*``, ``seam/*`` and ``sup/*``."""
+  metrics = dict(metrics)
+  cont, cont_metrics = continuity_loss(chunk, mask, config.lambda_tv, config.lambda_d2)
   metrics.update(cont_metrics)
   if config.train_prev:
-    bc_prev, _ = bc_loss(mean_prev, log_std_prev, target_prev, mask_prev, **bc_kw)
-    cont_prev, _ = continuity_loss(mean_prev, mask_prev, config.lambda_tv, config.lambda_d2)
+    cont_prev, _ = continuity_loss(chunk_prev, mask_prev, config.lambda_tv, config.lambda_d2)
     bc = 0.5 * (bc + bc_prev)
     cont = 0.5 * (cont + cont_prev)
-  m_new = checks.fmask(mask, mean)
+  m_new = checks.fmask(mask, chunk)
   m_prev_shifted = jnp.concatenate(
-    [checks.fmask(mask_prev, mean)[spec.S :], jnp.zeros((spec.S,), m_new.dtype)]
+    [checks.fmask(mask_prev, chunk)[spec.S :], jnp.zeros((spec.S,), m_new.dtype)]
   )
   seam, seam_metrics = seam_loss(
-    mean_prev,
-    mean,
+    chunk_prev,
+    chunk,
     spec,
     m_new * m_prev_shifted,
     lambda_b=config.lambda_b,

@@ -50,6 +50,7 @@ _ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
   "elu": nn.elu,
 }
 _TRUNKS = ("mlp", "transformer")
+HEADS = ("gaussian", "flow")
 
 
 _TUPLE_FIELDS = (
@@ -95,6 +96,10 @@ class NetworkConfig:
       mean is ``shift + scale * net`` (before the residual offset) and the log-std
       ``bounded + log(scale)``, so ``log_std_min/max`` bound it in normalised units. Computed
       from the training actions (:func:`action_normalizer`); empty = identity.
+    head: the chunk head, ``"gaussian"`` (this module's :class:`Policy`) or ``"flow"`` (a
+      flow-matching velocity field, :class:`cfjax.flow_head.FlowPolicy`; MLP trunk only);
+      :func:`cfjax.heads.make_policy` builds either.
+    flow_steps: the flow head's Euler steps K per chunk.
     normalize_history: with an action normaliser, the networks read the executed-action
       history in the same normalised coordinates as the chunk targets
       (:func:`normalized_history`: relative to the residual offset, then ``(h - shift) /
@@ -123,10 +128,13 @@ class NetworkConfig:
   action_shift: tuple[float, ...] = ()
   action_scale: tuple[float, ...] = ()
   normalize_history: bool = True
+  head: str = "gaussian"
+  flow_steps: int = 10
 
   def __post_init__(self):
     for name in (
       "L",
+      "flow_steps",
       "embed_size",
       "transformer_dim",
       "transformer_layers",
@@ -182,6 +190,10 @@ class NetworkConfig:
       )
     if self.trunk not in _TRUNKS:
       raise ValueError(f"NetworkConfig.trunk must be one of {_TRUNKS}, got {self.trunk!r}")
+    if self.head not in HEADS:
+      raise ValueError(f"NetworkConfig.head must be one of {HEADS}, got {self.head!r}")
+    if self.head == "flow" and self.trunk != "mlp":
+      raise ValueError(f"NetworkConfig.head='flow' has an MLP trunk only, got trunk={self.trunk!r}")
     if not float(self.log_std_min) < float(self.log_std_max):
       raise ValueError(
         f"NetworkConfig.log_std_min must be < log_std_max, got "
@@ -441,6 +453,23 @@ class Policy:
     )
     return self.module.apply(params, obs, history, history_mask, instruction)
 
+  def draw(self, params, obs, history, history_mask, instruction, key, temperature: float):
+    """A raw chunk ``[B, L, A]``: :func:`draw_gaussian` of :meth:`apply`'s output."""
+    mean, log_std = self.apply(params, obs, history, history_mask, instruction)
+    return draw_gaussian(mean, log_std, key, temperature)
+
+
+def draw_gaussian(mean: jax.Array, log_std: jax.Array, key: jax.Array, temperature: float):
+  """``mean + temperature · exp(log_std) · ε`` ``[B, L, A]``, ε standard normal from one key
+  per chunk (``jax.random.split(key, B)``); ``temperature == 0`` (a Python number) gives the
+  mean itself."""
+  if isinstance(temperature, (int, float)) and temperature == 0:
+    return mean
+  noise = jax.vmap(lambda k: jax.random.normal(k, mean.shape[1:], mean.dtype))(
+    jax.random.split(key, mean.shape[0])
+  )
+  return mean + temperature * jnp.exp(log_std) * noise
+
 
 def check_normaliser(config: NetworkConfig, obs_size: int, action_size: int) -> None:
   for kind, size in (("obs", obs_size), ("action", action_size)):
@@ -466,8 +495,19 @@ def make_policy(
   """
   if not isinstance(config, NetworkConfig):
     raise ValueError(f"config must be a NetworkConfig, got {type(config).__name__}")
+  if config.head != "gaussian":
+    raise ValueError(
+      f"make_policy builds the Gaussian head, got NetworkConfig.head={config.head!r} "
+      "(cfjax.heads.make_policy builds every head)"
+    )
   check_size("obs_size", obs_size)
   check_size("action_size", action_size)
+  check_residual_index(config, obs_size, action_size)
+  check_normaliser(config, obs_size, action_size)
+  return Policy(config, obs_size, action_size, vocab_size_of(instruction_vocab))
+
+
+def check_residual_index(config: NetworkConfig, obs_size: int, action_size: int) -> None:
   index = config.residual_obs_index
   if index and (len(index) != action_size or max(index) >= obs_size):
     raise ValueError(
@@ -475,8 +515,6 @@ def make_policy(
       f"({action_size}), each -1 or an observation index < {obs_size}; "
       f"got {index}"
     )
-  check_normaliser(config, obs_size, action_size)
-  return Policy(config, obs_size, action_size, vocab_size_of(instruction_vocab))
 
 
 def param_count(params) -> int:

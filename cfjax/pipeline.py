@@ -37,6 +37,7 @@ from cfjax import distributed
 from cfjax import errors
 from cfjax import evaluation
 from cfjax import fileio
+from cfjax import heads
 from cfjax import interrupts
 from cfjax import networks
 from cfjax import report as report_lib
@@ -199,7 +200,7 @@ def build_networks(config, env, demos: data_lib.DemoSet):
 def networks_of(net_config: networks.NetworkConfig, env):
   """``(policy, critics)`` with ``net_config`` for ``env``'s observation, action and vocabulary."""
   sizes = (env.observation_size, env.action_size, env.vocab)
-  return networks.make_policy(net_config, *sizes), critics_lib.make_critics(net_config, *sizes)
+  return heads.make_policy(net_config, *sizes), critics_lib.make_critics(net_config, *sizes)
 
 
 def restore_finished(run_dir, stage: str):

@@ -64,6 +64,7 @@ import numpy as np
 from cfjax import chunking
 from cfjax import compiled
 from cfjax import env_steps
+from cfjax import heads
 
 LOOPS = ("flat", "host")
 
@@ -301,21 +302,17 @@ class RolloutFn:
 
   def _query_arrays(self, params, exec_state, obs, instruction, history, history_mask, t, key):
     """``-> (exec_state, (chunk [B, L, A], history [B, p, A], history_mask [B, p]))``."""
-    mean, log_std = self.policy.apply(params, obs, history, history_mask, instruction)
+    key_chunk = jax.random.fold_in(jax.random.fold_in(key, t), 0)
+    temperature = 0.0 if self.deterministic else self.noise_scale
+    chunk = heads.draw(
+      self.policy, params, obs, history, history_mask, instruction, key_chunk, temperature
+    )
     B, A = obs.shape[0], self.env.action_size
-    if tuple(mean.shape) != (B, self.spec.L, A):
+    if tuple(chunk.shape) != (B, self.spec.L, A):
       raise ValueError(
-        f"policy.apply returned a chunk mean of shape {tuple(mean.shape)}; the "
+        f"the policy gave a chunk of shape {tuple(chunk.shape)}; the "
         f"executor's spec needs [B={B}, L={self.spec.L}, A={A}]"
       )
-    if self.deterministic:
-      chunk = mean
-    else:
-      key_chunk = jax.random.fold_in(jax.random.fold_in(key, t), 0)
-      noise = jax.vmap(lambda k: jax.random.normal(k, mean.shape[1:], mean.dtype))(
-        jax.random.split(key_chunk, B)
-      )
-      chunk = mean + self.noise_scale * jnp.exp(log_std) * noise
     exec_state = jax.vmap(self.executor.update)(exec_state, chunk.astype(history.dtype))
     return exec_state, (chunk.astype(history.dtype), history, history_mask)
 

@@ -1,0 +1,140 @@
+"""The flow-matching chunk head (docs/design.md §10): ``π(c | o, h, l)`` as a velocity field
+over the normalised chunk, drawn by K Euler steps from keyed noise (:mod:`cfjax.flow`).
+
+The velocity network reads the same decision state as the Gaussian head (the
+:class:`cfjax.networks.StateEncoder` of observation, history and instruction) together with
+the noisy chunk ``x_t [B, L, A]`` and a sinusoidal embedding of each position's flow time
+``t [B]`` or ``[B, L]`` (per-position times: training-time RTC), through an MLP trunk. Its data
+space is the chunk in the policy's normalised action units, relative to the residual offset
+(:func:`cfjax.normalization.normalized_history`, the map the history uses), so the noise
+``ε ~ N(0, I)`` matches the demonstrations' per-dimension spread.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+from cfjax import _platform  # noqa: F401  (XLA flags before jax)
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from cfjax import flow, networks, normalization
+
+
+def time_features(t: jax.Array, size: int) -> jax.Array:
+  """Sinusoidal features of flow times ``t [...]`` in [0, 1]: ``[..., size]`` (``size`` even),
+  sines and cosines at angular frequencies ``π · 2^i``, ``i = 0 .. size/2 - 1`` (periods from 2
+  down to ``2^(2 - size/2)``)."""
+  if size < 2 or size % 2:
+    raise ValueError(f"time_features: size must be an even int >= 2, got {size!r}")
+  freqs = jnp.pi * 2.0 ** jnp.arange(size // 2, dtype=jnp.float32)
+  angles = jnp.asarray(t, jnp.float32)[..., None] * freqs
+  return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
+
+
+class _VelocityModule(nn.Module):
+  """``(obs, history, mask, tokens, x_t [B, L, A], t [B] | [B, L]) -> v [B, L, A]``."""
+
+  config: networks.NetworkConfig
+  action_size: int
+  vocab_size: int
+
+  @nn.compact
+  def __call__(self, obs, history, history_mask, instruction, x_t, t):
+    cfg = self.config
+    B, L, A = x_t.shape
+    state = networks.StateEncoder(cfg, self.vocab_size, name="encoder")(
+      obs, history, history_mask, instruction
+    )
+    t = jnp.broadcast_to(t[:, None] if t.ndim == 1 else t, (B, L))
+    time = time_features(t, cfg.embed_size).reshape(B, -1)
+    x = jnp.concatenate([state, x_t.reshape(B, L * A), time], axis=-1)
+    x = networks.MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="trunk")(x)
+    return nn.Dense(L * A, name="velocity")(x).reshape(B, L, A)
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowPolicy:
+  """Chunked flow-matching policy. Hashable: a valid static jit argument.
+
+  ``velocity(params, obs [B, O], history [B, p, A], history_mask [B, p], instruction [B, W],
+  x_t [B, L, A], t [B] | [B, L]) -> [B, L, A]`` in normalised units; ``draw(...)`` a raw chunk.
+  """
+
+  config: networks.NetworkConfig
+  obs_size: int
+  action_size: int
+  vocab_size: int
+
+  @functools.cached_property
+  def module(self) -> nn.Module:
+    return _VelocityModule(self.config, self.action_size, self.vocab_size)
+
+  @property
+  def chunk_shape(self) -> tuple[int, int]:
+    return (self.config.L, self.action_size)
+
+  def dummy_inputs(self, batch_size: int = 1, instruction_length: int = 1):
+    """Zero decision-state inputs ``(obs, history, history_mask, instruction)``."""
+    return networks.dummy_state(
+      self.obs_size, self.config.p, self.action_size, batch_size, instruction_length
+    )
+
+  def init(self, key: jax.Array):
+    """The parameter pytree (a flax variables dict)."""
+    x_t = jnp.zeros((1, *self.chunk_shape))
+    return self.module.init(key, *self.dummy_inputs(), x_t, jnp.zeros((1,)))
+
+  def velocity(self, params, obs, history, history_mask, instruction, x_t, t):
+    """The velocity ``[B, L, A]`` at ``x_t`` and flow time ``t`` (normalised units)."""
+    networks.check_state(
+      obs, history, history_mask, instruction, self.obs_size, self.action_size, self.config.p
+    )
+    return self.module.apply(params, obs, history, history_mask, instruction, x_t, t)
+
+  def normalized_chunk(self, obs, chunk):
+    """A raw chunk ``[B, L, A]`` in the head's data space (normalised, relative)."""
+    return normalization.normalized_history(self.config, obs, chunk)
+
+  def raw_chunk(self, obs, z):
+    """The inverse of :meth:`normalized_chunk`."""
+    return normalization.raw_history(self.config, obs, z)
+
+  def sample_normalized(self, params, obs, history, history_mask, instruction, noise):
+    """``config.flow_steps`` Euler steps from ``noise [B, L, A]``: ``x_1`` normalised."""
+    state = (params, obs, history, history_mask, instruction)
+    return flow.euler_sample(
+      lambda x, t: self.velocity(*state, x, t), noise, self.config.flow_steps
+    )
+
+  def draw(self, params, obs, history, history_mask, instruction, key, temperature: float):
+    """A raw chunk ``[B, L, A]`` from noise ``temperature · ε`` (ε standard normal, one key per
+    chunk from ``jax.random.split(key, B)``); ``temperature == 0`` integrates from 0, the one
+    deterministic chunk of the state."""
+    shape = (obs.shape[0], *self.chunk_shape)
+    if isinstance(temperature, (int, float)) and temperature == 0:
+      noise = jnp.zeros(shape, obs.dtype)
+    else:
+      noise = temperature * jax.vmap(lambda k: jax.random.normal(k, shape[1:], obs.dtype))(
+        jax.random.split(key, shape[0])
+      )
+    z = self.sample_normalized(params, obs, history, history_mask, instruction, noise)
+    return self.raw_chunk(obs, z)
+
+
+def make_flow_policy(
+  config: networks.NetworkConfig, obs_size: int, action_size: int, instruction_vocab
+) -> FlowPolicy:
+  """Builds the flow head (arguments as :func:`cfjax.networks.make_policy`)."""
+  if not isinstance(config, networks.NetworkConfig):
+    raise ValueError(f"config must be a NetworkConfig, got {type(config).__name__}")
+  if config.head != "flow":
+    raise ValueError(f"make_flow_policy needs NetworkConfig.head='flow', got {config.head!r}")
+  networks.check_size("obs_size", obs_size)
+  networks.check_size("action_size", action_size)
+  networks.check_normaliser(config, obs_size, action_size)
+  networks.check_residual_index(config, obs_size, action_size)
+  return FlowPolicy(config, obs_size, action_size, networks.vocab_size_of(instruction_vocab))

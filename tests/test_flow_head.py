@@ -1,0 +1,245 @@
+"""The flow-matching head (cfjax.flow_head) and the heads registry: the network under jit and
+vmap, keyed draws, the Gaussian draw every rollout uses, the flow BC loss against its terms
+computed by hand, and a smoke run of `--policy-head=flow` end to end."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cfjax import bc as bc_lib
+from cfjax import data as data_lib
+from cfjax import flow, flow_head, heads, losses, networks, normalization, train
+from cfjax.chunking import ChunkSpec
+
+OBS, A, VOCAB = 5, 3, 7
+
+
+def _config(**kw):
+  base = dict(L=6, p=2, hidden_sizes=(32,), embed_size=8, head="flow", flow_steps=4)
+  return networks.NetworkConfig(**{**base, **kw})
+
+
+def _state(key, batch=3, p=2):
+  k1, k2 = jax.random.split(key)
+  obs = jax.random.normal(k1, (batch, OBS))
+  history = jax.random.normal(k2, (batch, p, A))
+  mask = jnp.ones((batch, p))
+  instruction = jnp.array([[1, 2, 0]] * batch, jnp.int32)
+  return obs, history, mask, instruction
+
+
+def test_the_registry_builds_each_head_and_refuses_mismatches():
+  flow_policy = heads.make_policy(_config(), OBS, A, VOCAB)
+  assert isinstance(flow_policy, flow_head.FlowPolicy) and heads.head_of(flow_policy) == "flow"
+  gauss = heads.make_policy(_config(head="gaussian"), OBS, A, VOCAB)
+  assert isinstance(gauss, networks.Policy) and heads.head_of(gauss) == "gaussian"
+  with pytest.raises(ValueError, match="make_policy builds the Gaussian head, got .*'flow'"):
+    networks.make_policy(_config(), OBS, A, VOCAB)
+  with pytest.raises(ValueError, match="head must be one of \\('gaussian', 'flow'\\), got 'ddpm'"):
+    _config(head="ddpm")
+  with pytest.raises(ValueError, match="MLP trunk only, got trunk='transformer'"):
+    _config(trunk="transformer", transformer_dim=8, transformer_heads=2)
+  with pytest.raises(ValueError, match="flow_steps must be an int >= 1, got 0"):
+    _config(flow_steps=0)
+  # A checkpoint's config dict round-trips the head; one written before the field is Gaussian.
+  assert networks.NetworkConfig.from_dict(_config().to_dict()).head == "flow"
+  old = _config(head="gaussian").to_dict()
+  del old["head"], old["flow_steps"]
+  assert networks.NetworkConfig.from_dict(old).head == "gaussian"
+
+
+def test_flow_policy_velocity_and_draws_under_jit_and_vmap():
+  policy = heads.make_policy(_config(), OBS, A, VOCAB)
+  params = policy.init(jax.random.PRNGKey(0))
+  obs, history, mask, instruction = _state(jax.random.PRNGKey(1))
+  x_t = jnp.ones((3, 6, A))
+  v = jax.jit(policy.velocity)(params, obs, history, mask, instruction, x_t, jnp.full((3,), 0.3))
+  assert v.shape == (3, 6, A)
+  # Per-position times: the same time on every position gives the per-chunk time's velocity,
+  # another time another velocity.
+  v_pos = policy.velocity(params, obs, history, mask, instruction, x_t, jnp.full((3, 6), 0.3))
+  np.testing.assert_allclose(v_pos, v, rtol=1e-5, atol=1e-6)
+  v_other = policy.velocity(params, obs, history, mask, instruction, x_t, jnp.full((3,), 0.7))
+  assert float(jnp.max(jnp.abs(v_other - v))) > 1e-4
+  # A draw is keyed: the same key gives the same chunk, another key another; temperature 0 is
+  # the Euler integral from zero noise (no key used).
+  draw = jax.jit(policy.draw, static_argnums=6)
+  key = jax.random.PRNGKey(2)
+  a = draw(params, obs, history, mask, instruction, key, 1.0)
+  b = draw(params, obs, history, mask, instruction, key, 1.0)
+  c = draw(params, obs, history, mask, instruction, jax.random.PRNGKey(3), 1.0)
+  np.testing.assert_array_equal(a, b)
+  assert float(jnp.max(jnp.abs(a - c))) > 1e-4
+  zero = policy.draw(params, obs, history, mask, instruction, key, 0.0)
+  by_hand = flow.euler_sample(
+    lambda x, t: policy.velocity(params, obs, history, mask, instruction, x, t),
+    jnp.zeros((3, 6, A)),
+    4,
+  )
+  np.testing.assert_allclose(zero, by_hand, rtol=1e-5, atol=1e-6)
+  # vmapped over an outer axis of single states it equals the batch.
+  one = jax.vmap(
+    lambda o, h, m, i: policy.draw(params, o[None], h[None], m[None], i[None], key, 0.0)[0]
+  )(obs, history, mask, instruction)
+  np.testing.assert_allclose(one, zero, rtol=1e-5, atol=1e-6)
+
+
+def test_the_head_s_data_space_is_the_normalised_chunk_relative_to_the_residual_offset():
+  cfg = _config(
+    action_shift=(1.0, -2.0, 0.5), action_scale=(2.0, 0.5, 4.0), residual_obs_index=(0, -1, 2)
+  )
+  policy = heads.make_policy(cfg, OBS, A, VOCAB)
+  obs = jnp.arange(2 * OBS, dtype=jnp.float32).reshape(2, OBS)
+  chunk = jax.random.normal(jax.random.PRNGKey(4), (2, 6, A))
+  z = policy.normalized_chunk(obs, chunk)
+  offset = jnp.stack([obs[:, 0], jnp.zeros(2), obs[:, 2]], axis=-1)[:, None, :]
+  expected = (chunk - offset - jnp.array([1.0, -2.0, 0.5])) / jnp.array([2.0, 0.5, 4.0])
+  np.testing.assert_allclose(z, expected, rtol=1e-6)
+  np.testing.assert_allclose(policy.raw_chunk(obs, z), chunk, rtol=1e-5, atol=1e-5)
+
+
+def test_the_gaussian_draw_is_the_mean_plus_scaled_noise_of_one_key_per_chunk():
+  policy = heads.make_policy(_config(head="gaussian"), OBS, A, VOCAB)
+  params = policy.init(jax.random.PRNGKey(0))
+  state = _state(jax.random.PRNGKey(1))
+  mean, log_std = policy.apply(params, *state)
+  key = jax.random.PRNGKey(5)
+  noise = jnp.stack([jax.random.normal(k, (6, A)) for k in jax.random.split(key, 3)])
+  got = heads.draw(policy, params, *state, key, 0.3)
+  np.testing.assert_allclose(got, mean + 0.3 * jnp.exp(log_std) * noise, rtol=1e-6)
+  np.testing.assert_array_equal(heads.draw(policy, params, *state, key, 0.0), mean)
+
+  class OwnPolicy:  # only the Gaussian protocol: apply -> (mean, log_std)
+    config = policy.config
+
+    def apply(self, *args):
+      return policy.apply(*args)
+
+  np.testing.assert_array_equal(heads.draw(OwnPolicy(), params, *state, key, 0.3), got)
+
+
+def _pair_batch(key, batch=4, L=6, p=2):
+  ks = jax.random.split(key, 4)
+  return data_lib.ChunkPairBatch(
+    obs=jax.random.normal(ks[0], (batch, 2, OBS)),
+    history=jax.random.normal(ks[1], (batch, 2, p, A)),
+    history_mask=jnp.ones((batch, 2, p)),
+    instruction=jnp.ones((batch, 2, 3), jnp.int32),
+    target=jax.random.normal(ks[2], (batch, 2, L, A)),
+    target_mask=jnp.ones((batch, 2, L)).at[0, 1, 4:].set(0.0),
+    episode=jnp.zeros((batch,), jnp.int32),
+    t=jnp.full((batch,), 2, jnp.int32),
+  )
+
+
+def test_flow_bc_loss_is_the_flow_matching_loss_plus_the_terms_on_the_clean_estimates():
+  policy = heads.make_policy(_config(p=0), OBS, A, VOCAB)
+  params = policy.init(jax.random.PRNGKey(0))
+  batch = _pair_batch(jax.random.PRNGKey(6), p=0)
+  spec = ChunkSpec(6, 4)
+  config = bc_lib.BCConfig(lambda_prior=0.0)
+  key = jax.random.PRNGKey(7)
+  loss, metrics = jax.jit(
+    lambda prm: bc_lib.bc_loss(prm, prm, batch, key, 0, policy=policy, spec=spec, config=config)
+  )(params)
+  # By hand, with the keys the loss splits: per window noise and time, the flow-matching loss,
+  # the clean estimates ĉ = x_t + (1 - t) v in the loss units, then L_sup's structure.
+  _, k_noise, k_time = jax.random.split(key, 3)
+  obs = batch.obs.reshape(8, OBS)
+  z = policy.normalized_chunk(obs, batch.target.reshape(8, 6, A))
+  noise = jax.random.normal(k_noise, z.shape)
+  t = jax.random.uniform(k_time, (8,))
+  x_t = flow.interpolate(noise, z, t)
+  flat = lambda x: x.reshape((8,) + x.shape[2:])  # noqa: E731
+  v = policy.velocity(
+    params, obs, flat(batch.history), flat(batch.history_mask), flat(batch.instruction), x_t, t
+  )
+  mask = batch.target_mask.reshape(8, 6)
+  fm = np.array([float(flow.flow_matching_loss(v[i], noise[i], z[i], mask[i])) for i in range(8)])
+  fm = fm.reshape(4, 2)
+  chunk = flow.clean_estimate(x_t, v, t).reshape(4, 2, 6, A)
+  cfg = config.loss
+  total = 0.0
+  for i in range(4):
+    cont = [
+      float(
+        losses.continuity_loss(chunk[i, w], batch.target_mask[i, w], cfg.lambda_tv, cfg.lambda_d2)[
+          0
+        ]
+      )
+      for w in (0, 1)
+    ]
+    seam_mask = batch.target_mask[i, 1] * jnp.concatenate(
+      [batch.target_mask[i, 0, spec.S :], jnp.zeros(spec.S)]
+    )
+    seam = float(
+      losses.seam_loss(chunk[i, 0], chunk[i, 1], spec, seam_mask, lambda_b=cfg.lambda_b)[0]
+    )
+    total += 0.5 * (fm[i, 0] + fm[i, 1]) + 0.5 * (cont[0] + cont[1]) + seam
+  assert float(loss) == pytest.approx(total / 4, rel=1e-5)
+  assert float(metrics["bc/flow"]) == pytest.approx(fm[:, 1].mean(), rel=1e-5)
+  assert float(metrics["seam/loss"]) > 0 and float(metrics["cont/loss"]) > 0
+  # The terms take gradient through the velocity network.
+  grads = jax.grad(
+    lambda prm: bc_lib.bc_loss(prm, prm, batch, key, 0, policy=policy, spec=spec, config=config)[0]
+  )(params)
+  assert float(jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree_util.tree_leaves(grads)))) > 0
+
+
+def test_flow_bc_with_a_history_corrupts_it_toward_the_ema_actor_s_deterministic_chunk():
+  policy = heads.make_policy(_config(p=2), OBS, A, VOCAB)
+  params = policy.init(jax.random.PRNGKey(0))
+  batch = _pair_batch(jax.random.PRNGKey(8))
+  config = bc_lib.BCConfig(updates_per_call=2, batch_size=4)
+  loss, metrics = bc_lib.bc_loss(
+    params,
+    params,
+    batch,
+    jax.random.PRNGKey(9),
+    10**6,
+    policy=policy,
+    spec=ChunkSpec(6, 4),
+    config=config,
+  )
+  assert np.isfinite(float(loss)) and float(metrics["bc/alpha"]) == pytest.approx(0.25)
+  fit = bc_lib.clean_window_chunks(policy, params, batch)
+  assert fit[1] is None and fit[0].shape == (4, 6, A)
+  np.testing.assert_allclose(
+    fit[0],
+    normalization.normalized_actions(
+      policy.config,
+      policy.draw(
+        params,
+        batch.obs[:, 1],
+        batch.history[:, 1],
+        batch.history_mask[:, 1],
+        batch.instruction[:, 1],
+        jax.random.PRNGKey(0),
+        0.0,
+      ),
+    ),
+    rtol=1e-6,
+  )
+
+
+def test_cli_flow_head_trains_and_evaluates_and_refuses_awac(tmp_path, capsys):
+  argv = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none"]
+  with pytest.raises(SystemExit) as exit_info:
+    train.main([*argv, f"--out={tmp_path / 'a'}", "--policy-head=flow"])
+  assert exit_info.value.code == 2
+  assert "--policy-head=flow with --awac-iters=1" in capsys.readouterr().err
+  assert not (tmp_path / "a").exists()
+  out = tmp_path / "run"
+  assert train.main([*argv, f"--out={out}", "--policy-head=flow", "--awac-iters=0"]) == 0
+  results = json.loads((out / "results.json").read_text())
+  assert set(results["final"]) == {"chunkflow", "none"}
+  assert 0.0 <= results["final"]["chunkflow"]["success"] <= 1.0
+  stored = json.loads((out / "config.json").read_text())
+  assert stored["policy_head"] == "flow"
+  # Resuming it as a Gaussian run is refused, naming the flag.
+  capsys.readouterr()
+  code = train.main([*argv, f"--out={out}", "--resume", "--policy-head=gaussian", "--awac-iters=0"])
+  assert code == 2 and "policy" in capsys.readouterr().err
