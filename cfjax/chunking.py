@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cfjax import flow
 from cfjax.geometry import (  # noqa: F401  (re-exported: the chunking API)
   SCHEDULES,
   ChunkSpec,
@@ -74,6 +75,8 @@ ENSEMBLE_QUERIES = ("step", "stride")
 # Paper Table A2's best combination uses EMA alpha = 0.3; ACT's temporal-ensemble default m.
 DEFAULT_EMA_ALPHA = 0.3
 DEFAULT_ENSEMBLE_M = 0.01
+DEFAULT_MAX_GUIDANCE = 5.0  # RTC's clip β (Black et al., 2025)
+DEFAULT_BID_SAMPLES = 16  # BID's N (Liu et al., 2024)
 
 
 # --------------------------------------------------------------------------- executors
@@ -181,10 +184,35 @@ class Executor:
   alpha: float | None = None
   m: float | None = None
   post_filter: LinearFilter | None = None
+  guidance_schedule: str | None = None
+  max_guidance: float | None = None
+  num_samples: int | None = None
 
   @property
   def is_ensemble(self) -> bool:
     return KINDS[self.name].store == "ensemble"
+
+  @property
+  def proposal(self) -> str | None:
+    """How the chunk this executor receives is drawn: None (the policy's own draw), ``"rtc"``
+    (inpainted toward :meth:`guide`'s target, a flow policy) or ``"bid"`` (the most coherent
+    of ``num_samples`` draws); ``cfjax.heads.draw_for`` reads it."""
+    return KINDS[self.name].proposal
+
+  def guide(self, state: ExecState) -> tuple[jax.Array, jax.Array]:
+    """What a proposal executor hands the sampler at a query: ``(target [L, A], weights
+    [L])``, the previous plan at the new chunk's positions (``plan[age + j]``, the age being
+    S at a query) and RTC's soft mask (:func:`cfjax.flow.prefix_weights`: 1 on the frozen d,
+    decaying over the overlap, 0 beyond it), all 0 before the first chunk."""
+    self._check_state(state)
+    spec = self.spec
+    j = jnp.arange(spec.L)
+    idx = state.age[0] + j
+    target = state.chunks[0, jnp.clip(idx, 0, spec.L - 1)]
+    schedule = self.guidance_schedule or "exp"
+    weights = flow.prefix_weights(spec.L, spec.d, spec.O, schedule).astype(state.chunks.dtype)
+    weights = jnp.where((idx < spec.L) & (state.num_updates > 0), weights, 0.0)
+    return target, weights
 
   @property
   def num_slots(self) -> int:
@@ -200,7 +228,15 @@ class Executor:
       "d": self.spec.d,
       "query_period": self.query_period,
     }
-    for key in ("blend_against", "schedule", "alpha", "m"):
+    for key in (
+      "blend_against",
+      "schedule",
+      "alpha",
+      "m",
+      "guidance_schedule",
+      "max_guidance",
+      "num_samples",
+    ):
       if getattr(self, key) is not None:
         out[key] = getattr(self, key)
     if self.post_filter is not None:
@@ -347,6 +383,8 @@ class ExecutorKind:
     options: ``{option: default}``, each option one of :data:`OPTION_CHECKS`.
     no_overlap: whether the kind requires ``spec.O == 0``.
     doc: one line for help texts and tables.
+    proposal: None, or how the received chunk is drawn (one of :data:`PROPOSALS`; see
+      :attr:`Executor.proposal`).
   """
 
   name: str
@@ -355,8 +393,15 @@ class ExecutorKind:
   options: tuple[tuple[str, Any], ...] = ()
   no_overlap: bool = False
   doc: str = ""
+  proposal: str | None = None
 
   def __post_init__(self):
+    if self.proposal is not None and self.proposal not in PROPOSALS:
+      raise ValueError(
+        f"ExecutorKind.proposal must be None or one of {PROPOSALS}, got {self.proposal!r}"
+      )
+    if self.proposal is not None and self.store != "plan":
+      raise ValueError(f"executor kind {self.name!r}: a proposal needs store='plan'")
     if self.store not in ("plan", "ensemble"):
       raise ValueError(f"ExecutorKind.store must be 'plan' or 'ensemble', got {self.store!r}")
     if self.weighting not in ("blend", "replace"):
@@ -423,8 +468,26 @@ def _check_schedule_option(value):
   return value
 
 
+def _check_max_guidance(value) -> float:
+  beta = _as_real("max_guidance", value)
+  if not beta > 0.0:
+    raise ValueError(f"max_guidance (RTC's guidance-weight clip β) must be > 0, got {beta}")
+  return beta
+
+
+def _check_num_samples(value) -> int:
+  if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+    raise ValueError(f"num_samples (BID's draws per decision) must be an int >= 1, got {value!r}")
+  return int(value)
+
+
+PROPOSALS = ("rtc", "bid")
+
 # Every option an executor kind may accept: its check (returns the value to store).
 OPTION_CHECKS = {
+  "guidance_schedule": _one_of("guidance_schedule", flow.PREFIX_SCHEDULES),
+  "max_guidance": _check_max_guidance,
+  "num_samples": _check_num_samples,
   "schedule": _check_schedule_option,
   "blend_against": _one_of("blend_against", BLEND_AGAINST),
   "alpha": _check_alpha,
@@ -470,6 +533,18 @@ for _kind in (
     doc="ACT's temporal ensembling",
   ),
   ExecutorKind("ema", options=(("alpha", DEFAULT_EMA_ALPHA),), doc="EMA over latest"),
+  ExecutorKind(
+    "rtc",
+    options=(("guidance_schedule", "exp"), ("max_guidance", DEFAULT_MAX_GUIDANCE)),
+    proposal="rtc",
+    doc="real-time chunking: each chunk inpainted toward the plan (flow policies)",
+  ),
+  ExecutorKind(
+    "bid",
+    options=(("guidance_schedule", "exp"), ("num_samples", DEFAULT_BID_SAMPLES)),
+    proposal="bid",
+    doc="bidirectional decoding: the most coherent of N sampled chunks",
+  ),
   ExecutorKind(
     "blend_ema",
     weighting="blend",

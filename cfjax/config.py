@@ -24,6 +24,7 @@ from cfjax import bc as bc_lib
 from cfjax import chunking
 from cfjax import executors as executors_lib
 from cfjax import flags
+from cfjax import flow
 from cfjax import plan as plan_lib
 from cfjax import run_env
 from cfjax.presets import PRESETS_ORDER, preset_values
@@ -306,6 +307,26 @@ class TrainConfig:
     resume=flags.MAY_CHANGE,
     note="ACT's value",
   )
+  rtc_max_guidance: float = _flag(
+    "β, the clip of real-time chunking's guidance weight (executor rtc)",
+    chunking.DEFAULT_MAX_GUIDANCE,
+    range=flags.POSITIVE,
+    resume=flags.MAY_CHANGE,
+    note="the RTC paper's value",
+  )
+  rtc_schedule: str = _flag(
+    "decay of RTC's soft mask over the overlap (executors rtc and bid): exp or linear",
+    "exp",
+    resume=flags.MAY_CHANGE,
+    choices=flow.PREFIX_SCHEDULES,
+  )
+  bid_samples: int = _flag(
+    "sampled chunks per decision of bidirectional decoding (executor bid)",
+    chunking.DEFAULT_BID_SAMPLES,
+    range=flags.AT_LEAST_ONE,
+    resume=flags.MAY_CHANGE,
+    note="the BID paper's N",
+  )
   eval_jitter: float = _flag(
     "control-delay jitter of the evaluation, ±ms (cfjax.rollouts; 0 = none)",
     0.0,
@@ -393,6 +414,12 @@ def _validate(c: TrainConfig) -> None:
     raise ValueError(
       f"--eval-executors must list names from {executors_lib.names()} including "
       f"chunkflow, got {c.eval_executors!r}"
+    )
+  misfits = [n for n in names if c.policy_head not in executors_lib.REGISTRY[n].heads]
+  if misfits:
+    raise ValueError(
+      f"--eval-executors: {misfits} need another head than --policy-head={c.policy_head} "
+      f"({', '.join(f'{n}: {executors_lib.REGISTRY[n].heads}' for n in misfits)})"
     )
   if c.policy_head == "flow" and c.awac_iters > 0:
     raise ValueError(

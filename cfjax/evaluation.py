@@ -116,17 +116,25 @@ def _named_executors(executors) -> dict[str, chunking.Executor]:
   return named
 
 
-def _policy_call_times(policy, params, env, history_len, reset_keys, n):
+def _policy_call_times(policy, params, env, history_len, reset_keys, n, executor=None):
   """Wall seconds ``[n]`` of the jitted policy call at batch 1 (timing.arl input), on the
   first episode's initial observation. ``reset_keys`` ``[B, 2]``: the evaluation's own, so the
-  reset is the rollouts' compiled one (:func:`cfjax.env_steps.batched_env`)."""
+  reset is the rollouts' compiled one (:func:`cfjax.env_steps.batched_env`). With a proposal
+  ``executor`` (RTC, BID) the call is its whole draw (:func:`cfjax.heads.draw_for`)."""
   state = env_steps.batched_env(env).reset(reset_keys)
   obs, instruction = state.obs[:1], state.info["instruction"][:1]
   history = jax.numpy.zeros((1, history_len, env.action_size), obs.dtype)
   mask = jax.numpy.ones((1, history_len), obs.dtype)
-  fn = jax.jit(lambda *a: heads.draw(policy, *a, 0.0))  # the deterministic chunk, any head
   key = jax.random.PRNGKey(0)
-  return timing.time_policy_calls(fn, (params, obs, history, mask, instruction, key), n=n, warmup=2)
+  args = (params, obs, history, mask, instruction, key)
+  if executor is None or executor.proposal is None:
+    fn = jax.jit(lambda *a: heads.draw(policy, *a, 0.0))  # the deterministic chunk, any head
+  else:
+    exec_state = jax.tree_util.tree_map(lambda x: x[None], executor.init(env.action_size))
+    fn = jax.jit(
+      lambda p, o, h, m, i, k: heads.draw_for(executor, policy, p, o, h, m, i, exec_state, k, 0.0)
+    )
+  return timing.time_policy_calls(fn, args, n=n, warmup=2)
 
 
 def check_params(policy, params) -> None:
@@ -247,8 +255,11 @@ def evaluate(
       loop=loop,
       reset_keys=reset_keys,
     )
+    times = call_times
+    if call_times is not None and ex.proposal is not None:  # its draw is not the plain one
+      times = _policy_call_times(policy, local, env, p, reset_keys, arl_calls, ex)
     table[name], spread[name], ci95[name], counts[name] = _executor_summary(
-      traj, ex, int(horizon), control_hz, hf_cutoff, call_times, getattr(env, "num_subtasks", None)
+      traj, ex, int(horizon), control_hz, hf_cutoff, times, getattr(env, "num_subtasks", None)
     )
     if return_trajectories:
       trajectories[name] = traj

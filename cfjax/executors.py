@@ -49,6 +49,7 @@ class RunExecutor:
     core: in the short list that long-horizon env presets evaluate (implies ``default``).
     main_table: a row of ``experiments.paper``'s main table.
     doc: one line for help texts and docs.
+    heads: the policy heads (``--policy-head``) it runs with.
   """
 
   name: str
@@ -59,6 +60,7 @@ class RunExecutor:
   core: bool = False
   main_table: bool = True
   doc: str = ""
+  heads: tuple[str, ...] = ("gaussian", "flow")
 
   def __post_init__(self):
     if not self.name or "," in self.name or self.name != self.name.strip():
@@ -222,6 +224,21 @@ for _entry in (
       doc=f"latest through a causal {design} filter, online at the env's control rate",
     )
     for design in ("savgol", "butterworth", "spline")
+  ),
+  RunExecutor(
+    "rtc",
+    "rtc",
+    lambda c: {"max_guidance": c.rtc_max_guidance, "guidance_schedule": c.rtc_schedule},
+    main_table=False,
+    heads=("flow",),
+    doc="real-time chunking: each chunk inpainted toward the plan (--rtc-max-guidance)",
+  ),
+  RunExecutor(
+    "bid",
+    "bid",
+    lambda c: {"num_samples": c.bid_samples, "guidance_schedule": c.rtc_schedule},
+    main_table=False,
+    doc="bidirectional decoding, backward coherence: the closest to the plan of --bid-samples",
   ),
 ):
   register(_entry)

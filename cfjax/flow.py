@@ -176,7 +176,7 @@ def rtc_sample(
 
 def backward_coherence(samples: jax.Array, previous: jax.Array, weights: jax.Array) -> jax.Array:
   """BID's backward criterion ``Σ_j W_j ||s_j - prev_j||₂`` per sample: ``samples [N, B, L, A]``,
-  ``previous [B, L, A]``, ``weights [L]`` -> ``[N, B]`` (lower = more coherent)."""
+  ``previous [B, L, A]``, ``weights [L]`` or ``[B, L]`` -> ``[N, B]`` (lower = more coherent)."""
   err = jnp.linalg.norm(samples - previous[None], axis=-1)  # [N, B, L]
   return jnp.sum(err * weights, axis=-1)
 
@@ -208,7 +208,7 @@ def bid_select(
   Args:
     samples: ``[N, B, L, A]`` the policy's N sampled chunks per decision.
     previous: ``[B, L, A]`` the previous plan on the new chunk's positions.
-    weights: ``[L]`` where coherence counts (:func:`prefix_weights`).
+    weights: ``[L]`` or ``[B, L]`` where coherence counts (:func:`prefix_weights`).
     weak_samples: ``[N, B, L, A]`` a weaker policy's samples, or None (backward only).
     num_references: ``K`` (``1 <= K <= N``) with ``weak_samples``.
 

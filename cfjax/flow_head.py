@@ -110,18 +110,48 @@ class FlowPolicy:
       lambda x, t: self.velocity(*state, x, t), noise, self.config.flow_steps
     )
 
+  def _noise(self, obs, key, temperature: float):
+    """``temperature · ε [B, L, A]``, one key per chunk (``jax.random.split(key, B)``); zeros
+    at ``temperature == 0``."""
+    shape = (obs.shape[0], *self.chunk_shape)
+    if isinstance(temperature, (int, float)) and temperature == 0:
+      return jnp.zeros(shape, obs.dtype)
+    return temperature * jax.vmap(lambda k: jax.random.normal(k, shape[1:], obs.dtype))(
+      jax.random.split(key, shape[0])
+    )
+
   def draw(self, params, obs, history, history_mask, instruction, key, temperature: float):
     """A raw chunk ``[B, L, A]`` from noise ``temperature · ε`` (ε standard normal, one key per
     chunk from ``jax.random.split(key, B)``); ``temperature == 0`` integrates from 0, the one
     deterministic chunk of the state."""
-    shape = (obs.shape[0], *self.chunk_shape)
-    if isinstance(temperature, (int, float)) and temperature == 0:
-      noise = jnp.zeros(shape, obs.dtype)
-    else:
-      noise = temperature * jax.vmap(lambda k: jax.random.normal(k, shape[1:], obs.dtype))(
-        jax.random.split(key, shape[0])
-      )
+    noise = self._noise(obs, key, temperature)
     z = self.sample_normalized(params, obs, history, history_mask, instruction, noise)
+    return self.raw_chunk(obs, z)
+
+  def draw_guided(
+    self,
+    params,
+    obs,
+    history,
+    history_mask,
+    instruction,
+    key,
+    temperature: float,
+    target,
+    weights,
+    max_weight: float,
+  ):
+    """:meth:`draw` with RTC's guidance (:func:`cfjax.flow.rtc_sample`) toward the raw chunk
+    ``target [B, L, A]`` under the soft mask ``weights [B, L]``, clipped at ``max_weight``."""
+    state = (params, obs, history, history_mask, instruction)
+    z = flow.rtc_sample(
+      lambda x, t: self.velocity(*state, x, t),
+      self._noise(obs, key, temperature),
+      self.normalized_chunk(obs, target),
+      weights,
+      self.config.flow_steps,
+      max_weight,
+    )
     return self.raw_chunk(obs, z)
 
 

@@ -11,7 +11,10 @@ Gaussian ``apply`` is drawn from as a Gaussian (:func:`draw`).
 
 from __future__ import annotations
 
-from cfjax import flow_head, networks
+import jax
+import jax.numpy as jnp
+
+from cfjax import flow, flow_head, networks, normalization
 
 BUILDERS = {"gaussian": networks.make_policy, "flow": flow_head.make_flow_policy}
 assert tuple(BUILDERS) == networks.HEADS
@@ -40,3 +43,37 @@ def draw(policy, params, obs, history, history_mask, instruction, key, temperatu
     return own(params, obs, history, history_mask, instruction, key, temperature)
   mean, log_std = policy.apply(params, obs, history, history_mask, instruction)
   return networks.draw_gaussian(mean, log_std, key, temperature)
+
+
+def draw_for(
+  executor, policy, params, obs, history, history_mask, instruction, exec_state, key, temperature
+):
+  """The raw chunk ``[B, L, A]`` ``executor`` receives at a query (its
+  :attr:`~cfjax.chunking.Executor.proposal`): the policy's :func:`draw`; for ``rtc`` a flow
+  policy's draw inpainted toward the plan (:meth:`~cfjax.flow_head.FlowPolicy.draw_guided`);
+  for ``bid`` the most coherent with the plan of ``num_samples`` draws (keys folded from
+  ``key``; at ``temperature`` 0 they are drawn at 1, since identical draws leave nothing to
+  choose), coherence in normalised action units (:func:`cfjax.flow.bid_select`, backward term).
+  ``exec_state`` is the batched executor state (leading axis B)."""
+  state = (params, obs, history, history_mask, instruction)
+  if executor.proposal is None:
+    return draw(policy, *state, key, temperature)
+  target, weights = jax.vmap(executor.guide)(exec_state)  # [B, L, A], [B, L]
+  if executor.proposal == "rtc":
+    if head_of(policy) != "flow":
+      raise ValueError(
+        f"executor {executor.name!r} guides a flow policy's denoising: it needs "
+        f"--policy-head=flow, got the {head_of(policy)} head"
+      )
+    return policy.draw_guided(*state, key, temperature, target, weights, executor.max_guidance)
+  warm = temperature if not (isinstance(temperature, (int, float)) and temperature == 0) else 1.0
+  samples = jnp.stack(
+    [draw(policy, *state, jax.random.fold_in(key, i), warm) for i in range(executor.num_samples)]
+  )  # [N, B, L, A]
+  net = getattr(policy, "config", None)
+  if hasattr(net, "action_shift"):  # coherence per dimension in units of its spread
+    samples_u, target_u = (normalization.normalized_actions(net, x) for x in (samples, target))
+  else:
+    samples_u, target_u = samples, target
+  _, index = flow.bid_select(samples_u, target_u, weights)
+  return jnp.take_along_axis(samples, index[None, :, None, None], axis=0)[0]

@@ -304,8 +304,17 @@ class RolloutFn:
     """``-> (exec_state, (chunk [B, L, A], history [B, p, A], history_mask [B, p]))``."""
     key_chunk = jax.random.fold_in(jax.random.fold_in(key, t), 0)
     temperature = 0.0 if self.deterministic else self.noise_scale
-    chunk = heads.draw(
-      self.policy, params, obs, history, history_mask, instruction, key_chunk, temperature
+    chunk = heads.draw_for(
+      self.executor,
+      self.policy,
+      params,
+      obs,
+      history,
+      history_mask,
+      instruction,
+      exec_state,
+      key_chunk,
+      temperature,
     )
     B, A = obs.shape[0], self.env.action_size
     if tuple(chunk.shape) != (B, self.spec.L, A):

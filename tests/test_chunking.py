@@ -490,7 +490,10 @@ def test_executor_metadata():
     "temporal_ensemble",
     "ema",
     "blend_ema",
+    "rtc",
+    "bid",
   }
+  assert chunking.make_executor("rtc", spec).proposal == "rtc" and ex.proposal is None
   state = ex.init(3)
   assert state.chunks.shape == (1, 10, 3) and state.raw.shape == (10, 3)
   assert chunking.make_executor("temporal_ensemble", spec).init(3).chunks.shape == (10, 10, 3)

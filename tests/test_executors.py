@@ -32,6 +32,8 @@ def test_the_builtin_lists_derive_from_the_registry():
     "savgol",
     "butterworth",
     "spline",
+    "rtc",
+    "bid",
   )
   default = executors.names(default=True)
   assert config_lib.TrainConfig().eval_executor_names == default
@@ -42,6 +44,9 @@ def test_the_builtin_lists_derive_from_the_registry():
   chain = config_lib.resolve("cpu", env="arm_chain")
   assert chain.eval_executor_names == core
   assert "temporal_ensemble_stride" not in executors.names(main_table=True)
+  # RTC guides a flow policy's denoising; BID samples either head.
+  assert executors.REGISTRY["rtc"].heads == ("flow",)
+  assert executors.REGISTRY["bid"].heads == ("gaussian", "flow")
 
 
 def names_where(predicate):

@@ -226,7 +226,8 @@ def test_flow_bc_with_a_history_corrupts_it_toward_the_ema_actor_s_deterministic
 
 
 def test_cli_flow_head_trains_and_evaluates_and_refuses_awac(tmp_path, capsys):
-  argv = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none"]
+  argv = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none,rtc,bid"]
+  argv += ["--flow-steps=4", "--bid-samples=4"]
   with pytest.raises(SystemExit) as exit_info:
     train.main([*argv, f"--out={tmp_path / 'a'}", "--policy-head=flow"])
   assert exit_info.value.code == 2
@@ -235,11 +236,102 @@ def test_cli_flow_head_trains_and_evaluates_and_refuses_awac(tmp_path, capsys):
   out = tmp_path / "run"
   assert train.main([*argv, f"--out={out}", "--policy-head=flow", "--awac-iters=0"]) == 0
   results = json.loads((out / "results.json").read_text())
-  assert set(results["final"]) == {"chunkflow", "none"}
+  assert set(results["final"]) == {"chunkflow", "none", "rtc", "bid"}
   assert 0.0 <= results["final"]["chunkflow"]["success"] <= 1.0
   stored = json.loads((out / "config.json").read_text())
   assert stored["policy_head"] == "flow"
   # Resuming it as a Gaussian run is refused, naming the flag.
   capsys.readouterr()
-  code = train.main([*argv, f"--out={out}", "--resume", "--policy-head=gaussian", "--awac-iters=0"])
+  gaussian = [*argv[:2], "--eval-executors=chunkflow,none", "--policy-head=gaussian"]
+  code = train.main([*gaussian, f"--out={out}", "--resume", "--awac-iters=0"])
   assert code == 2 and "policy" in capsys.readouterr().err
+
+
+def test_guide_is_the_previous_plan_on_the_new_chunk_s_positions_with_rtc_s_mask():
+  from cfjax import chunking
+
+  spec = ChunkSpec(6, 4, 1)  # S = 2
+  ex = chunking.make_executor("rtc", spec, guidance_schedule="linear")
+  state = ex.init(A)
+  target, weights = jax.jit(ex.guide)(state)
+  np.testing.assert_array_equal(weights, np.zeros(6))  # no plan yet
+  c0 = jnp.arange(6 * A, dtype=jnp.float32).reshape(6, A)
+  state = ex.update(state, c0)
+  for _ in range(spec.S):
+    state, _ = ex.act(state)
+  target, weights = ex.guide(state)
+  np.testing.assert_allclose(target[:4], c0[2:6])  # plan[S + j] for j < O
+  np.testing.assert_allclose(weights, [1, 3 / 4, 2 / 4, 1 / 4, 0, 0])  # d = 1, O = 4, linear
+  # The executor itself commits like `latest`: the frozen d steps keep the old plan.
+  c1 = -jnp.ones((6, A))
+  state = ex.update(state, c1)
+  np.testing.assert_allclose(state.chunks[0, 0], c0[2])
+  np.testing.assert_allclose(state.chunks[0, 1:], c1[1:])
+  with pytest.raises(ValueError, match="max_guidance .* must be > 0, got 0.0"):
+    chunking.make_executor("rtc", spec, max_guidance=0.0)
+  with pytest.raises(ValueError, match="num_samples .* must be an int >= 1, got 0"):
+    chunking.make_executor("bid", spec, num_samples=0)
+
+
+def _flow_and_plan():
+  from cfjax import chunking
+
+  policy = heads.make_policy(_config(p=0), OBS, A, VOCAB)
+  params = policy.init(jax.random.PRNGKey(0))
+  obs, history, mask, instruction = _state(jax.random.PRNGKey(1), p=0)
+  spec = ChunkSpec(6, 4, 1)
+  plan = jax.random.normal(jax.random.PRNGKey(2), (6, A)) * 3.0
+  return chunking, policy, params, (obs, history, mask, instruction), spec, plan
+
+
+def test_rtc_draw_for_is_the_plain_draw_without_a_plan_and_pulled_toward_it_with_one():
+  chunking, policy, params, state, spec, plan = _flow_and_plan()
+  key = jax.random.PRNGKey(3)
+  errors = []
+  for beta in (0.5, 2.0, 5.0):  # (much larger β overshoots at K = 4 Euler steps)
+    ex = chunking.make_executor("rtc", spec, max_guidance=beta)
+    empty = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), ex.init(A))
+    first = heads.draw_for(ex, policy, params, *state, empty, key, 1.0)
+    np.testing.assert_allclose(first, policy.draw(params, *state, key, 1.0), rtol=1e-5, atol=1e-6)
+    one = ex.update(ex.init(A), plan)
+    for _ in range(spec.S):
+      one, _ = ex.act(one)
+    planned = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), one)
+    target, _ = ex.guide(one)
+    guided = jax.jit(lambda s, e=ex: heads.draw_for(e, policy, params, *state, s, key, 1.0))(
+      planned
+    )
+    errors.append(float(jnp.mean(jnp.abs(guided[:, :2] - target[None, :2]))))
+  plain = float(jnp.mean(jnp.abs(first[:, :2] - target[None, :2])))
+  assert plain > errors[0] > errors[1] > errors[2]
+  gauss = heads.make_policy(_config(head="gaussian", p=0), OBS, A, VOCAB)
+  with pytest.raises(ValueError, match="needs --policy-head=flow, got the gaussian head"):
+    heads.draw_for(ex, gauss, gauss.init(key), *state, planned, key, 1.0)
+
+
+def test_bid_draw_for_keeps_the_sample_closest_to_the_plan():
+  chunking, policy, params, state, spec, plan = _flow_and_plan()
+  ex = chunking.make_executor("bid", spec, num_samples=5)
+  one = ex.update(ex.init(A), plan)
+  for _ in range(spec.S):
+    one, _ = ex.act(one)
+  planned = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), one)
+  key = jax.random.PRNGKey(4)
+  chosen = jax.jit(lambda s: heads.draw_for(ex, policy, params, *state, s, key, 0.0))(planned)
+  target, weights = ex.guide(one)
+  samples = [policy.draw(params, *state, jax.random.fold_in(key, i), 1.0) for i in range(5)]
+  cost = np.array(
+    [
+      [float(jnp.sum(jnp.linalg.norm(s[b] - target, axis=-1) * weights)) for b in range(3)]
+      for s in samples
+    ]
+  )
+  for b in range(3):
+    np.testing.assert_allclose(chosen[b], samples[int(np.argmin(cost[:, b]))][b], rtol=1e-4)
+  # The Gaussian head draws its N samples from its Gaussian.
+  gauss = heads.make_policy(_config(head="gaussian", p=0), OBS, A, VOCAB)
+  gp = gauss.init(key)
+  out = heads.draw_for(ex, gauss, gp, *state, planned, key, 0.0)
+  draws = [heads.draw(gauss, gp, *state, jax.random.fold_in(key, i), 1.0) for i in range(5)]
+  for b in range(3):
+    assert any(bool(jnp.allclose(out[b], d[b])) for d in draws)
