@@ -175,7 +175,13 @@ def share_compilation_cache(folder: pathlib.Path | str) -> str:
   ``$JAX_COMPILATION_CACHE_DIR`` or ``jax.config``) is kept; without one, ``folder``, keeping
   every program (no minimum compile time). It is exported to the environment, which a started
   process's JAX reads when imported (this process's JAX has read it already, so it is
-  configured directly). Returns the cache folder."""
+  configured directly). Returns the cache folder.
+
+  It imports cfjax first: cfjax's XLA flags (:mod:`cfjax._platform`) reach XLA only if they are
+  set before the first JAX computation, and an experiment that made a key before its first
+  cfjax import otherwise ran with XLA's default CPU fusion, other rounding than every run
+  (docs/results.md, "AWAC from one BC checkpoint")."""
+  import cfjax  # noqa: F401  pylint: disable=import-outside-toplevel,unused-import
   import jax  # pylint: disable=import-outside-toplevel
 
   cache = jax.config.jax_compilation_cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR")

@@ -619,3 +619,24 @@ def test_awac_sensitivity_perturbs_each_float_entry_by_its_relative_step_and_pai
   with pytest.raises(SystemExit):
     sens.main([str(tmp_path), "--seeds", "0,3"])
   assert "no finished base run for seeds [0, 3]" in capsys.readouterr().err
+
+
+def test_sharing_the_compilation_cache_sets_cfjax_s_xla_flags_before_any_computation(tmp_path):
+  # An experiment that makes a key right after share_compilation_cache (awac_sensitivity did,
+  # before cfjax was imported) must still compute under cfjax's CPU flags.
+  code = (
+    "import os, sys\n"
+    "from experiments import common\n"
+    f"common.share_compilation_cache({str(tmp_path)!r})\n"
+    "import jax\n"
+    "jax.random.PRNGKey(0)\n"
+    "seen = os.environ.get('XLA_FLAGS', '')  # what XLA read when the backend started\n"
+    "from cfjax import _platform\n"
+    "want = _platform.configure_xla_flags({})\n"
+    "print(repr(seen), repr(want))\n"
+    "sys.exit(0 if all(f in seen for f in want.split()) else 1)\n"
+  )
+  env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+  env["PYTHONPATH"] = str(pathlib.Path(__file__).resolve().parents[1])
+  done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+  assert done.returncode == 0, done.stdout + done.stderr
