@@ -12,8 +12,8 @@ the run's evaluation episodes.
 
   python -m experiments.awac_sensitivity runs/paper-arm_insert-cpu --seeds 0,1,2
 
-Writes ``DIR/awac_sensitivity/s<seed>`` (one resumable AWAC folder per row and seed) and
-``OUT.{json,md}`` (default ``DIR/awac_sensitivity``), naming the machine.
+Writes ``OUT/<row>/s<seed>`` (one resumable AWAC folder per row and seed) and ``OUT.{json,md}``
+(default ``OUT = DIR/awac_sensitivity``), naming the machine.
 """
 
 from __future__ import annotations
@@ -35,7 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
   parser.add_argument("--seeds", default="0,1,2")
   parser.add_argument("--scale", type=float, default=1e-7, help="relative size of ε's step")
   parser.add_argument("--eval-envs", type=int, default=0, help="default: each run's")
-  parser.add_argument("--out", default="", help="OUT.json / OUT.md (default DIR/awac_sensitivity)")
+  parser.add_argument(
+    "--out", default="", help="OUT/<row>/s<seed>, OUT.json, OUT.md (default DIR/awac_sensitivity)"
+  )
   return parser
 
 
@@ -55,13 +57,13 @@ def perturbed(params, key, scale: float):
   return jax.tree_util.tree_unflatten(treedef, out)
 
 
-def rows_of_seed(ctx, seed: int, scale: float) -> dict[str, dict]:
-  """``{row: chunkflow metrics}``: the recorded AWAC stage, the rerun and the perturbed one."""
+def rows_of_seed(ctx, seed: int, scale: float, folder: pathlib.Path) -> dict[str, dict]:
+  """``{row: chunkflow metrics}``: the recorded AWAC stage, the rerun and the perturbed one
+  (their AWAC folders in ``folder``)."""
   import jax  # pylint: disable=import-outside-toplevel
 
   from experiments.paper import base, trained_tables  # pylint: disable=import-outside-toplevel
 
-  folder = ctx.out / "awac_sensitivity"
   key = jax.random.PRNGKey(seed)
   return {
     "recorded": base._jsonable_row(base._results(ctx.base_dir(seed))["final"]["chunkflow"]),
@@ -112,7 +114,8 @@ def main(argv=None) -> int:
 
   common.share_compilation_cache(root / ".jax_cache")
   ctx = paper.Ctx(args=args, out=root, seeds=seeds, flags=[])
-  per_seed = {s: rows_of_seed(ctx, s, args.scale) for s in seeds}
+  out = pathlib.Path(args.out).absolute() if args.out else root / "awac_sensitivity"
+  per_seed = {s: rows_of_seed(ctx, s, args.scale, out) for s in seeds}
   agg = paper.aggregate(per_seed)
   diffs = effects(agg, args.scale)
   lines = [
@@ -135,7 +138,7 @@ def main(argv=None) -> int:
     *lines,
   ]
   common.publish(
-    args.out or root / "awac_sensitivity",
+    out,
     "experiments.awac_sensitivity",
     argv,
     "AWAC's sensitivity to a rounding-size change of its start",
