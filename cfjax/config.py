@@ -155,9 +155,13 @@ class TrainConfig:
     "matching over the normalised chunk, drawn by --flow-steps Euler steps; BC only for now)",
     "gaussian",
     choices=networks.HEADS,
+    since="the flow head",
   )
   flow_steps: int = _flag(
-    "Euler steps per chunk of --policy-head=flow", 10, range=flags.AT_LEAST_ONE
+    "Euler steps per chunk of --policy-head=flow",
+    10,
+    range=flags.AT_LEAST_ONE,
+    since="the flow head",
   )
   log_std_min: float = _flag(
     "lower bound of the policy's log-std (normalised action units with --normalize)",
@@ -313,12 +317,14 @@ class TrainConfig:
     range=flags.POSITIVE,
     resume=flags.MAY_CHANGE,
     note="the RTC paper's value",
+    since="the rtc executor",
   )
   rtc_schedule: str = _flag(
     "decay of RTC's soft mask over the overlap (executors rtc and bid): exp or linear",
     "exp",
     resume=flags.MAY_CHANGE,
     choices=flow.PREFIX_SCHEDULES,
+    since="the rtc executor",
   )
   bid_samples: int = _flag(
     "sampled chunks per decision of bidirectional decoding (executor bid)",
@@ -326,6 +332,7 @@ class TrainConfig:
     range=flags.AT_LEAST_ONE,
     resume=flags.MAY_CHANGE,
     note="the BID paper's N",
+    since="the bid executor",
   )
   eval_jitter: float = _flag(
     "control-delay jitter of the evaluation, ±ms (cfjax.rollouts; 0 = none)",

@@ -75,6 +75,7 @@ def flag_field(
   paper: str = "",
   note: str = "",
   hint: str = "",
+  since: str = "",
 ):
   """A ``dataclasses.field`` of a config flag.
 
@@ -88,6 +89,9 @@ def flag_field(
       none, empty for sizes and bookkeeping).
     note: why cfjax's default departs from the paper or the component (the same table).
     hint: appended to the out-of-range message (e.g. ``"0 = all"``).
+    since: for a flag added after runs were made, what added it. A stored config without the
+      field (:func:`check_stored`) then reads as its default, which must be what those runs
+      did; empty: every stored config must name the field.
   """
   if resume not in RESUME_POLICIES:
     raise ValueError(f"resume must be one of {RESUME_POLICIES}, got {resume!r}")
@@ -98,7 +102,14 @@ def flag_field(
     if default not in choices:
       raise ValueError(f"default {default!r} is not one of its choices {choices}")
   metadata = dict(
-    help=help, range=range, choices=choices, resume=resume, paper=paper, note=note, hint=hint
+    help=help,
+    range=range,
+    choices=choices,
+    resume=resume,
+    paper=paper,
+    note=note,
+    hint=hint,
+    since=since,
   )
   return dataclasses.field(default=default, metadata=metadata)
 
@@ -156,12 +167,14 @@ _JSON_TYPES = {"bool": "true or false", "int": "an integer", "float": "a number"
 
 def check_stored(cls: type, values: dict[str, Any]) -> None:
   """A stored config (a run's config.json) checked field by field against ``cls``: every
-  field present, no unknown key, and each value of its field's JSON type (booleans strictly
+  field present (but those with a ``since``, added after older runs), no unknown key, and each
+  value of its field's JSON type (booleans strictly
   ``true``/``false``, an int field an integer, a float field a number, a string a string).
   ``ValueError`` naming the fields otherwise; ranges are :func:`check_ranges`' (the config's
   own validation)."""
   fields = {f.name: f for f in dataclasses.fields(cls)}
-  missing = sorted(set(fields) - set(values))
+  # A field added after the run was made reads as its default (flag_field's ``since``).
+  missing = sorted(n for n in set(fields) - set(values) if not fields[n].metadata.get("since"))
   unknown = sorted(set(values) - set(fields))
   if missing or unknown:
     parts = ([f"missing {missing}"] if missing else []) + (

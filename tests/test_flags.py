@@ -86,3 +86,19 @@ def test_overrides_round_trip_through_the_cli():
   config, given = train.parse_args(["--preset=smoke", *argv])
   assert given == {"preset", *overrides}
   assert config == config_lib.resolve("smoke", **overrides)
+
+
+def test_a_stored_config_may_lack_only_the_fields_added_after_it_was_written():
+  from cfjax import config as config_lib
+
+  stored = config_lib.TrainConfig().to_dict()
+  since = [f.name for f in dataclasses.fields(config_lib.TrainConfig) if f.metadata.get("since")]
+  assert {"policy_head", "flow_steps", "rtc_max_guidance", "rtc_schedule", "bid_samples"} <= set(
+    since
+  )
+  old = {k: v for k, v in stored.items() if k not in since}
+  flags.check_stored(config_lib.TrainConfig, old)  # a run from before the flow head
+  assert config_lib.TrainConfig(**old).policy_head == "gaussian"
+  del old["bc_beta"]  # a field every stored config must name
+  with pytest.raises(ValueError, match="missing \\['bc_beta'\\]"):
+    flags.check_stored(config_lib.TrainConfig, old)
