@@ -640,3 +640,14 @@ def test_sharing_the_compilation_cache_sets_cfjax_s_xla_flags_before_any_computa
   env["PYTHONPATH"] = str(pathlib.Path(__file__).resolve().parents[1])
   done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
   assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_awac_first_updates_refuses_a_folder_without_a_run_and_bad_counts(tmp_path, capsys):
+  from experiments import awac_first_updates as afu
+
+  with pytest.raises(SystemExit):
+    afu.main([str(tmp_path / "none")])
+  assert "no run to resume" in capsys.readouterr().err
+  with pytest.raises(SystemExit):
+    afu.main([str(tmp_path), "--updates", "0,10"])
+  assert "--updates: expected comma-separated positive ints" in capsys.readouterr().err
