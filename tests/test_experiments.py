@@ -651,3 +651,15 @@ def test_awac_first_updates_refuses_a_folder_without_a_run_and_bad_counts(tmp_pa
   with pytest.raises(SystemExit):
     afu.main([str(tmp_path), "--updates", "0,10"])
   assert "--updates: expected comma-separated positive ints" in capsys.readouterr().err
+
+
+def test_paper_refuses_an_unknown_table_in_a_list_naming_it(capsys):
+  from experiments import paper
+
+  with pytest.raises(SystemExit):
+    paper.main(["factorial,nosuch"])
+  err = capsys.readouterr().err
+  assert "table: unknown ['nosuch']; choose from main, stabilizers" in err
+  with pytest.raises(SystemExit):
+    paper.main(["main", "--cores-per-job", "-1"])
+  assert "--cores-per-job >= 0, got 1, -1" in capsys.readouterr().err
