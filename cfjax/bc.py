@@ -183,14 +183,20 @@ def corrupted_histories(
 
 def apply_pair(policy, params, batch: data_lib.ChunkPairBatch, history: jax.Array):
   """Policy on both windows in one call: ``(mean, log_std)`` each ``[B, 2, L, A]``."""
-  num = batch.obs.shape[0]
-  flat = lambda x: x.reshape((num * 2,) + x.shape[2:])  # noqa: E731
+  flat, unflat = _pair_axes(batch.obs.shape[0])
   instruction = flat(batch.instruction)
   mean, log_std = policy.apply(
     params, flat(batch.obs), flat(history), flat(batch.history_mask), instruction
   )
-  unflat = lambda x: x.reshape((num, 2) + x.shape[1:])  # noqa: E731
   return unflat(mean), unflat(log_std)
+
+
+def _pair_axes(num: int):
+  """``(flat, unflat)``: ``[B, 2, ...] -> [2B, ...]`` (both windows in one batch) and back."""
+  return (
+    lambda x: x.reshape((num * 2,) + x.shape[2:]),
+    lambda x: x.reshape((num, 2) + x.shape[1:]),
+  )
 
 
 def bc_loss(
@@ -217,12 +223,11 @@ def bc_loss(
     batch.history_mask[:, 0],
     batch.instruction[:, 0],
   )
-  hc = config.history
-  alpha = history_lib.alpha_schedule(
-    step, warmup_steps=hc.warmup_steps, ramp_steps=hc.ramp_steps, alpha_max=hc.alpha_max
-  )
+  alpha = _alpha(step, config)
   net = policy.config
-  history = corrupted_histories(key, batch, jax.lax.stop_gradient(mean_ema), spec, alpha, hc, net)
+  history = corrupted_histories(
+    key, batch, jax.lax.stop_gradient(mean_ema), spec, alpha, config.history, net
+  )
   mean, log_std = apply_pair(policy, params, batch, history)
   # Every term in normalised action units (docs/design.md §2).
   mean = normalization.normalized_actions(net, mean)
@@ -240,12 +245,25 @@ def bc_loss(
     spec,
     config.loss,
   )
+  metrics.update(fit_metrics(mean[:, 1], target[:, 1], batch.target_mask[:, 1]))
+  return _with_prior(sup, metrics, params, alpha, config)
+
+
+def _alpha(step, config: BCConfig):
+  """The scheduled-sampling ratio α at BC update ``step``."""
+  hc = config.history
+  return history_lib.alpha_schedule(
+    step, warmup_steps=hc.warmup_steps, ramp_steps=hc.ramp_steps, alpha_max=hc.alpha_max
+  )
+
+
+def _with_prior(sup, metrics, params, alpha, config: BCConfig):
+  """``(L_sup + L1 prior, metrics)`` with the prior's metrics, ``bc/loss`` and ``bc/alpha``."""
   prior, prior_metrics = losses.l1_prior(params, config.lambda_prior)
   metrics.update(prior_metrics)
   loss = sup + prior
   metrics["bc/loss"] = loss
   metrics["bc/alpha"] = alpha
-  metrics.update(fit_metrics(mean[:, 1], target[:, 1], batch.target_mask[:, 1]))
   return loss, metrics
 
 
@@ -274,19 +292,15 @@ def flow_bc_loss(
   num = batch.obs.shape[0]
   net = policy.config
   key_hist, key_noise, key_time = jax.random.split(key, 3)
-  hc = config.history
-  alpha = history_lib.alpha_schedule(
-    step, warmup_steps=hc.warmup_steps, ramp_steps=hc.ramp_steps, alpha_max=hc.alpha_max
-  )
+  alpha = _alpha(step, config)
   prev_prediction = jnp.zeros_like(batch.target[:, 0])
   if net.p > 0:
     state0 = (batch.obs[:, 0], batch.history[:, 0], batch.history_mask[:, 0])
     prev_prediction = policy.draw(ema_params, *state0, batch.instruction[:, 0], key, 0.0)
   history = corrupted_histories(
-    key_hist, batch, jax.lax.stop_gradient(prev_prediction), spec, alpha, hc, net
+    key_hist, batch, jax.lax.stop_gradient(prev_prediction), spec, alpha, config.history, net
   )
-  flat = lambda x: x.reshape((num * 2,) + x.shape[2:])  # noqa: E731
-  unflat = lambda x: x.reshape((num, 2) + x.shape[1:])  # noqa: E731
+  flat, unflat = _pair_axes(num)
   obs = flat(batch.obs)
   z = policy.normalized_chunk(obs, flat(batch.target))
   noise = jax.random.normal(key_noise, z.shape, z.dtype)
@@ -314,12 +328,7 @@ def flow_bc_loss(
     )
 
   sup, metrics = loss_checks.batch_mean(per_example, fm, chunk, mask)
-  prior, prior_metrics = losses.l1_prior(params, config.lambda_prior)
-  metrics.update(prior_metrics)
-  loss = sup + prior
-  metrics["bc/loss"] = loss
-  metrics["bc/alpha"] = alpha
-  return loss, metrics
+  return _with_prior(sup, metrics, params, alpha, config)
 
 
 def fit_metrics(mean: jax.Array, target: jax.Array, mask: jax.Array) -> dict[str, jax.Array]:

@@ -114,7 +114,7 @@ class FlowPolicy:
     """``temperature · ε [B, L, A]``, one key per chunk (``jax.random.split(key, B)``); zeros
     at ``temperature == 0``."""
     shape = (obs.shape[0], *self.chunk_shape)
-    if isinstance(temperature, (int, float)) and temperature == 0:
+    if networks.deterministic(temperature):
       return jnp.zeros(shape, obs.dtype)
     return temperature * jax.vmap(lambda k: jax.random.normal(k, shape[1:], obs.dtype))(
       jax.random.split(key, shape[0])

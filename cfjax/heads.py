@@ -66,7 +66,7 @@ def draw_for(
         f"--policy-head=flow, got the {head_of(policy)} head"
       )
     return policy.draw_guided(*state, key, temperature, target, weights, executor.max_guidance)
-  warm = temperature if not (isinstance(temperature, (int, float)) and temperature == 0) else 1.0
+  warm = 1.0 if networks.deterministic(temperature) else temperature
   samples = jnp.stack(
     [draw(policy, *state, jax.random.fold_in(key, i), warm) for i in range(executor.num_samples)]
   )  # [N, B, L, A]

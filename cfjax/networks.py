@@ -459,11 +459,17 @@ class Policy:
     return draw_gaussian(mean, log_std, key, temperature)
 
 
+def deterministic(temperature) -> bool:
+  """Whether a draw at ``temperature`` is the deterministic one: a Python 0 (a traced value
+  never is, so the choice is static)."""
+  return isinstance(temperature, (int, float)) and temperature == 0
+
+
 def draw_gaussian(mean: jax.Array, log_std: jax.Array, key: jax.Array, temperature: float):
   """``mean + temperature · exp(log_std) · ε`` ``[B, L, A]``, ε standard normal from one key
   per chunk (``jax.random.split(key, B)``); ``temperature == 0`` (a Python number) gives the
   mean itself."""
-  if isinstance(temperature, (int, float)) and temperature == 0:
+  if deterministic(temperature):
     return mean
   noise = jax.vmap(lambda k: jax.random.normal(k, mean.shape[1:], mean.dtype))(
     jax.random.split(key, mean.shape[0])
