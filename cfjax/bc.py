@@ -233,19 +233,18 @@ def bc_loss(
   mean = normalization.normalized_actions(net, mean)
   log_std = normalization.normalized_log_std(net, log_std)
   target = normalization.normalized_actions(net, batch.target)
+  return _likelihood_loss(mean, log_std, target, batch.target_mask, params, alpha, spec, config)
+
+
+def _likelihood_loss(mean, log_std, target, mask, params, alpha, spec, config: BCConfig):
+  """``(L_sup + prior, metrics)`` of per-entry Gaussian predictions of both windows: ``mean,
+  log_std, target [B, 2, L, A]`` in normalised action units, ``mask [B, 2, L]`` (the Gaussian
+  head's means; a clean-chunk flow head's estimates), with the BC fit of window k."""
+  pairs = (mean, log_std, target)
   sup, metrics = losses.supervised_loss_batch(
-    mean[:, 0],
-    log_std[:, 0],
-    target[:, 0],
-    batch.target_mask[:, 0],
-    mean[:, 1],
-    log_std[:, 1],
-    target[:, 1],
-    batch.target_mask[:, 1],
-    spec,
-    config.loss,
+    *(x[:, 0] for x in pairs), mask[:, 0], *(x[:, 1] for x in pairs), mask[:, 1], spec, config.loss
   )
-  metrics.update(fit_metrics(mean[:, 1], target[:, 1], batch.target_mask[:, 1]))
+  metrics.update(fit_metrics(mean[:, 1], target[:, 1], mask[:, 1]))
   return _with_prior(sup, metrics, params, alpha, config)
 
 
@@ -281,13 +280,15 @@ def flow_bc_loss(
   """The flow head's ``L_sup`` + prior (docs/design.md §10); returns ``(loss, metrics)``.
 
   Each window's target chunk, in the head's data space (:meth:`FlowPolicy.normalized_chunk`),
-  gets its own noise ε and flow time ``t ~ U[0, 1]``; the likelihood term is the
-  flow-matching loss (``bc/flow``). The continuity and seam terms act on the head's clean-chunk
-  estimates ``ĉ = x_t + (1 - t) v`` of both windows, mapped to the normalised action units
-  the Gaussian head's terms use (so the seam compares one absolute time under both windows'
-  residual offsets). Scheduled sampling reads the EMA actor's deterministic chunk
-  (:meth:`FlowPolicy.draw` at temperature 0, K Euler steps), drawn only when there is a
-  history to corrupt.
+  gets its own noise ε and flow time ``t ~ U[0, 1]``. The likelihood term: for
+  ``flow_output="clean"`` the BC likelihood (``--bc-loss``, the Gaussian head's) of the chunk
+  under the head's clean estimate ``ĉ`` and log-std at ``(x_t, t)``; for ``"velocity"`` the
+  flow-matching loss (``bc/flow``). The continuity and seam terms act on the clean-chunk
+  estimates of both windows (``ĉ = x_t + (1 - t) v`` for ``"velocity"``), mapped to the
+  normalised action units the Gaussian head's terms use (so the seam compares one absolute
+  time under both windows' residual offsets). Scheduled sampling reads the EMA actor's
+  deterministic chunk (:meth:`FlowPolicy.draw` at temperature 0, K Euler steps), drawn only
+  when there is a history to corrupt.
   """
   num = batch.obs.shape[0]
   net = policy.config
@@ -306,12 +307,16 @@ def flow_bc_loss(
   noise = jax.random.normal(key_noise, z.shape, z.dtype)
   t = jax.random.uniform(key_time, (num * 2,), z.dtype)
   x_t = flow.interpolate(noise, z, t)
-  v = policy.velocity(
-    params, obs, flat(history), flat(batch.history_mask), flat(batch.instruction), x_t, t
-  )
+  state = (obs, flat(history), flat(batch.history_mask), flat(batch.instruction))
+  mask = batch.target_mask
+  if net.flow_output == "clean":
+    estimate, log_std = policy.denoise(params, *state, x_t, t)
+    mean = unflat(normalization.normalized_actions(net, policy.raw_chunk(obs, estimate)))
+    target = normalization.normalized_actions(net, batch.target)
+    return _likelihood_loss(mean, unflat(log_std), target, mask, params, alpha, spec, config)
+  v = policy.velocity(params, *state, x_t, t)
   estimate = flow.clean_estimate(x_t, v, t)
   chunk = unflat(normalization.normalized_actions(net, policy.raw_chunk(obs, estimate)))
-  mask = batch.target_mask
   fm = jax.vmap(flow.flow_matching_loss)(v, noise, z, flat(mask)).reshape(num, 2)
 
   def per_example(fm_pair, chunk_pair, mask_pair):

@@ -163,6 +163,13 @@ class TrainConfig:
     range=flags.AT_LEAST_ONE,
     since="the flow head",
   )
+  flow_output: str = _flag(
+    "what --policy-head=flow's network outputs: clean (the clean chunk and a log-std per "
+    "entry, trained by --bc-loss on it) or velocity (trained by the flow-matching loss)",
+    "clean",
+    choices=networks.FLOW_OUTPUTS,
+    since="the flow head's clean-chunk output",
+  )
   log_std_min: float = _flag(
     "lower bound of the policy's log-std (normalised action units with --normalize)",
     -5.0,
@@ -537,6 +544,7 @@ def network_config(
     trunk=c.trunk,
     head=c.policy_head,
     flow_steps=c.flow_steps,
+    flow_output=c.flow_output,
     log_std_min=c.log_std_min,
     **extra,
   )

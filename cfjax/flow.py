@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 PREFIX_SCHEDULES = ("linear", "exp")
+MIN_REMAINING_TIME = 1e-3  # floor of 1 - t in velocity_of_clean
 
 # velocity_fn(x [B, L, A], t [B] or [B, L]) -> v [B, L, A]
 VelocityFn = Callable[[jax.Array, jax.Array], jax.Array]
@@ -70,6 +71,15 @@ def clean_estimate(x_t: jax.Array, velocity: jax.Array, t: jax.Array) -> jax.Arr
   """The chunk the velocity points to: ``ĉ = x_t + (1 - t)·v`` ``[B, L, A]`` (exact at ``t =
   1``; what the seam and continuity terms and RTC's guidance read)."""
   return x_t + (1.0 - _time_axes(t)) * velocity
+
+
+def velocity_of_clean(x_t: jax.Array, clean: jax.Array, t: jax.Array) -> jax.Array:
+  """The velocity whose clean estimate is ``clean``: ``(ĉ - x_t) / (1 - t)`` ``[B, L, A]`` (the
+  inverse of :func:`clean_estimate`; a clean-chunk head's velocity). ``1 - t`` is floored at
+  :data:`MIN_REMAINING_TIME`, so positions given clean (``t = 1``, training-time RTC) get a
+  finite velocity toward ``ĉ``; an Euler step from ``t = 1 - dt`` lands on ``ĉ``."""
+  remaining = jnp.maximum(1.0 - _time_axes(t), MIN_REMAINING_TIME)
+  return (clean - x_t) / remaining
 
 
 def euler_sample(velocity_fn: VelocityFn, noise: jax.Array, num_steps: int) -> jax.Array:

@@ -24,19 +24,28 @@ import jax.numpy as jnp
 from cfjax import flow, networks, normalization
 
 
+TIME_PERIODS = (4e-3, 4.0)  # shortest and longest period of the time features (π0's)
+
+
 def time_features(t: jax.Array, size: int) -> jax.Array:
   """Sinusoidal features of flow times ``t [...]`` in [0, 1]: ``[..., size]`` (``size`` even),
-  sines and cosines at angular frequencies ``π · 2^i``, ``i = 0 .. size/2 - 1`` (periods from 2
-  down to ``2^(2 - size/2)``)."""
+  sines and cosines of ``2π t / period`` at ``size/2`` periods spaced geometrically from
+  :data:`TIME_PERIODS`' longest (4, a slow ramp over [0, 1]) to its shortest (4e-3, a quarter
+  of the finest Euler step of K = 64)."""
   if size < 2 or size % 2:
     raise ValueError(f"time_features: size must be an even int >= 2, got {size!r}")
-  freqs = jnp.pi * 2.0 ** jnp.arange(size // 2, dtype=jnp.float32)
-  angles = jnp.asarray(t, jnp.float32)[..., None] * freqs
+  shortest, longest = TIME_PERIODS
+  fraction = jnp.linspace(0.0, 1.0, size // 2, dtype=jnp.float32)
+  periods = longest * (shortest / longest) ** fraction
+  angles = jnp.asarray(t, jnp.float32)[..., None] * (2.0 * jnp.pi / periods)
   return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
 
 
-class _VelocityModule(nn.Module):
-  """``(obs, history, mask, tokens, x_t [B, L, A], t [B] | [B, L]) -> v [B, L, A]``."""
+class _FlowModule(nn.Module):
+  """``(obs, history, mask, tokens, x_t [B, L, A], t [B] | [B, L]) -> (out, raw_log_std)``,
+  each ``[B, L, A]``: the network's output (``config.flow_output``: the clean chunk or the
+  velocity) and, for ``"clean"``, the unbounded log-std of its error (None for
+  ``"velocity"``)."""
 
   config: networks.NetworkConfig
   action_size: int
@@ -53,7 +62,10 @@ class _VelocityModule(nn.Module):
     time = time_features(t, cfg.embed_size).reshape(B, -1)
     x = jnp.concatenate([state, x_t.reshape(B, L * A), time], axis=-1)
     x = networks.MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="trunk")(x)
-    return nn.Dense(L * A, name="velocity")(x).reshape(B, L, A)
+    out = nn.Dense(L * A, name=cfg.flow_output)(x).reshape(B, L, A)
+    if cfg.flow_output == "velocity":
+      return out, None
+    return out, nn.Dense(L * A, name="log_std")(x).reshape(B, L, A)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +83,7 @@ class FlowPolicy:
 
   @functools.cached_property
   def module(self) -> nn.Module:
-    return _VelocityModule(self.config, self.action_size, self.vocab_size)
+    return _FlowModule(self.config, self.action_size, self.vocab_size)
 
   @property
   def chunk_shape(self) -> tuple[int, int]:
@@ -88,12 +100,31 @@ class FlowPolicy:
     x_t = jnp.zeros((1, *self.chunk_shape))
     return self.module.init(key, *self.dummy_inputs(), x_t, jnp.zeros((1,)))
 
-  def velocity(self, params, obs, history, history_mask, instruction, x_t, t):
-    """The velocity ``[B, L, A]`` at ``x_t`` and flow time ``t`` (normalised units)."""
+  def denoise(self, params, obs, history, history_mask, instruction, x_t, t):
+    """``(ĉ, log_std)``, each ``[B, L, A]`` in normalised units: the clean-chunk estimate at
+    ``x_t`` and flow time ``t`` (:func:`cfjax.flow.clean_estimate` of the velocity for
+    ``flow_output="velocity"``, whose ``log_std`` is None) and the log-std of its error,
+    bounded to ``[log_std_min, log_std_max]`` as the Gaussian head's."""
     networks.check_state(
       obs, history, history_mask, instruction, self.obs_size, self.action_size, self.config.p
     )
-    return self.module.apply(params, obs, history, history_mask, instruction, x_t, t)
+    out, raw_log_std = self.module.apply(params, obs, history, history_mask, instruction, x_t, t)
+    if raw_log_std is None:
+      return flow.clean_estimate(x_t, out, t), None
+    cfg = self.config
+    return out, networks.bounded_log_std(raw_log_std, cfg.log_std_min, cfg.log_std_max)
+
+  def velocity(self, params, obs, history, history_mask, instruction, x_t, t):
+    """The velocity ``[B, L, A]`` at ``x_t`` and flow time ``t`` (normalised units): the
+    network's own for ``flow_output="velocity"``, else ``(ĉ - x_t) / (1 - t)``
+    (:func:`cfjax.flow.velocity_of_clean`)."""
+    if self.config.flow_output == "velocity":
+      networks.check_state(
+        obs, history, history_mask, instruction, self.obs_size, self.action_size, self.config.p
+      )
+      return self.module.apply(params, obs, history, history_mask, instruction, x_t, t)[0]
+    clean, _ = self.denoise(params, obs, history, history_mask, instruction, x_t, t)
+    return flow.velocity_of_clean(x_t, clean, t)
 
   def normalized_chunk(self, obs, chunk):
     """A raw chunk ``[B, L, A]`` in the head's data space (normalised, relative)."""

@@ -51,6 +51,7 @@ _ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
 }
 _TRUNKS = ("mlp", "transformer")
 HEADS = ("gaussian", "flow")
+FLOW_OUTPUTS = ("clean", "velocity")
 
 
 _TUPLE_FIELDS = (
@@ -100,6 +101,10 @@ class NetworkConfig:
       flow-matching velocity field, :class:`cfjax.flow_head.FlowPolicy`; MLP trunk only);
       :func:`cfjax.heads.make_policy` builds either.
     flow_steps: the flow head's Euler steps K per chunk.
+    flow_output: what the flow head's network outputs: ``"clean"``, the clean chunk ``ĉ``
+      (x-prediction, the velocity ``(ĉ - x_t)/(1 - t)``) with a log-std per entry, trained by
+      the BC likelihood on ``ĉ``; or ``"velocity"`` (π0's v-prediction, trained by the
+      flow-matching loss). docs/design.md §10.
     normalize_history: with an action normaliser, the networks read the executed-action
       history in the same normalised coordinates as the chunk targets
       (:func:`normalized_history`: relative to the residual offset, then ``(h - shift) /
@@ -130,6 +135,7 @@ class NetworkConfig:
   normalize_history: bool = True
   head: str = "gaussian"
   flow_steps: int = 10
+  flow_output: str = "clean"
 
   def __post_init__(self):
     for name in (
@@ -192,6 +198,10 @@ class NetworkConfig:
       raise ValueError(f"NetworkConfig.trunk must be one of {_TRUNKS}, got {self.trunk!r}")
     if self.head not in HEADS:
       raise ValueError(f"NetworkConfig.head must be one of {HEADS}, got {self.head!r}")
+    if self.flow_output not in FLOW_OUTPUTS:
+      raise ValueError(
+        f"NetworkConfig.flow_output must be one of {FLOW_OUTPUTS}, got {self.flow_output!r}"
+      )
     if self.head == "flow" and self.trunk != "mlp":
       raise ValueError(f"NetworkConfig.head='flow' has an MLP trunk only, got trunk={self.trunk!r}")
     if not float(self.log_std_min) < float(self.log_std_max):
@@ -218,6 +228,11 @@ class NetworkConfig:
   def from_dict(cls, d: dict[str, Any]) -> "NetworkConfig":
     d = dict(d)
     d.setdefault("normalize_history", False)  # written before the field: raw histories
+    if d.get("head") == "flow" and "flow_output" not in d:
+      raise ValueError(
+        "this flow-head checkpoint predates NetworkConfig.flow_output (and the flow head's "
+        "present time features): cfjax cannot rebuild its network; train it again"
+      )
     for name in _TUPLE_FIELDS:
       if name in d:
         d[name] = tuple(d[name])
@@ -279,7 +294,8 @@ class StateEncoder(nn.Module):
     return jnp.concatenate([obs, hist, hm, lang], axis=-1)
 
 
-def _bounded_log_std(x, lo: float, hi: float):
+def bounded_log_std(x, lo: float, hi: float):
+  """The heads' log-std from an unbounded ``x [...]``: ``lo + (hi - lo)(tanh(x) + 1)/2``."""
   return lo + 0.5 * (hi - lo) * (jnp.tanh(x) + 1.0)
 
 
@@ -324,7 +340,7 @@ class _PolicyModule(nn.Module):
       mean, raw_log_std = self._transformer(obs, history, history_mask, instruction)
     if cfg.squash_mean:
       mean = jnp.tanh(mean)
-    log_std = _bounded_log_std(raw_log_std, cfg.log_std_min, cfg.log_std_max)
+    log_std = bounded_log_std(raw_log_std, cfg.log_std_min, cfg.log_std_max)
     mean, log_std = normalization.raw_actions(cfg, mean), normalization.raw_log_std(cfg, log_std)
     # Chunk means relative to observed quantities (e.g. the current joint positions, in the
     # action's normalisation): mean[:, :, a] += obs[:, index[a]] where index[a] >= 0.

@@ -53,6 +53,12 @@ def test_euler_integrates_a_constant_and_the_straight_path_field_exactly():
   for k in (1, 3, 10):
     field = lambda x, t: (target - x) / (1.0 - t[:, None, None])  # noqa: E731
     np.testing.assert_allclose(flow.euler_sample(field, noise, k), target, rtol=1e-5, atol=1e-5)
+  # A clean-chunk head's field (c - x)/(1 - t) is the same: flow.velocity_of_clean; it stays
+  # finite where t = 1 (a position given clean) and points at c there.
+  field = lambda x, t: flow.velocity_of_clean(x, target, t)  # noqa: E731
+  np.testing.assert_allclose(flow.euler_sample(field, noise, 7), target, rtol=1e-5, atol=1e-5)
+  at_one = flow.velocity_of_clean(noise, target, jnp.ones(noise.shape[:2]))
+  np.testing.assert_allclose(at_one, (target - noise) / flow.MIN_REMAINING_TIME, rtol=1e-5)
   # A field linear in t, v = 2t·a: x_1 = x_0 + a·Σ_k 2 (k/K) / K = x_0 + a (K - 1)/K.
   a = jnp.ones(noise.shape)
   out = flow.euler_sample(lambda x, t: 2 * t[:, None, None] * a, noise, 4)

@@ -136,7 +136,7 @@ def _pair_batch(key, batch=4, L=6, p=2):
 
 
 def test_flow_bc_loss_is_the_flow_matching_loss_plus_the_terms_on_the_clean_estimates():
-  policy = heads.make_policy(_config(p=0), OBS, A, VOCAB)
+  policy = heads.make_policy(_config(p=0, flow_output="velocity"), OBS, A, VOCAB)
   params = policy.init(jax.random.PRNGKey(0))
   batch = _pair_batch(jax.random.PRNGKey(6), p=0)
   spec = ChunkSpec(6, 4)
@@ -187,6 +187,99 @@ def test_flow_bc_loss_is_the_flow_matching_loss_plus_the_terms_on_the_clean_esti
     lambda prm: bc_lib.bc_loss(prm, prm, batch, key, 0, policy=policy, spec=spec, config=config)[0]
   )(params)
   assert float(jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree_util.tree_leaves(grads)))) > 0
+
+
+def test_a_clean_output_flow_bc_loss_is_the_bc_likelihood_of_its_clean_estimate():
+  # flow_output="clean": the network's ĉ and log-std at (x_t, t) take the Gaussian head's
+  # whole L_sup. With the λ terms off and the MSE, that is the squared error of ĉ (summed
+  # over valid entries) averaged over the two windows and the batch, by hand.
+  policy = heads.make_policy(_config(p=0), OBS, A, VOCAB)
+  params = policy.init(jax.random.PRNGKey(0))
+  assert "log_std" in params["params"] and "clean" in params["params"]
+  batch = _pair_batch(jax.random.PRNGKey(6), p=0)
+  spec = ChunkSpec(6, 4)
+  key = jax.random.PRNGKey(7)
+
+  def loss_of(kind, **lam):
+    sup = losses.SupervisedLossConfig(bc_kind=kind, **lam)
+    config = bc_lib.BCConfig(lambda_prior=0.0, loss=sup)
+    return jax.jit(
+      lambda prm: bc_lib.bc_loss(prm, prm, batch, key, 0, policy=policy, spec=spec, config=config)
+    )(params)
+
+  _, k_noise, k_time = jax.random.split(key, 3)
+  obs = batch.obs.reshape(8, OBS)
+  z = policy.normalized_chunk(obs, batch.target.reshape(8, 6, A))
+  t = jax.random.uniform(k_time, (8,))
+  x_t = flow.interpolate(jax.random.normal(k_noise, z.shape), z, t)
+  flat = lambda x: x.reshape((8,) + x.shape[2:])  # noqa: E731
+  state = (obs, flat(batch.history), flat(batch.history_mask), flat(batch.instruction))
+  clean, log_std = policy.denoise(params, *state, x_t, t)
+  # ĉ's error is the same in the head's data space and the loss units (the offset cancels).
+  err = np.asarray(clean - z) ** 2  # [8, 6, A]
+  mask = np.asarray(batch.target_mask).reshape(8, 6)
+  per_window = (err.sum(-1) * mask).sum(-1)  # summed over valid entries (losses.squared_error)
+  zero = dict(lambda_tv=0.0, lambda_d2=0.0, lambda_b=0.0)
+  loss, metrics = loss_of("mse", **zero)
+  assert float(loss) == pytest.approx(per_window.reshape(4, 2).mean(), rel=1e-5)
+  assert float(metrics["bc/mae"]) > 0
+  # Under the NLL the log-std acts: its value is the Gaussian head's loss on (ĉ, log σ).
+  nll, _ = loss_of("nll", **zero)
+  cfg = losses.SupervisedLossConfig(**zero)
+  pairs = [x.reshape(4, 2, 6, A) for x in (clean, log_std, z)]
+  by_hand, _ = losses.supervised_loss_batch(
+    *(x[:, 0] for x in pairs),
+    batch.target_mask[:, 0],
+    *(x[:, 1] for x in pairs),
+    batch.target_mask[:, 1],
+    spec,
+    cfg,
+  )
+  assert float(nll) == pytest.approx(float(by_hand), rel=1e-5)
+  # With the paper's λ's the seam and continuity terms add, through ĉ.
+  full, full_metrics = loss_of("nll")
+  assert float(full) > float(nll) and float(full_metrics["seam/loss"]) > 0
+
+
+def test_a_clean_output_head_s_velocity_points_at_its_estimate():
+  policy = heads.make_policy(_config(), OBS, A, VOCAB)
+  params = policy.init(jax.random.PRNGKey(0))
+  state = _state(jax.random.PRNGKey(1))
+  x_t = jax.random.normal(jax.random.PRNGKey(2), (3, 6, A))
+  t = jnp.array([0.0, 0.4, 0.75])
+  clean, log_std = policy.denoise(params, *state, x_t, t)
+  cfg = policy.config
+  assert float(log_std.min()) >= cfg.log_std_min and float(log_std.max()) <= cfg.log_std_max
+  v = policy.velocity(params, *state, x_t, t)
+  np.testing.assert_allclose(v, (clean - x_t) / (1.0 - t)[:, None, None], rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(flow.clean_estimate(x_t, v, t), clean, rtol=1e-5, atol=1e-5)
+  # A velocity head's estimate is ĉ = x_t + (1 - t) v, and it has no log-std.
+  vel = heads.make_policy(_config(flow_output="velocity"), OBS, A, VOCAB)
+  vp = vel.init(jax.random.PRNGKey(0))
+  est, none = vel.denoise(vp, *state, x_t, t)
+  assert none is None
+  np.testing.assert_allclose(
+    est, flow.clean_estimate(x_t, vel.velocity(vp, *state, x_t, t), t), rtol=1e-6
+  )
+  with pytest.raises(ValueError, match="flow_output must be one of \\('clean', 'velocity'\\)"):
+    _config(flow_output="epsilon")
+  old = _config().to_dict()
+  del old["flow_output"]
+  with pytest.raises(ValueError, match="predates NetworkConfig.flow_output"):
+    networks.NetworkConfig.from_dict(old)
+
+
+def test_time_features_span_periods_from_4e_3_to_4():
+  # sin(ω t) ≈ ω t at a tiny t: the angular frequencies are 2π / period, the periods
+  # geometric from 4 down to 4e-3 (π0's); none faster, so no feature aliases the Euler grid.
+  size = 32
+  tiny = 1e-6
+  omega = np.asarray(flow_head.time_features(jnp.array(tiny), size))[: size // 2] / tiny
+  periods = 2 * np.pi / omega
+  np.testing.assert_allclose(periods[[0, -1]], [4.0, 4e-3], rtol=1e-3)
+  np.testing.assert_allclose(periods[1:] / periods[:-1], (1e-3) ** (1 / 15), rtol=1e-3)
+  feats = flow_head.time_features(jnp.array([0.0, 0.5]), size)
+  np.testing.assert_allclose(feats[0], np.r_[np.zeros(16), np.ones(16)], atol=1e-7)
 
 
 def test_flow_bc_with_a_history_corrupts_it_toward_the_ema_actor_s_deterministic_chunk():
