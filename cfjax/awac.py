@@ -36,6 +36,7 @@ from flax import struct
 
 from cfjax import bc as bc_lib
 from cfjax import distributed
+from cfjax import heads
 from cfjax import losses
 from cfjax import normalization
 from cfjax import rl_losses
@@ -180,8 +181,14 @@ def actor_loss(
   critics,
   spec: ChunkSpec,
   config: AWACConfig,
+  key: jax.Array | None = None,
 ):
   """``L_total`` + L1 prior on window pairs; returns ``(loss, metrics)``.
+
+  The policy's chunk Gaussians come from :func:`cfjax.heads.chunk_gaussian`: the Gaussian
+  head's ``(μ, log σ)``; a clean-output flow head's denoiser ``(ĉ, log σ)`` at a noised copy of
+  each executed window (``key``: one ``(ε, t)`` per window, the same for π and π_old, so the KL
+  compares the two denoisers at one input; docs/design.md §10).
 
   Args:
     batch: :class:`cfjax.data.ChunkPairBatch` of executed windows (axis 1: k-1, k).
@@ -193,12 +200,17 @@ def actor_loss(
   num, L = batch.target.shape[0], spec.L
   obs_k, hist_k, hmask_k = batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1]
   ins_k = batch.instruction[:, 1]
-  mean, log_std = policy.apply(params, obs_k, hist_k, hmask_k, ins_k)
-  prev_mean, _ = policy.apply(
-    params, batch.obs[:, 0], batch.history[:, 0], batch.history_mask[:, 0], batch.instruction[:, 0]
-  )
+  if key is None and heads.head_of(policy) == "flow":
+    raise ValueError("awac.actor_loss of a flow head needs a key (its noise and flow times)")
+  key_k, key_prev = jax.random.split(key) if key is not None else (None, None)
+  state_k = (obs_k, hist_k, hmask_k, ins_k)
+  state_prev = (batch.obs[:, 0], batch.history[:, 0], batch.history_mask[:, 0])
+  state_prev += (batch.instruction[:, 0],)
+  target_k = batch.target[:, 1]
+  mean, log_std = heads.chunk_gaussian(policy, params, *state_k, target_k, key_k)
+  prev_mean, _ = heads.chunk_gaussian(policy, params, *state_prev, batch.target[:, 0], key_prev)
   prev_mean = jax.lax.stop_gradient(prev_mean)
-  mean_old, log_std_old = policy.apply(old_params, obs_k, hist_k, hmask_k, ins_k)
+  mean_old, log_std_old = heads.chunk_gaussian(policy, old_params, *state_k, target_k, key_k)
   # Every term in normalised action units (docs/design.md §2): the likelihood, KL and entropy
   # gradients do not depend on the units, the continuity and seam terms do.
   net = policy.config
@@ -342,6 +354,7 @@ def make_awac_update(policy, critics, spec: ChunkSpec, config: AWACConfig, mesh=
       critics=critics,
       spec=spec,
       config=config,
+      key=jax.random.fold_in(key_win, 1),  # a flow head's (ε, t); the Gaussian's draws no key
     )
     a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt, state.params)
     params = optax.apply_updates(state.params, a_updates)

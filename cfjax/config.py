@@ -435,10 +435,11 @@ def _validate(c: TrainConfig) -> None:
       f"--eval-executors: {misfits} need another head than --policy-head={c.policy_head} "
       f"({', '.join(f'{n}: {executors_lib.REGISTRY[n].heads}' for n in misfits)})"
     )
-  if c.policy_head == "flow" and c.awac_iters > 0:
+  if c.policy_head == "flow" and c.flow_output != "clean" and c.awac_iters > 0:
     raise ValueError(
-      f"--policy-head=flow with --awac-iters={c.awac_iters}: AWAC has no flow-head objective "
-      "yet (advantage-weighted flow matching is not implemented); pass --awac-iters=0"
+      f"--policy-head=flow --flow-output={c.flow_output} with --awac-iters={c.awac_iters}: "
+      "AWAC's likelihood needs the clean-chunk output's log-std; pass --flow-output=clean "
+      "or --awac-iters=0"
     )
   if c.env_options:
     run_env.options(c)  # the syntax here; names and values against the env's config: check_env

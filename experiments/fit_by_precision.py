@@ -47,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def chunk_errors(run_dir: pathlib.Path, windows: int, seed: int):
   """``(|μ - y| / scale, σ / scale, mask)`` of ``run_dir``'s bc_final policy on ``windows``
-  demonstration windows (clean histories): ``[N, L, A]``, ``[N, L, A]``, ``[N, L]`` numpy."""
+  demonstration windows (clean histories): ``[N, L, A]``, ``[N, L, A]``, ``[N, L]`` numpy. A
+  flow head's deterministic chunk stands in for μ, and its σ is None."""
   import jax  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
 
@@ -62,7 +63,8 @@ def chunk_errors(run_dir: pathlib.Path, windows: int, seed: int):
   chunks = jax.jit(bc_lib.clean_window_chunks, static_argnums=0)
   mean, log_std, target = chunks(policy, params, batch)
   err = np.abs(np.asarray(mean) - np.asarray(target))
-  return err, np.exp(np.asarray(log_std)), np.asarray(batch.target_mask[:, 1]) > 0
+  sigma = None if log_std is None else np.exp(np.asarray(log_std))  # a flow head has no σ
+  return err, sigma, np.asarray(batch.target_mask[:, 1]) > 0
 
 
 def binned(errors: dict, reference_sigma, mask, bins: int) -> dict:
@@ -93,6 +95,8 @@ def seed_table(templates: list[str], seed: int | None, windows: int, bins: int, 
     err, sigma, mask = chunk_errors(run, windows, key)
     errors[template] = err
     if reference is None:
+      if sigma is None:
+        raise ValueError(f"the reference run {run} must have a Gaussian head (its σ bins)")
       reference = (sigma, mask)
   return binned(errors, reference[0], reference[1], bins)
 

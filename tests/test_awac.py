@@ -1,5 +1,7 @@
 """AWAC stage: episode layout, decision-state histories, replay ring, samplers, one update."""
 
+import dataclasses
+
 import cfjax  # noqa: F401
 import jax
 import jax.numpy as jnp
@@ -320,3 +322,84 @@ def test_advantages_without_history():
   cparams = critics.init(jax.random.PRNGKey(1))
   adv = awac.advantages(cparams, cparams["q"], steps, critics=critics)
   assert adv.shape == (5, SPEC.L) and np.all(np.isfinite(np.asarray(adv)))
+
+
+def test_a_flow_head_s_actor_loss_is_the_gaussian_terms_on_its_denoiser_at_one_noised_input():
+  # A clean-output flow head: the actor loss reads heads.chunk_gaussian, its denoiser's
+  # (ĉ, log σ) at x_t of each executed window (one (ε, t) per window from the key, the same
+  # for π and π_old), and from there AWAC's Gaussian terms unchanged, by hand.
+  from cfjax import heads, normalization
+
+  ep = _episodes()
+  net = networks.NetworkConfig(L=SPEC.L, p=2, hidden_sizes=(16,), head="flow", flow_steps=2)
+  policy = heads.make_policy(net, OBS, A, 2)
+  params = policy.init(jax.random.PRNGKey(0))
+  old = jax.tree_util.tree_map(lambda x: x * 1.1, params)
+  batch, steps = replay_lib.sample_chunk_windows(jax.random.PRNGKey(3), ep, ep.capacity, 8, SPEC, 2)
+  config = awac.AWACConfig(lambda_prior=0.0)
+  key = jax.random.PRNGKey(5)
+
+  def loss_of(prm, old_prm, k):
+    return awac.actor_loss(
+      prm,
+      old_prm,
+      {"v": None},
+      None,
+      batch,
+      steps,
+      policy=policy,
+      critics=_ProbeCritics,
+      spec=SPEC,
+      config=config,
+      key=k,
+    )
+
+  loss, metrics = jax.jit(loss_of)(params, old, key)
+  key_k, key_prev = jax.random.split(key)
+  state = lambda w: (
+    batch.obs[:, w],
+    batch.history[:, w],
+    batch.history_mask[:, w],  # noqa: E731
+    batch.instruction[:, w],
+  )
+  mean, log_std = heads.chunk_gaussian(policy, params, *state(1), batch.target[:, 1], key_k)
+  prev, _ = heads.chunk_gaussian(policy, params, *state(0), batch.target[:, 0], key_prev)
+  mean_old, log_std_old = heads.chunk_gaussian(policy, old, *state(1), batch.target[:, 1], key_k)
+  # chunk_gaussian is the denoiser at x_t = (1 - t) ε + t z, by hand.
+  k_noise, k_time = jax.random.split(key_k)
+  z = policy.normalized_chunk(batch.obs[:, 1], batch.target[:, 1])
+  t = jax.random.uniform(k_time, (8,))
+  x_t = (1 - t[:, None, None]) * jax.random.normal(k_noise, z.shape) + t[:, None, None] * z
+  clean, _ = policy.denoise(params, *state(1), x_t, t)
+  np.testing.assert_allclose(mean, policy.raw_chunk(batch.obs[:, 1], clean), rtol=1e-5)
+  norm = lambda x: normalization.normalized_actions(net, x)  # noqa: E731
+  adv = awac.advantages({"v": None}, None, steps, critics=_ProbeCritics)
+  chunk_mask = batch.target_mask[:, 1]
+  seam_mask = chunk_mask * jnp.concatenate(
+    [batch.target_mask[:, 0, SPEC.S :], jnp.zeros((8, SPEC.S))], axis=1
+  )
+  by_hand, _ = rl_losses.awac_policy_loss_batch(
+    norm(mean),
+    normalization.normalized_log_std(net, log_std),
+    norm(batch.target[:, 1]),
+    adv,
+    chunk_mask,
+    chunk_mask,
+    norm(prev),
+    seam_mask,
+    norm(mean_old),
+    normalization.normalized_log_std(net, log_std_old),
+    SPEC,
+    config.loss,
+  )
+  assert float(loss) == pytest.approx(float(by_hand), rel=1e-5)
+  assert float(metrics["awac/kl"]) > 0
+  # π = π_old at one (ε, t): the KL is 0; another key moves the loss; no key is refused.
+  _, same = loss_of(params, params, key)
+  assert float(same["awac/kl"]) == pytest.approx(0.0, abs=1e-6)
+  assert float(loss_of(params, old, jax.random.PRNGKey(6))[0]) != pytest.approx(float(loss))
+  with pytest.raises(ValueError, match="actor_loss of a flow head needs a key"):
+    loss_of(params, old, None)
+  velocity = heads.make_policy(dataclasses.replace(net, flow_output="velocity"), OBS, A, 2)
+  with pytest.raises(ValueError, match="needs flow_output='clean', got 'velocity'"):
+    heads.chunk_gaussian(velocity, velocity.init(key), *state(1), batch.target[:, 1], key)

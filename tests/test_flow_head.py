@@ -318,18 +318,22 @@ def test_flow_bc_with_a_history_corrupts_it_toward_the_ema_actor_s_deterministic
   )
 
 
-def test_cli_flow_head_trains_and_evaluates_and_refuses_awac(tmp_path, capsys):
+def test_cli_flow_head_trains_by_bc_and_awac_and_evaluates(tmp_path, capsys):
   argv = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none,rtc,bid"]
   argv += ["--flow-steps=4", "--bid-samples=4"]
   with pytest.raises(SystemExit) as exit_info:
-    train.main([*argv, f"--out={tmp_path / 'a'}", "--policy-head=flow"])
+    train.main([*argv, f"--out={tmp_path / 'a'}", "--policy-head=flow", "--flow-output=velocity"])
   assert exit_info.value.code == 2
-  assert "--policy-head=flow with --awac-iters=1" in capsys.readouterr().err
+  err = capsys.readouterr().err
+  assert "--policy-head=flow --flow-output=velocity with --awac-iters=1" in err
   assert not (tmp_path / "a").exists()
   out = tmp_path / "run"
-  assert train.main([*argv, f"--out={out}", "--policy-head=flow", "--awac-iters=0"]) == 0
+  assert train.main([*argv, f"--out={out}", "--policy-head=flow"]) == 0  # BC, then AWAC
   results = json.loads((out / "results.json").read_text())
   assert set(results["final"]) == {"chunkflow", "none", "rtc", "bid"}
+  metrics = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+  awac_rows = [m for m in metrics if any(k.startswith("awac/") for k in m)]
+  assert awac_rows and all(np.isfinite(m.get("awac/actor_loss", 0.0)) for m in awac_rows)
   assert 0.0 <= results["final"]["chunkflow"]["success"] <= 1.0
   stored = json.loads((out / "config.json").read_text())
   assert stored["policy_head"] == "flow"
