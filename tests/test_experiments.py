@@ -663,3 +663,68 @@ def test_paper_refuses_an_unknown_table_in_a_list_naming_it(capsys):
   with pytest.raises(SystemExit):
     paper.main(["main", "--cores-per-job", "-1"])
   assert "--cores-per-job >= 0, got 1, -1" in capsys.readouterr().err
+
+
+def test_paper_latency_crosses_heads_executors_and_delays_and_finds_the_kept_delay(
+  tmp_path, monkeypatch
+):
+  # Two seeds, both heads; fake evaluations: success = 0.8 - 0.05 d for chunkflow and 0.8 -
+  # 0.3 d elsewhere, so chunkflow keeps 90% of 0.8 (0.72) up to d = 1 and the others at d = 0
+  # only. With L = 8, O = 3 (S = 5) the delays run 0..3 (d <= min(S, O)).
+  import argparse
+  import types
+
+  from experiments import paper
+  from experiments.paper import eval_tables as et
+
+  assert et.largest_kept_delay({0: 1.0, 1: 0.95, 2: 0.9, 3: 0.5, 4: 0.95}) == 2
+  assert et.largest_kept_delay({0: 0.0, 1: 0.0}) == 1  # nothing to lose
+  assert et.latency_executors("gaussian") == ("chunkflow", "temporal_ensemble", "latest", "bid")
+  assert et.latency_executors("flow")[-1] == "rtc"
+  runs = {h: {s: tmp_path / h / f"s{s}" for s in (0, 1)} for h in et.LATENCY_HEADS}
+  monkeypatch.setattr(et, "train_runs", lambda ctx, group, variants: runs)
+  monkeypatch.setattr(
+    et.common, "run_config", lambda d: types.SimpleNamespace(chunk_len=8, overlap=3)
+  )
+  asked = []
+
+  def fake_eval(ctx, seed, make_executors, jitter=None, run_dir=None):
+    config = types.SimpleNamespace(chunk_len=8, overlap=3, **_executor_fields())
+    built = make_executors(config)
+    d = next(iter(built.values())).spec.d
+    asked.append((run_dir.parent.name, seed, d, tuple(built)))
+    slope = {"chunkflow": 0.05}
+    return {n: {"success": 0.8 - slope.get(n, 0.3) * d, "arl": 1.0} for n in built}
+
+  monkeypatch.setattr(et, "evaluate_executors", fake_eval)
+  ctx = paper.Ctx(
+    args=argparse.Namespace(quick=False, factors="", argv=["latency"]),
+    out=tmp_path,
+    seeds=[0, 1],
+    flags=[],
+  )
+  et.table_latency(ctx)
+  assert sorted({(h, d) for h, _, d, _ in asked}) == [
+    (h, d) for h in ("flow", "gaussian") for d in range(4)
+  ]
+  result = json.loads((tmp_path / "latency.json").read_text())
+  assert result["rows"]["flow · rtc · d=3"]["success"]["mean"] == pytest.approx(0.8 - 0.9)
+  assert "gaussian · rtc · d=0" not in result["rows"]
+  # chunkflow: 0.8, 0.75, 0.7 (< 0.72 at d = 2): kept to d = 1; the others to d = 0.
+  assert result["kept_delay"]["gaussian · chunkflow"]["kept_delay"]["mean"] == 1.0
+  assert result["kept_delay"]["flow · bid"]["kept_delay"]["mean"] == 0.0
+  assert "Largest d at which each executor keeps" in (tmp_path / "latency.md").read_text()
+  assert paper.training_groups(ctx, "latency") == [("latency", et.LATENCY_HEADS)]
+
+
+def _executor_fields():
+  """The TrainConfig fields the registered executors' options read, at their defaults."""
+  import dataclasses
+
+  from cfjax import config as config_lib
+
+  return {
+    f.name: f.default
+    for f in dataclasses.fields(config_lib.TrainConfig)
+    if f.name not in ("chunk_len", "overlap")
+  }

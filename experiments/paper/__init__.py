@@ -19,6 +19,9 @@ pinned to its own ``K`` cores with ``--cores-per-job``), then write each table:
   corruption) with five executors, paired over seeds.
 * ``spectrum`` (fig:hf_plot), ``pareto`` (fig:pareto) and ``seam_theory`` are read from the
   ``hyper`` runs (trained first if missing).
+* ``latency`` (issue 27, not in the paper): both chunk heads (the base runs, Gaussian, and
+  ``DIR/latency/flow/s<seed>`` with ``--policy-head=flow``) under every executor at inference
+  delays d = 0..4, and each executor's largest d keeping 90% of its d = 0 success.
 
 Every run is a folder: a finished one is reused, a killed one resumed, so a killed table
 continues where it stopped. Every cell is mean ± 95% CI over seeds (Student t); the command,
@@ -44,7 +47,7 @@ from experiments import common
 from experiments.paper.base import TABLES, Ctx, Variants, _variants, aggregate, markdown_table
 from experiments.paper.base import run_groups, train_runs
 from experiments.paper.eval_tables import table_filters, table_jitter, table_main
-from experiments.paper.eval_tables import table_stabilizers
+from experiments.paper.eval_tables import LATENCY_HEADS, table_latency, table_stabilizers
 from experiments.paper.figures import _geometry_variants, table_pareto, table_seam_theory
 from experiments.paper.figures import table_spectrum
 from experiments.paper.trained_tables import FACTORIAL_TRAINING, TRAINED, _hyper_variants
@@ -97,6 +100,7 @@ RUNNERS = {
   "spectrum": table_spectrum,
   "pareto": table_pareto,
   "seam_theory": table_seam_theory,
+  "latency": table_latency,
 }
 
 
@@ -111,6 +115,8 @@ def training_groups(ctx: Ctx, table: str) -> list[tuple[str, Variants]]:
     return [("hyper", _geometry_variants(ctx))]
   if table == "pareto":
     return [("hyper", _variants(ctx, _hyper_variants()))]
+  if table == "latency":
+    return [("latency", LATENCY_HEADS)]
   return []
 
 

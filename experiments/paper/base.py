@@ -27,6 +27,7 @@ TABLES = (
   "spectrum",
   "pareto",
   "seam_theory",
+  "latency",
 )
 EVAL_ONLY = ("main", "stabilizers", "jitter", "filters")
 # Columns of every table (result keys of cfjax.evaluation), in the paper's order.
@@ -175,17 +176,17 @@ def _run_config(run_dir: pathlib.Path):
   return common.run_config(run_dir)
 
 
-def evaluate_executors(ctx: Ctx, seed: int, make_executors, jitter=None) -> dict:
-  """``{row: metrics}`` of seed's base run (``awac_final``) under ``make_executors(config)``
-  (``{row: Executor}``) on the run's held-out resets. Each (executor, jitter, episodes) is
-  evaluated once per run folder (``RunFolder.cache("evals")``, first filled from the run's own
-  evaluation in results.json: same checkpoint, resets and code path), so the tables share
-  their rows."""
+def evaluate_executors(ctx: Ctx, seed: int, make_executors, jitter=None, run_dir=None) -> dict:
+  """``{row: metrics}`` of seed's base run (or ``run_dir``; its final policy) under
+  ``make_executors(config)`` (``{row: Executor}``) on the run's held-out resets. Each
+  (executor, jitter, episodes) is evaluated once per run folder (``RunFolder.cache("evals")``,
+  first filled from the run's own evaluation in results.json: same checkpoint, resets and
+  code path), so the tables share their rows."""
   from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
   from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
   from cfjax import fileio, pipeline  # pylint: disable=import-outside-toplevel
 
-  run_dir = ctx.base_dir(seed)
+  run_dir = ctx.base_dir(seed) if run_dir is None else run_dir
   config = _run_config(run_dir)
   num_envs = ctx.args.eval_envs or config.eval_envs
   path = _folder(run_dir).cache("evals")

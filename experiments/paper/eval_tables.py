@@ -1,5 +1,6 @@
-"""The evaluation-only tables: ``main``, ``stabilizers``, ``jitter`` and ``filters`` evaluate
-the base runs' final checkpoints under other executors (no retraining)."""
+"""The evaluation tables: ``main``, ``stabilizers``, ``jitter`` and ``filters`` evaluate the
+base runs' final checkpoints under other executors (no retraining); ``latency`` evaluates the
+base runs and a flow-head run per seed under every executor and inference delay."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import pathlib
 
 import numpy as np
 
+from experiments import common
 from experiments.paper.base import (
   Ctx,
   _cached_eval,
@@ -208,4 +210,104 @@ def table_filters(ctx: Ctx) -> pathlib.Path:
     "Post-hoc filters against the blend (tab:ablation_filter_main)",
     body,
     {"rows": table},
+  )
+
+
+# ----------------------------------------------------------------------------------------------
+# Latency: every executor x inference delay x both heads.
+
+LATENCY_DELAYS = (0, 1, 2, 3, 4)
+LATENCY_HEADS = {"gaussian": {}, "flow": {"policy_head": "flow"}}  # the base run; a flow run
+# `none` (O = 0) has no overlap to freeze, so cfjax runs it at d = 0 whatever the delay: left out.
+LATENCY_EXECUTORS = ("chunkflow", "temporal_ensemble", "latest", "bid", "rtc")
+KEEP_FRACTION = 0.9  # an executor "keeps" its d = 0 success at d while success(d) >= 0.9 x it
+
+
+def latency_executors(head: str) -> tuple[str, ...]:
+  """The executors of :data:`LATENCY_EXECUTORS` that run on ``head``."""
+  from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
+
+  return tuple(n for n in LATENCY_EXECUTORS if head in executors_lib.REGISTRY[n].heads)
+
+
+def largest_kept_delay(success_by_delay: dict[int, float], keep: float = KEEP_FRACTION) -> int:
+  """The largest d such that every delay from 0 to d keeps ``success(d) >= keep · success(0)``
+  (``success_by_delay``: ``{d: success}`` with d = 0 present)."""
+  base = success_by_delay[0]
+  kept = 0
+  for d in sorted(success_by_delay):
+    if success_by_delay[d] < keep * base:
+      break
+    kept = d
+  return kept
+
+
+def _valid_delays(config) -> list[int]:
+  from cfjax import chunking  # pylint: disable=import-outside-toplevel
+
+  out = []
+  for d in LATENCY_DELAYS:
+    try:
+      chunking.ChunkSpec(config.chunk_len, config.overlap, d)
+    except ValueError:
+      continue
+    out.append(d)
+  return out
+
+
+def table_latency(ctx: Ctx) -> pathlib.Path:
+  """Every executor x inference delay d x both heads (issue 27): success and smoothness per
+  cell, ARL per executor, and each executor's largest d keeping 90% of its d = 0 success."""
+  from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
+
+  runs = train_runs(ctx, "latency", LATENCY_HEADS)
+  per_seed: dict[int, dict] = {}
+  kept: dict[int, dict] = {}
+  for seed in ctx.seeds:
+    rows, kept[seed] = {}, {}
+    for head, by_seed in runs.items():
+      names = latency_executors(head)
+      config = common.run_config(by_seed[seed])
+      success = {name: {} for name in names}
+      for d in _valid_delays(config):
+        got = evaluate_executors(
+          ctx,
+          seed,
+          lambda c, d=d, names=names: executors_lib.build(c, names, delay=d),
+          run_dir=by_seed[seed],
+        )
+        for name in names:
+          rows[f"{head} · {name} · d={d}"] = got[name]
+          success[name][d] = got[name]["success"]
+      for name in names:
+        kept[seed][f"{head} · {name}"] = {"kept_delay": float(largest_kept_delay(success[name]))}
+    per_seed[seed] = rows
+  table = aggregate(per_seed)
+  kept_table = aggregate(kept)
+  body = [
+    "Each seed's final policy of each head (the base run: Gaussian; `DIR/latency/flow`: "
+    "`--policy-head=flow`) under every executor at inference delay d: the chunk queried at "
+    "t_k is computed from the observation at t_k and arrives at t_k + d, its first d steps "
+    "frozen to the plan (cfjax.chunking). The policies were trained at the run's own d. "
+    "`none` (O = 0) has no overlap to freeze and is left out. ARL: the policy's latency per "
+    "executed action at batch 1 (the whole draw: N samples for `bid`, K guided steps for "
+    "`rtc`).",
+    "",
+    markdown_table(table, first="head · executor · delay"),
+    "",
+    f"Largest d at which each executor keeps >= {KEEP_FRACTION:.0%} of its d = 0 success (every "
+    "delay up to it does; per seed, then mean ± 95% CI over seeds):",
+    "",
+    markdown_table(kept_table, columns=("kept_delay",), first="head · executor"),
+  ]
+  return _write(
+    ctx,
+    "latency",
+    "Executors under inference delay, both heads (issue 27)",
+    body,
+    {
+      "rows": table,
+      "kept_delay": kept_table,
+      "runs": {h: {str(s): str(p) for s, p in r.items()} for h, r in runs.items()},
+    },
   )
