@@ -55,6 +55,8 @@ class BCConfig:
     updates_per_call: updates fused in one jitted call (a ``lax.scan``).
     loss: the ``L_sup`` weights.
     history: history corruption and the α schedule (in BC update steps).
+    rtc_train_delay: training-time RTC (flow head): each window's first ``d ~ U{0..D}``
+      positions are given clean (flow time 1) and left out of its loss terms; 0 = off.
   """
 
   batch_size: int = 256
@@ -65,12 +67,16 @@ class BCConfig:
   updates_per_call: int = 50
   loss: losses.SupervisedLossConfig = losses.SupervisedLossConfig()
   history: history_lib.HistoryConfig = history_lib.HistoryConfig()
+  rtc_train_delay: int = 0
 
   def __post_init__(self):
     for name in ("batch_size", "updates_per_call"):
       value = getattr(self, name)
       if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"BCConfig.{name} must be an int >= 1, got {value!r}")
+    d = self.rtc_train_delay
+    if isinstance(d, bool) or not isinstance(d, int) or d < 0:
+      raise ValueError(f"BCConfig.rtc_train_delay must be an int >= 0, got {d!r}")
     if not self.learning_rate > 0:
       raise ValueError(f"BCConfig.learning_rate must be > 0, got {self.learning_rate!r}")
     if not self.grad_clip > 0:
@@ -288,7 +294,9 @@ def flow_bc_loss(
   normalised action units the Gaussian head's terms use (so the seam compares one absolute
   time under both windows' residual offsets). Scheduled sampling reads the EMA actor's
   deterministic chunk (:meth:`FlowPolicy.draw` at temperature 0, K Euler steps), drawn only
-  when there is a history to corrupt.
+  when there is a history to corrupt. With ``config.rtc_train_delay`` D, each window's first
+  ``d ~ U{0..D}`` positions are given clean (``x = z``, flow time 1: :func:`flow.prefix_times`)
+  and every term's mask leaves them out (training-time RTC, Black et al. 2025).
   """
   num = batch.obs.shape[0]
   net = policy.config
@@ -306,9 +314,13 @@ def flow_bc_loss(
   z = policy.normalized_chunk(obs, flat(batch.target))
   noise = jax.random.normal(key_noise, z.shape, z.dtype)
   t = jax.random.uniform(key_time, (num * 2,), z.dtype)
+  mask = batch.target_mask
+  if config.rtc_train_delay:  # training-time RTC: a clean prefix of d ~ U{0..D} positions
+    d = jax.random.randint(jax.random.fold_in(key, 3), (num * 2,), 0, config.rtc_train_delay + 1)
+    t = flow.prefix_times(t, z.shape[1], d)
+    mask = mask * unflat((jnp.arange(z.shape[1])[None] >= d[:, None]).astype(mask.dtype))
   x_t = flow.interpolate(noise, z, t)
   state = (obs, flat(history), flat(batch.history_mask), flat(batch.instruction))
-  mask = batch.target_mask
   if net.flow_output == "clean":
     estimate, log_std = policy.denoise(params, *state, x_t, t)
     mean = unflat(normalization.normalized_actions(net, policy.raw_chunk(obs, estimate)))

@@ -195,8 +195,9 @@ class Executor:
   @property
   def proposal(self) -> str | None:
     """How the chunk this executor receives is drawn: None (the policy's own draw), ``"rtc"``
-    (inpainted toward :meth:`guide`'s target, a flow policy) or ``"bid"`` (the most coherent
-    of ``num_samples`` draws); ``cfjax.heads.draw_for`` reads it."""
+    (inpainted toward :meth:`guide`'s target, a flow policy), ``"prefix"`` (a flow policy's
+    draw with the target's first d positions given clean: training-time RTC) or ``"bid"``
+    (the most coherent of ``num_samples`` draws); ``cfjax.heads.draw_for`` reads it."""
     return KINDS[self.name].proposal
 
   def guide(self, state: ExecState) -> tuple[jax.Array, jax.Array]:
@@ -481,7 +482,7 @@ def _check_num_samples(value) -> int:
   return int(value)
 
 
-PROPOSALS = ("rtc", "bid")
+PROPOSALS = ("rtc", "bid", "prefix")
 
 # Every option an executor kind may accept: its check (returns the value to store).
 OPTION_CHECKS = {
@@ -538,6 +539,11 @@ for _kind in (
     options=(("guidance_schedule", "exp"), ("max_guidance", DEFAULT_MAX_GUIDANCE)),
     proposal="rtc",
     doc="real-time chunking: each chunk inpainted toward the plan (flow policies)",
+  ),
+  ExecutorKind(
+    "rtc_train",
+    proposal="prefix",
+    doc="training-time RTC: each chunk drawn with the plan's d frozen steps given clean",
   ),
   ExecutorKind(
     "bid",

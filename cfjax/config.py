@@ -163,6 +163,13 @@ class TrainConfig:
     range=flags.AT_LEAST_ONE,
     since="the flow head",
   )
+  rtc_train_delay: int = _flag(
+    "training-time RTC for --policy-head=flow: each BC window's first d ~ U{0..D} steps are "
+    "given clean and left out of the loss (0 = off; evaluate with the rtc_train executor)",
+    0,
+    range=flags.NON_NEGATIVE,
+    since="training-time RTC",
+  )
   flow_output: str = _flag(
     "what --policy-head=flow's network outputs: clean (the clean chunk and a log-std per "
     "entry, trained by --bc-loss on it) or velocity (trained by the flow-matching loss)",
@@ -435,6 +442,16 @@ def _validate(c: TrainConfig) -> None:
       f"--eval-executors: {misfits} need another head than --policy-head={c.policy_head} "
       f"({', '.join(f'{n}: {executors_lib.REGISTRY[n].heads}' for n in misfits)})"
     )
+  if c.rtc_train_delay and c.policy_head != "flow":
+    raise ValueError(
+      f"--rtc-train-delay={c.rtc_train_delay} gives a flow head's draws a clean prefix: it "
+      f"needs --policy-head=flow, got {c.policy_head}"
+    )
+  if c.rtc_train_delay >= c.chunk_len:
+    raise ValueError(
+      f"--rtc-train-delay={c.rtc_train_delay} must be < --chunk-len={c.chunk_len} (the prefix "
+      "leaves at least one step to learn)"
+    )
   if c.policy_head == "flow" and c.flow_output != "clean" and c.awac_iters > 0:
     raise ValueError(
       f"--policy-head=flow --flow-output={c.flow_output} with --awac-iters={c.awac_iters}: "
@@ -473,6 +490,7 @@ def bc_config(c: TrainConfig) -> bc_lib.BCConfig:
     updates_per_call=c.log_every,
     loss=loss,
     history=history_config(c),
+    rtc_train_delay=c.rtc_train_delay,
   )
 
 

@@ -234,6 +234,14 @@ for _entry in (
     doc="real-time chunking: each chunk inpainted toward the plan (--rtc-max-guidance)",
   ),
   RunExecutor(
+    "rtc_train",
+    "rtc_train",
+    main_table=False,
+    heads=("flow",),
+    doc="training-time RTC: each chunk drawn with the plan's d frozen steps given clean "
+    "(train with --rtc-train-delay)",
+  ),
+  RunExecutor(
     "bid",
     "bid",
     lambda c: {"num_samples": c.bid_samples, "guidance_schedule": c.rtc_schedule},

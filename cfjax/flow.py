@@ -106,6 +106,32 @@ def prefix_times(t: jax.Array, L: int, d: jax.Array | int) -> jax.Array:
   return jnp.where(frozen, 1.0, t[:, None])
 
 
+def prefix_sample(
+  velocity_fn: VelocityFn, noise: jax.Array, prefix: jax.Array, d, num_steps: int
+) -> jax.Array:
+  """Training-time RTC's draw: :func:`euler_sample` with the first ``d`` positions given clean.
+
+  Positions ``j < d`` hold ``prefix`` throughout, at flow time 1 (:func:`prefix_times`), the
+  rest start from ``noise`` and integrate; ``velocity_fn`` takes per-position times ``[B, L]``.
+
+  Args:
+    noise, prefix: ``[B, L, A]`` (``prefix`` anything beyond position ``d``).
+    d: the frozen positions, an int or ``[B]``.
+    num_steps: K Euler steps.
+  """
+  L = noise.shape[1]
+  batch = noise.shape[0]
+  d = jnp.broadcast_to(jnp.asarray(d), (batch,))
+  frozen = (jnp.arange(L)[None, :] < d[:, None])[..., None]
+
+  def field(x, t):
+    x = jnp.where(frozen, prefix, x)
+    return jnp.where(frozen, 0.0, velocity_fn(x, prefix_times(t, L, d)))
+
+  x1 = euler_sample(field, jnp.where(frozen, prefix, noise), num_steps)
+  return jnp.where(frozen, prefix, x1)
+
+
 def prefix_weights(L: int, d: int, O: int, schedule: str = "exp") -> jax.Array:
   """RTC's soft mask ``W [L]`` over a new chunk's positions: 1 on the ``d`` frozen ones, decaying
   over the rest of the overlap ``d <= j < O`` with ``c_j = (O - j) / (O - d + 1)`` (``"linear"``:

@@ -185,6 +185,22 @@ class FlowPolicy:
     )
     return self.raw_chunk(obs, z)
 
+  def draw_prefixed(
+    self, params, obs, history, history_mask, instruction, key, temperature, target, d
+  ):
+    """:meth:`draw` with the raw chunk ``target [B, L, A]``'s first ``d`` positions given clean
+    (training-time RTC's inference, :func:`cfjax.flow.prefix_sample`): they come back as
+    ``target``'s, and the rest is integrated conditioned on them."""
+    state = (params, obs, history, history_mask, instruction)
+    z = flow.prefix_sample(
+      lambda x, t: self.velocity(*state, x, t),
+      self._noise(obs, key, temperature),
+      self.normalized_chunk(obs, target),
+      d,
+      self.config.flow_steps,
+    )
+    return self.raw_chunk(obs, z)
+
 
 def make_flow_policy(
   config: networks.NetworkConfig, obs_size: int, action_size: int, instruction_vocab

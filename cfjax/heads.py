@@ -74,7 +74,9 @@ def draw_for(
   """The raw chunk ``[B, L, A]`` ``executor`` receives at a query (its
   :attr:`~cfjax.chunking.Executor.proposal`): the policy's :func:`draw`; for ``rtc`` a flow
   policy's draw inpainted toward the plan (:meth:`~cfjax.flow_head.FlowPolicy.draw_guided`);
-  for ``bid`` the most coherent with the plan of ``num_samples`` draws (keys folded from
+  for ``rtc_train`` its draw with the plan's d frozen steps given clean
+  (:meth:`~cfjax.flow_head.FlowPolicy.draw_prefixed`; d = 0 before the first chunk); for ``bid``
+  the most coherent with the plan of ``num_samples`` draws (keys folded from
   ``key``; at ``temperature`` 0 they are drawn at 1, since identical draws leave nothing to
   choose), coherence in normalised action units (:func:`cfjax.flow.bid_select`, backward term).
   ``exec_state`` is the batched executor state (leading axis B)."""
@@ -82,12 +84,16 @@ def draw_for(
   if executor.proposal is None:
     return draw(policy, *state, key, temperature)
   target, weights = jax.vmap(executor.guide)(exec_state)  # [B, L, A], [B, L]
-  if executor.proposal == "rtc":
+  if executor.proposal in ("rtc", "prefix"):
     if head_of(policy) != "flow":
       raise ValueError(
         f"executor {executor.name!r} guides a flow policy's denoising: it needs "
         f"--policy-head=flow, got the {head_of(policy)} head"
       )
+    if executor.proposal == "prefix":  # the plan's frozen d steps given clean (none yet: 0)
+      started = jnp.any(weights > 0, axis=-1)
+      d = jnp.where(started, executor.spec.d, 0)
+      return policy.draw_prefixed(*state, key, temperature, target, d)
     return policy.draw_guided(*state, key, temperature, target, weights, executor.max_guidance)
   warm = 1.0 if networks.deterministic(temperature) else temperature
   samples = jnp.stack(

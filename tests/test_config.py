@@ -171,3 +171,17 @@ def test_eval_delay_and_filters_build_the_evaluated_executors():
   with pytest.raises(ValueError, match="--eval_jitter must be|--eval-jitter must be"):
     config_lib.resolve("smoke", eval_jitter=-1.0)
   assert "eval_jitter" in config_lib.RESUME_MAY_CHANGE
+
+
+def test_flow_head_options_are_checked_against_the_head_and_the_chunk():
+  with pytest.raises(
+    ValueError, match="--rtc-train-delay=2 .* needs --policy-head=flow, got gaussian"
+  ):
+    config_lib.resolve("smoke", rtc_train_delay=2)
+  with pytest.raises(ValueError, match="--rtc-train-delay=10 must be < --chunk-len=10"):
+    config_lib.resolve("smoke", policy_head="flow", rtc_train_delay=10, awac_iters=0)
+  with pytest.raises(ValueError, match="--flow-output=velocity with --awac-iters=1"):
+    config_lib.resolve("smoke", policy_head="flow", flow_output="velocity")
+  c = config_lib.resolve("smoke", policy_head="flow", rtc_train_delay=2)
+  assert config_lib.bc_config(c).rtc_train_delay == 2
+  assert config_lib.network_config(c).flow_output == "clean"

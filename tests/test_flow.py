@@ -166,3 +166,20 @@ def test_bid_picks_the_sample_minimising_its_criterion():
   np.testing.assert_array_equal(vm, [[1, 1], [1, 1]])
   with pytest.raises(ValueError, match="num_references must be in \\[1, 4\\], got 0"):
     flow.bid_select(samples, prev, weights, weak)
+
+
+def test_prefix_sample_holds_the_given_prefix_and_integrates_the_rest():
+  noise, target = _chunks(jax.random.PRNGKey(1))
+  prefix = target + 5.0
+  B, L = noise.shape[:2]
+  d = jnp.array([0, 2, L - 1])
+
+  def field(x, t):  # the straight path toward target, at per-position times
+    assert t.shape == (B, L)
+    return flow.velocity_of_clean(x, target, t)
+
+  out = jax.jit(lambda n: flow.prefix_sample(field, n, prefix, d, 5))(noise)
+  for b in range(B):
+    k = int(d[b])
+    np.testing.assert_allclose(out[b, :k], prefix[b, :k], rtol=1e-6)
+    np.testing.assert_allclose(out[b, k:], target[b, k:], rtol=1e-5, atol=1e-5)

@@ -432,3 +432,59 @@ def test_bid_draw_for_keeps_the_sample_closest_to_the_plan():
   draws = [heads.draw(gauss, gp, *state, jax.random.fold_in(key, i), 1.0) for i in range(5)]
   for b in range(3):
     assert any(bool(jnp.allclose(out[b], d[b])) for d in draws)
+
+
+def test_rtc_train_draws_with_the_plan_s_frozen_steps_given_clean():
+  chunking, policy, params, state, _, plan = _flow_and_plan()
+  spec = ChunkSpec(6, 4, 2)  # d = 2 frozen steps
+  ex = chunking.make_executor("rtc_train", spec)
+  assert ex.proposal == "prefix"
+  key = jax.random.PRNGKey(3)
+  empty = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), ex.init(A))
+  first = heads.draw_for(ex, policy, params, *state, empty, key, 1.0)  # no plan: d = 0
+  np.testing.assert_allclose(first, policy.draw(params, *state, key, 1.0), rtol=1e-5, atol=1e-6)
+  one = ex.update(ex.init(A), plan)
+  for _ in range(spec.S):
+    one, _ = ex.act(one)
+  planned = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), one)
+  target, _ = ex.guide(one)
+  got = jax.jit(lambda s: heads.draw_for(ex, policy, params, *state, s, key, 1.0))(planned)
+  np.testing.assert_allclose(got[:, :2], jnp.broadcast_to(target[:2], (3, 2, A)), rtol=1e-5)
+  # The rest is integrated with the prefix in the network's input at flow time 1: it differs
+  # from the unconditioned draw's.
+  assert float(jnp.max(jnp.abs(got[:, 2:] - first[:, 2:]))) > 1e-4
+  gauss = heads.make_policy(_config(head="gaussian", p=0), OBS, A, VOCAB)
+  with pytest.raises(ValueError, match="needs --policy-head=flow, got the gaussian head"):
+    heads.draw_for(ex, gauss, gauss.init(key), *state, planned, key, 1.0)
+
+
+def test_rtc_train_bc_gives_each_window_a_clean_prefix_left_out_of_its_loss():
+  # BCConfig.rtc_train_delay = D: d ~ U{0..D} per window (key fold_in(key, 3)), flow time 1 and
+  # x = z on the first d positions, and the MSE by hand over the remaining valid positions.
+  policy = heads.make_policy(_config(p=0), OBS, A, VOCAB)
+  params = policy.init(jax.random.PRNGKey(0))
+  batch = _pair_batch(jax.random.PRNGKey(6), p=0)
+  spec = ChunkSpec(6, 4)
+  key = jax.random.PRNGKey(7)
+  zero = dict(lambda_tv=0.0, lambda_d2=0.0, lambda_b=0.0)
+  sup = losses.SupervisedLossConfig(bc_kind="mse", **zero)
+  config = bc_lib.BCConfig(lambda_prior=0.0, loss=sup, rtc_train_delay=3)
+  loss, _ = bc_lib.bc_loss(params, params, batch, key, 0, policy=policy, spec=spec, config=config)
+  _, k_noise, k_time = jax.random.split(key, 3)
+  d = jax.random.randint(jax.random.fold_in(key, 3), (8,), 0, 4)
+  assert len(set(np.asarray(d).tolist())) > 1
+  obs = batch.obs.reshape(8, OBS)
+  z = policy.normalized_chunk(obs, batch.target.reshape(8, 6, A))
+  t = flow.prefix_times(jax.random.uniform(k_time, (8,)), 6, d)
+  x_t = flow.interpolate(jax.random.normal(k_noise, z.shape), z, t)
+  np.testing.assert_array_equal(np.asarray(x_t)[0, : int(d[0])], np.asarray(z)[0, : int(d[0])])
+  flat = lambda x: x.reshape((8,) + x.shape[2:])  # noqa: E731
+  state = (obs, flat(batch.history), flat(batch.history_mask), flat(batch.instruction))
+  clean, _ = policy.denoise(params, *state, x_t, t)
+  mask = np.asarray(batch.target_mask).reshape(8, 6) * (
+    np.arange(6)[None] >= np.asarray(d)[:, None]
+  )
+  err = (np.asarray(clean - z) ** 2).sum(-1)
+  assert float(loss) == pytest.approx(float((err * mask).sum(-1).mean()), rel=1e-5)
+  with pytest.raises(ValueError, match="rtc_train_delay must be an int >= 0, got -1"):
+    bc_lib.BCConfig(rtc_train_delay=-1)
