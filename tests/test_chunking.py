@@ -491,9 +491,11 @@ def test_executor_metadata():
     "ema",
     "blend_ema",
     "rtc",
+    "rtc_train",
     "bid",
   }
   assert chunking.make_executor("rtc", spec).proposal == "rtc" and ex.proposal is None
+  assert chunking.make_executor("rtc_train", spec).proposal == "prefix"
   state = ex.init(3)
   assert state.chunks.shape == (1, 10, 3) and state.raw.shape == (10, 3)
   assert chunking.make_executor("temporal_ensemble", spec).init(3).chunks.shape == (10, 10, 3)

@@ -14,10 +14,14 @@ from cfjax.chunking import ChunkSpec
 
 
 @pytest.fixture
-def scratch_registries(monkeypatch):
-  """Registrations made in a test vanish after it."""
-  monkeypatch.setattr(chunking, "KINDS", dict(chunking.KINDS))
-  monkeypatch.setattr(executors, "REGISTRY", dict(executors.REGISTRY))
+def scratch_registries():
+  """Registrations made in a test vanish after it (the registries are restored in place: one
+  dict each, whichever module names it)."""
+  saved = [(registry, dict(registry)) for registry in (chunking.KINDS, executors.REGISTRY)]
+  yield
+  for registry, entries in saved:
+    registry.clear()
+    registry.update(entries)
 
 
 def test_the_builtin_lists_derive_from_the_registry():
@@ -33,6 +37,7 @@ def test_the_builtin_lists_derive_from_the_registry():
     "butterworth",
     "spline",
     "rtc",
+    "rtc_train",
     "bid",
   )
   default = executors.names(default=True)
