@@ -189,14 +189,20 @@ OPTION_CHECKS = {
 KINDS: dict[str, ExecutorKind] = {}
 
 
+def add_to_registry(registry: dict, entry, cls: type, caller: str, what: str):
+  """``registry[entry.name] = entry``, refusing an entry not of ``cls`` and a name already
+  taken (the one mechanism of :func:`register_kind` and :func:`cfjax.executors.register`)."""
+  if not isinstance(entry, cls):
+    raise ValueError(f"{caller} takes a {cls.__name__}, got {type(entry).__name__}")
+  if entry.name in registry:
+    raise ValueError(f"{what} {entry.name!r} is already registered")
+  registry[entry.name] = entry
+  return entry
+
+
 def register_kind(kind: ExecutorKind) -> ExecutorKind:
   """Adds ``kind`` to :data:`KINDS` (refusing a name already taken); returns it."""
-  if not isinstance(kind, ExecutorKind):
-    raise ValueError(f"register_kind takes an ExecutorKind, got {type(kind).__name__}")
-  if kind.name in KINDS:
-    raise ValueError(f"executor kind {kind.name!r} is already registered")
-  KINDS[kind.name] = kind
-  return kind
+  return add_to_registry(KINDS, kind, ExecutorKind, "register_kind", "executor kind")
 
 
 def kind_names() -> tuple[str, ...]:

@@ -21,6 +21,7 @@ import dataclasses
 from typing import Any, Callable, Sequence
 
 from cfjax import chunking
+from cfjax import executor_kinds
 from cfjax import run_env
 
 # A run's cfjax.config.TrainConfig (this module sits below cfjax.config, which reads it).
@@ -89,12 +90,7 @@ REGISTRY: dict[str, RunExecutor] = {}
 
 def register(entry: RunExecutor) -> RunExecutor:
   """Adds ``entry`` to :data:`REGISTRY` (refusing a name already taken); returns it."""
-  if not isinstance(entry, RunExecutor):
-    raise ValueError(f"register takes a RunExecutor, got {type(entry).__name__}")
-  if entry.name in REGISTRY:
-    raise ValueError(f"executor {entry.name!r} is already registered")
-  REGISTRY[entry.name] = entry
-  return entry
+  return executor_kinds.add_to_registry(REGISTRY, entry, RunExecutor, "register", "executor")
 
 
 def names(

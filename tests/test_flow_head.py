@@ -381,20 +381,25 @@ def _flow_and_plan():
   return chunking, policy, params, (obs, history, mask, instruction), spec, plan
 
 
+def _empty_and_planned(ex, plan, batch=3):
+  """``ex``'s state before any chunk and after ``plan`` was committed and S steps executed,
+  each stacked ``batch`` times, and the latter's guide ``(target, weights)``."""
+  stack = lambda st: jax.tree_util.tree_map(lambda x: jnp.stack([x] * batch), st)  # noqa: E731
+  one = ex.update(ex.init(A), plan)
+  for _ in range(ex.spec.S):
+    one, _ = ex.act(one)
+  return stack(ex.init(A)), stack(one), ex.guide(one)
+
+
 def test_rtc_draw_for_is_the_plain_draw_without_a_plan_and_pulled_toward_it_with_one():
   chunking, policy, params, state, spec, plan = _flow_and_plan()
   key = jax.random.PRNGKey(3)
   errors = []
   for beta in (0.5, 2.0, 5.0):  # (much larger β overshoots at K = 4 Euler steps)
     ex = chunking.make_executor("rtc", spec, max_guidance=beta)
-    empty = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), ex.init(A))
+    empty, planned, (target, _) = _empty_and_planned(ex, plan)
     first = heads.draw_for(ex, policy, params, *state, empty, key, 1.0)
     np.testing.assert_allclose(first, policy.draw(params, *state, key, 1.0), rtol=1e-5, atol=1e-6)
-    one = ex.update(ex.init(A), plan)
-    for _ in range(spec.S):
-      one, _ = ex.act(one)
-    planned = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), one)
-    target, _ = ex.guide(one)
     guided = jax.jit(lambda s, e=ex: heads.draw_for(e, policy, params, *state, s, key, 1.0))(
       planned
     )
@@ -409,13 +414,9 @@ def test_rtc_draw_for_is_the_plain_draw_without_a_plan_and_pulled_toward_it_with
 def test_bid_draw_for_keeps_the_sample_closest_to_the_plan():
   chunking, policy, params, state, spec, plan = _flow_and_plan()
   ex = chunking.make_executor("bid", spec, num_samples=5)
-  one = ex.update(ex.init(A), plan)
-  for _ in range(spec.S):
-    one, _ = ex.act(one)
-  planned = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), one)
+  _, planned, (target, weights) = _empty_and_planned(ex, plan)
   key = jax.random.PRNGKey(4)
   chosen = jax.jit(lambda s: heads.draw_for(ex, policy, params, *state, s, key, 0.0))(planned)
-  target, weights = ex.guide(one)
   samples = [policy.draw(params, *state, jax.random.fold_in(key, i), 1.0) for i in range(5)]
   cost = np.array(
     [
@@ -440,14 +441,9 @@ def test_rtc_train_draws_with_the_plan_s_frozen_steps_given_clean():
   ex = chunking.make_executor("rtc_train", spec)
   assert ex.proposal == "prefix"
   key = jax.random.PRNGKey(3)
-  empty = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), ex.init(A))
+  empty, planned, (target, _) = _empty_and_planned(ex, plan)
   first = heads.draw_for(ex, policy, params, *state, empty, key, 1.0)  # no plan: d = 0
   np.testing.assert_allclose(first, policy.draw(params, *state, key, 1.0), rtol=1e-5, atol=1e-6)
-  one = ex.update(ex.init(A), plan)
-  for _ in range(spec.S):
-    one, _ = ex.act(one)
-  planned = jax.tree_util.tree_map(lambda x: jnp.stack([x] * 3), one)
-  target, _ = ex.guide(one)
   got = jax.jit(lambda s: heads.draw_for(ex, policy, params, *state, s, key, 1.0))(planned)
   np.testing.assert_allclose(got[:, :2], jnp.broadcast_to(target[:2], (3, 2, A)), rtol=1e-5)
   # The rest is integrated with the prefix in the network's input at flow time 1: it differs
