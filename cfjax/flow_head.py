@@ -1,11 +1,13 @@
-"""The flow-matching chunk head (docs/design.md §10): ``π(c | o, h, l)`` as a velocity field
-over the normalised chunk, drawn by K Euler steps from keyed noise (:mod:`cfjax.flow`).
+"""The flow-matching chunk head (docs/design.md §10): ``π(c | o, h, l)`` as a flow over the
+normalised chunk, drawn by K Euler steps from keyed noise (:mod:`cfjax.flow`).
 
-The velocity network reads the same decision state as the Gaussian head (the
+The network reads the same decision state as the Gaussian head (the
 :class:`cfjax.networks.StateEncoder` of observation, history and instruction) together with
-the noisy chunk ``x_t [B, L, A]`` and a sinusoidal embedding of each position's flow time
-``t [B]`` or ``[B, L]`` (per-position times: training-time RTC), through an MLP trunk. Its data
-space is the chunk in the policy's normalised action units, relative to the residual offset
+the noisy chunk ``x_t [B, L, A]`` and sinusoidal features of each position's flow time ``t
+[B]`` or ``[B, L]`` (per-position times: training-time RTC), through an MLP trunk. It outputs
+the clean chunk ``ĉ`` and a log-std per entry (``flow_output="clean"``, the default; the
+velocity is ``(ĉ - x_t)/(1 - t)``) or the velocity itself (``"velocity"``). Its data space is
+the chunk in the policy's normalised action units, relative to the residual offset
 (:func:`cfjax.normalization.normalized_history`, the map the history uses), so the noise
 ``ε ~ N(0, I)`` matches the demonstrations' per-dimension spread.
 """
