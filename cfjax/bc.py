@@ -70,13 +70,10 @@ class BCConfig:
   rtc_train_delay: int = 0
 
   def __post_init__(self):
-    for name in ("batch_size", "updates_per_call"):
+    for name, low in (("batch_size", 1), ("updates_per_call", 1), ("rtc_train_delay", 0)):
       value = getattr(self, name)
-      if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"BCConfig.{name} must be an int >= 1, got {value!r}")
-    d = self.rtc_train_delay
-    if isinstance(d, bool) or not isinstance(d, int) or d < 0:
-      raise ValueError(f"BCConfig.rtc_train_delay must be an int >= 0, got {d!r}")
+      if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ValueError(f"BCConfig.{name} must be an int >= {low}, got {value!r}")
     if not self.learning_rate > 0:
       raise ValueError(f"BCConfig.learning_rate must be > 0, got {self.learning_rate!r}")
     if not self.grad_clip > 0:

@@ -107,10 +107,7 @@ class FlowPolicy:
     ``x_t`` and flow time ``t`` (:func:`cfjax.flow.clean_estimate` of the velocity for
     ``flow_output="velocity"``, whose ``log_std`` is None) and the log-std of its error,
     bounded to ``[log_std_min, log_std_max]`` as the Gaussian head's."""
-    networks.check_state(
-      obs, history, history_mask, instruction, self.obs_size, self.action_size, self.config.p
-    )
-    out, raw_log_std = self.module.apply(params, obs, history, history_mask, instruction, x_t, t)
+    out, raw_log_std = self._apply(params, obs, history, history_mask, instruction, x_t, t)
     if raw_log_std is None:
       return flow.clean_estimate(x_t, out, t), None
     cfg = self.config
@@ -121,12 +118,16 @@ class FlowPolicy:
     network's own for ``flow_output="velocity"``, else ``(ĉ - x_t) / (1 - t)``
     (:func:`cfjax.flow.velocity_of_clean`)."""
     if self.config.flow_output == "velocity":
-      networks.check_state(
-        obs, history, history_mask, instruction, self.obs_size, self.action_size, self.config.p
-      )
-      return self.module.apply(params, obs, history, history_mask, instruction, x_t, t)[0]
+      return self._apply(params, obs, history, history_mask, instruction, x_t, t)[0]
     clean, _ = self.denoise(params, obs, history, history_mask, instruction, x_t, t)
     return flow.velocity_of_clean(x_t, clean, t)
+
+  def _apply(self, params, obs, history, history_mask, instruction, x_t, t):
+    """The network's ``(out, raw_log_std)`` (:class:`_FlowModule`) on a checked state."""
+    networks.check_state(
+      obs, history, history_mask, instruction, self.obs_size, self.action_size, self.config.p
+    )
+    return self.module.apply(params, obs, history, history_mask, instruction, x_t, t)
 
   def normalized_chunk(self, obs, chunk):
     """A raw chunk ``[B, L, A]`` in the head's data space (normalised, relative)."""
