@@ -3,7 +3,8 @@
 :class:`TrainConfig` is the whole run (each field is a ``python -m cfjax.train`` flag);
 :data:`PRESETS` size it for a machine; :func:`resolve` applies defaults <- preset <- overrides
 as the CLI does. The builders turn it into the components' own configs
-(:func:`bc_config`, :func:`awac_config`, :func:`history_config`, :func:`network_config`; the
+(:func:`bc_config`, :func:`awac_config`, :func:`history_config`, :func:`network_config`, from
+:mod:`cfjax.components`, re-exported here; the
 env: :mod:`cfjax.run_env`; the executors: :func:`cfjax.executors.build`), and :func:`plan`
 resolves each stage's part of the run (:class:`cfjax.plan.RunPlan`, with every key).
 
@@ -15,29 +16,26 @@ docs/design.md ("Defaults") lists each, its value, and where it differs from the
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING, Any
-
-import numpy as np
 
 from cfjax import awac as awac_lib
-from cfjax import bc as bc_lib
 from cfjax import chunking
+from cfjax.components import (  # noqa: F401  (re-exported: the run's component configs)
+  awac_config,
+  bc_config,
+  history_config,
+  network_config,
+  rollout_loop,
+)
 from cfjax import executors as executors_lib
 from cfjax import flags
 from cfjax import flow
 from cfjax import plan as plan_lib
 from cfjax import run_env
 from cfjax.presets import PRESETS_ORDER, preset_values
-from cfjax import history as history_lib
 from cfjax import losses
 from cfjax import video as video_lib
-from cfjax import rl_losses
 from cfjax import networks
-from cfjax import normalization
 from cfjax import rollouts
-
-if TYPE_CHECKING:
-  from cfjax.data import DemoSet
 
 # Batches split over the data mesh (--devices).
 MESH_BATCHES = ("bc_batch", "awac_batch", "num_envs", "eval_envs")
@@ -464,109 +462,6 @@ def _validate(c: TrainConfig) -> None:
   bc_config(c)
   awac_config(c)
   network_config(c)
-
-
-def history_config(c: TrainConfig) -> history_lib.HistoryConfig:
-  warmup = c.alpha_warmup if c.alpha_warmup >= 0 else c.bc_steps // 5
-  ramp = c.alpha_ramp if c.alpha_ramp >= 0 else (2 * c.bc_steps) // 5
-  return history_lib.HistoryConfig(
-    q=c.hist_drop, sigma=c.hist_noise, alpha_max=c.alpha_max, warmup_steps=warmup, ramp_steps=ramp
-  )
-
-
-def bc_config(c: TrainConfig) -> bc_lib.BCConfig:
-  loss = losses.SupervisedLossConfig(
-    bc_kind=c.bc_loss,
-    bc_beta=c.bc_beta,
-    lambda_tv=c.lambda_tv,
-    lambda_d2=c.lambda_d2,
-    lambda_b=c.lambda_b,
-  )
-  return bc_lib.BCConfig(
-    batch_size=c.bc_batch,
-    learning_rate=c.bc_lr,
-    ema_decay=c.ema_decay,
-    lambda_prior=c.lambda_prior,
-    updates_per_call=c.log_every,
-    loss=loss,
-    history=history_config(c),
-    rtc_train_delay=c.rtc_train_delay,
-  )
-
-
-def awac_config(c: TrainConfig) -> awac_lib.AWACConfig:
-  smooth = 1.0 if c.awac_smoothness else 0.0
-  loss = rl_losses.AWACLossConfig(
-    temperature=c.temperature,
-    w_max=c.w_max,
-    lambda_tv=smooth * c.lambda_tv,
-    lambda_d2=smooth * c.lambda_d2,
-    lambda_b=smooth * c.lambda_b,
-    beta_kl=c.beta_kl,
-    lambda_h=c.lambda_h,
-    expectile=c.expectile,
-    discount=c.gamma,
-  )
-  return awac_lib.AWACConfig(
-    batch_size=c.awac_batch,
-    actor_lr=c.actor_lr,
-    critic_lr=c.critic_lr,
-    demo_fraction=c.demo_fraction,
-    updates_per_call=c.awac_updates,
-    lambda_prior=c.lambda_prior,
-    log_std_floor=c.awac_log_std_floor,
-    likelihood_positions=c.awac_likelihood_positions,
-    loss=loss,
-  )
-
-
-def rollout_loop(c: TrainConfig, backend: str | None = None) -> str:
-  """The rollout loop the run uses: ``--rollout-loop``, with ``auto`` resolved by the JAX
-  backend (``host`` on CPU, ``flat`` elsewhere)."""
-  if c.rollout_loop != "auto":
-    return c.rollout_loop
-  if backend is None:
-    import jax  # pylint: disable=import-outside-toplevel
-
-    backend = jax.default_backend()
-  return "host" if backend == "cpu" else "flat"
-
-
-def network_config(
-  c: TrainConfig, demos: DemoSet | None = None, env: Any = None
-) -> networks.NetworkConfig:
-  """The networks of the run.
-
-  With ``--residual-actions`` (needs ``env``) the chunk means are relative to the observed
-  joint positions (``env.residual_obs_index``). With ``--normalize`` (and ``demos``) the
-  observation and action normalisers come from the demonstrations' valid steps; the action's
-  from the policy's targets (relative ones with ``--residual-actions``).
-  """
-  extra: dict[str, Any] = {}
-  if c.residual_actions and env is not None:
-    index = getattr(env, "residual_obs_index", None)
-    if index is None:
-      raise ValueError(f"--residual-actions: env {c.env!r} has no residual_obs_index")
-    extra["residual_obs_index"] = tuple(index)
-  if c.normalize and demos is not None:
-    valid = np.arange(demos.max_steps)[None, :] < np.asarray(demos.length)[:, None]
-    obs, targets = np.asarray(demos.obs), np.array(demos.actions)
-    for a, i in enumerate(extra.get("residual_obs_index", ())):
-      if i >= 0:
-        targets[..., a] -= obs[..., i]
-    extra.update(normalization.obs_normalizer(obs, valid))
-    extra.update(normalization.action_normalizer(targets, valid))
-  return networks.NetworkConfig(
-    L=c.chunk_len,
-    p=c.history_len,
-    hidden_sizes=c.hidden_sizes,
-    trunk=c.trunk,
-    head=c.policy_head,
-    flow_steps=c.flow_steps,
-    flow_output=c.flow_output,
-    log_std_min=c.log_std_min,
-    **extra,
-  )
 
 
 # ----------------------------------------------------------------------------------------------
