@@ -18,6 +18,15 @@
   ``import cfjax`` does this; GPU lowerings are untouched. With it, the same demo generation
   (512 episodes, batch 256) and batch-4096 stepping ran to completion every time. Turning off
   XLA's multi-threaded Eigen did not help (batch-4096 stepping still hung), so cfjax leaves it.
+* jaxlib 0.11's XLA:CPU deadlocked on a process limited to 2 cores (a 16-core host, the
+  process pinned with ``taskset`` to 2 of them, jax 0.11.2): the evaluation after BC hung with
+  every thread asleep (both Eigen pool threads on a futex, the main thread in
+  ``device_get``), in every run tried (8 of 8 sweep runs, and 4 of 4 reproductions with 500
+  or 64 episodes, host or flat rollout loop). The same run completed on 3, 4 and 5 cores, and
+  on 2 cores with XLA's multi-threaded Eigen turned off. :func:`configure_xla_flags` therefore
+  appends ``--xla_cpu_multi_thread_eigen=false`` for jaxlib >= 0.11 when the process may run
+  on at most :data:`FEW_CORES` cores. jaxlib 0.10 on a 2-core machine does not hang (this
+  project's CI), so nothing changes there.
 * ``mujoco.mjx`` prints "Failed to import warp" on import when NVIDIA warp is absent.
   :func:`import_mjx` imports it with that chatter swallowed so cfjax's output stays clean.
 * ``import mujoco`` raises (a 36-line traceback) when ``MUJOCO_GL`` names no backend, though
@@ -36,12 +45,31 @@ import os
 import sys
 
 CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
-# (flag name, flag) appended to XLA_FLAGS unless the user's XLA_FLAGS already name the flag.
-CPU_FLAGS = (("xla_cpu_use_fusion_emitters", CPU_FUSION_FLAG),)
+SERIAL_EIGEN_FLAG = "--xla_cpu_multi_thread_eigen=false"
 
-
-# The CPU flags exist in XLA up to jaxlib 0.10; later versions abort on them.
+# The fusion flag exists in XLA up to jaxlib 0.10; later versions abort on it.
 CPU_FLAGS_BEFORE = (0, 11)
+# At most this many usable cores, jaxlib >= 0.11's multi-threaded Eigen deadlocks (docstring).
+FEW_CORES = 2
+
+
+def usable_cores() -> int:
+  """The cores this process may run on (its CPU affinity; ``os.cpu_count()`` off Linux)."""
+  try:
+    return max(1, len(os.sched_getaffinity(0)))
+  except AttributeError:  # pragma: no cover  (not Linux)
+    return max(1, os.cpu_count() or 1)
+
+
+def cpu_flags(jaxlib_version: tuple[int, ...], cores: int) -> tuple[tuple[str, str], ...]:
+  """``((flag name, flag), ...)`` cfjax adds to ``XLA_FLAGS`` for this jaxlib ``(major,
+  minor)`` (``()``: unknown, read as older than 0.11) and this many usable cores."""
+  new_xla = bool(jaxlib_version) and tuple(jaxlib_version) >= CPU_FLAGS_BEFORE
+  if not new_xla:
+    return (("xla_cpu_use_fusion_emitters", CPU_FUSION_FLAG),)
+  if cores <= FEW_CORES:
+    return (("xla_cpu_multi_thread_eigen", SERIAL_EIGEN_FLAG),)
+  return ()
 
 
 def installed_jaxlib_version() -> tuple[int, ...]:
@@ -54,14 +82,17 @@ def installed_jaxlib_version() -> tuple[int, ...]:
 
 
 def configure_xla_flags(
-  environ: dict | None = None, jaxlib_version: tuple[int, ...] | None = None
+  environ: dict | None = None,
+  jaxlib_version: tuple[int, ...] | None = None,
+  cores: int | None = None,
 ) -> str:
-  """Appends cfjax's CPU flags to ``XLA_FLAGS``, each unless the user already names it.
+  """Appends cfjax's CPU flags (:func:`cpu_flags`) to ``XLA_FLAGS``, each unless the user
+  already names it.
 
   Args:
     environ: the environment mapping to edit (``os.environ`` by default).
-    jaxlib_version: ``(major, minor)``; default the installed one. From
-      :data:`CPU_FLAGS_BEFORE` on, nothing is added (that XLA rejects the flags).
+    jaxlib_version: ``(major, minor)``; default the installed one.
+    cores: the usable cores; default :func:`usable_cores`.
 
   Returns:
     The resulting ``XLA_FLAGS`` value.
@@ -69,9 +100,10 @@ def configure_xla_flags(
   environ = os.environ if environ is None else environ
   flags = environ.get("XLA_FLAGS", "")
   version = installed_jaxlib_version() if jaxlib_version is None else tuple(jaxlib_version)
-  if version and version >= CPU_FLAGS_BEFORE:
+  wanted = cpu_flags(version, usable_cores() if cores is None else int(cores))
+  if not wanted:
     return flags
-  for name, flag in CPU_FLAGS:
+  for name, flag in wanted:
     if name not in flags:
       flags = f"{flags} {flag}".strip()
   environ["XLA_FLAGS"] = flags

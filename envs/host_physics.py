@@ -34,7 +34,6 @@ into ``ok = False`` as under MJX.
 from __future__ import annotations
 
 import math
-import os
 import sys
 import threading
 from typing import Callable, Sequence
@@ -44,6 +43,8 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import rollout as mj_rollout
 import numpy as np
+
+from cfjax import _platform
 
 PHYSICS = ("auto", "mjx", "mujoco")
 # Model fields an env may vary per environment (domain randomisation) under this backend.
@@ -95,10 +96,7 @@ def warn_if_off_cpu(platform: str | None = None) -> bool:
 
 def thread_count() -> int:
   """The cores this process may run on (the rollout pool's size)."""
-  try:
-    return max(1, len(os.sched_getaffinity(0)))
-  except AttributeError:  # pragma: no cover  (not Linux)
-    return max(1, os.cpu_count() or 1)
+  return _platform.usable_cores()
 
 
 _POOL: mj_rollout.Rollout | None = None

@@ -694,7 +694,8 @@ def test_paper_latency_crosses_heads_executors_and_delays_and_finds_the_kept_del
     d = next(iter(built.values())).spec.d
     asked.append((run_dir.parent.name, seed, d, tuple(built)))
     slope = {"chunkflow": 0.05}
-    return {n: {"success": 0.8 - slope.get(n, 0.3) * d, "arl": 1.0} for n in built}
+    offset = 0.1 * seed  # seeds differ; pairing removes it
+    return {n: {"success": 0.8 - slope.get(n, 0.3) * d + offset, "arl": 1.0} for n in built}
 
   monkeypatch.setattr(et, "evaluate_executors", fake_eval)
   ctx = paper.Ctx(
@@ -708,7 +709,15 @@ def test_paper_latency_crosses_heads_executors_and_delays_and_finds_the_kept_del
     (h, d) for h in ("flow", "gaussian") for d in range(4)
   ]
   result = json.loads((tmp_path / "latency.json").read_text())
-  assert result["rows"]["flow · rtc · d=3"]["success"]["mean"] == pytest.approx(0.8 - 0.9)
+  assert result["rows"]["flow · rtc · d=3"]["success"]["mean"] == pytest.approx(0.8 - 0.9 + 0.05)
+  # Paired over seeds: the seed offset cancels, so each difference is exact, interval 0.
+  d0 = result["against_d0"]["flow · bid · d=2"]["success"]
+  assert d0["diff_mean"] == pytest.approx(-0.6) and d0["diff_ci95"] == pytest.approx(0, abs=1e-9)
+  assert d0["better"] == "second"  # d = 0 is better
+  vs = result["against_chunkflow"]["gaussian · latest − chunkflow · d=1"]["success"]
+  assert vs["diff_mean"] == pytest.approx(-0.25) and vs["n"] == 2
+  assert "gaussian · chunkflow − chunkflow · d=1" not in result["against_chunkflow"]
+  assert "flow · rtc · d=0" not in result["against_d0"]
   assert "gaussian · rtc · d=0" not in result["rows"]
   # chunkflow: 0.8, 0.75, 0.7 (< 0.72 at d = 2): kept to d = 1; the others to d = 0.
   assert result["kept_delay"]["gaussian · chunkflow"]["kept_delay"]["mean"] == 1.0

@@ -226,6 +226,43 @@ def aggregate(per_seed: dict[int, dict[str, dict]]) -> dict[str, dict[str, dict]
   }
 
 
+def paired_effects(agg: dict, pairs: dict[str, tuple[str, str]], metrics) -> dict:
+  """``{label: {metric: difference}}``: for each ``label: (first row, second row)`` of
+  :func:`aggregate`'s table, the paired difference over seeds first - second of each
+  ``(metric, sense)`` both rows have (:func:`experiments.common.paired_difference`; sense +1:
+  higher is better, -1: lower)."""
+  return {
+    label: {
+      m: common.paired_difference(agg[a][m]["per_seed"], agg[b][m]["per_seed"], sense)
+      for m, sense in metrics
+      if m in agg[a] and m in agg[b]
+    }
+    for label, (a, b) in pairs.items()
+  }
+
+
+def effects_markdown(effects: dict, first: str, metrics) -> str:
+  """:func:`paired_effects`'s table as Markdown: each cell ``diff ± CI``, the better side, and
+  (where the interval holds 0) the paired seeds that would resolve the measured mean
+  difference; ``metrics``: ``(metric, sense)`` pairs, the columns."""
+  names = [m for m, _ in metrics]
+  lines = [f"| {first} | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+  for row, by_metric in effects.items():
+    cells = []
+    for m in names:
+      d = by_metric.get(m)
+      if d is None:
+        cells.append("n/a")
+        continue
+      cell = f"{d['diff_mean']:+.3g} ± {d['diff_ci95']:.2g} ({d['better']}"
+      if d["better"] == "no clear difference":
+        n = d["seeds_to_resolve"]
+        cell += f"; ~{n:.0f} seeds" if n != float("inf") else "; no difference measured"
+      cells.append(cell + ")")
+    lines.append(f"| {row} | " + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
 def markdown_table(table: dict, columns=None, first: str = "row") -> str:
   """``aggregate``'s table as Markdown: mean ± 95% CI per cell (``cfjax.tables``). Default
   columns: :data:`COLUMNS`, with a chained env's Avg. Len and at-least-k rates (CALVIN's

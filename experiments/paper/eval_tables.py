@@ -14,8 +14,10 @@ from experiments.paper.base import (
   _cached_eval,
   _write,
   aggregate,
+  effects_markdown,
   evaluate_executors,
   markdown_table,
+  paired_effects,
   train_runs,
 )
 
@@ -221,6 +223,8 @@ LATENCY_HEADS = {"gaussian": {}, "flow": {"policy_head": "flow"}}  # the base ru
 # `none` (O = 0) has no overlap to freeze, so cfjax runs it at d = 0 whatever the delay: left out.
 LATENCY_EXECUTORS = ("chunkflow", "temporal_ensemble", "latest", "bid", "rtc")
 KEEP_FRACTION = 0.9  # an executor "keeps" its d = 0 success at d while success(d) >= 0.9 x it
+# (metric, +1 higher is better / -1 lower) of the paired latency comparisons.
+LATENCY_METRICS = (("success", +1), ("msd2", -1), ("bjump", -1))
 
 
 def latency_executors(head: str) -> tuple[str, ...]:
@@ -240,6 +244,24 @@ def largest_kept_delay(success_by_delay: dict[int, float], keep: float = KEEP_FR
       break
     kept = d
   return kept
+
+
+def latency_pairs(table: dict) -> tuple[dict, dict]:
+  """The paired comparisons of the latency table's rows (``"<head> · <executor> · d=<d>"``):
+  ``(against d = 0, against chunkflow)``, each ``{label: (row, reference row)}``: every cell
+  at d > 0 against its executor's d = 0 row, and every executor other than chunkflow against
+  its head's chunkflow row at the same d."""
+  cells = [tuple(row.split(" · ")) for row in table]
+  by_delay, against_blend = {}, {}
+  for head, name, delay in cells:
+    row = f"{head} · {name} · {delay}"
+    base = f"{head} · {name} · d=0"
+    if delay != "d=0" and base in table:
+      by_delay[f"{head} · {name} · {delay}"] = (row, base)
+    blend = f"{head} · chunkflow · {delay}"
+    if name != "chunkflow" and blend in table:
+      against_blend[f"{head} · {name} − chunkflow · {delay}"] = (row, blend)
+  return by_delay, against_blend
 
 
 def _valid_delays(config) -> list[int]:
@@ -284,6 +306,9 @@ def table_latency(ctx: Ctx) -> pathlib.Path:
     per_seed[seed] = rows
   table = aggregate(per_seed)
   kept_table = aggregate(kept)
+  delay_pairs, blend_pairs = latency_pairs(table)
+  by_delay = paired_effects(table, delay_pairs, LATENCY_METRICS)
+  against_blend = paired_effects(table, blend_pairs, LATENCY_METRICS)
   body = [
     "Each seed's final policy of each head (the base run: Gaussian; `DIR/latency/flow`: "
     "`--policy-head=flow`) under every executor at inference delay d: the chunk queried at "
@@ -299,6 +324,14 @@ def table_latency(ctx: Ctx) -> pathlib.Path:
     "delay up to it does; per seed, then mean ± 95% CI over seeds):",
     "",
     markdown_table(kept_table, columns=("kept_delay",), first="head · executor"),
+    "",
+    "Each cell at d against the same executor at d = 0, paired over seeds:",
+    "",
+    effects_markdown(by_delay, "head · executor · d − d=0", LATENCY_METRICS),
+    "",
+    "Each executor against the blend (chunkflow) of its head at the same d, paired over seeds:",
+    "",
+    effects_markdown(against_blend, "head · executor − chunkflow · d", LATENCY_METRICS),
   ]
   return _write(
     ctx,
@@ -308,6 +341,8 @@ def table_latency(ctx: Ctx) -> pathlib.Path:
     {
       "rows": table,
       "kept_delay": kept_table,
+      "against_d0": by_delay,
+      "against_chunkflow": against_blend,
       "runs": {h: {str(s): str(p) for s, p in r.items()} for h, r in runs.items()},
     },
   )

@@ -24,7 +24,9 @@ from experiments.paper.base import (
   _variants,
   _write,
   aggregate,
+  effects_markdown,
   markdown_table,
+  paired_effects,
   train_runs,
 )
 
@@ -195,48 +197,26 @@ FACTORIAL_METRICS = (("success", +1), ("msd2", -1), ("bjump", -1), ("tv_l1", -1)
 
 
 def factorial_effects(agg: dict) -> dict:
-  """Paired differences over seeds (:func:`experiments.common.paired_difference`) of
-  :func:`aggregate`'s factorial rows (``"<training>, <executor>"``): ``training`` is
-  seam-aware - plain within each executor, ``executor`` is chunkflow - each other executor
-  within each training; ``{effect: {row: {metric: difference}}}``."""
-  from experiments import common  # pylint: disable=import-outside-toplevel
-
-  def diff(first: str, second: str) -> dict:
-    return {
-      m: common.paired_difference(agg[first][m]["per_seed"], agg[second][m]["per_seed"], sense)
-      for m, sense in FACTORIAL_METRICS
-      if m in agg[first] and m in agg[second]
-    }
-
+  """Paired differences over seeds (:func:`paired_effects`) of :func:`aggregate`'s factorial
+  rows (``"<training>, <executor>"``): ``training`` is seam-aware - plain within each executor,
+  ``executor`` is chunkflow - each other executor within each training; ``{effect: {row:
+  {metric: difference}}}``."""
   first, second = FACTORIAL_TRAINING
-  training = {ex: diff(f"{first}, {ex}", f"{second}, {ex}") for ex in FACTORIAL_EXECUTORS}
-  executor = {
-    f"{t}: chunkflow - {ex}": diff(f"{t}, chunkflow", f"{t}, {ex}")
-    for t in FACTORIAL_TRAINING
-    for ex in FACTORIAL_EXECUTORS[1:]
-  }
+  training = paired_effects(
+    agg,
+    {ex: (f"{first}, {ex}", f"{second}, {ex}") for ex in FACTORIAL_EXECUTORS},
+    FACTORIAL_METRICS,
+  )
+  executor = paired_effects(
+    agg,
+    {
+      f"{t}: chunkflow - {ex}": (f"{t}, chunkflow", f"{t}, {ex}")
+      for t in FACTORIAL_TRAINING
+      for ex in FACTORIAL_EXECUTORS[1:]
+    },
+    FACTORIAL_METRICS,
+  )
   return {"training": training, "executor": executor}
-
-
-def _effects_markdown(effects: dict, first: str) -> str:
-  """One effect table: each cell ``diff ± CI``, the better side, and (where the interval holds
-  0) the paired seeds that would resolve the measured mean difference."""
-  metrics = [m for m, _ in FACTORIAL_METRICS]
-  lines = [f"| {first} | " + " | ".join(metrics) + " |", "|---|" + "---|" * len(metrics)]
-  for row, by_metric in effects.items():
-    cells = []
-    for m in metrics:
-      d = by_metric.get(m)
-      if d is None:
-        cells.append("n/a")
-        continue
-      cell = f"{d['diff_mean']:+.3g} ± {d['diff_ci95']:.2g} ({d['better']}"
-      if d["better"] == "no clear difference":
-        n = d["seeds_to_resolve"]
-        cell += f"; ~{n:.0f} seeds" if n != float("inf") else "; no difference measured"
-      cells.append(cell + ")")
-    lines.append(f"| {row} | " + " | ".join(cells) + " |")
-  return "\n".join(lines)
 
 
 def table_factorial(ctx: Ctx) -> pathlib.Path:
@@ -275,12 +255,12 @@ def table_factorial(ctx: Ctx) -> pathlib.Path:
       "'first' = seam-aware better; where the interval holds 0, about how many paired seeds "
       "would resolve the measured mean difference at the measured spread):",
       "",
-      _effects_markdown(effects["training"], "executor"),
+      effects_markdown(effects["training"], "executor", FACTORIAL_METRICS),
       "",
       "Executor effect (chunkflow - other) within each training, paired over seeds ('first' = "
       "chunkflow better):",
       "",
-      _effects_markdown(effects["executor"], "training: pair"),
+      effects_markdown(effects["executor"], "training: pair", FACTORIAL_METRICS),
     ]
   payload = {"rows": agg, "effects": effects, "runs": _paths(runs)}
   return _write(
