@@ -148,6 +148,12 @@ class Executor:
     m: temporal-ensemble decay, or None.
     post_filter: a causal :class:`LinearFilter` of the executed stream (``none``, ``latest``,
       ``blend``; after the stream's action, instead of an EMA), or None.
+    guidance_schedule, max_guidance: RTC's soft-mask decay and guidance-weight clip (``rtc``;
+      ``bid`` weighs coherence by the same mask), else None.
+    num_samples: BID's draws per decision (``bid``), else None.
+    num_references: BID's forward-contrast references K (``bid``): 0 scores backward coherence
+      only; K >= 1 adds the contrast against a weaker policy's draws, whose params the
+      sampler then needs (:class:`cfjax.heads.ContrastParams`); else None.
   """
 
   name: str
@@ -162,6 +168,7 @@ class Executor:
   guidance_schedule: str | None = None
   max_guidance: float | None = None
   num_samples: int | None = None
+  num_references: int | None = None
 
   @property
   def is_ensemble(self) -> bool:
@@ -191,6 +198,11 @@ class Executor:
     return target, weights
 
   @property
+  def contrasts(self) -> bool:
+    """Whether the draw needs a weaker policy's params too (BID's forward contrast)."""
+    return bool(self.num_references)
+
+  @property
   def num_slots(self) -> int:
     """M, the number of stored chunks."""
     return self.spec.L if self.is_ensemble else 1
@@ -212,9 +224,12 @@ class Executor:
       "guidance_schedule",
       "max_guidance",
       "num_samples",
+      "num_references",
     ):
       if getattr(self, key) is not None:
         out[key] = getattr(self, key)
+    if not self.num_references:  # backward-only BID: the description it had before K existed
+      out.pop("num_references", None)
     if self.post_filter is not None:
       out["post_filter"] = self.post_filter.name
     return out
@@ -383,6 +398,11 @@ def make_executor(name: str, spec: ChunkSpec, **options) -> Executor:
       f"for overlapping chunks or a spec with O = 0"
     )
   opts = {key: OPTION_CHECKS[key](value) for key, value in {**allowed, **options}.items()}
+  if opts.get("num_references", 0) > opts.get("num_samples", 0):
+    raise ValueError(
+      f"executor {name!r}: num_references={opts['num_references']} must be <= "
+      f"num_samples={opts['num_samples']} (the references are among the draws)"
+    )
   query_every = opts.pop("query_every", None)
   fields = {key: value for key, value in opts.items() if value is not None}
   if kind.store == "ensemble":

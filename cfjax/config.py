@@ -440,6 +440,12 @@ def _validate(c: TrainConfig) -> None:
       f"--eval-executors: {misfits} need another head than --policy-head={c.policy_head} "
       f"({', '.join(f'{n}: {executors_lib.REGISTRY[n].heads}' for n in misfits)})"
     )
+  contrasting = [n for n in names if executors_lib.REGISTRY[n].contrasts_bc]
+  if contrasting and c.awac_iters == 0:
+    raise ValueError(
+      f"--eval-executors: {contrasting} contrast the final policy against its BC checkpoint; "
+      "with --awac-iters=0 the final policy is that checkpoint: run AWAC or leave them out"
+    )
   if c.rtc_train_delay and c.policy_head != "flow":
     raise ValueError(
       f"--rtc-train-delay={c.rtc_train_delay} gives a flow head's draws a clean prefix: it "

@@ -188,6 +188,7 @@ def evaluate(
   arl_calls: int = 20,
   loop: str = "flat",
   mesh=None,
+  weak_params=None,
 ) -> EvalResult:
   """Evaluates one or several executors side by side on the same params and episodes.
 
@@ -213,12 +214,26 @@ def evaluate(
     loop: rollout loop structure (``cfjax.rollouts.LOOPS``).
     mesh: a ``cfjax.distributed`` data mesh: the episodes are split over its devices
       (``num_envs`` must divide by its size) and the params replicated; same results.
+    weak_params: a weaker policy's params of the same network, for the executors that
+      contrast against one (:attr:`cfjax.chunking.Executor.contrasts`: BID's forward
+      contrast; the run's BC checkpoint for its AWAC policy); required by those only.
 
   Returns:
     :class:`EvalResult`.
   """
   named = _named_executors(executors)
   check_params(policy, params)
+  contrasting = [name for name, ex in named.items() if ex.contrasts]
+  if contrasting and weak_params is None:
+    raise ValueError(
+      f"executors {contrasting} contrast against a weaker policy (BID's forward contrast): "
+      "pass weak_params (e.g. the run's BC checkpoint, cfjax.pipeline.restore_finished(run, "
+      "stage='bc_final'))"
+    )
+  if contrasting:
+    check_params(policy, weak_params)
+  else:
+    weak_params = None
   if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
     raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
   if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
@@ -234,17 +249,21 @@ def evaluate(
   if measure_arl:  # batch-1 latency: one device, as deployed
     p = rollouts.policy_history_len(policy)
     local = params if mesh is None else jax.device_get(params)
+    local_weak = weak_params if mesh is None else jax.device_get(weak_params)
     call_times = _policy_call_times(policy, local, env, p, reset_keys, arl_calls)
   if mesh is not None:
     reset_keys = distributed.shard_batch(reset_keys, mesh)
-    params, key = distributed.replicate((params, key), mesh)
+    params, weak_params, key = distributed.replicate((params, weak_params, key), mesh)
+
+  def params_for(ex, strong, weak):
+    return heads.ContrastParams(strong, weak) if ex.contrasts else strong
 
   table, spread, ci95, counts, trajectories = {}, {}, {}, {}, {}
   for name, ex in named.items():
     traj = rollouts.rollout(
       env,
       policy,
-      params,
+      params_for(ex, params, weak_params),
       key,
       executor=ex,
       horizon=horizon,
@@ -257,7 +276,8 @@ def evaluate(
     )
     times = call_times
     if call_times is not None and ex.proposal is not None:  # its draw is not the plain one
-      times = _policy_call_times(policy, local, env, p, reset_keys, arl_calls, ex)
+      local_ex = params_for(ex, local, local_weak)
+      times = _policy_call_times(policy, local_ex, env, p, reset_keys, arl_calls, ex)
     table[name], spread[name], ci95[name], counts[name] = _executor_summary(
       traj, ex, int(horizon), control_hz, hf_cutoff, times, getattr(env, "num_subtasks", None)
     )

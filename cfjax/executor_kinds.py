@@ -171,6 +171,15 @@ def _check_num_samples(value) -> int:
   return int(value)
 
 
+def _check_num_references(value) -> int:
+  if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+    raise ValueError(
+      f"num_references (BID's forward-contrast references; 0: backward coherence only) must be "
+      f"an int >= 0, got {value!r}"
+    )
+  return int(value)
+
+
 PROPOSALS = ("rtc", "bid", "prefix")
 
 # Every option an executor kind may accept: its check (returns the value to store).
@@ -178,6 +187,7 @@ OPTION_CHECKS = {
   "guidance_schedule": _one_of("guidance_schedule", flow.PREFIX_SCHEDULES),
   "max_guidance": _check_max_guidance,
   "num_samples": _check_num_samples,
+  "num_references": _check_num_references,
   "schedule": _check_schedule_option,
   "blend_against": _one_of("blend_against", BLEND_AGAINST),
   "alpha": _check_alpha,
@@ -242,9 +252,14 @@ for _kind in (
   ),
   ExecutorKind(
     "bid",
-    options=(("guidance_schedule", "exp"), ("num_samples", DEFAULT_BID_SAMPLES)),
+    options=(
+      ("guidance_schedule", "exp"),
+      ("num_samples", DEFAULT_BID_SAMPLES),
+      ("num_references", 0),
+    ),
     proposal="bid",
-    doc="bidirectional decoding: the most coherent of N sampled chunks",
+    doc="bidirectional decoding: the most coherent of N sampled chunks (with num_references "
+    "> 0, also contrasted against a weaker policy's samples)",
   ),
   ExecutorKind(
     "blend_ema",

@@ -51,6 +51,8 @@ class RunExecutor:
     main_table: a row of ``experiments.paper``'s main table.
     doc: one line for help texts and docs.
     heads: the policy heads (``--policy-head``) it runs with.
+    contrasts_bc: contrasts the run's final (AWAC) policy against its BC checkpoint (BID's
+      forward contrast): evaluated with ``weak_params`` = the BC params, so it needs AWAC.
   """
 
   name: str
@@ -62,6 +64,7 @@ class RunExecutor:
   main_table: bool = True
   doc: str = ""
   heads: tuple[str, ...] = ("gaussian", "flow")
+  contrasts_bc: bool = False
 
   def __post_init__(self):
     if not self.name or "," in self.name or self.name != self.name.strip():
@@ -243,6 +246,19 @@ for _entry in (
     lambda c: {"num_samples": c.bid_samples, "guidance_schedule": c.rtc_schedule},
     main_table=False,
     doc="bidirectional decoding, backward coherence: the closest to the plan of --bid-samples",
+  ),
+  RunExecutor(
+    "bid_contrast",
+    "bid",
+    lambda c: {
+      "num_samples": c.bid_samples,
+      "num_references": max(1, c.bid_samples // 2),
+      "guidance_schedule": c.rtc_schedule,
+    },
+    main_table=False,
+    contrasts_bc=True,
+    doc="bidirectional decoding with forward contrast against the run's BC checkpoint "
+    "(references: half of --bid-samples); needs AWAC",
   ),
 ):
   register(_entry)

@@ -11,6 +11,9 @@ Gaussian ``apply`` is drawn from as a Gaussian (:func:`draw`).
 
 from __future__ import annotations
 
+from typing import Any
+
+from flax import struct
 import jax
 import jax.numpy as jnp
 
@@ -26,6 +29,17 @@ def make_policy(config: networks.NetworkConfig, obs_size: int, action_size: int,
   if head not in BUILDERS:
     raise ValueError(f"NetworkConfig.head must be one of {tuple(BUILDERS)}, got {head!r}")
   return BUILDERS[head](config, obs_size, action_size, instruction_vocab)
+
+
+@struct.dataclass
+class ContrastParams:
+  """The params a contrasting executor's draw needs (BID's forward contrast,
+  :attr:`cfjax.chunking.Executor.contrasts`): ``strong``, the evaluated policy's, and ``weak``,
+  a weaker policy's of the same network (its BC checkpoint, for an AWAC-tuned policy). A
+  pytree, so it travels through the rollouts as any params do."""
+
+  strong: Any
+  weak: Any
 
 
 def head_of(policy) -> str:
@@ -78,8 +92,23 @@ def draw_for(
   (:meth:`~cfjax.flow_head.FlowPolicy.draw_prefixed`; d = 0 before the first chunk); for ``bid``
   the most coherent with the plan of ``num_samples`` draws (keys folded from
   ``key``; at ``temperature`` 0 they are drawn at 1, since identical draws leave nothing to
-  choose), coherence in normalised action units (:func:`cfjax.flow.bid_select`, backward term).
+  choose), coherence in normalised action units (:func:`cfjax.flow.bid_select`); with
+  ``num_references`` K > 0 also contrasted against as many draws of the weaker policy (keys
+  folded on from N): ``params`` is then a :class:`ContrastParams`.
   ``exec_state`` is the batched executor state (leading axis B)."""
+  contrasts = getattr(executor, "contrasts", False)
+  if contrasts != isinstance(params, ContrastParams):
+    raise ValueError(
+      f"executor {executor.name!r} with num_references={executor.num_references} "
+      + (
+        "contrasts against a weaker policy: params must be cfjax.heads.ContrastParams(strong, "
+        "weak) (cfjax.evaluation.evaluate(..., weak_params=...))"
+        if contrasts
+        else "draws from one policy: params must be the policy's, not ContrastParams"
+      )
+    )
+  weak = params.weak if contrasts else None
+  params = params.strong if contrasts else params
   state = (params, obs, history, history_mask, instruction)
   if executor.proposal is None:
     return draw(policy, *state, key, temperature)
@@ -96,13 +125,22 @@ def draw_for(
       return policy.draw_prefixed(*state, key, temperature, target, d)
     return policy.draw_guided(*state, key, temperature, target, weights, executor.max_guidance)
   warm = 1.0 if networks.deterministic(temperature) else temperature
-  samples = jnp.stack(
-    [draw(policy, *state, jax.random.fold_in(key, i), warm) for i in range(executor.num_samples)]
-  )  # [N, B, L, A]
+  n = executor.num_samples
+
+  def draws(p, first):  # [N, B, L, A]
+    rest = (obs, history, history_mask, instruction)
+    return jnp.stack(
+      [draw(policy, p, *rest, jax.random.fold_in(key, first + i), warm) for i in range(n)]
+    )
+
+  samples = draws(params, 0)
   net = getattr(policy, "config", None)
   if hasattr(net, "action_shift"):  # coherence per dimension in units of its spread
-    samples_u, target_u = (normalization.normalized_actions(net, x) for x in (samples, target))
+    units = lambda x: normalization.normalized_actions(net, x)  # noqa: E731
   else:
-    samples_u, target_u = samples, target
-  _, index = flow.bid_select(samples_u, target_u, weights)
+    units = lambda x: x  # noqa: E731
+  weak_u = None if weak is None else units(draws(weak, n))
+  _, index = flow.bid_select(
+    units(samples), units(target), weights, weak_u, executor.num_references or 0
+  )
   return jnp.take_along_axis(samples, index[None, :, None, None], axis=0)[0]

@@ -247,6 +247,22 @@ def restore_finished(run_dir, stage: str):
   return config, env, demos, policy, critics, state.params
 
 
+def contrast_params(run_dir, stage: str, executors):
+  """The ``weak_params`` an evaluation of ``run_dir``'s ``stage`` policy needs for
+  ``executors`` (``{name: Executor}``): its BC checkpoint's params when one of them contrasts
+  (:attr:`cfjax.chunking.Executor.contrasts`, BID's forward contrast) and ``stage`` is
+  ``awac_final``, else None. Refuses a contrasting executor at ``bc_final`` (nothing weaker)."""
+  contrasting = [name for name, ex in executors.items() if ex.contrasts]
+  if not contrasting:
+    return None
+  if stage != "awac_final":
+    raise ValueError(
+      f"executors {contrasting} contrast the AWAC policy against its BC checkpoint; the "
+      f"{stage} policy has nothing weaker to contrast with"
+    )
+  return restore_finished(run_dir, "bc_final")[-1]
+
+
 def make_run_mesh(config):
   """The run's data mesh (``--devices``), or None for one device."""
   if config.devices == 1:
@@ -549,6 +565,7 @@ def _run_locked(
           env,
           policy,
           params,
+          weak_params=bc_params,  # BID's forward contrast (bid_contrast) against the BC policy
           return_trajectories=True,
           measure_arl=True,
           record_qpos=config.video > 0,  # the videos are of these episodes

@@ -114,12 +114,17 @@ def main(argv=None) -> int:
     executors = dict(parse_executor(text, base, config) for text in texts)
   except ValueError as e:
     parser.error(str(e))
+  try:
+    weak = pipeline.contrast_params(args.run, args.stage, executors)
+  except train.USER_ERRORS as e:
+    return _error(str(e))
   plan = config_lib.plan(config).eval
   result = pipeline.evaluate_run(
     plan.replace(executors=executors, num_envs=args.eval_envs or config.eval_envs),
     env,
     policy,
     params,
+    weak_params=weak,
     jitter=args.jitter or None,
     return_trajectories=bool(args.video),
     record_qpos=bool(args.video),  # the videos are of these episodes

@@ -39,6 +39,7 @@ def test_the_builtin_lists_derive_from_the_registry():
     "rtc",
     "rtc_train",
     "bid",
+    "bid_contrast",
   )
   default = executors.names(default=True)
   assert config_lib.TrainConfig().eval_executor_names == default

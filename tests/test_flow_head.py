@@ -319,7 +319,11 @@ def test_flow_bc_with_a_history_corrupts_it_toward_the_ema_actor_s_deterministic
 
 
 def test_cli_flow_head_trains_by_bc_and_awac_and_evaluates(tmp_path, capsys):
-  argv = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none,rtc,bid"]
+  argv = [
+    "--env=arm_reach",
+    "--preset=smoke",
+    "--eval-executors=chunkflow,none,rtc,bid,bid_contrast",
+  ]
   argv += ["--flow-steps=4", "--bid-samples=4"]
   with pytest.raises(SystemExit) as exit_info:
     train.main([*argv, f"--out={tmp_path / 'a'}", "--policy-head=flow", "--flow-output=velocity"])
@@ -330,7 +334,7 @@ def test_cli_flow_head_trains_by_bc_and_awac_and_evaluates(tmp_path, capsys):
   out = tmp_path / "run"
   assert train.main([*argv, f"--out={out}", "--policy-head=flow"]) == 0  # BC, then AWAC
   results = json.loads((out / "results.json").read_text())
-  assert set(results["final"]) == {"chunkflow", "none", "rtc", "bid"}
+  assert set(results["final"]) == {"chunkflow", "none", "rtc", "bid", "bid_contrast"}
   metrics = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
   awac_rows = [m for m in metrics if any(k.startswith("awac/") for k in m)]
   assert awac_rows and all(np.isfinite(m.get("awac/actor_loss", 0.0)) for m in awac_rows)
@@ -342,6 +346,14 @@ def test_cli_flow_head_trains_by_bc_and_awac_and_evaluates(tmp_path, capsys):
   gaussian = [*argv[:2], "--eval-executors=chunkflow,none", "--policy-head=gaussian"]
   code = train.main([*gaussian, f"--out={out}", "--resume", "--awac-iters=0"])
   assert code == 2 and "policy" in capsys.readouterr().err
+  # BID's contrast against the BC checkpoint needs AWAC.
+  with pytest.raises(SystemExit) as exit_info:
+    train.main([*argv, f"--out={tmp_path / 'b'}", "--policy-head=flow", "--awac-iters=0"])
+  assert exit_info.value.code == 2
+  assert "['bid_contrast'] contrast the final policy against its BC checkpoint" in (
+    capsys.readouterr().err
+  )
+  assert not (tmp_path / "b").exists()
 
 
 def test_guide_is_the_previous_plan_on_the_new_chunk_s_positions_with_rtc_s_mask():
@@ -435,6 +447,48 @@ def test_bid_draw_for_keeps_the_sample_closest_to_the_plan():
     assert any(bool(jnp.allclose(out[b], d[b])) for d in draws)
 
 
+def test_bid_with_forward_contrast_minimises_coherence_plus_contrast_against_the_weak_policy():
+  # K = 2 of N = 4: positives are the 2 most coherent strong draws, negatives the 2 most
+  # coherent weak draws (keys folded on from N); the choice minimises backward coherence plus
+  # mean distance to the positives minus mean distance to the negatives, in normalised units.
+  chunking, policy, params, state, spec, plan = _flow_and_plan()
+  weak = policy.init(jax.random.PRNGKey(9))
+  ex = chunking.make_executor("bid", spec, num_samples=4, num_references=2)
+  assert ex.contrasts and not chunking.make_executor("bid", spec).contrasts
+  assert "num_references" not in chunking.make_executor("bid", spec).config()  # as before K
+  assert ex.config()["num_references"] == 2
+  _, planned, (target, weights) = _empty_and_planned(ex, plan)
+  key = jax.random.PRNGKey(4)
+  both = heads.ContrastParams(params, weak)
+  chosen = jax.jit(lambda s, p: heads.draw_for(ex, policy, p, *state, s, key, 0.0))(planned, both)
+  units = lambda x: np.asarray(normalization.normalized_actions(policy.config, x))  # noqa: E731
+  strong = [policy.draw(params, *state, jax.random.fold_in(key, i), 1.0) for i in range(4)]
+  weak_draws = [policy.draw(weak, *state, jax.random.fold_in(key, 4 + i), 1.0) for i in range(4)]
+  su, wu = [units(x) for x in strong], [units(x) for x in weak_draws]
+  tu, w = units(target), np.asarray(weights)
+
+  def back(x, b):
+    return float(np.sum(np.linalg.norm(x[b] - tu, axis=-1) * w))
+
+  def dist(x, refs, b):
+    return np.mean([np.sum(np.linalg.norm(x[b] - r[b], axis=-1)) for r in refs])
+
+  for b in range(3):
+    pos = [su[i] for i in np.argsort([back(x, b) for x in su])[:2]]
+    neg = [wu[i] for i in np.argsort([back(x, b) for x in wu])[:2]]
+    score = [back(x, b) + dist(x, pos, b) - dist(x, neg, b) for x in su]
+    np.testing.assert_allclose(chosen[b], strong[int(np.argmin(score))][b], rtol=1e-4, atol=1e-6)
+  with pytest.raises(ValueError, match="contrasts against a weaker policy: params must be"):
+    heads.draw_for(ex, policy, params, *state, planned, key, 0.0)
+  plain = chunking.make_executor("bid", spec, num_samples=4)
+  with pytest.raises(ValueError, match="draws from one policy"):
+    heads.draw_for(plain, policy, both, *state, planned, key, 0.0)
+  with pytest.raises(ValueError, match="num_references=5 must be <= num_samples=4"):
+    chunking.make_executor("bid", spec, num_samples=4, num_references=5)
+  with pytest.raises(ValueError, match="num_references .* must be an int >= 0, got -1"):
+    chunking.make_executor("bid", spec, num_references=-1)
+
+
 def test_rtc_train_draws_with_the_plan_s_frozen_steps_given_clean():
   chunking, policy, params, state, _, plan = _flow_and_plan()
   spec = ChunkSpec(6, 4, 2)  # d = 2 frozen steps
@@ -484,3 +538,15 @@ def test_rtc_train_bc_gives_each_window_a_clean_prefix_left_out_of_its_loss():
   assert float(loss) == pytest.approx(float((err * mask).sum(-1).mean()), rel=1e-5)
   with pytest.raises(ValueError, match="rtc_train_delay must be an int >= 0, got -1"):
     bc_lib.BCConfig(rtc_train_delay=-1)
+
+
+def test_contrast_params_are_the_bc_checkpoint_s_only_for_a_contrasting_executor(tmp_path):
+  from cfjax import chunking, pipeline
+
+  spec = ChunkSpec(6, 4, 0)
+  plain = {"bid": chunking.make_executor("bid", spec, num_samples=4)}
+  contrast = {"c": chunking.make_executor("bid", spec, num_samples=4, num_references=2)}
+  assert not plain["bid"].contrasts and contrast["c"].contrasts
+  assert pipeline.contrast_params(tmp_path, "awac_final", plain) is None  # nothing restored
+  with pytest.raises(ValueError, match=r"\['c'\] contrast .* bc_final policy has nothing weaker"):
+    pipeline.contrast_params(tmp_path, "bc_final", contrast)

@@ -201,8 +201,12 @@ def evaluate_executors(ctx: Ctx, seed: int, make_executors, jitter=None, run_dir
   todo = {name: ex for name, ex in executors.items() if keys[name] not in cache}
   if todo:
     config, env, _, policy, _, params = ctx.restore(run_dir)
+    stage = "awac_final" if config.awac_iters > 0 else "bc_final"
+    weak = pipeline.contrast_params(run_dir, stage, todo)  # BID's forward contrast, if any
     plan = config_lib.plan(config).eval.replace(executors=todo, num_envs=num_envs)
-    result = pipeline.evaluate_run(plan, env, policy, params, jitter=jitter, measure_arl=True)
+    result = pipeline.evaluate_run(
+      plan, env, policy, params, jitter=jitter, measure_arl=True, weak_params=weak
+    )
     for name in todo:
       cache[keys[name]] = _jsonable_row(result.table[name])
     fileio.write_json_atomic(path, cache)
