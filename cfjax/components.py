@@ -117,6 +117,7 @@ def network_config(c, demos: DemoSet | None = None, env: Any = None) -> networks
     head=c.policy_head,
     flow_steps=c.flow_steps,
     flow_output=c.flow_output,
+    flow_trunk=c.flow_trunk,
     log_std_min=c.log_std_min,
     **extra,
   )

@@ -175,6 +175,14 @@ class TrainConfig:
     choices=networks.FLOW_OUTPUTS,
     since="the flow head's clean-chunk output",
   )
+  flow_trunk: str = _flag(
+    "how --policy-head=flow's network reads the noisy chunk: residual (a state-only trunk "
+    "gives a chunk, a second MLP corrects it from the noisy chunk and the flow time) or joint "
+    "(one MLP over state, noisy chunk and time)",
+    "joint",
+    choices=networks.FLOW_TRUNKS,
+    since="the residual flow trunk",
+  )
   log_std_min: float = _flag(
     "lower bound of the policy's log-std (normalised action units with --normalize)",
     -5.0,

@@ -62,9 +62,17 @@ class _FlowModule(nn.Module):
     )
     t = jnp.broadcast_to(t[:, None] if t.ndim == 1 else t, (B, L))
     time = time_features(t, cfg.embed_size).reshape(B, -1)
-    x = jnp.concatenate([state, x_t.reshape(B, L * A), time], axis=-1)
-    x = networks.MLP(cfg.hidden_sizes, cfg.activation, cfg.layer_norm, name="trunk")(x)
-    out = nn.Dense(L * A, name=cfg.flow_output)(x).reshape(B, L, A)
+    mlp = functools.partial(networks.MLP, cfg.hidden_sizes, cfg.activation, cfg.layer_norm)
+    if cfg.flow_trunk == "joint":
+      x = mlp(name="trunk")(jnp.concatenate([state, x_t.reshape(B, L * A), time], axis=-1))
+      out = nn.Dense(L * A, name=cfg.flow_output)(x)
+    else:  # residual: a state-only chunk, corrected from the noisy chunk and the flow time
+      features = mlp(name="trunk")(state)
+      base = nn.Dense(L * A, name=f"{cfg.flow_output}_base")(features)
+      x = jnp.concatenate([features, x_t.reshape(B, L * A), time], axis=-1)
+      x = mlp(name="denoiser")(x)
+      out = base + nn.Dense(L * A, name=cfg.flow_output)(x)
+    out = out.reshape(B, L, A)
     if cfg.flow_output == "velocity":
       return out, None
     return out, nn.Dense(L * A, name="log_std")(x).reshape(B, L, A)

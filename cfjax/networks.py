@@ -52,6 +52,7 @@ _ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
 _TRUNKS = ("mlp", "transformer")
 HEADS = ("gaussian", "flow")
 FLOW_OUTPUTS = ("clean", "velocity")
+FLOW_TRUNKS = ("joint", "residual")
 
 
 _TUPLE_FIELDS = (
@@ -105,6 +106,12 @@ class NetworkConfig:
       (x-prediction, the velocity ``(ĉ - x_t)/(1 - t)``) with a log-std per entry, trained by
       the BC likelihood on ``ĉ``; or ``"velocity"`` (π0's v-prediction, trained by the
       flow-matching loss). docs/design.md §10.
+    flow_trunk: how the flow head's network reads the noisy chunk: ``"joint"``, one MLP over
+      the state encoding, the noisy chunk and the flow-time features; or ``"residual"``, a
+      state-only trunk (the Gaussian head's) gives a chunk ``μ(s)`` and a second MLP of the
+      same widths reads its features, the noisy chunk and the flow times and adds a
+      correction (and gives the log-std). Checkpoints written before the field are
+      ``"joint"``.
     normalize_history: with an action normaliser, the networks read the executed-action
       history in the same normalised coordinates as the chunk targets
       (:func:`normalized_history`: relative to the residual offset, then ``(h - shift) /
@@ -136,6 +143,7 @@ class NetworkConfig:
   head: str = "gaussian"
   flow_steps: int = 10
   flow_output: str = "clean"
+  flow_trunk: str = "joint"
 
   def __post_init__(self):
     for name in (
@@ -201,6 +209,10 @@ class NetworkConfig:
     if self.flow_output not in FLOW_OUTPUTS:
       raise ValueError(
         f"NetworkConfig.flow_output must be one of {FLOW_OUTPUTS}, got {self.flow_output!r}"
+      )
+    if self.flow_trunk not in FLOW_TRUNKS:
+      raise ValueError(
+        f"NetworkConfig.flow_trunk must be one of {FLOW_TRUNKS}, got {self.flow_trunk!r}"
       )
     if self.head == "flow" and self.trunk != "mlp":
       raise ValueError(f"NetworkConfig.head='flow' has an MLP trunk only, got trunk={self.trunk!r}")

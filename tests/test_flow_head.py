@@ -269,6 +269,35 @@ def test_a_clean_output_head_s_velocity_points_at_its_estimate():
     networks.NetworkConfig.from_dict(old)
 
 
+def test_the_residual_trunk_corrects_a_state_only_chunk_and_the_joint_one_loads_old_params():
+  state = _state(jax.random.PRNGKey(3))
+  x_t = jax.random.normal(jax.random.PRNGKey(4), (3, 6, A))
+  t = jnp.array([0.1, 0.5, 0.9])
+  assert _config().flow_trunk == "joint"  # the default, and what checkpoints before it hold
+  policy = heads.make_policy(_config(flow_trunk="residual"), OBS, A, VOCAB)
+  params = policy.init(jax.random.PRNGKey(0))
+  inner = params["params"]
+  assert set(inner) == {"encoder", "trunk", "clean_base", "denoiser", "clean", "log_std"}
+  assert inner["trunk"]["dense_0"]["kernel"].shape[0] == OBS + 2 * A + 2 + 8  # state only
+  # With the correction's output layer zero, ĉ is the state-only chunk, whatever x_t and t.
+  zeroed = jax.tree_util.tree_map(lambda x: x, params)
+  zeroed["params"]["clean"] = jax.tree_util.tree_map(jnp.zeros_like, inner["clean"])
+  denoise = jax.jit(policy.denoise)
+  clean, _ = denoise(zeroed, *state, x_t, t)
+  clean_other, _ = denoise(zeroed, *state, -3.0 * x_t, jnp.array([0.9, 0.0, 0.3]))
+  np.testing.assert_allclose(clean, clean_other, rtol=1e-6)
+  assert not np.allclose(denoise(params, *state, x_t, t)[0], denoise(params, *state, -x_t, t)[0])
+  # The joint trunk's parameters are the first flow head's: its checkpoints restore into it.
+  joint = heads.make_policy(_config(), OBS, A, VOCAB)
+  joint_params = joint.init(jax.random.PRNGKey(0))["params"]
+  assert set(joint_params) == {"encoder", "trunk", "clean", "log_std"}
+  old = _config().to_dict()
+  del old["flow_trunk"]
+  assert networks.NetworkConfig.from_dict(old).flow_trunk == "joint"
+  with pytest.raises(ValueError, match="flow_trunk must be one of \\('joint', 'residual'\\)"):
+    _config(flow_trunk="split")
+
+
 def test_time_features_span_periods_from_4e_3_to_4():
   # sin(ω t) ≈ ω t at a tiny t: the angular frequencies are 2π / period, the periods
   # geometric from 4 down to 4e-3 (π0's); none faster, so no feature aliases the Euler grid.
