@@ -448,7 +448,8 @@ def _validate(c: TrainConfig) -> None:
       f"--eval-executors: {misfits} need another head than --policy-head={c.policy_head} "
       f"({', '.join(f'{n}: {executors_lib.REGISTRY[n].heads}' for n in misfits)})"
     )
-  contrasting = [n for n in names if executors_lib.REGISTRY[n].contrasts_bc]
+  built = executors_lib.build(c, names)  # a contrasting one is evaluated against bc_final
+  contrasting = [n for n, ex in built.items() if ex.contrasts]
   if contrasting and c.awac_iters == 0:
     raise ValueError(
       f"--eval-executors: {contrasting} contrast the final policy against its BC checkpoint; "

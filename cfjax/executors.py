@@ -51,8 +51,6 @@ class RunExecutor:
     main_table: a row of ``experiments.paper``'s main table.
     doc: one line for help texts and docs.
     heads: the policy heads (``--policy-head``) it runs with.
-    contrasts_bc: contrasts the run's final (AWAC) policy against its BC checkpoint (BID's
-      forward contrast): evaluated with ``weak_params`` = the BC params, so it needs AWAC.
   """
 
   name: str
@@ -64,7 +62,6 @@ class RunExecutor:
   main_table: bool = True
   doc: str = ""
   heads: tuple[str, ...] = ("gaussian", "flow")
-  contrasts_bc: bool = False
 
   def __post_init__(self):
     if not self.name or "," in self.name or self.name != self.name.strip():
@@ -256,7 +253,6 @@ for _entry in (
       "guidance_schedule": c.rtc_schedule,
     },
     main_table=False,
-    contrasts_bc=True,
     doc="bidirectional decoding with forward contrast against the run's BC checkpoint "
     "(references: half of --bid-samples); needs AWAC",
   ),

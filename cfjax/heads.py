@@ -96,7 +96,7 @@ def draw_for(
   ``num_references`` K > 0 also contrasted against as many draws of the weaker policy (keys
   folded on from N): ``params`` is then a :class:`ContrastParams`.
   ``exec_state`` is the batched executor state (leading axis B)."""
-  contrasts = getattr(executor, "contrasts", False)
+  contrasts = executor.contrasts
   if contrasts != isinstance(params, ContrastParams):
     raise ValueError(
       f"executor {executor.name!r} with num_references={executor.num_references} "
