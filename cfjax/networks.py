@@ -106,12 +106,9 @@ class NetworkConfig:
       (x-prediction, the velocity ``(ĉ - x_t)/(1 - t)``) with a log-std per entry, trained by
       the BC likelihood on ``ĉ``; or ``"velocity"`` (π0's v-prediction, trained by the
       flow-matching loss). docs/design.md §10.
-    flow_trunk: how the flow head's network reads the noisy chunk: ``"joint"``, one MLP over
-      the state encoding, the noisy chunk and the flow-time features; or ``"residual"``, a
-      state-only trunk (the Gaussian head's) gives a chunk ``μ(s)`` and a second MLP of the
-      same widths reads its features, the noisy chunk and the flow times and adds a
-      correction (and gives the log-std). Checkpoints written before the field are
-      ``"joint"``.
+    flow_trunk: ``"joint"`` (one MLP over state, noisy chunk and flow time; checkpoints from
+      before the field) or ``"residual"`` (a state-only chunk plus a second MLP's correction
+      from the noisy chunk and time). docs/design.md §10.
     normalize_history: with an action normaliser, the networks read the executed-action
       history in the same normalised coordinates as the chunk targets
       (:func:`normalized_history`: relative to the residual offset, then ``(h - shift) /
@@ -155,9 +152,7 @@ class NetworkConfig:
       "transformer_heads",
       "num_q",
     ):
-      value = getattr(self, name)
-      if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"NetworkConfig.{name} must be an int >= 1, got {value!r}")
+      check_size(f"NetworkConfig.{name}", getattr(self, name))
     if isinstance(self.p, bool) or not isinstance(self.p, int) or self.p < 0:
       raise ValueError(f"NetworkConfig.p must be an int >= 0, got {self.p!r}")
     if not isinstance(self.normalize_history, bool):
@@ -198,22 +193,15 @@ class NetworkConfig:
         f"NetworkConfig.hidden_sizes must be a non-empty tuple of ints >= 1, "
         f"got {self.hidden_sizes!r}"
       )
-    if self.activation not in _ACTIVATIONS:
-      raise ValueError(
-        f"NetworkConfig.activation must be one of {sorted(_ACTIVATIONS)}, got {self.activation!r}"
-      )
-    if self.trunk not in _TRUNKS:
-      raise ValueError(f"NetworkConfig.trunk must be one of {_TRUNKS}, got {self.trunk!r}")
-    if self.head not in HEADS:
-      raise ValueError(f"NetworkConfig.head must be one of {HEADS}, got {self.head!r}")
-    if self.flow_output not in FLOW_OUTPUTS:
-      raise ValueError(
-        f"NetworkConfig.flow_output must be one of {FLOW_OUTPUTS}, got {self.flow_output!r}"
-      )
-    if self.flow_trunk not in FLOW_TRUNKS:
-      raise ValueError(
-        f"NetworkConfig.flow_trunk must be one of {FLOW_TRUNKS}, got {self.flow_trunk!r}"
-      )
+    for name, allowed in (
+      ("activation", sorted(_ACTIVATIONS)),
+      ("trunk", _TRUNKS),
+      ("head", HEADS),
+      ("flow_output", FLOW_OUTPUTS),
+      ("flow_trunk", FLOW_TRUNKS),
+    ):
+      if (value := getattr(self, name)) not in allowed:
+        raise ValueError(f"NetworkConfig.{name} must be one of {allowed}, got {value!r}")
     if self.head == "flow" and self.trunk != "mlp":
       raise ValueError(f"NetworkConfig.head='flow' has an MLP trunk only, got trunk={self.trunk!r}")
     if not float(self.log_std_min) < float(self.log_std_max):
