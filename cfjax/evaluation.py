@@ -144,7 +144,7 @@ def check_params(policy, params) -> None:
   if params is None:
     raise ValueError(
       "params is None: pass the policy's parameters (policy.init(key), or a finished run's: "
-      "cfjax.pipeline.restore_finished)"
+      "cfjax.finished_runs.restore_finished)"
     )
   init = getattr(policy, "init", None)
   if init is None:
@@ -227,7 +227,7 @@ def evaluate(
   if contrasting and weak_params is None:
     raise ValueError(
       f"executors {contrasting} contrast against a weaker policy (BID's forward contrast): "
-      "pass weak_params (e.g. the run's BC checkpoint, cfjax.pipeline.restore_finished(run, "
+      "pass weak_params (e.g. the run's BC checkpoint, cfjax.finished_runs.restore_finished(run, "
       "stage='bc_final'))"
     )
   if contrasting:

@@ -55,11 +55,11 @@ def run_parts(run_dir: pathlib.Path, episodes: int, stage: str) -> dict:
   """``{"msd<n>": [per-dim part]}`` of ``run_dir``'s policy under chunkflow on ``episodes``
   held-out episodes (the run's evaluation seed)."""
   from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
-  from cfjax import evaluation, executors, pipeline  # pylint: disable=import-outside-toplevel
+  from cfjax import evaluation, executors, finished_runs  # pylint: disable=import-outside-toplevel
 
   if not stage:
-    stage = "awac_final" if common.run_config(run_dir).awac_iters > 0 else "bc_final"
-  config, env, _, policy, _, params = pipeline.restore_finished(run_dir, stage)
+    stage = finished_runs.final_stage(common.run_config(run_dir))
+  config, env, _, policy, _, params = finished_runs.restore_finished(run_dir, stage)
   plan = config_lib.plan(config)
   result = evaluation.evaluate(
     env,

@@ -40,10 +40,10 @@ def first_updates(run_dir: str, counts: tuple[int, ...]) -> dict:
 
   from cfjax import awac as awac_lib  # pylint: disable=import-outside-toplevel
   from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
-  from cfjax import pipeline  # pylint: disable=import-outside-toplevel
+  from cfjax import finished_runs, pipeline  # pylint: disable=import-outside-toplevel
   from cfjax.data import replay as replay_lib  # pylint: disable=import-outside-toplevel
 
-  config, env, demos, policy, critics, params = pipeline.restore_finished(run_dir, "bc_final")
+  config, env, demos, policy, critics, params = finished_runs.restore_finished(run_dir, "bc_final")
   plan = config_lib.plan(config).awac
   state = awac_lib.init_awac_state(critics, params, plan.init_key(), plan.config)
   traj = pipeline._awac_collect(plan, env, policy)(state.params, plan.collect_key(1), plan.num_envs)

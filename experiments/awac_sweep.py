@@ -26,7 +26,7 @@ import time
 import cfjax  # noqa: F401  (XLA flags before jax)
 
 from cfjax import config as config_lib
-from cfjax import pipeline
+from cfjax import finished_runs, pipeline
 from experiments import common
 
 COLUMNS = ("success", "final/block_to_target", "bjump", "msd2", "hf_ratio_delta", "seam_step_ratio")
@@ -47,7 +47,9 @@ def main(argv=None) -> int:
   parser.add_argument("--out", default="awac_sweep", help="writes OUT.md and OUT.json")
   args = parser.parse_args(argv)
 
-  base, env, demos, policy, critics, bc_params = pipeline.restore_finished(args.run, "bc_final")
+  base, env, demos, policy, critics, bc_params = finished_runs.restore_finished(
+    args.run, "bc_final"
+  )
   try:
     variants = dict(common.parse_variant(v) for v in (args.variant or ["run:"]))
     configs = {name: common.train_config(flags, base=base) for name, flags in variants.items()}

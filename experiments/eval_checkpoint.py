@@ -24,7 +24,7 @@ import sys
 
 import cfjax  # noqa: F401  (XLA flags before jax)
 
-from cfjax import chunking, pipeline, run_folder, train, video
+from cfjax import chunking, finished_runs, pipeline, run_folder, train, video
 from cfjax import config as config_lib
 from cfjax import executors as executors_lib
 from experiments import common
@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     return _error(f"--run {args.run}: no run there (no config.json of python -m cfjax.train)")
   try:
     backend = video.gl_backend() if args.video else None  # before any work
-    config, env, _, policy, _, params = pipeline.restore_finished(args.run, args.stage)
+    config, env, _, policy, _, params = finished_runs.restore_finished(args.run, args.stage)
   except train.USER_ERRORS as e:
     return _error(str(e))
   try:
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
   except ValueError as e:
     parser.error(str(e))
   try:
-    weak = pipeline.contrast_params(args.run, args.stage, executors)
+    weak = finished_runs.contrast_params(args.run, args.stage, executors)
   except train.USER_ERRORS as e:
     return _error(str(e))
   plan = config_lib.plan(config).eval

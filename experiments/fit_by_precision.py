@@ -54,9 +54,9 @@ def chunk_errors(run_dir: pathlib.Path, windows: int, seed: int):
 
   from cfjax import bc as bc_lib  # pylint: disable=import-outside-toplevel
   from cfjax import data as data_lib  # pylint: disable=import-outside-toplevel
-  from cfjax import pipeline  # pylint: disable=import-outside-toplevel
+  from cfjax import finished_runs  # pylint: disable=import-outside-toplevel
 
-  config, _, demos, policy, _, params = pipeline.restore_finished(run_dir, "bc_final")
+  config, _, demos, policy, _, params = finished_runs.restore_finished(run_dir, "bc_final")
   batch = data_lib.sample_chunk_pairs(
     jax.random.PRNGKey(seed), demos.as_jax(), config.spec, policy.config.p, windows
   )

@@ -130,9 +130,9 @@ def measure(
 
   from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
   from cfjax import data as data_lib  # pylint: disable=import-outside-toplevel
-  from cfjax import pipeline  # pylint: disable=import-outside-toplevel
+  from cfjax import finished_runs  # pylint: disable=import-outside-toplevel
 
-  config, _, demos, policy, _, params = pipeline.restore_finished(run_dir, "bc_final")
+  config, _, demos, policy, _, params = finished_runs.restore_finished(run_dir, "bc_final")
   base = config_lib.bc_config(config)
   rows = []
   with jax.enable_x64(True):

@@ -27,7 +27,7 @@ import numpy as np
 
 from cfjax import config as config_lib
 from cfjax import executors as executors_lib
-from cfjax import evaluation, fileio, pipeline
+from cfjax import evaluation, fileio, finished_runs, pipeline
 from cfjax import run_folder
 from cfjax import run_env
 from experiments import common
@@ -53,7 +53,7 @@ def evaluate_run(
   run_dir: str, stage: str, push_step: int, push_distance: float, names: list[str] | None
 ) -> dict:
   """``{executor: {"success", "success_pushed", "reaim_steps", ...}}`` of one run."""
-  config, env, _, policy, _, params = pipeline.restore_finished(run_dir, stage)
+  config, env, _, policy, _, params = finished_runs.restore_finished(run_dir, stage)
   if config.env != "arm_insert":
     raise ValueError(f"the push exists on arm_insert only; {run_dir} trained {config.env!r}")
   executors = executors_lib.build(config, names)

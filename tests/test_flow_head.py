@@ -570,12 +570,12 @@ def test_rtc_train_bc_gives_each_window_a_clean_prefix_left_out_of_its_loss():
 
 
 def test_contrast_params_are_the_bc_checkpoint_s_only_for_a_contrasting_executor(tmp_path):
-  from cfjax import chunking, pipeline
+  from cfjax import chunking, finished_runs
 
   spec = ChunkSpec(6, 4, 0)
   plain = {"bid": chunking.make_executor("bid", spec, num_samples=4)}
   contrast = {"c": chunking.make_executor("bid", spec, num_samples=4, num_references=2)}
   assert not plain["bid"].contrasts and contrast["c"].contrasts
-  assert pipeline.contrast_params(tmp_path, "awac_final", plain) is None  # nothing restored
+  assert finished_runs.contrast_params(tmp_path, "awac_final", plain) is None  # nothing restored
   with pytest.raises(ValueError, match=r"\['c'\] contrast .* bc_final policy has nothing weaker"):
-    pipeline.contrast_params(tmp_path, "bc_final", contrast)
+    finished_runs.contrast_params(tmp_path, "bc_final", contrast)

@@ -107,6 +107,7 @@ TOP = {
   "cfjax.defaults_table",
   "cfjax.run_start",
   "cfjax.pipeline",
+  "cfjax.finished_runs",
   "cfjax.train",
   "cfjax.report",
 }

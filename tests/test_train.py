@@ -25,7 +25,17 @@ from cfjax import checkpoint as ckpt
 from cfjax import config as config_lib
 from cfjax import executors as executors_lib
 from cfjax import plan as plan_lib
-from cfjax import data, errors, evaluation, fileio, networks, pipeline, run_folder, run_start
+from cfjax import (
+  data,
+  errors,
+  evaluation,
+  fileio,
+  finished_runs,
+  networks,
+  pipeline,
+  run_folder,
+  run_start,
+)
 from cfjax import train, video
 
 SMOKE = ["--env=arm_reach", "--preset=smoke", "--eval-executors=chunkflow,none"]
@@ -286,7 +296,7 @@ def test_network_config_normalisers_come_from_the_demos(smoke_run):
 def test_restore_finished_reopens_the_run(smoke_run):
   run_dir = smoke_run["run_dir"]
   for stage in ("bc_final", "awac_final"):
-    config, env, demos, policy, _, params = pipeline.restore_finished(run_dir, stage)
+    config, env, demos, policy, _, params = finished_runs.restore_finished(run_dir, stage)
     assert config.to_dict() == {**smoke_run["config"].to_dict(), "resume": True}
     assert env.name == config.env and demos.num_episodes > 0
     fresh = policy.init(jax.random.PRNGKey(0))
@@ -296,7 +306,7 @@ def test_restore_finished_reopens_the_run(smoke_run):
       for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(fresh))
     )
   with pytest.raises(ValueError, match="stage"):
-    pipeline.restore_finished(run_dir, "bc")
+    finished_runs.restore_finished(run_dir, "bc")
   # The networks are the checkpoint's own (its meta's network config).
   with ckpt.open_run_checkpoints(run_dir, create=False) as manager:
     stored = ckpt.latest(manager, "awac_final")[1]["network"]
@@ -312,7 +322,9 @@ def test_loss_balance_splits_the_bc_gradient_into_its_terms(smoke_run):
   from cfjax import losses
   from experiments import loss_balance
 
-  config, _, demos, policy, _, params = pipeline.restore_finished(smoke_run["run_dir"], "bc_final")
+  config, _, demos, policy, _, params = finished_runs.restore_finished(
+    smoke_run["run_dir"], "bc_final"
+  )
   base = config_lib.bc_config(config)
   loss = base.loss
   changed = dataclasses.replace(

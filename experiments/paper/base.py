@@ -77,17 +77,17 @@ class Ctx:
     return self.out / "base" / f"s{seed}"
 
   def restore(self, run_dir: pathlib.Path, stage: str | None = None):
-    """``pipeline.restore_finished(run_dir, stage)``, once per process: the env (and with it
+    """``finished_runs.restore_finished(run_dir, stage)``, once per process: the env (and with it
     every compiled env step) is shared by all the evaluations of a table. ``stage`` defaults
     to the run's final policy (``awac_final``; ``bc_final`` for a run with ``--awac-iters=0``,
     whose final policy is the BC one)."""
-    from cfjax import pipeline  # pylint: disable=import-outside-toplevel
+    from cfjax import finished_runs  # pylint: disable=import-outside-toplevel
 
     if stage is None:
-      stage = "awac_final" if _run_config(run_dir).awac_iters > 0 else "bc_final"
+      stage = finished_runs.final_stage(_run_config(run_dir))
     key = (str(run_dir), stage)
     if key not in self.restored:
-      self.restored[key] = pipeline.restore_finished(run_dir, stage)
+      self.restored[key] = finished_runs.restore_finished(run_dir, stage)
     return self.restored[key]
 
 
@@ -184,7 +184,7 @@ def evaluate_executors(ctx: Ctx, seed: int, make_executors, jitter=None, run_dir
   code path), so the tables share their rows."""
   from cfjax import config as config_lib  # pylint: disable=import-outside-toplevel
   from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
-  from cfjax import fileio, pipeline  # pylint: disable=import-outside-toplevel
+  from cfjax import fileio, finished_runs, pipeline  # pylint: disable=import-outside-toplevel
 
   run_dir = ctx.base_dir(seed) if run_dir is None else run_dir
   config = _run_config(run_dir)
@@ -201,8 +201,8 @@ def evaluate_executors(ctx: Ctx, seed: int, make_executors, jitter=None, run_dir
   todo = {name: ex for name, ex in executors.items() if keys[name] not in cache}
   if todo:
     config, env, _, policy, _, params = ctx.restore(run_dir)
-    stage = "awac_final" if config.awac_iters > 0 else "bc_final"
-    weak = pipeline.contrast_params(run_dir, stage, todo)  # BID's forward contrast, if any
+    stage = finished_runs.final_stage(config)
+    weak = finished_runs.contrast_params(run_dir, stage, todo)  # BID's forward contrast, if any
     plan = config_lib.plan(config).eval.replace(executors=todo, num_envs=num_envs)
     result = pipeline.evaluate_run(
       plan, env, policy, params, jitter=jitter, measure_arl=True, weak_params=weak
