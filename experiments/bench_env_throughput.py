@@ -2,23 +2,30 @@
 env's host callback, and of raw ``mujoco.rollout`` without JAX, with compile times.
 
   python -m experiments.bench_env_throughput [--envs arm_reach,arm_insert]
-      [--batch-sizes 1,256,1024,4096] [--physics mjx,mujoco] [--steps 20] [--repeats 2]
-      [--mujoco-steps 300] [--threads 0] [--actions random|zero] [--out bench]
+      [--batch-sizes 1,256,1024,4096] [--physics mjx,mujoco] [--steps 20] [--mjx-steps 0]
+      [--repeats 2] [--mujoco-steps 300] [--threads 0] [--actions random|zero] [--out bench]
       (writes bench.md and bench.json)
 
-For every env, backend (``--physics``, the env option) and batch size B: ``jit(vmap(reset))``
-and one jitted ``lax.scan`` of ``--steps`` control steps of ``vmap(step)`` (random actions
-drawn inside the scan), compiled ahead of time (compile time reported), then timed
-``--repeats`` times (best run reported); the state is donated except on CPU (``--donate``).
-An env step is one 10 Hz control step = ``n_substeps`` physics steps. Beside them, at every
-B, raw ``mujoco.rollout`` on ``--threads`` threads (default every core) from the same reset
-states with the same kind of actions and the env's joint-speed limiter applied to the
-setpoints, one rollout call per control step as a closed loop needs (engine
-``mujoco_rollout``): the ratio of the callback's rate to this one is the callback's overhead.
-Under ``mujoco`` also the host loop's step (``mujoco_host_loop``: ``env.host_step()``, what
-``cfjax.rollouts`` runs on CPU), a Python loop with no callback inside a program.
-And single-thread ``mj_step`` (``--mujoco-steps``). Runs unchanged on GPU. Prints a Markdown
-table and writes JSON naming the machine.
+Every engine steps the same work: at each batch size B one ``[steps, B, A]`` array of env
+actions (uniform in [-1, 1], or zero; seeded) is drawn once, and every engine runs it from the
+same ``B`` reset states, each timed run starting again from those resets (``--repeats`` runs,
+the best reported). So the engines meet the same contacts, and the ratio of two engines' rates
+is their overhead, not a difference in the physics they happened to step. Engines:
+
+* ``mjx`` / ``mujoco_callback``: ``jit(vmap(reset))`` and one jitted ``lax.scan`` of
+  ``vmap(step)`` over the actions, on whichever physics the env steps (``--physics``, the env
+  option), compiled ahead of time (compile time reported); the state is donated except on CPU
+  (``--donate``). ``--mjx-steps`` runs MJX on a prefix of the actions (it is 20-40x slower).
+* ``mujoco_host_loop`` (under ``mujoco``): ``env.host_step()``, what ``cfjax.rollouts`` runs on
+  CPU, a Python loop with no callback inside a program.
+* ``mujoco_rollout``: raw ``mujoco.rollout`` on ``--threads`` threads (default every core, as
+  the callback's pool), no JAX, one rollout call per control step as a closed loop needs, on
+  the setpoints the env's joint-speed limiter makes of the same actions.
+* ``mujoco_c_1thread``: single-thread ``mj_step`` (``--mujoco-steps``).
+
+An env step is one 10 Hz control step = ``n_substeps`` physics steps. Runs unchanged on GPU.
+Prints a Markdown table (each engine's rate over raw ``mujoco.rollout``'s and over MJX's at
+the same B) and writes JSON naming the machine.
 """
 
 from __future__ import annotations
@@ -51,55 +58,71 @@ def machine_info() -> dict:
   }
 
 
-def make_rollout(env, batch: int, steps: int, actions: str, donate: bool):
-  """jitted ``(state [B], key) -> (state, reward_sum [B])`` over ``steps`` control steps."""
+def draw_actions(env, steps: int, batch: int, kind: str, seed: int = 1) -> np.ndarray:
+  """``[steps, batch, action_size]`` float32 env actions every engine steps: uniform in
+  ``[-1, 1]`` (``kind="random"``, seeded) or zero."""
+  shape = (steps, batch, env.action_size)
+  if kind == "random":
+    return np.random.default_rng(seed).uniform(-1.0, 1.0, shape).astype(np.float32)
+  if kind == "zero":
+    return np.zeros(shape, np.float32)
+  raise ValueError(f"actions must be random or zero, got {kind!r}")
+
+
+def make_rollout(env, donate: bool):
+  """jitted ``(state [B], actions [steps, B, A]) -> (state, reward_sum [B])``."""
   step = jax.vmap(env.step)
 
-  def rollout(state, key):
-    def body(carry, k):
+  def rollout(state, actions):
+    def body(carry, a):
       s, total = carry
-      if actions == "random":
-        a = jax.random.uniform(k, (batch, env.action_size), minval=-1.0, maxval=1.0)
-      else:
-        a = jnp.zeros((batch, env.action_size))
       s = step(s, a)
       return (s, total + s.reward), None
 
-    (state, total), _ = jax.lax.scan(body, (state, jnp.zeros(batch)), jax.random.split(key, steps))
+    batch = actions.shape[1]
+    (state, total), _ = jax.lax.scan(body, (state, jnp.zeros(batch)), actions)
     return state, total
 
   return jax.jit(rollout, donate_argnums=(0,) if donate else ())
 
 
-def bench_jax(env, batch: int, steps: int, repeats: int, actions: str, donate: bool) -> dict:
-  """The env's jitted batched step, on whichever physics the env steps (``env.backend``)."""
-  keys = jax.random.split(jax.random.PRNGKey(0), batch)
+def reset_keys(batch: int) -> jax.Array:
+  """The reset keys of every engine's ``batch`` episodes."""
+  return jax.random.split(jax.random.PRNGKey(0), batch)
+
+
+def bench_jax(env, actions: np.ndarray, repeats: int, donate: bool) -> dict:
+  """The env's jitted batched step over ``actions [steps, B, A]``, on whichever physics the
+  env steps (``env.backend``), each run from the same resets."""
+  steps, batch = actions.shape[:2]
+  keys = reset_keys(batch)
   t0 = time.perf_counter()
   reset = jax.jit(jax.vmap(env.reset)).lower(keys).compile()
   reset_compile = time.perf_counter() - t0
+  acts = jnp.asarray(actions)
   state = jax.block_until_ready(reset(keys))
-  rollout = make_rollout(env, batch, steps, actions, donate)
   t0 = time.perf_counter()
-  compiled = rollout.lower(state, jax.random.PRNGKey(1)).compile()
+  compiled = make_rollout(env, donate).lower(state, acts).compile()
   step_compile = time.perf_counter() - t0
-  state, total = jax.block_until_ready(compiled(state, jax.random.PRNGKey(1)))  # warm-up
+  jax.block_until_ready(compiled(state, acts))  # warm-up
   times = []
-  for r in range(repeats):
+  for _ in range(repeats):
+    state = jax.block_until_ready(reset(keys))
     t0 = time.perf_counter()
-    state, total = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2 + r)))
+    end, _ = jax.block_until_ready(compiled(state, acts))
     times.append(time.perf_counter() - t0)
   engine = "mjx" if env.backend == "mjx" else "mujoco_callback"
   return {
-    **_rate_row(env, engine, batch, steps, times, state),
+    **_rate_row(env, engine, batch, steps, times, end.obs),
     "reset_compile_s": reset_compile,
     "step_compile_s": step_compile,
     "donated": donate,
   }
 
 
-def _rate_row(env, engine: str, batch: int, steps: int, times: list, state) -> dict:
+def _rate_row(env, engine: str, batch: int, steps: int, times: list, end) -> dict:
   """The row of an engine that stepped ``batch`` envs ``steps`` times in each of ``times``
-  (s; the best counts), ending in env ``state``."""
+  (s; the best counts), ending in ``end`` (observations or physics states)."""
   best = min(times)
   return {
     "env": env.name,
@@ -110,39 +133,32 @@ def _rate_row(env, engine: str, batch: int, steps: int, times: list, state) -> d
     "physics_steps_per_s": batch * steps * env.n_substeps / best,
     "ms_per_batched_step": 1e3 * best / steps,
     "times_s": times,
-    "obs_finite": bool(jnp.all(jnp.isfinite(state.obs))),
+    "obs_finite": bool(np.all(np.isfinite(np.asarray(end)))),
   }
 
 
-def bench_host_loop(env, batch: int, steps: int, repeats: int, actions: str) -> dict:
-  """``physics=mujoco`` stepped from a Python loop as ``cfjax.rollouts``' host loop does
-  (``env.host_step()``: two jitted halves around the C physics, no callback), one random
-  action batch per control step drawn on the host beforehand."""
-  keys = jax.random.split(jax.random.PRNGKey(0), batch)
-  state = jax.jit(jax.vmap(env.reset))(keys)
+def bench_host_loop(env, actions: np.ndarray, repeats: int) -> dict:
+  """``physics=mujoco`` stepped over ``actions [steps, B, A]`` from a Python loop as
+  ``cfjax.rollouts``' host loop does (``env.host_step()``: two jitted halves around the C
+  physics, no callback), each run from the same resets."""
+  steps, batch = actions.shape[:2]
+  keys = reset_keys(batch)
+  reset = jax.jit(jax.vmap(env.reset))
   step = env.host_step()
-  rng = np.random.default_rng(1)
-  acts = [
-    jnp.asarray(
-      rng.uniform(-1, 1, (batch, env.action_size))
-      if actions == "random"
-      else np.zeros((batch, env.action_size)),
-      jnp.float32,
-    )
-    for _ in range(steps)
-  ]
+  acts = [jnp.asarray(a) for a in actions]
   t0 = time.perf_counter()
-  state = jax.block_until_ready(step(state, acts[0]))  # compiles both halves
+  jax.block_until_ready(step(reset(keys), acts[0]))  # compiles both halves
   compile_s = time.perf_counter() - t0
   times = []
   for _ in range(repeats):
+    state = jax.block_until_ready(reset(keys))
     t0 = time.perf_counter()
     for a in acts:
       state = step(state, a)
     jax.block_until_ready(state)
     times.append(time.perf_counter() - t0)
   return {
-    **_rate_row(env, "mujoco_host_loop", batch, steps, times, state),
+    **_rate_row(env, "mujoco_host_loop", batch, steps, times, state.obs),
     "step_compile_s": compile_s,
   }
 
@@ -161,17 +177,13 @@ def _reset_data(env) -> mujoco.MjData:
   return d
 
 
-def _controls(env, shape: tuple[int, ...], actions: str, seed: int = 0) -> np.ndarray:
-  """``[*shape, nu]`` actuator controls of random (or zero) env actions, mapped as the env
-  maps them (joint targets across the joint range, the gripper open to closed)."""
+def _controls(env, actions: np.ndarray) -> np.ndarray:
+  """``[..., nu]`` actuator targets of env ``actions [..., A]``, mapped as the env maps them
+  (joint targets across the joint range, the gripper open to closed)."""
   idx = env._idx  # pylint: disable=protected-access
-  acts = (
-    np.random.default_rng(seed).uniform(-1, 1, (*shape, env.action_size))
-    if actions == "random"
-    else np.zeros((*shape, env.action_size))
-  )
+  acts = np.asarray(actions, np.float64)
   low, high = idx.joint_low, idx.joint_high
-  ctrls = np.zeros((*shape, env.mj_model.nu))
+  ctrls = np.zeros((*acts.shape[:-1], env.mj_model.nu))
   ctrls[..., idx.arm_ctrl] = low + (acts[..., :6] + 1) * 0.5 * (high - low)
   ctrls[..., idx.finger_ctrl] = (env_common.FINGER_OPEN * 0.5 * (1 - acts[..., 6]))[..., None]
   return ctrls
@@ -181,7 +193,7 @@ def bench_mujoco_c(env, control_steps: int, actions: str) -> dict:
   """Single-thread C MuJoCo on the env's MjModel from the env's reset state."""
   m = env.mj_model
   d = _reset_data(env)
-  ctrls = _controls(env, (control_steps,), actions)
+  ctrls = _controls(env, draw_actions(env, control_steps, 1, actions)[:, 0])
   ncon = 0
   t0 = time.perf_counter()
   for i in range(control_steps):
@@ -220,75 +232,92 @@ def _limited_controls(env, setpoint: np.ndarray, target: np.ndarray) -> np.ndarr
   return out
 
 
-def bench_mujoco_threads(env, batch: int, control_steps: int, actions: str, nthread: int) -> dict:
-  """Raw ``mujoco.rollout`` on ``nthread`` threads, no JAX: ``batch`` episodes from the env's
-  resets (seeds as :func:`bench_jax`'s), one rollout call of ``n_substeps`` per control step
-  on limited setpoints toward random (or zero) targets, mocap bodies held."""
-  m = env.mj_model
-  spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-  control_spec = (
-    mujoco.mjtState.mjSTATE_CTRL
-    | mujoco.mjtState.mjSTATE_MOCAP_POS
-    | mujoco.mjtState.mjSTATE_MOCAP_QUAT
-  )
-  ps = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch)).pipeline_state
-  state = np.concatenate(
-    [np.asarray(ps.time)[:, None], np.asarray(ps.qpos), np.asarray(ps.qvel), np.asarray(ps.act)],
-    axis=1,
-  ).astype(np.float64)
-  assert state.shape[1] == mujoco.mj_stateSize(m, spec)
-  mocap = np.concatenate(
-    [np.asarray(ps.mocap_pos).reshape(batch, -1), np.asarray(ps.mocap_quat).reshape(batch, -1)],
-    axis=1,
-  ).astype(np.float64)
-  setpoint = np.asarray(ps.ctrl, np.float64)
-  targets = _controls(env, (control_steps, batch), actions)
-  datas = [mujoco.MjData(m) for _ in range(nthread)]
-  out = np.empty((batch, env.n_substeps, state.shape[1]))
+class RawRollout:
+  """Raw ``mujoco.rollout`` of ``batch`` envs from the resets of :func:`bench_jax`, no JAX:
+  :meth:`run` steps them over ``actions [steps, B, A]``, one rollout call of ``n_substeps``
+  per control step on the limited setpoints toward the actions' targets, mocap bodies held,
+  and returns the final ``[B, 1 + nq + nv + na]`` physics states (time, qpos, qvel, act)."""
+
+  def __init__(self, env, batch: int, pool: mujoco.rollout.Rollout, nthread: int):
+    m = env.mj_model
+    ps = jax.jit(jax.vmap(env.reset))(reset_keys(batch)).pipeline_state
+    self.state0 = np.concatenate(
+      [np.asarray(ps.time)[:, None], np.asarray(ps.qpos), np.asarray(ps.qvel), np.asarray(ps.act)],
+      axis=1,
+    ).astype(np.float64)
+    assert self.state0.shape[1] == mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    self.mocap = np.concatenate(
+      [np.asarray(ps.mocap_pos).reshape(batch, -1), np.asarray(ps.mocap_quat).reshape(batch, -1)],
+      axis=1,
+    ).astype(np.float64)
+    self.setpoint0 = np.asarray(ps.ctrl, np.float64)
+    self.env, self.pool = env, pool
+    self.datas = [mujoco.MjData(m) for _ in range(nthread)]
+    self.out = np.empty((batch, env.n_substeps, self.state0.shape[1]))
+    self.warm = np.zeros((batch, m.nv))
+    self.control_spec = int(
+      mujoco.mjtState.mjSTATE_CTRL
+      | mujoco.mjtState.mjSTATE_MOCAP_POS
+      | mujoco.mjtState.mjSTATE_MOCAP_QUAT
+    )
+
+  def run(self, targets: np.ndarray) -> np.ndarray:
+    """Steps the resets under ``targets [steps, B, nu]`` (:func:`_controls` of the actions)."""
+    env, batch = self.env, self.state0.shape[0]
+    state, setpoint = self.state0, self.setpoint0
+    held = np.broadcast_to(self.mocap[:, None], (batch, env.n_substeps, self.mocap.shape[1]))
+    for target in targets:
+      ctrl = _limited_controls(env, setpoint, target)
+      self.pool.rollout(
+        env.mj_model,
+        self.datas,
+        state,
+        np.concatenate([ctrl, held], axis=2),
+        control_spec=self.control_spec,
+        initial_warmstart=self.warm,
+        state=self.out,
+      )
+      state, setpoint = self.out[:, -1].copy(), ctrl[:, -1]
+    return state
+
+
+def bench_mujoco_threads(env, actions: np.ndarray, repeats: int, nthread: int) -> dict:
+  """:class:`RawRollout` on ``nthread`` threads over ``actions [steps, B, A]``, each timed run
+  from the resets."""
+  steps, batch = actions.shape[:2]
+  targets = _controls(env, actions)
+  times = []
   with mujoco.rollout.Rollout(nthread=nthread) as pool:
-    warm = np.zeros((batch, m.nv))
-    t0 = time.perf_counter()
-    for i in range(control_steps):
-      ctrl = _limited_controls(env, setpoint, targets[i])
-      control = np.concatenate(
-        [ctrl, np.broadcast_to(mocap[:, None], (batch, env.n_substeps, mocap.shape[1]))], axis=2
-      )
-      pool.rollout(
-        m, datas, state, control, control_spec=int(control_spec), initial_warmstart=warm, state=out
-      )
-      state, setpoint = out[:, -1].copy(), ctrl[:, -1]
-    dt = time.perf_counter() - t0
-  return {
-    "env": env.name,
-    "engine": "mujoco_rollout",
-    "threads": nthread,
-    "batch": batch,
-    "steps": control_steps,
-    "env_steps_per_s": batch * control_steps / dt,
-    "physics_steps_per_s": batch * control_steps * env.n_substeps / dt,
-    "ms_per_batched_step": 1e3 * dt / control_steps,
-    "obs_finite": bool(np.all(np.isfinite(state))),
-  }
+    raw = RawRollout(env, batch, pool, nthread)
+    for _ in range(repeats):
+      t0 = time.perf_counter()
+      state = raw.run(targets)
+      times.append(time.perf_counter() - t0)
+  return {**_rate_row(env, "mujoco_rollout", batch, steps, times, state), "threads": nthread}
 
 
 def markdown(rows: list[dict], info: dict) -> str:
   lines = [
     f"Machine: {info['device']}; {info['platform']}",
     "",
-    "| env | engine | batch | env steps/s | physics steps/s | ms / batched step "
-    "| vs raw rollout | compile s (step) | compile s (reset) |",
-    "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    "| env | engine | batch | steps | env steps/s | physics steps/s | ms / batched step "
+    "| vs raw rollout | vs MJX | compile s (step) | compile s (reset) |",
+    "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
   ]
-  raw = {(r["env"], r["batch"]): r for r in rows if r["engine"] == "mujoco_rollout"}
+  by_engine = lambda engine: {(r["env"], r["batch"]): r for r in rows if r["engine"] == engine}
+  raw, mjx = by_engine("mujoco_rollout"), by_engine("mjx")
+
+  def over(r, base):
+    b = base.get((r["env"], r["batch"]))
+    return f"{r['env_steps_per_s'] / b['env_steps_per_s']:.2f}" if b else "-"
+
   for r in rows:
     comp = f"{r['step_compile_s']:.1f}" if "step_compile_s" in r else "-"
     rcomp = f"{r['reset_compile_s']:.1f}" if "reset_compile_s" in r else "-"
-    base = raw.get((r["env"], r["batch"]))
-    ratio = f"{r['env_steps_per_s'] / base['env_steps_per_s']:.2f}" if base else "-"
     lines.append(
-      f"| {r['env']} | {r['engine']} | {r['batch']} | {r['env_steps_per_s']:,.0f} | "
-      f"{r['physics_steps_per_s']:,.0f} | {r['ms_per_batched_step']:.2f} | {ratio} | {comp} | "
-      f"{rcomp} |"
+      f"| {r['env']} | {r['engine']} | {r['batch']} | {r['steps']} | "
+      f"{r['env_steps_per_s']:,.0f} | {r['physics_steps_per_s']:,.0f} | "
+      f"{r['ms_per_batched_step']:.2f} | {over(r, raw)} | {over(r, mjx)} | {comp} | {rcomp} |"
     )
   return "\n".join(lines)
 
@@ -301,6 +330,12 @@ def main(argv=None):
     "--physics", default="mjx,mujoco", help="backends of the env's jitted step (env option)"
   )
   p.add_argument("--steps", type=int, default=20, help="control steps per timed run")
+  p.add_argument(
+    "--mjx-steps",
+    type=int,
+    default=0,
+    help="control steps of MJX's timed runs, the first of the same actions (0: --steps)",
+  )
   p.add_argument("--repeats", type=int, default=2)
   p.add_argument(
     "--mujoco-steps",
@@ -328,10 +363,10 @@ def main(argv=None):
   args = p.parse_args(argv)
   names = [n for n in args.envs.split(",") if n]
   batches = [int(b) for b in args.batch_sizes.split(",") if b]
-  if any(b < 1 for b in batches) or args.steps < 1 or args.repeats < 1:
+  if any(b < 1 for b in batches) or min(args.steps, args.repeats) < 1 or args.mjx_steps < 0:
     raise ValueError(
-      "batch sizes, --steps and --repeats must be >= 1, got "
-      f"{batches}, {args.steps}, {args.repeats}"
+      "batch sizes, --steps and --repeats must be >= 1 and --mjx-steps >= 0, got "
+      f"{batches}, {args.steps}, {args.repeats}, {args.mjx_steps}"
     )
   physics = [n for n in args.physics.split(",") if n]
   for name in physics:
@@ -357,21 +392,19 @@ def main(argv=None):
       rows.append({**meta, **r})
       print(f"  C mj_step: {r['env_steps_per_s']:,.0f} env steps/s", flush=True)
     for b in batches:
+      actions = draw_actions(env, args.steps, b, args.actions)
       if args.threads >= 0:
         threads = args.threads or host_physics.thread_count()
-        r = bench_mujoco_threads(env, b, args.steps, args.actions, threads)
+        r = bench_mujoco_threads(env, actions, args.repeats, threads)
         rows.append({**meta, **r})
         print(f"  raw mujoco.rollout B={b}: {r['env_steps_per_s']:,.0f} env steps/s", flush=True)
       if "mujoco" in physics:
-        r = bench_host_loop(
-          envs.make(name, physics="mujoco"), b, args.steps, args.repeats, args.actions
-        )
+        r = bench_host_loop(envs.make(name, physics="mujoco"), actions, args.repeats)
         rows.append({**meta, **r})
         print(f"  mujoco_host_loop B={b}: {r['env_steps_per_s']:,.0f} env steps/s", flush=True)
       for backend in physics:
-        r = bench_jax(
-          envs.make(name, physics=backend), b, args.steps, args.repeats, args.actions, donate
-        )
+        steps = (args.mjx_steps or args.steps) if backend == "mjx" else args.steps
+        r = bench_jax(envs.make(name, physics=backend), actions[:steps], args.repeats, donate)
         rows.append({**meta, **r})
         print(
           f"  {r['engine']} B={b}: {r['env_steps_per_s']:,.0f} env steps/s (compile "

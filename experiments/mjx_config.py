@@ -45,9 +45,8 @@ def measure(env_name: str, options: dict, args) -> dict:
   options = {"physics": "mjx", **options}  # MJX's configuration unless a variant names physics
   env = envs.make(env_name, **options)
   donate = jax.default_backend() != "cpu"
-  speed = bench_env_throughput.bench_jax(
-    env, args.batch, args.steps, args.repeats, "random", donate
-  )
+  actions = bench_env_throughput.draw_actions(env, args.steps, args.batch, "random")
+  speed = bench_env_throughput.bench_jax(env, actions, args.repeats, donate)
   expert = expert_eval.evaluate(
     env_name, args.episodes, min(args.batch, args.episodes), args.seed, **options
   )

@@ -221,3 +221,21 @@ def test_a_run_stores_its_resolved_physics():
   old = config_lib.resolve("smoke", env="arm_reach", env_options="")
   assert run_env.with_stored_physics(old).env_options == "physics=mjx"
   assert run_env.with_stored_physics(named) == named
+
+
+def test_throughput_benchmark_s_engines_step_the_same_physics(insert):
+  """experiments.bench_env_throughput times every engine on the same actions from the same
+  resets, so its raw ``mujoco.rollout`` engine must step what the env's callback steps."""
+  from experiments import bench_env_throughput as bench
+
+  env, reset, step = insert
+  actions = bench.draw_actions(env, 3, B, "random")
+  state = reset(bench.reset_keys(B))
+  for a in actions:
+    state = step(state, jnp.asarray(a))
+  with mujoco.rollout.Rollout(nthread=1) as pool:
+    raw = bench.RawRollout(env, B, pool, 1).run(bench._controls(env, actions))
+  nq = env.mj_model.nq
+  ps = state.pipeline_state
+  np.testing.assert_allclose(raw[:, 0], np.asarray(ps.time), atol=1e-6)
+  np.testing.assert_allclose(raw[:, 1 : 1 + nq], np.asarray(ps.qpos), atol=1e-4)
