@@ -13,7 +13,9 @@ Executors (default: the run's ``--eval-executors``): a name of ``cfjax.executors
 ``O=``, ``L=``, ``d=`` (chunk geometry; default the run's), ``against=`` (blend source;
 default the run's ``--blend-against``), ``alpha=``, ``m=``. Prints a Markdown table and
 writes ``OUT.md`` and ``OUT.json`` (``--out``). ``--video N`` also renders the first N evaluated
-episodes per executor into ``OUT-videos/``.
+episodes per executor into ``OUT-videos/``. ``--sample`` executes the policy's samples (the
+Gaussian head's ``mean + std · ε``, the flow head's integral from ``ε``; ε standard normal,
+fresh at every decision) instead of its deterministic chunk (the mean; the integral from 0).
 """
 
 from __future__ import annotations
@@ -92,6 +94,12 @@ def main(argv=None) -> int:
     help="also render this many episodes per executor into OUT-videos/ (cfjax.video)",
   )
   parser.add_argument("--video-format", default="auto", choices=video.FORMATS)
+  parser.add_argument(
+    "--sample",
+    action="store_true",
+    help="execute samples of the policy (noise ε ~ N(0, I) at every decision) instead of its "
+    "deterministic chunk",
+  )
   args = parser.parse_args(argv)
   if args.video < 0:
     parser.error(f"--video must be >= 0, got {args.video}")
@@ -126,6 +134,7 @@ def main(argv=None) -> int:
     params,
     weak_params=weak,
     jitter=args.jitter or None,
+    deterministic=not args.sample,
     return_trajectories=bool(args.video),
     record_qpos=bool(args.video),  # the videos are of these episodes
   )

@@ -697,6 +697,11 @@ def test_eval_checkpoint_reproduces_the_run_s_own_rows(smoke_run, tmp_path):
   same(table["none"], smoke_run["results"]["none"])
   with pytest.raises(SystemExit):
     eval_checkpoint.main([*argv, "--executors", "nope"])
+  # --sample executes the policy's samples: the same episodes, other actions.
+  assert eval_checkpoint.main([*argv, "--executors", "chunkflow", "--sample"]) == 0
+  sampled = fileio.read_json(out.with_suffix(".json"))
+  assert sampled["config"]["deterministic"] is False
+  assert sampled["table"]["chunkflow"]["msd1"] != table["chunkflow"]["msd1"]
 
 
 def test_sigterm_and_sigint_save_stop_in_one_line_and_resume_to_the_same_metrics(
