@@ -679,8 +679,15 @@ def test_paper_latency_crosses_heads_executors_and_delays_and_finds_the_kept_del
 
   assert et.largest_kept_delay({0: 1.0, 1: 0.95, 2: 0.9, 3: 0.5, 4: 0.95}) == 2
   assert et.largest_kept_delay({0: 0.0, 1: 0.0}) == 1  # nothing to lose
-  assert et.latency_executors("gaussian") == ("chunkflow", "temporal_ensemble", "latest", "bid")
+  assert et.latency_executors("gaussian") == (
+    "chunkflow",
+    "temporal_ensemble",
+    "latest",
+    "bid",
+    "bid_contrast",
+  )
   assert et.latency_executors("flow")[-1] == "rtc"
+  assert et.latency_executors("flow_rtc_train") == ("chunkflow", "rtc_train")
   runs = {h: {s: tmp_path / h / f"s{s}" for s in (0, 1)} for h in et.LATENCY_HEADS}
   monkeypatch.setattr(et, "train_runs", lambda ctx, group, variants: runs)
   monkeypatch.setattr(
@@ -706,8 +713,11 @@ def test_paper_latency_crosses_heads_executors_and_delays_and_finds_the_kept_del
   )
   et.table_latency(ctx)
   assert sorted({(h, d) for h, _, d, _ in asked}) == [
-    (h, d) for h in ("flow", "gaussian") for d in range(4)
+    (h, d) for h in ("flow", "flow_rtc_train", "gaussian") for d in range(4)
   ]
+  assert {names for h, _, _, names in asked if h == "flow_rtc_train"} == {
+    ("chunkflow", "rtc_train")
+  }
   result = json.loads((tmp_path / "latency.json").read_text())
   assert result["rows"]["flow · rtc · d=3"]["success"]["mean"] == pytest.approx(0.8 - 0.9 + 0.05)
   # Paired over seeds: the seed offset cancels, so each difference is exact, interval 0.
@@ -718,6 +728,9 @@ def test_paper_latency_crosses_heads_executors_and_delays_and_finds_the_kept_del
   assert vs["diff_mean"] == pytest.approx(-0.25) and vs["n"] == 2
   assert "gaussian · chunkflow − chunkflow · d=1" not in result["against_chunkflow"]
   assert "flow · rtc · d=0" not in result["against_d0"]
+  # The RTC-trained policy's own executor against the blend of that same policy.
+  vs = result["against_chunkflow"]["flow_rtc_train · rtc_train − chunkflow · d=2"]["success"]
+  assert vs["diff_mean"] == pytest.approx(-0.5)
   assert "gaussian · rtc · d=0" not in result["rows"]
   # chunkflow: 0.8, 0.75, 0.7 (< 0.72 at d = 2): kept to d = 1; the others to d = 0.
   assert result["kept_delay"]["gaussian · chunkflow"]["kept_delay"]["mean"] == 1.0

@@ -19,9 +19,10 @@ pinned to its own ``K`` cores with ``--cores-per-job``), then write each table:
   corruption) with five executors, paired over seeds.
 * ``spectrum`` (fig:hf_plot), ``pareto`` (fig:pareto) and ``seam_theory`` are read from the
   ``hyper`` runs (trained first if missing).
-* ``latency`` (issue 27, not in the paper): both chunk heads (the base runs, Gaussian, and
-  ``DIR/latency/flow/s<seed>`` with ``--policy-head=flow``) under every executor at inference
-  delays d = 0..4, and each executor's largest d keeping 90% of its d = 0 success.
+* ``latency`` (issue 27, not in the paper): both chunk heads (the base runs, Gaussian,
+  ``DIR/latency/flow/s<seed>`` with ``--policy-head=flow`` and ``DIR/latency/flow_rtc_train``
+  trained with training-time RTC's clean prefix) under every executor at inference delays
+  d = 0..4, and each executor's largest d keeping 90% of its d = 0 success.
 
 Every run is a folder: a finished one is reused, a killed one resumed, so a killed table
 continues where it stopped. Every cell is mean ± 95% CI over seeds (Student t); the command,

@@ -219,18 +219,32 @@ def table_filters(ctx: Ctx) -> pathlib.Path:
 # Latency: every executor x inference delay x both heads.
 
 LATENCY_DELAYS = (0, 1, 2, 3, 4)
-LATENCY_HEADS = {"gaussian": {}, "flow": {"policy_head": "flow"}}  # the base run; a flow run
+# The trained policies, by row label: the base run (Gaussian), a flow run, and a flow run
+# trained with training-time RTC's clean prefix over every delay of the table.
+LATENCY_HEADS = {
+  "gaussian": {},
+  "flow": {"policy_head": "flow"},
+  "flow_rtc_train": {"policy_head": "flow", "rtc_train_delay": max(LATENCY_DELAYS)},
+}
 # `none` (O = 0) has no overlap to freeze, so cfjax runs it at d = 0 whatever the delay: left out.
-LATENCY_EXECUTORS = ("chunkflow", "temporal_ensemble", "latest", "bid", "rtc")
+LATENCY_EXECUTORS = ("chunkflow", "temporal_ensemble", "latest", "bid", "bid_contrast", "rtc")
+# A policy trained with --rtc-train-delay: its own executor beside the blend of the same policy.
+RTC_TRAIN_EXECUTORS = ("chunkflow", "rtc_train")
 KEEP_FRACTION = 0.9  # an executor "keeps" its d = 0 success at d while success(d) >= 0.9 x it
 # (metric, +1 higher is better / -1 lower) of the paired latency comparisons.
 LATENCY_METRICS = (("success", +1), ("msd2", -1), ("bjump", -1))
 
 
-def latency_executors(head: str) -> tuple[str, ...]:
-  """The executors of :data:`LATENCY_EXECUTORS` that run on ``head``."""
+def latency_executors(label: str) -> tuple[str, ...]:
+  """The executors the latency table runs on the policy of row label ``label``
+  (:data:`LATENCY_HEADS`): :data:`RTC_TRAIN_EXECUTORS` on an RTC-trained one, else those of
+  :data:`LATENCY_EXECUTORS` that run on its head."""
   from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
 
+  overrides = LATENCY_HEADS[label]
+  if overrides.get("rtc_train_delay"):
+    return RTC_TRAIN_EXECUTORS
+  head = overrides.get("policy_head", "gaussian")
   return tuple(n for n in LATENCY_EXECUTORS if head in executors_lib.REGISTRY[n].heads)
 
 
@@ -311,7 +325,10 @@ def table_latency(ctx: Ctx) -> pathlib.Path:
   against_blend = paired_effects(table, blend_pairs, LATENCY_METRICS)
   body = [
     "Each seed's final policy of each head (the base run: Gaussian; `DIR/latency/flow`: "
-    "`--policy-head=flow`) under every executor at inference delay d: the chunk queried at "
+    "`--policy-head=flow`; `DIR/latency/flow_rtc_train`: the flow head trained with "
+    f"`--rtc-train-delay={LATENCY_HEADS['flow_rtc_train']['rtc_train_delay']}`, under its "
+    "`rtc_train` executor and the blend) under every executor at inference delay d: the chunk "
+    "queried at "
     "t_k is computed from the observation at t_k and arrives at t_k + d, its first d steps "
     "frozen to the plan (cfjax.chunking). The policies were trained at the run's own d. "
     "`none` (O = 0) has no overlap to freeze and is left out. ARL: the policy's latency per "
