@@ -183,6 +183,15 @@ class TrainConfig:
     choices=networks.FLOW_TRUNKS,
     since="the residual flow trunk",
   )
+  flow_time_input: str = _flag(
+    "how --policy-head=flow's network reads the flow time: chunk (features of the chunk's "
+    "time once, periods down to the Euler step, and each position's offset from it) or "
+    "position (features of every position's time, periods down to 4e-3: the earlier input)",
+    "chunk",
+    choices=networks.FLOW_TIME_INPUTS,
+    since="the flow head's chunk-level time input",
+    before="position",
+  )
   log_std_min: float = _flag(
     "lower bound of the policy's log-std (normalised action units with --normalize)",
     -5.0,

@@ -76,6 +76,7 @@ def flag_field(
   note: str = "",
   hint: str = "",
   since: str = "",
+  before: Any = None,
 ):
   """A ``dataclasses.field`` of a config flag.
 
@@ -90,8 +91,9 @@ def flag_field(
     note: why cfjax's default departs from the paper or the component (the same table).
     hint: appended to the out-of-range message (e.g. ``"0 = all"``).
     since: for a flag added after runs were made, what added it. A stored config without the
-      field (:func:`check_stored`) then reads as its default, which must be what those runs
-      did; empty: every stored config must name the field.
+      field (:func:`check_stored`) then reads as ``before`` (:func:`with_older_values`);
+      empty: every stored config must name the field.
+    before: with ``since``, what the runs made before the flag did (None: its default).
   """
   if resume not in RESUME_POLICIES:
     raise ValueError(f"resume must be one of {RESUME_POLICIES}, got {resume!r}")
@@ -110,7 +112,10 @@ def flag_field(
     note=note,
     hint=hint,
     since=since,
+    before=default if before is None else before,
   )
+  if before is not None and not since:
+    raise ValueError("before= describes runs made before the flag: it needs since=")
   return dataclasses.field(default=default, metadata=metadata)
 
 
@@ -191,6 +196,17 @@ def check_stored(cls: type, values: dict[str, Any]) -> None:
     }.get(kind, True)
     if not ok:
       raise ValueError(f'"{name}" must be {_JSON_TYPES[kind]}, got {value!r}')
+
+
+def with_older_values(cls: type, values: dict[str, Any]) -> dict[str, Any]:
+  """``values`` (a stored config that passed :func:`check_stored`) with each field added after
+  it was written (``since``) set to what runs made before that field did (``before``)."""
+  added = {
+    f.name: f.metadata["before"]
+    for f in dataclasses.fields(cls)
+    if f.metadata.get("since") and f.name not in values
+  }
+  return {**values, **added}
 
 
 def names_with(cls: type, resume: str) -> tuple[str, ...]:

@@ -3,8 +3,8 @@ normalised chunk, drawn by K Euler steps from keyed noise (:mod:`cfjax.flow`).
 
 The network reads the same decision state as the Gaussian head (the
 :class:`cfjax.networks.StateEncoder` of observation, history and instruction) together with
-the noisy chunk ``x_t [B, L, A]`` and sinusoidal features of each position's flow time ``t
-[B]`` or ``[B, L]`` (per-position times: training-time RTC), through an MLP trunk. It outputs
+the noisy chunk ``x_t [B, L, A]`` and the flow time ``t [B]`` or ``[B, L]`` (per-position
+times: training-time RTC) as :func:`time_input`, through an MLP trunk. It outputs
 the clean chunk ``ĉ`` and a log-std per entry (``flow_output="clean"``, the default; the
 velocity is ``(ĉ - x_t)/(1 - t)``) or the velocity itself (``"velocity"``). Its data space is
 the chunk in the policy's normalised action units, relative to the residual offset
@@ -29,18 +29,38 @@ from cfjax import flow, networks, normalization
 TIME_PERIODS = (4e-3, 4.0)  # shortest and longest period of the time features (π0's)
 
 
-def time_features(t: jax.Array, size: int) -> jax.Array:
+def time_features(t: jax.Array, size: int, shortest: float = TIME_PERIODS[0]) -> jax.Array:
   """Sinusoidal features of flow times ``t [...]`` in [0, 1]: ``[..., size]`` (``size`` even),
   sines and cosines of ``2π t / period`` at ``size/2`` periods spaced geometrically from
-  :data:`TIME_PERIODS`' longest (4, a slow ramp over [0, 1]) to its shortest (4e-3, a quarter
-  of the finest Euler step of K = 64)."""
+  :data:`TIME_PERIODS`' longest (4, a slow ramp over [0, 1]) down to ``shortest`` (default
+  π0's 4e-3, a quarter of the finest Euler step of K = 64)."""
   if size < 2 or size % 2:
     raise ValueError(f"time_features: size must be an even int >= 2, got {size!r}")
-  shortest, longest = TIME_PERIODS
+  longest = TIME_PERIODS[1]
   fraction = jnp.linspace(0.0, 1.0, size // 2, dtype=jnp.float32)
   periods = longest * (shortest / longest) ** fraction
   angles = jnp.asarray(t, jnp.float32)[..., None] * (2.0 * jnp.pi / periods)
   return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
+
+
+def time_input(t: jax.Array, L: int, size: int, mode: str, flow_steps: int) -> jax.Array:
+  """The network's flow-time input ``[B, F]`` from times ``t [B]`` (one per chunk) or ``[B,
+  L]`` (one per position: training-time RTC's clean prefix at t = 1).
+
+  ``mode="chunk"``: :func:`time_features` of the chunk's flow time (the smallest of its
+  positions', the time of its noisy part), periods down to the Euler step ``1 / flow_steps``
+  (the sampler asks for no time between grid points, and under t ~ U[0, 1] a faster feature
+  takes effectively random values: input noise), and each position's offset from it (zero
+  but for a clean prefix); ``F = size + L``. ``mode="position"`` (flow checkpoints from before
+  the mode): the features of each position's time, periods down to 4e-3; ``F = L · size``.
+  """
+  B = t.shape[0]
+  t = jnp.broadcast_to(t[:, None] if t.ndim == 1 else t, (B, L))
+  if mode == "position":
+    return time_features(t, size).reshape(B, -1)
+  chunk_t = jnp.min(t, axis=1)
+  features = time_features(chunk_t, size, shortest=1.0 / flow_steps)
+  return jnp.concatenate([features, t - chunk_t[:, None]], axis=-1)
 
 
 class _FlowModule(nn.Module):
@@ -60,8 +80,7 @@ class _FlowModule(nn.Module):
     state = networks.StateEncoder(cfg, self.vocab_size, name="encoder")(
       obs, history, history_mask, instruction
     )
-    t = jnp.broadcast_to(t[:, None] if t.ndim == 1 else t, (B, L))
-    time = time_features(t, cfg.embed_size).reshape(B, -1)
+    time = time_input(t, L, cfg.embed_size, cfg.flow_time_input, cfg.flow_steps)
     mlp = functools.partial(networks.MLP, cfg.hidden_sizes, cfg.activation, cfg.layer_norm)
     if cfg.flow_trunk == "joint":
       x = mlp(name="trunk")(jnp.concatenate([state, x_t.reshape(B, L * A), time], axis=-1))

@@ -53,6 +53,7 @@ _TRUNKS = ("mlp", "transformer")
 HEADS = ("gaussian", "flow")
 FLOW_OUTPUTS = ("clean", "velocity")
 FLOW_TRUNKS = ("joint", "residual")
+FLOW_TIME_INPUTS = ("chunk", "position")
 
 
 _TUPLE_FIELDS = (
@@ -109,6 +110,11 @@ class NetworkConfig:
     flow_trunk: ``"joint"`` (one MLP over state, noisy chunk and flow time; checkpoints from
       before the field) or ``"residual"`` (a state-only chunk plus a second MLP's correction
       from the noisy chunk and time). docs/design.md §10.
+    flow_time_input: how the flow head's network reads the flow time
+      (:func:`cfjax.flow_head.time_input`): ``"chunk"``, one set of features of the chunk's
+      time (periods down to the Euler step) and each position's offset from it; or
+      ``"position"``, features of every position's time (π0's periods; flow checkpoints from
+      before the field). docs/design.md §10.
     normalize_history: with an action normaliser, the networks read the executed-action
       history in the same normalised coordinates as the chunk targets
       (:func:`normalized_history`: relative to the residual offset, then ``(h - shift) /
@@ -141,6 +147,7 @@ class NetworkConfig:
   flow_steps: int = 10
   flow_output: str = "clean"
   flow_trunk: str = "joint"
+  flow_time_input: str = "chunk"
 
   def __post_init__(self):
     for name in (
@@ -199,6 +206,7 @@ class NetworkConfig:
       ("head", HEADS),
       ("flow_output", FLOW_OUTPUTS),
       ("flow_trunk", FLOW_TRUNKS),
+      ("flow_time_input", FLOW_TIME_INPUTS),
     ):
       if (value := getattr(self, name)) not in allowed:
         raise ValueError(f"NetworkConfig.{name} must be one of {allowed}, got {value!r}")
@@ -228,6 +236,8 @@ class NetworkConfig:
   def from_dict(cls, d: dict[str, Any]) -> "NetworkConfig":
     d = dict(d)
     d.setdefault("normalize_history", False)  # written before the field: raw histories
+    if d.get("head") == "flow":
+      d.setdefault("flow_time_input", "position")  # flow checkpoints before the field
     if d.get("head") == "flow" and "flow_output" not in d:
       raise ValueError(
         "this flow-head checkpoint predates NetworkConfig.flow_output (and the flow head's "

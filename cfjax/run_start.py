@@ -59,6 +59,7 @@ def _resumed_config(config, run_dir: pathlib.Path, given) -> Any:
       raise ValueError("it does not hold a JSON object")
     stored = {k: v for k, v in on_disk.items() if k not in _FOLDER_KEYS}
     flags.check_stored(config_lib.TrainConfig, stored)  # field by field, types strict
+    stored = flags.with_older_values(config_lib.TrainConfig, stored)
     stored.update(resume=True, out=str(run_dir))
     resumed = run_env.with_stored_physics(config_lib.TrainConfig(**stored))
     stored["env_options"] = resumed.env_options

@@ -99,6 +99,12 @@ def test_a_stored_config_may_lack_only_the_fields_added_after_it_was_written():
   old = {k: v for k, v in stored.items() if k not in since}
   flags.check_stored(config_lib.TrainConfig, old)  # a run from before the flow head
   assert config_lib.TrainConfig(**old).policy_head == "gaussian"
+  # A field whose default changed what new runs do reads as what the older runs did.
+  older = flags.with_older_values(config_lib.TrainConfig, old)
+  assert older["flow_time_input"] == "position" and older["policy_head"] == "gaussian"
+  assert config_lib.TrainConfig().flow_time_input == "chunk"
+  with pytest.raises(ValueError, match="needs since="):
+    flags.flag_field("x", 1, range=flags.ANY, before=2)
   del old["bc_beta"]  # a field every stored config must name
   with pytest.raises(ValueError, match="missing \\['bc_beta'\\]"):
     flags.check_stored(config_lib.TrainConfig, old)

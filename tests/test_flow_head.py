@@ -298,6 +298,48 @@ def test_the_residual_trunk_corrects_a_state_only_chunk_and_the_joint_one_loads_
     _config(flow_trunk="split")
 
 
+def test_chunk_time_input_is_one_set_of_grid_features_and_each_position_s_offset():
+  # L = 6, size 8, K = 4: periods geometric from 4 down to the Euler step 1/4, once per chunk.
+  L, size, K = 6, 8, 4
+  t = jnp.array([0.0, 0.5, 0.75])
+  got = np.asarray(
+    jax.jit(flow_head.time_input, static_argnums=(1, 2, 3, 4))(t, L, size, "chunk", K)
+  )
+  assert got.shape == (3, size + L)
+  periods = 4.0 * (0.25 / 4.0) ** (np.arange(4) / 3)
+  angles = np.asarray(t)[:, None] * 2 * np.pi / periods
+  np.testing.assert_allclose(got[:, :size], np.c_[np.sin(angles), np.cos(angles)], atol=1e-6)
+  np.testing.assert_array_equal(got[:, size:], 0.0)  # one time per chunk: no offsets
+  # Training-time RTC's per-position times: a clean prefix (t = 1) on the first d positions.
+  prefix = flow.prefix_times(t, L, jnp.array([0, 2, 5]))
+  got = np.asarray(flow_head.time_input(prefix, L, size, "chunk", K))
+  np.testing.assert_allclose(got[:, :size], np.c_[np.sin(angles), np.cos(angles)], atol=1e-6)
+  offsets = np.zeros((3, L))
+  offsets[1, :2] = 0.5
+  offsets[2, :5] = 0.25
+  np.testing.assert_allclose(got[:, size:], offsets, atol=1e-7)
+  # The earlier input: every position's features, π0's periods.
+  old = flow_head.time_input(prefix, L, size, "position", K)
+  np.testing.assert_allclose(old, flow_head.time_features(prefix, size).reshape(3, -1))
+
+
+def test_flow_checkpoints_from_before_the_chunk_time_input_keep_their_network():
+  policy = heads.make_policy(_config(), OBS, A, VOCAB)
+  trunk_in = OBS + 2 * A + 2 + 8 + 6 * A  # state, then x_t
+  shape = lambda p: p.init(jax.random.PRNGKey(0))["params"]["trunk"]["dense_0"]["kernel"].shape
+  assert shape(policy) == (trunk_in + 8 + 6, 32)  # one feature set and L offsets
+  old = _config().to_dict()
+  del old["flow_time_input"]
+  stored = networks.NetworkConfig.from_dict(old)
+  assert stored.flow_time_input == "position"
+  assert shape(heads.make_policy(stored, OBS, A, VOCAB)) == (trunk_in + 6 * 8, 32)
+  gaussian = networks.NetworkConfig(L=6, p=2).to_dict()
+  del gaussian["flow_time_input"]
+  assert networks.NetworkConfig.from_dict(gaussian).flow_time_input == "chunk"  # unused
+  with pytest.raises(ValueError, match=r"flow_time_input must be one of \('chunk', 'position'\)"):
+    _config(flow_time_input="token")
+
+
 def test_time_features_span_periods_from_4e_3_to_4():
   # sin(ω t) ≈ ω t at a tiny t: the angular frequencies are 2π / period, the periods
   # geometric from 4 down to 4e-3 (π0's); none faster, so no feature aliases the Euler grid.
