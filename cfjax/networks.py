@@ -102,19 +102,10 @@ class NetworkConfig:
     head: the chunk head, ``"gaussian"`` (this module's :class:`Policy`) or ``"flow"`` (a
       flow-matching velocity field, :class:`cfjax.flow_head.FlowPolicy`; MLP trunk only);
       :func:`cfjax.heads.make_policy` builds either.
-    flow_steps: the flow head's Euler steps K per chunk.
-    flow_output: what the flow head's network outputs: ``"clean"``, the clean chunk ``ĉ``
-      (x-prediction, the velocity ``(ĉ - x_t)/(1 - t)``) with a log-std per entry, trained by
-      the BC likelihood on ``ĉ``; or ``"velocity"`` (π0's v-prediction, trained by the
-      flow-matching loss). docs/design.md §10.
-    flow_trunk: ``"joint"`` (one MLP over state, noisy chunk and flow time; checkpoints from
-      before the field) or ``"residual"`` (a state-only chunk plus a second MLP's correction
-      from the noisy chunk and time). docs/design.md §10.
-    flow_time_input: how the flow head's network reads the flow time
-      (:func:`cfjax.flow_head.time_input`): ``"chunk"``, one set of features of the chunk's
-      time (periods down to the Euler step) and each position's offset from it; or
-      ``"position"``, features of every position's time (π0's periods; flow checkpoints from
-      before the field). docs/design.md §10.
+    flow_steps, flow_output, flow_trunk, flow_time_input: the flow head's (docs/design.md §10)
+      Euler steps K per chunk, output (``"clean"``: the clean chunk ĉ and a log-std per entry;
+      or ``"velocity"``), trunk (``"joint"`` or ``"residual"``) and flow-time input
+      (``"chunk"``, or ``"position"``: flow checkpoints from before the field).
     normalize_history: with an action normaliser, the networks read the executed-action
       history in the same normalised coordinates as the chunk targets
       (:func:`normalized_history`: relative to the residual offset, then ``(h - shift) /
