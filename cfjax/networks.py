@@ -228,12 +228,12 @@ class NetworkConfig:
     d = dict(d)
     d.setdefault("normalize_history", False)  # written before the field: raw histories
     if d.get("head") == "flow":
+      if "flow_output" not in d:
+        raise ValueError(
+          "this flow-head checkpoint predates NetworkConfig.flow_output (and the flow head's "
+          "present time features): cfjax cannot rebuild its network; train it again"
+        )
       d.setdefault("flow_time_input", "position")  # flow checkpoints before the field
-    if d.get("head") == "flow" and "flow_output" not in d:
-      raise ValueError(
-        "this flow-head checkpoint predates NetworkConfig.flow_output (and the flow head's "
-        "present time features): cfjax cannot rebuild its network; train it again"
-      )
     for name in _TUPLE_FIELDS:
       if name in d:
         d[name] = tuple(d[name])
