@@ -192,6 +192,13 @@ class TrainConfig:
     since="the flow head's chunk-level time input",
     before="position",
   )
+  flow_time_dist: str = _flag(
+    "the distribution of --policy-head=flow's training flow times t (0 = noise, 1 = chunk): "
+    "uniform, or beta (π0's: t = 0.999 (1 - u), u ~ Beta(1.5, 1), more weight on the noisy end)",
+    "uniform",
+    choices=flow.TIME_DISTS,
+    since="the flow head's time distribution",
+  )
   log_std_min: float = _flag(
     "lower bound of the policy's log-std (normalised action units with --normalize)",
     -5.0,

@@ -25,6 +25,8 @@ import jax.numpy as jnp
 
 PREFIX_SCHEDULES = ("linear", "exp")
 MIN_REMAINING_TIME = 1e-3  # floor of 1 - t in velocity_of_clean
+TIME_DISTS = ("uniform", "beta")  # training flow times: sample_times
+BETA_TIME = (1.5, 0.999)  # π0's: t = s (1 - u), u ~ Beta(1.5, 1), s = 0.999
 
 # velocity_fn(x [B, L, A], t [B] or [B, L]) -> v [B, L, A]
 VelocityFn = Callable[[jax.Array, jax.Array], jax.Array]
@@ -40,6 +42,19 @@ def interpolate(noise: jax.Array, chunk: jax.Array, t: jax.Array) -> jax.Array:
   """``x_t = (1 - t)·noise + t·chunk``; ``noise, chunk [B, L, A]``, ``t [B]`` or ``[B, L]``."""
   tt = _time_axes(t)
   return (1.0 - tt) * noise + tt * chunk
+
+
+def sample_times(key: jax.Array, num: int, dist: str, dtype=jnp.float32) -> jax.Array:
+  """Flow times ``t [num]`` of training pairs: ``"uniform"`` on ``[0, 1)``, or ``"beta"``, π0's
+  (Black et al., 2024), which weights the noisy end: ``t = s (1 - u)`` with ``u ~ Beta(a, 1)``,
+  ``(a, s) =`` :data:`BETA_TIME`, so ``p(t) = (a / s) (1 - t / s)^(a - 1)`` on ``[0, s]`` and
+  ``E[t] = s / (a + 1)`` (0.4). Unknown ``dist``: ValueError naming the allowed ones."""
+  if dist == "uniform":
+    return jax.random.uniform(key, (num,), dtype)
+  if dist == "beta":
+    a, s = BETA_TIME
+    return s * (1.0 - jax.random.beta(key, a, 1.0, (num,), dtype))
+  raise ValueError(f"flow time distribution must be one of {TIME_DISTS}, got {dist!r}")
 
 
 def velocity_target(noise: jax.Array, chunk: jax.Array) -> jax.Array:

@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cfjax import flow
 from cfjax import normalization
 
 _ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
@@ -56,14 +57,8 @@ FLOW_TRUNKS = ("joint", "residual")
 FLOW_TIME_INPUTS = ("chunk", "position")
 
 
-_TUPLE_FIELDS = (
-  "hidden_sizes",
-  "residual_obs_index",
-  "obs_shift",
-  "obs_scale",
-  "action_shift",
-  "action_scale",
-)
+_TUPLE_FIELDS = ("hidden_sizes", "residual_obs_index", "obs_shift", "obs_scale")
+_TUPLE_FIELDS += ("action_shift", "action_scale")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,10 +97,11 @@ class NetworkConfig:
     head: the chunk head, ``"gaussian"`` (this module's :class:`Policy`) or ``"flow"`` (a
       flow-matching velocity field, :class:`cfjax.flow_head.FlowPolicy`; MLP trunk only);
       :func:`cfjax.heads.make_policy` builds either.
-    flow_steps, flow_output, flow_trunk, flow_time_input: the flow head's (docs/design.md §10)
-      Euler steps K per chunk, output (``"clean"``: the clean chunk ĉ and a log-std per entry;
-      or ``"velocity"``), trunk (``"joint"`` or ``"residual"``) and flow-time input
-      (``"chunk"``, or ``"position"``: flow checkpoints from before the field).
+    flow_steps, flow_output, flow_trunk, flow_time_input, flow_time_dist: the flow head's
+      (docs/design.md §10) Euler steps K per chunk, output (``"clean"``: the clean chunk ĉ and
+      a log-std per entry; or ``"velocity"``), trunk (``"joint"`` or ``"residual"``), flow-time
+      input (``"chunk"``, or ``"position"``: flow checkpoints from before the field) and the
+      distribution of its training flow times (:func:`cfjax.flow.sample_times`).
     normalize_history: with an action normaliser, the networks read the executed-action
       history in the same normalised coordinates as the chunk targets
       (:func:`normalized_history`: relative to the residual offset, then ``(h - shift) /
@@ -139,6 +135,7 @@ class NetworkConfig:
   flow_output: str = "clean"
   flow_trunk: str = "joint"
   flow_time_input: str = "chunk"
+  flow_time_dist: str = "uniform"
 
   def __post_init__(self):
     for name in (
@@ -198,6 +195,7 @@ class NetworkConfig:
       ("flow_output", FLOW_OUTPUTS),
       ("flow_trunk", FLOW_TRUNKS),
       ("flow_time_input", FLOW_TIME_INPUTS),
+      ("flow_time_dist", flow.TIME_DISTS),
     ):
       if (value := getattr(self, name)) not in allowed:
         raise ValueError(f"NetworkConfig.{name} must be one of {allowed}, got {value!r}")

@@ -328,7 +328,7 @@ def test_a_flow_head_s_actor_loss_is_the_gaussian_terms_on_its_denoiser_at_one_n
   # A clean-output flow head: the actor loss reads heads.chunk_gaussian, its denoiser's
   # (ĉ, log σ) at x_t of each executed window (one (ε, t) per window from the key, the same
   # for π and π_old), and from there AWAC's Gaussian terms unchanged, by hand.
-  from cfjax import heads, normalization
+  from cfjax import flow, heads, normalization
 
   ep = _episodes()
   net = networks.NetworkConfig(L=SPEC.L, p=2, hidden_sizes=(16,), head="flow", flow_steps=2)
@@ -372,6 +372,13 @@ def test_a_flow_head_s_actor_loss_is_the_gaussian_terms_on_its_denoiser_at_one_n
   x_t = (1 - t[:, None, None]) * jax.random.normal(k_noise, z.shape) + t[:, None, None] * z
   clean, _ = policy.denoise(params, *state(1), x_t, t)
   np.testing.assert_allclose(mean, policy.raw_chunk(batch.obs[:, 1], clean), rtol=1e-5)
+  # With π0's beta flow times (cfjax.flow.sample_times) the same key gives t = s (1 - u).
+  beta = heads.make_policy(dataclasses.replace(net, flow_time_dist="beta"), OBS, A, 2)
+  t_beta = 0.999 * (1 - jax.random.beta(k_time, 1.5, 1.0, (8,)))
+  x_beta = flow.interpolate(jax.random.normal(k_noise, z.shape), z, t_beta)
+  clean_beta, _ = beta.denoise(params, *state(1), x_beta, t_beta)
+  mean_beta, _ = heads.chunk_gaussian(beta, params, *state(1), batch.target[:, 1], key_k)
+  np.testing.assert_allclose(mean_beta, beta.raw_chunk(batch.obs[:, 1], clean_beta), rtol=1e-5)
   norm = lambda x: normalization.normalized_actions(net, x)  # noqa: E731
   adv = awac.advantages({"v": None}, None, steps, critics=_ProbeCritics)
   chunk_mask = batch.target_mask[:, 1]

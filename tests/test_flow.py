@@ -43,6 +43,25 @@ def test_path_loss_and_clean_estimate_by_hand():
   np.testing.assert_allclose(x_pos[1, :2], chunk[1, :2], rtol=1e-6)
 
 
+def test_training_times_follow_their_distribution_by_hand():
+  """uniform: mean 1/2, P(t < 1/2) = 1/2. π0's beta: t = s (1 - u), u ~ Beta(1.5, 1), s = 0.999,
+  so t <= s, E[t] = s / 2.5 and P(t < 1/2) = 1 - (1 - 1/(2 s))^1.5 (0.6468); under jit."""
+  n = 200_000
+  draw = jax.jit(flow.sample_times, static_argnums=(1, 2))
+  uniform = np.asarray(draw(jax.random.PRNGKey(0), n, "uniform"))
+  assert uniform.shape == (n,) and 0 <= uniform.min() and uniform.max() < 1
+  assert uniform.mean() == pytest.approx(0.5, abs=3e-3)
+  beta = np.asarray(draw(jax.random.PRNGKey(0), n, "beta"))
+  s = flow.BETA_TIME[1]
+  assert 0 <= beta.min() and beta.max() <= s
+  assert beta.mean() == pytest.approx(s / 2.5, abs=3e-3)
+  assert (beta < 0.5).mean() == pytest.approx(1 - (1 - 0.5 / s) ** 1.5, abs=3e-3)
+  # The density at the noisy end is (a / s) = 1.5 / 0.999: 1.5x the uniform's.
+  assert (beta < 0.05).mean() == pytest.approx(1 - (1 - 0.05 / s) ** 1.5, abs=2e-3)
+  with pytest.raises(ValueError, match=r"one of \('uniform', 'beta'\), got 'normal'"):
+    flow.sample_times(jax.random.PRNGKey(0), 4, "normal")
+
+
 def test_euler_integrates_a_constant_and_the_straight_path_field_exactly():
   noise, target = _chunks(jax.random.PRNGKey(1))
   shift = jnp.full(noise.shape, 0.3)

@@ -189,11 +189,19 @@ def test_flow_bc_loss_is_the_flow_matching_loss_plus_the_terms_on_the_clean_esti
   assert float(jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree_util.tree_leaves(grads)))) > 0
 
 
-def test_a_clean_output_flow_bc_loss_is_the_bc_likelihood_of_its_clean_estimate():
+_TIMES_BY_HAND = {  # the training flow times of 8 pairs from a key (cfjax.flow.sample_times)
+  "uniform": lambda k: jax.random.uniform(k, (8,)),
+  "beta": lambda k: 0.999 * (1.0 - jax.random.beta(k, 1.5, 1.0, (8,))),
+}
+
+
+@pytest.mark.parametrize("time_dist", ["uniform", "beta"])
+def test_a_clean_output_flow_bc_loss_is_the_bc_likelihood_of_its_clean_estimate(time_dist):
   # flow_output="clean": the network's ĉ and log-std at (x_t, t) take the Gaussian head's
   # whole L_sup. With the λ terms off and the MSE, that is the squared error of ĉ (summed
-  # over valid entries) averaged over the two windows and the batch, by hand.
-  policy = heads.make_policy(_config(p=0), OBS, A, VOCAB)
+  # over valid entries) averaged over the two windows and the batch, by hand; t is drawn from
+  # the head's flow_time_dist.
+  policy = heads.make_policy(_config(p=0, flow_time_dist=time_dist), OBS, A, VOCAB)
   params = policy.init(jax.random.PRNGKey(0))
   assert "log_std" in params["params"] and "clean" in params["params"]
   batch = _pair_batch(jax.random.PRNGKey(6), p=0)
@@ -210,7 +218,7 @@ def test_a_clean_output_flow_bc_loss_is_the_bc_likelihood_of_its_clean_estimate(
   _, k_noise, k_time = jax.random.split(key, 3)
   obs = batch.obs.reshape(8, OBS)
   z = policy.normalized_chunk(obs, batch.target.reshape(8, 6, A))
-  t = jax.random.uniform(k_time, (8,))
+  t = _TIMES_BY_HAND[time_dist](k_time)
   x_t = flow.interpolate(jax.random.normal(k_noise, z.shape), z, t)
   flat = lambda x: x.reshape((8,) + x.shape[2:])  # noqa: E731
   state = (obs, flat(batch.history), flat(batch.history_mask), flat(batch.instruction))
