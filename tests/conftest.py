@@ -16,6 +16,12 @@ import jax  # noqa: E402
 _CACHE = os.environ.get(
   "CFJAX_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "cfjax-test-jax-cache")
 )
+# Every program is kept (no minimum compile time), and the processes the tests start (the CLI,
+# experiments, their runs) read the same cache from the environment: a smoke run's many small
+# programs, compiled once by one worker, load in every later process of either worker.
 jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"

@@ -47,12 +47,10 @@ def _config(out, *extra):
 
 
 def _cli_env(**extra) -> dict:
-  """The environment of a CLI subprocess: the test's JAX compilation cache shared, the
-  repository importable."""
+  """The environment of a CLI subprocess: the repository importable (the suite's JAX
+  compilation cache comes with os.environ: tests/conftest.py)."""
   return dict(
     os.environ,
-    JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
-    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
     PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
     **extra,
   )
@@ -78,7 +76,7 @@ def _assert_the_smoke_run_s_metrics(smoke_run, out, context) -> None:
 
 def _cli(cwd, *argv, timeout=900):
   """``python -m cfjax.train ARGV`` in a fresh process with working directory ``cwd``, as a
-  user runs it (the test's JAX compilation cache shared through the environment)."""
+  user runs it (the suite's JAX compilation cache shared through the environment)."""
   return subprocess.run(
     [sys.executable, "-m", "cfjax.train", *argv],
     cwd=cwd,
