@@ -11,7 +11,6 @@ jobs_main() {
     --flags "env=arm_insert eval-executors=chunkflow" \
     --config "gaussian:policy-head=gaussian" \
     --config "flow:policy-head=flow" \
-    --config "flow_beta:policy-head=flow flow-time-dist=beta" \
     --config "flow_res:policy-head=flow flow-trunk=residual" \
-    --config "flow_res_beta:policy-head=flow flow-trunk=residual flow-time-dist=beta"
+    --config "flow_beta:policy-head=flow flow-time-dist=beta"
 }
