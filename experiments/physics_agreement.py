@@ -70,11 +70,13 @@ def measure(name: str, num_envs: int, steps: int, seed: int, **overrides) -> dic
         k_random, (num_envs, mjx_env.action_size), minval=-1.0, maxval=1.0
       ),
     }
+    after = {}  # kind -> the MJX state after its action (the expert's is the next state)
     for kind, action in actions.items():
-      d = _differences(mjx_env, step["mujoco"](state, action), step["mjx"](state, action))
+      after[kind] = step["mjx"](state, action)
+      d = _differences(mjx_env, step["mujoco"](state, action), after[kind])
       for q, v in d.items():
         diffs[kind].setdefault(q, []).append(v)
-    state = step["mjx"](state, actions["expert"])
+    state = after["expert"]
   stats = {
     kind: {
       q: {

@@ -111,11 +111,12 @@ def test_write_outputs_writes_both_files(tmp_path):
 
 
 def test_paper_tables_run_end_to_end_in_quick_mode(tmp_path):
-  # main (evaluation only) and rl (a training table) at smoke sizes, from the repository root,
-  # as a user runs them; rl reuses main's base run, and a second main reuses everything.
+  # main (evaluation only) and rl (a training table) at smoke sizes in one command, from the
+  # repository root, as a user runs them; rl reuses main's base run, and a second main reuses
+  # everything.
   env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
   out = tmp_path / "paper"
-  for table in ("main", "rl", "main"):
+  for table in ("main,rl", "main"):
     done = subprocess.run(
       [
         sys.executable,
