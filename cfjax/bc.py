@@ -438,19 +438,21 @@ def _fit(policy, params, batch: data_lib.ChunkPairBatch):
   return fit_metrics(mean, target, batch.target_mask[:, 1])
 
 
-def clean_window_chunks(policy, params, batch: data_lib.ChunkPairBatch):
-  """The policy on window k of ``batch`` with its clean history, in normalised action units:
-  ``(mean, log_std, target)``, each ``[B, L, A]`` (the BC fit's inputs). The flow head has no
-  mean: its deterministic chunk (temperature 0) stands in, with ``log_std`` None."""
-  state = (batch.obs[:, 1], batch.history[:, 1], batch.history_mask[:, 1], batch.instruction[:, 1])
+def clean_window_chunks(policy, params, batch: data_lib.ChunkPairBatch, window: int = 1):
+  """The policy on window ``window`` (0 or 1, S steps later) of ``batch`` with its clean
+  history, in normalised action units: ``(mean, log_std, target)``, each ``[B, L, A]`` (the BC
+  fit's inputs). The flow head has no mean: its deterministic chunk (temperature 0) stands in,
+  with ``log_std`` None."""
+  k = window
+  state = (batch.obs[:, k], batch.history[:, k], batch.history_mask[:, k], batch.instruction[:, k])
   net = policy.config
+  target = normalization.normalized_actions(net, batch.target[:, k])
   if heads.head_of(policy) == "flow":
     chunk = policy.draw(params, *state, jax.random.PRNGKey(0), 0.0)
-    target = normalization.normalized_actions(net, batch.target[:, 1])
     return normalization.normalized_actions(net, chunk), None, target
   mean, log_std = policy.apply(params, *state)
   return (
     normalization.normalized_actions(net, mean),
     normalization.normalized_log_std(net, log_std),
-    normalization.normalized_actions(net, batch.target[:, 1]),
+    target,
   )

@@ -556,6 +556,25 @@ def test_fit_by_precision_bins_errors_at_the_reference_sigma_quantiles():
   assert "| a | 1.0000 | 3.0000 | 2.0000 |" in fbp.markdown(fbp.over_seeds([table]), ["a"], 2)
 
 
+def test_replan_agreement_compares_the_overlap_by_hand():
+  # L = 3, S = 1: the overlap is the old chunk's steps 1, 2 against the new chunk's 0, 1.
+  from experiments import replan_agreement as ra
+
+  old = np.array([[[0.0], [1.0], [2.0]]])
+  new = np.array([[[1.5], [2.0], [9.0]]])
+  y_old, y_new = np.array([[[0.0], [1.0], [2.0]]]), np.array([[[1.0], [2.0], [3.0]]])
+  ones = np.ones((1, 3))
+  got = ra.overlap_agreement(old, new, y_old, y_new, ones, ones, 1)
+  assert got == {"disagreement": 0.25, "error_old": 0.0, "error_new": 0.25, "ratio": 1.0}
+  # The new window's step 1 padded: only j = 0 counts.
+  padded = ra.overlap_agreement(old, new, y_old, y_new, ones, np.array([[1.0, 0.0, 0.0]]), 1)
+  assert padded["disagreement"] == 0.5 and padded["error_new"] == 0.5
+  with pytest.raises(ValueError, match="no overlap to compare: L = 3, S = 3"):
+    ra.overlap_agreement(old, new, y_old, y_new, ones, ones, 3)
+  table = {"a": {m: common.summary([v]) for m, v in got.items()}}
+  assert "| a | 0.2500 | 0.0000 | 0.2500 | 1.0000 |" in ra.markdown(table, ["a"])
+
+
 def test_seeds_rows_of_a_bc_only_run_are_bc_rows():
   from experiments import seeds as seeds_lib
 

@@ -395,6 +395,14 @@ def test_flow_bc_with_a_history_corrupts_it_toward_the_ema_actor_s_deterministic
     ),
     rtol=1e-6,
   )
+  # Window 0 (S steps earlier): its own state and targets.
+  first = bc_lib.clean_window_chunks(policy, params, batch, 0)
+  state0 = (batch.obs[:, 0], batch.history[:, 0], batch.history_mask[:, 0], batch.instruction[:, 0])
+  draw0 = policy.draw(params, *state0, jax.random.PRNGKey(0), 0.0)
+  np.testing.assert_allclose(first[0], normalization.normalized_actions(policy.config, draw0))
+  np.testing.assert_allclose(
+    first[2], normalization.normalized_actions(policy.config, batch.target[:, 0])
+  )
 
 
 def test_cli_flow_head_trains_by_bc_and_awac_and_evaluates(tmp_path, capsys):

@@ -1,0 +1,148 @@
+"""How much a policy's chunks disagree from one query to the next, on the demonstrations.
+
+An executor that queries every S steps has, on the O overlapping steps, the previous chunk's
+plan and the new chunk: ChunkFlow's blend mixes them, ``latest`` takes the new one, temporal
+ensembling averages every chunk that covers a step, ``none`` (O = 0) never has two. What it
+mixes matters: two chunks that err the same way agree, two that err differently do not. This
+measures it where the answer is known: on pairs of demonstration windows S steps apart (clean
+histories, the same windows for every run of a seed), each run's deterministic chunks at
+both queries (the Gaussian head's mean; the flow head's Euler integral from zero noise), in
+normalised action units over the valid overlap entries:
+
+* ``disagreement``: ``|c_new[j] - c_old[S + j]|``, j < O, what the two queries disagree on;
+* ``error_old``, ``error_new``: each chunk's ``|c - y|`` on the overlap (y the demonstration);
+* ``ratio``: disagreement / error_new. Two independent errors of equal size give about √2 (for
+  Gaussian errors, exactly); errors shared by consecutive queries give less.
+
+  python -m experiments.replan_agreement "runs/x/gaussian/s{seed}" "runs/x/flow/s{seed}" \\
+      --seeds 0,1,2,3,4
+
+Prints a Markdown table (mean ± 95% CI over the seeds) and writes ``OUT.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+
+from experiments import common
+
+METRICS = ("disagreement", "error_old", "error_new", "ratio")
+STAGES = ("bc_final", "awac_final")
+
+
+def build_parser() -> argparse.ArgumentParser:
+  parser = argparse.ArgumentParser(
+    prog="python -m experiments.replan_agreement", description=__doc__.split("\n")[0]
+  )
+  parser.add_argument("runs", nargs="+", help="run folders (of one seed, or {seed} templates)")
+  parser.add_argument("--stage", default="bc_final", choices=STAGES)
+  parser.add_argument("--windows", type=int, default=4096, help="demonstration window pairs")
+  parser.add_argument("--seed", type=int, default=0, help="the windows' sampling key")
+  parser.add_argument(
+    "--seeds", default="", help="comma-separated seeds filling each run's {seed} (see above)"
+  )
+  parser.add_argument("--out", default="runs/replan_agreement", help="OUT.json / OUT.md")
+  return parser
+
+
+def overlap_agreement(old, new, target_old, target_new, mask_old, mask_new, S: int) -> dict:
+  """:data:`METRICS` of chunks ``old``, ``new`` ``[N, L, A]`` (numpy, normalised) of windows S
+  steps apart, their demonstrations' ``target_*`` and valid steps ``mask_* [N, L]``: means over
+  the overlap entries valid in both windows."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+
+  L = old.shape[1]
+  O = L - S
+  valid = (mask_old[:, S:] > 0) & (mask_new[:, :O] > 0)  # [N, O]
+  if O < 1 or not valid.any():
+    raise ValueError(f"no overlap to compare: L = {L}, S = {S}, valid entries {int(valid.sum())}")
+  plan, fresh, y = old[:, S:], new[:, :O], target_new[:, :O]
+
+  def mean(x):
+    return float(np.abs(x)[valid].mean())
+
+  out = {
+    "disagreement": mean(fresh - plan),
+    "error_old": mean(plan - y),
+    "error_new": mean(fresh - y),
+  }
+  out["ratio"] = out["disagreement"] / out["error_new"]
+  return out
+
+
+def run_agreement(run_dir: pathlib.Path, stage: str, windows: int, key: int) -> dict:
+  """:func:`overlap_agreement` of ``run_dir``'s ``stage`` policy on ``windows`` pairs."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import numpy as np  # pylint: disable=import-outside-toplevel
+
+  from cfjax import bc as bc_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import data as data_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import finished_runs  # pylint: disable=import-outside-toplevel
+
+  config, _, demos, policy, _, params = finished_runs.restore_finished(run_dir, stage)
+  spec = config.spec
+  batch = data_lib.sample_chunk_pairs(
+    jax.random.PRNGKey(key), demos.as_jax(), spec, policy.config.p, windows
+  )
+  chunks = jax.jit(bc_lib.clean_window_chunks, static_argnums=(0, 3))
+  (old, _, y_old), (new, _, y_new) = (chunks(policy, params, batch, k) for k in (0, 1))
+  mask = np.asarray(batch.target_mask)
+  arrays = [np.asarray(x) for x in (old, new, y_old, y_new)]
+  return overlap_agreement(*arrays, mask[:, 0], mask[:, 1], spec.S)
+
+
+def markdown(table: dict, runs: list[str]) -> str:
+  """``{run: {metric: summary}}`` as Markdown (mean ± 95% CI; the mean alone for one seed)."""
+  lines = ["| run | " + " | ".join(METRICS) + " |", "|---|" + "---:|" * len(METRICS)]
+  for run in runs:
+    lines.append(
+      f"| {run} | " + " | ".join(common.format_ci(table[run][m], 4) for m in METRICS) + " |"
+    )
+  return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+  parser = build_parser()
+  args = parser.parse_args(argv)
+  if args.windows < 1:
+    parser.error(f"--windows must be >= 1, got {args.windows}")
+  try:
+    seeds = common.template_seeds(args.seeds, args.runs)
+  except ValueError as e:
+    parser.error(str(e))
+  per_seed = {
+    run: {
+      str(s): run_agreement(
+        pathlib.Path(run if s is None else run.format(seed=s)), args.stage, args.windows, args.seed
+      )
+      for s in seeds
+    }
+    for run in args.runs
+  }
+  table = {
+    run: {m: common.summary([v[m] for v in by_seed.values()]) for m in METRICS}
+    for run, by_seed in per_seed.items()
+  }
+  body = [
+    markdown(table, list(args.runs)),
+    "",
+    f"{args.windows} pairs of demonstration windows S steps apart (clean histories), each "
+    f"run's {args.stage} deterministic chunks at both queries; normalised action units, means "
+    "over the overlap entries valid in both windows"
+    + (f"; mean ± 95% CI over seeds {seeds}." if args.seeds else " (one seed)."),
+  ]
+  common.publish(
+    args.out,
+    "experiments.replan_agreement",
+    argv,
+    "Query-to-query agreement of the chunks on the overlap",
+    body,
+    {"table": table, "per_seed": per_seed, "args": vars(args)},
+  )
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
