@@ -14,6 +14,11 @@ normalised action units over the valid overlap entries:
 * ``ratio``: disagreement / error_new. Two independent errors of equal size give about √2 (for
   Gaussian errors, exactly); errors shared by consecutive queries give less.
 
+With ``--closed-loop N`` it also rolls each policy out on N held-out episodes under ChunkFlow's
+blend (deterministic, the run's geometry) and gives ``closed_loop``: the same disagreement
+between consecutive queries' raw chunks on the states the policy itself reaches, where no
+demonstration says what is right.
+
   python -m experiments.replan_agreement "runs/x/gaussian/s{seed}" "runs/x/flow/s{seed}" \\
       --seeds 0,1,2,3,4
 
@@ -28,7 +33,7 @@ import sys
 
 from experiments import common
 
-METRICS = ("disagreement", "error_old", "error_new", "ratio")
+METRICS = ("disagreement", "error_old", "error_new", "ratio", "closed_loop")
 STAGES = ("bc_final", "awac_final")
 
 
@@ -40,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
   parser.add_argument("--stage", default="bc_final", choices=STAGES)
   parser.add_argument("--windows", type=int, default=4096, help="demonstration window pairs")
   parser.add_argument("--seed", type=int, default=0, help="the windows' sampling key")
+  parser.add_argument(
+    "--closed-loop", type=int, default=0, help="also N rollouts under the blend (0: none)"
+  )
   parser.add_argument(
     "--seeds", default="", help="comma-separated seeds filling each run's {seed} (see above)"
   )
@@ -72,8 +80,24 @@ def overlap_agreement(old, new, target_old, target_new, mask_old, mask_new, S: i
   return out
 
 
-def run_agreement(run_dir: pathlib.Path, stage: str, windows: int, key: int) -> dict:
-  """:func:`overlap_agreement` of ``run_dir``'s ``stage`` policy on ``windows`` pairs."""
+def chunk_disagreement(chunks, chunk_valid, S: int) -> float:
+  """Mean ``|c_{k+1}[j] - c_k[S + j]|`` over j < O and the consecutive query pairs valid in
+  both, of chunks ``[B, K, L, A]`` (numpy, normalised) queried every S steps."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+
+  O = chunks.shape[2] - S
+  both = (chunk_valid[:, 1:] > 0) & (chunk_valid[:, :-1] > 0)  # [B, K - 1]
+  if O < 1 or not both.any():
+    raise ValueError(f"no consecutive queries to compare: O = {O}, pairs {int(both.sum())}")
+  diff = np.abs(chunks[:, 1:, :O] - chunks[:, :-1, S:])  # [B, K - 1, O, A]
+  return float(diff[both].mean())
+
+
+def run_agreement(
+  run_dir: pathlib.Path, stage: str, windows: int, key: int, closed_loop: int = 0
+) -> dict:
+  """:func:`overlap_agreement` of ``run_dir``'s ``stage`` policy on ``windows`` pairs, and
+  with ``closed_loop`` > 0 the :func:`chunk_disagreement` of as many blend rollouts."""
   import jax  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
 
@@ -81,7 +105,7 @@ def run_agreement(run_dir: pathlib.Path, stage: str, windows: int, key: int) -> 
   from cfjax import data as data_lib  # pylint: disable=import-outside-toplevel
   from cfjax import finished_runs  # pylint: disable=import-outside-toplevel
 
-  config, _, demos, policy, _, params = finished_runs.restore_finished(run_dir, stage)
+  config, env, demos, policy, _, params = finished_runs.restore_finished(run_dir, stage)
   spec = config.spec
   batch = data_lib.sample_chunk_pairs(
     jax.random.PRNGKey(key), demos.as_jax(), spec, policy.config.p, windows
@@ -90,7 +114,25 @@ def run_agreement(run_dir: pathlib.Path, stage: str, windows: int, key: int) -> 
   (old, _, y_old), (new, _, y_new) = (chunks(policy, params, batch, k) for k in (0, 1))
   mask = np.asarray(batch.target_mask)
   arrays = [np.asarray(x) for x in (old, new, y_old, y_new)]
-  return overlap_agreement(*arrays, mask[:, 0], mask[:, 1], spec.S)
+  out = overlap_agreement(*arrays, mask[:, 0], mask[:, 1], spec.S)
+  out["closed_loop"] = float("nan")
+  if closed_loop > 0:
+    from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
+    from cfjax import normalization, plan as plan_lib, rollouts  # pylint: disable=import-outside-toplevel
+
+    blend = executors_lib.build(config, ["chunkflow"])["chunkflow"]
+    traj = rollouts.rollout(
+      env,
+      policy,
+      params,
+      jax.random.PRNGKey(plan_lib.eval_seed(config.seed)),
+      executor=blend,
+      num_envs=closed_loop,
+      deterministic=True,
+    )
+    chunks = np.asarray(normalization.normalized_actions(policy.config, traj.chunks))
+    out["closed_loop"] = chunk_disagreement(chunks, np.asarray(traj.chunk_valid), traj.query_period)
+  return out
 
 
 def markdown(table: dict, runs: list[str]) -> str:
@@ -106,8 +148,10 @@ def markdown(table: dict, runs: list[str]) -> str:
 def main(argv=None) -> int:
   parser = build_parser()
   args = parser.parse_args(argv)
-  if args.windows < 1:
-    parser.error(f"--windows must be >= 1, got {args.windows}")
+  if args.windows < 1 or args.closed_loop < 0:
+    parser.error(
+      f"--windows must be >= 1 and --closed-loop >= 0, got {args.windows}, {args.closed_loop}"
+    )
   try:
     seeds = common.template_seeds(args.seeds, args.runs)
   except ValueError as e:
@@ -115,7 +159,11 @@ def main(argv=None) -> int:
   per_seed = {
     run: {
       str(s): run_agreement(
-        pathlib.Path(run if s is None else run.format(seed=s)), args.stage, args.windows, args.seed
+        pathlib.Path(run if s is None else run.format(seed=s)),
+        args.stage,
+        args.windows,
+        args.seed,
+        args.closed_loop,
       )
       for s in seeds
     }
@@ -131,6 +179,12 @@ def main(argv=None) -> int:
     f"{args.windows} pairs of demonstration windows S steps apart (clean histories), each "
     f"run's {args.stage} deterministic chunks at both queries; normalised action units, means "
     "over the overlap entries valid in both windows"
+    + (
+      f"; closed_loop: the same between consecutive queries of {args.closed_loop} rollouts "
+      "under the blend (held-out resets)"
+      if args.closed_loop
+      else ""
+    )
     + (f"; mean ± 95% CI over seeds {seeds}." if args.seeds else " (one seed)."),
   ]
   common.publish(

@@ -571,8 +571,17 @@ def test_replan_agreement_compares_the_overlap_by_hand():
   assert padded["disagreement"] == 0.5 and padded["error_new"] == 0.5
   with pytest.raises(ValueError, match="no overlap to compare: L = 3, S = 3"):
     ra.overlap_agreement(old, new, y_old, y_new, ones, ones, 3)
+  # Closed loop: chunks [B = 1, K = 3, L = 3, A = 1] queried every S = 1 step; query 2 not
+  # valid. Pair (0, 1): |[1.5, 2] - [1, 2]| = 0.5, 0, mean 0.25; pair (1, 2) left out.
+  chunks = np.array([[[[0.0], [1.0], [2.0]], [[1.5], [2.0], [9.0]], [[7.0], [7.0], [7.0]]]])
+  assert ra.chunk_disagreement(chunks, np.array([[1, 1, 0]]), 1) == 0.25
+  all_valid = ra.chunk_disagreement(chunks, np.array([[1, 1, 1]]), 1)
+  assert all_valid == pytest.approx((0.5 + 0.0 + 5.0 + 2.0) / 4)  # + |[7, 7] - [2, 9]|
+  with pytest.raises(ValueError, match="no consecutive queries to compare: O = 2, pairs 0"):
+    ra.chunk_disagreement(chunks, np.array([[1, 0, 1]]), 1)
+  got["closed_loop"] = float("nan")  # not asked for: n/a
   table = {"a": {m: common.summary([v]) for m, v in got.items()}}
-  assert "| a | 0.2500 | 0.0000 | 0.2500 | 1.0000 |" in ra.markdown(table, ["a"])
+  assert "| a | 0.2500 | 0.0000 | 0.2500 | 1.0000 | n/a |" in ra.markdown(table, ["a"])
 
 
 def test_seeds_rows_of_a_bc_only_run_are_bc_rows():
