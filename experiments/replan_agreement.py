@@ -130,8 +130,8 @@ def run_agreement(
       num_envs=closed_loop,
       deterministic=True,
     )
-    chunks = np.asarray(normalization.normalized_actions(policy.config, traj.chunks))
-    out["closed_loop"] = chunk_disagreement(chunks, np.asarray(traj.chunk_valid), traj.query_period)
+    plans = np.asarray(normalization.normalized_actions(policy.config, traj.chunks))
+    out["closed_loop"] = chunk_disagreement(plans, np.asarray(traj.chunk_valid), traj.query_period)
   return out
 
 
