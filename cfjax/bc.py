@@ -443,10 +443,11 @@ def clean_window_chunks(policy, params, batch: data_lib.ChunkPairBatch, window: 
   history, in normalised action units: ``(mean, log_std, target)``, each ``[B, L, A]`` (the BC
   fit's inputs). The flow head has no mean: its deterministic chunk (temperature 0) stands in,
   with ``log_std`` None."""
-  k = window
-  state = (batch.obs[:, k], batch.history[:, k], batch.history_mask[:, k], batch.instruction[:, k])
+  state = tuple(
+    x[:, window] for x in (batch.obs, batch.history, batch.history_mask, batch.instruction)
+  )
   net = policy.config
-  target = normalization.normalized_actions(net, batch.target[:, k])
+  target = normalization.normalized_actions(net, batch.target[:, window])
   if heads.head_of(policy) == "flow":
     chunk = policy.draw(params, *state, jax.random.PRNGKey(0), 0.0)
     return normalization.normalized_actions(net, chunk), None, target

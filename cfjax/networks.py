@@ -57,10 +57,6 @@ FLOW_TRUNKS = ("joint", "residual")
 FLOW_TIME_INPUTS = ("chunk", "position")
 
 
-_TUPLE_FIELDS = ("hidden_sizes", "residual_obs_index", "obs_shift", "obs_scale")
-_TUPLE_FIELDS += ("action_shift", "action_scale")
-
-
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
   """Static network configuration; frozen and hashable (a valid static jit argument).
@@ -156,7 +152,7 @@ class NetworkConfig:
       )
     if isinstance(self.hidden_sizes, list):
       object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
-    for name in _TUPLE_FIELDS[1:]:  # float/int vectors, also from numpy
+    for name in _TUPLE_FIELDS[1:]:  # the float/int vectors, also from numpy
       if isinstance(getattr(self, name), (list, np.ndarray)):
         object.__setattr__(self, name, tuple(np.asarray(getattr(self, name)).tolist()))
     for kind in ("obs", "action"):
@@ -236,6 +232,12 @@ class NetworkConfig:
       if name in d:
         d[name] = tuple(d[name])
     return cls(**d)
+
+
+# The tuple-valued fields, stored as JSON lists: hidden_sizes, then the vectors (default ()).
+_TUPLE_FIELDS = ("hidden_sizes",) + tuple(
+  f.name for f in dataclasses.fields(NetworkConfig) if f.default == ()
+)
 
 
 # ----------------------------------------------------------------------------------------
