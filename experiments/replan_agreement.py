@@ -14,9 +14,10 @@ normalised action units over the valid overlap entries:
 * ``ratio``: disagreement / error_new. Two independent errors of equal size give about √2 (for
   Gaussian errors, exactly); errors shared by consecutive queries give less.
 
-With ``--closed-loop N`` it also rolls each policy out on N held-out episodes under ChunkFlow's
-blend (deterministic, the run's geometry) and gives ``closed_loop``: the same disagreement
-between consecutive queries' raw chunks on the states the policy itself reaches, where no
+With ``--closed-loop N`` it also rolls each policy out on N held-out episodes, drawn as its
+run's evaluation draws them (:func:`cfjax.evaluation.eval_keys`), under ChunkFlow's blend
+(deterministic, the run's geometry) and gives ``closed_loop``: the same disagreement between
+consecutive queries' raw chunks on the states the policy itself reaches, where no
 demonstration says what is right.
 
   python -m experiments.replan_agreement "runs/x/gaussian/s{seed}" "runs/x/flow/s{seed}" \\
@@ -117,18 +118,13 @@ def run_agreement(
   out = overlap_agreement(*arrays, mask[:, 0], mask[:, 1], spec.S)
   out["closed_loop"] = float("nan")
   if closed_loop > 0:
-    from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
+    from cfjax import evaluation, executors as executors_lib  # pylint: disable=import-outside-toplevel
     from cfjax import normalization, plan as plan_lib, rollouts  # pylint: disable=import-outside-toplevel
 
     blend = executors_lib.build(config, ["chunkflow"])["chunkflow"]
+    resets, key = evaluation.eval_keys(plan_lib.eval_seed(config.seed), closed_loop)
     traj = rollouts.rollout(
-      env,
-      policy,
-      params,
-      jax.random.PRNGKey(plan_lib.eval_seed(config.seed)),
-      executor=blend,
-      num_envs=closed_loop,
-      deterministic=True,
+      env, policy, params, key, executor=blend, reset_keys=resets, deterministic=True
     )
     plans = np.asarray(normalization.normalized_actions(policy.config, traj.chunks))
     out["closed_loop"] = chunk_disagreement(plans, np.asarray(traj.chunk_valid), traj.query_period)
