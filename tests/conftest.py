@@ -4,11 +4,17 @@ import os
 import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# Four host devices let the sharding tests run on CPU; everything else uses device 0.
-if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-  os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
-  ).strip()
+# Four host devices let the sharding tests run on CPU; everything else uses device 0. The
+# suite's programs run on tiny configs, so compiling them is much of its time, and XLA:CPU's
+# backend at optimisation level 0 compiles faster (measured in docs/usage.md, "Tests"). The
+# processes the tests start inherit both flags.
+_SUITE_XLA_FLAGS = {
+  "xla_force_host_platform_device_count": "--xla_force_host_platform_device_count=4",
+  "xla_backend_optimization_level": "--xla_backend_optimization_level=0",
+}
+for _name, _flag in _SUITE_XLA_FLAGS.items():
+  if _name not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
 
 import cfjax  # noqa: E402,F401  (appends the CPU fusion-emitter flag)
 import jax  # noqa: E402

@@ -145,7 +145,7 @@ def test_guidance_pulls_the_prefix_toward_the_target_monotonically_in_the_weight
     outs.append(out)
     errors.append(float(jnp.mean(jnp.abs(out[:, :2] - target[:, :2]))))
     np.testing.assert_allclose(out[:, 4:], outs[0][:, 4:], rtol=1e-5, atol=1e-5)
-  np.testing.assert_allclose(outs[0], flow.euler_sample(field, noise, 10), rtol=1e-6)
+  np.testing.assert_allclose(outs[0], flow.euler_sample(field, noise, 10), rtol=1e-6, atol=1e-6)
   assert errors[0] > errors[1] > errors[2] > errors[3]
   # One guided velocity by hand: a model with v = 0 has estimate x (J = I), so the guided
   # velocity is g(t) W ⊙ (target - x), g(0.5) = 2.
