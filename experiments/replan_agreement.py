@@ -20,6 +20,13 @@ run's evaluation draws them (:func:`cfjax.evaluation.eval_keys`), under ChunkFlo
 consecutive queries' raw chunks on the states the policy itself reaches, where no
 demonstration says what is right.
 
+With ``--executed-episodes N`` (default 64) it also runs each executor of :data:`EXECUTED`
+open loop along N whole demonstrations: the policy is queried at every demonstration state
+(clean history) its executor would query at, the executor turns those chunks into actions, and
+``executed/NAME`` is their mean ``|a - y|`` against the demonstrator's actions over the valid
+steps (normalised units). It separates what an executor does to the policy's accuracy from
+what the closed loop adds.
+
   python -m experiments.replan_agreement "runs/x/gaussian/s{seed}" "runs/x/flow/s{seed}" \\
       --seeds 0,1,2,3,4
 
@@ -35,6 +42,7 @@ import sys
 from experiments import common
 
 METRICS = ("disagreement", "error_old", "error_new", "ratio", "closed_loop")
+EXECUTED = ("chunkflow", "temporal_ensemble", "latest", "none")
 STAGES = ("bc_final", "awac_final")
 
 
@@ -48,6 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
   parser.add_argument("--seed", type=int, default=0, help="the windows' sampling key")
   parser.add_argument(
     "--closed-loop", type=int, default=0, help="also N rollouts under the blend (0: none)"
+  )
+  parser.add_argument(
+    "--executed-episodes",
+    type=int,
+    default=64,
+    help="demonstrations to run each executor open loop along (0: none)",
   )
   parser.add_argument(
     "--seeds", default="", help="comma-separated seeds filling each run's {seed} (see above)"
@@ -94,11 +108,78 @@ def chunk_disagreement(chunks, chunk_valid, S: int) -> float:
   return float(diff[both].mean())
 
 
+def executed_error(executed, actions, length) -> float:
+  """Mean ``|executed - actions|`` over the valid steps ``t < length[i]`` of each episode;
+  ``executed``, ``actions`` ``[N, T, A]`` (numpy), ``length [N]``."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+
+  valid = np.arange(actions.shape[1])[None, :] < np.asarray(length)[:, None]  # [N, T]
+  if not valid.any():
+    raise ValueError("no valid demonstration steps to compare")
+  return float(np.abs(executed - actions)[valid].mean())
+
+
+def executed_errors(chunks, actions, length, executors: dict) -> dict:
+  """``{"executed/NAME": error}``: each executor of ``executors`` fed the chunks ``[N, T, L,
+  A]`` (the chunk queried at every step of N episodes) of its query times
+  (:func:`cfjax.chunking.execute_chunks`), its ``[N, T, A]`` actions scored against
+  ``actions`` by :func:`executed_error`."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import numpy as np  # pylint: disable=import-outside-toplevel
+
+  from cfjax import chunking  # pylint: disable=import-outside-toplevel
+
+  steps = int(np.shape(chunks)[1])
+  out = {}
+  for name, executor in executors.items():
+    run = jax.jit(jax.vmap(lambda c, ex=executor: chunking.execute_chunks(ex, c, steps)))
+    executed = np.asarray(run(np.asarray(chunks)[:, :: executor.query_period]))
+    out[f"executed/{name}"] = executed_error(executed, actions, length)
+  return out
+
+
+def open_loop_errors(policy, params, demos, config, episodes: int) -> dict:
+  """:func:`executed_errors` of each executor of :data:`EXECUTED` (the run's geometry, d = 0)
+  along the first ``episodes`` demonstrations, with the policy's deterministic chunks at every
+  demonstration state (clean history), in normalised units (every executor here averages
+  chunk entries with weights summing to one, so it commutes with the normalisation)."""
+  import jax  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  import numpy as np  # pylint: disable=import-outside-toplevel
+
+  from cfjax import bc as bc_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import data as data_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
+  from cfjax import normalization  # pylint: disable=import-outside-toplevel
+
+  demos = data_lib.select_episodes(demos, np.arange(min(episodes, demos.num_episodes))).as_jax()
+  spec, p = config.spec, policy.config.p
+  num, steps = demos.actions.shape[:2]
+  grid = jnp.meshgrid(jnp.arange(num), jnp.arange(steps), indexing="ij")
+  # slice_chunk_pair's window 0 starts S steps before its t: the windows starting at each t
+  pair = jax.vmap(lambda e, t: data_lib.slice_chunk_pair(demos, e, t + spec.S, spec, p))
+  batch = pair(grid[0].ravel(), grid[1].ravel())
+  chunks = jax.jit(bc_lib.clean_window_chunks, static_argnums=(0, 3))(policy, params, batch, 0)
+  actions = normalization.normalized_actions(policy.config, demos.actions)
+  return executed_errors(
+    np.asarray(chunks[0]).reshape(num, steps, spec.L, -1),
+    np.asarray(actions),
+    np.asarray(demos.length),
+    executors_lib.build(config, EXECUTED, delay=0),
+  )
+
+
 def run_agreement(
-  run_dir: pathlib.Path, stage: str, windows: int, key: int, closed_loop: int = 0
+  run_dir: pathlib.Path,
+  stage: str,
+  windows: int,
+  key: int,
+  closed_loop: int = 0,
+  executed_episodes: int = 0,
 ) -> dict:
-  """:func:`overlap_agreement` of ``run_dir``'s ``stage`` policy on ``windows`` pairs, and
-  with ``closed_loop`` > 0 the :func:`chunk_disagreement` of as many blend rollouts."""
+  """:func:`overlap_agreement` of ``run_dir``'s ``stage`` policy on ``windows`` pairs, with
+  ``closed_loop`` > 0 the :func:`chunk_disagreement` of as many blend rollouts, and with
+  ``executed_episodes`` > 0 its :func:`open_loop_errors`."""
   import jax  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
 
@@ -128,15 +209,18 @@ def run_agreement(
     )
     plans = np.asarray(normalization.normalized_actions(policy.config, traj.chunks))
     out["closed_loop"] = chunk_disagreement(plans, np.asarray(traj.chunk_valid), traj.query_period)
+  if executed_episodes > 0:
+    out.update(open_loop_errors(policy, params, demos, config, executed_episodes))
   return out
 
 
-def markdown(table: dict, runs: list[str]) -> str:
-  """``{run: {metric: summary}}`` as Markdown (mean ± 95% CI; the mean alone for one seed)."""
-  lines = ["| run | " + " | ".join(METRICS) + " |", "|---|" + "---:|" * len(METRICS)]
+def markdown(table: dict, runs: list[str], metrics=METRICS) -> str:
+  """``{run: {metric: summary}}`` as Markdown (mean ± 95% CI; the mean alone for one seed),
+  a column per metric of ``metrics``."""
+  lines = ["| run | " + " | ".join(metrics) + " |", "|---|" + "---:|" * len(metrics)]
   for run in runs:
     lines.append(
-      f"| {run} | " + " | ".join(common.format_ci(table[run][m], 4) for m in METRICS) + " |"
+      f"| {run} | " + " | ".join(common.format_ci(table[run][m], 4) for m in metrics) + " |"
     )
   return "\n".join(lines)
 
@@ -144,9 +228,10 @@ def markdown(table: dict, runs: list[str]) -> str:
 def main(argv=None) -> int:
   parser = build_parser()
   args = parser.parse_args(argv)
-  if args.windows < 1 or args.closed_loop < 0:
+  if args.windows < 1 or args.closed_loop < 0 or args.executed_episodes < 0:
     parser.error(
-      f"--windows must be >= 1 and --closed-loop >= 0, got {args.windows}, {args.closed_loop}"
+      "--windows must be >= 1, --closed-loop and --executed-episodes >= 0, got "
+      f"{args.windows}, {args.closed_loop}, {args.executed_episodes}"
     )
   try:
     seeds = common.template_seeds(args.seeds, args.runs)
@@ -160,13 +245,15 @@ def main(argv=None) -> int:
         args.windows,
         args.seed,
         args.closed_loop,
+        args.executed_episodes,
       )
       for s in seeds
     }
     for run in args.runs
   }
+  executed = [f"executed/{name}" for name in EXECUTED] if args.executed_episodes else []
   table = {
-    run: {m: common.summary([v[m] for v in by_seed.values()]) for m in METRICS}
+    run: {m: common.summary([v[m] for v in by_seed.values()]) for m in (*METRICS, *executed)}
     for run, by_seed in per_seed.items()
   }
   body = [
@@ -183,6 +270,15 @@ def main(argv=None) -> int:
     )
     + (f"; mean ± 95% CI over seeds {seeds}." if args.seeds else " (one seed)."),
   ]
+  if executed:
+    body += [
+      "",
+      markdown(table, list(args.runs), executed),
+      "",
+      f"Each executor open loop along {args.executed_episodes} whole demonstrations (queried "
+      "at the demonstration's states, clean histories): mean |a - y| of its executed actions "
+      "against the demonstrator's, normalised units, over the valid steps.",
+    ]
   common.publish(
     args.out,
     "experiments.replan_agreement",

@@ -584,6 +584,36 @@ def test_replan_agreement_compares_the_overlap_by_hand():
   assert "| a | 0.2500 | 0.0000 | 0.2500 | 1.0000 | n/a |" in ra.markdown(table, ["a"])
 
 
+def test_replan_agreement_s_open_loop_error_of_each_executor_by_hand():
+  # One episode of T = 8 steps, 7 valid, A = 1; the chunk queried at step t predicts step t + j
+  # with error j * δ. An executor's action at t then errs by δ times the age of what it
+  # executes: `none` (L = 4, back to back) t mod 4, `latest` (S = 2) t mod 2; a constant offset
+  # of every entry is every executor's error (their weights sum to one).
+  from cfjax import chunking
+  from experiments import replan_agreement as ra
+
+  T, L, delta = 8, 4, 0.1
+  y = np.arange(T + L, dtype=np.float32) ** 2 / 10  # demonstrator's actions, any values
+  chunks = np.array([[y[t + j] + j * delta for j in range(L)] for t in range(T)])
+  chunks = chunks[None, :, :, None].astype(np.float32)  # [N = 1, T, L, A = 1]
+  actions, length = y[None, :T, None], np.array([7])
+  executors = {
+    "none": chunking.make_executor("none", chunking.ChunkSpec(L, 0, 0)),
+    "latest": chunking.make_executor("latest", chunking.ChunkSpec(L, 2, 0)),
+    "blend": chunking.make_executor("blend", chunking.ChunkSpec(L, 2, 0)),
+  }
+  got = ra.executed_errors(chunks, actions, length, executors)
+  assert got["executed/none"] == pytest.approx(delta * (0 + 1 + 2 + 3 + 0 + 1 + 2) / 7, rel=1e-5)
+  assert got["executed/latest"] == pytest.approx(delta * 3 / 7, rel=1e-5)
+  ages = chunking.prediction_ages(executors["blend"], T)[:7]
+  assert got["executed/blend"] == pytest.approx(delta * ages.mean(), rel=1e-5)
+  offset = chunks - delta * np.arange(L, dtype=np.float32)[None, None, :, None] + 0.25
+  for name, value in ra.executed_errors(offset, actions, length, executors).items():
+    assert value == pytest.approx(0.25, rel=1e-5), name
+  with pytest.raises(ValueError, match="no valid demonstration steps"):
+    ra.executed_error(actions, actions, np.array([0]))
+
+
 def test_seeds_rows_of_a_bc_only_run_are_bc_rows():
   from experiments import seeds as seeds_lib
 
