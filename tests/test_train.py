@@ -676,6 +676,24 @@ def test_a_bad_mujoco_gl_is_one_line_and_only_where_rendering_is_asked_for(tmp_p
   assert not (tmp_path / "v").exists()
 
 
+def test_replan_agreement_runs_on_a_finished_run_with_its_defaults(smoke_run, tmp_path):
+  # The diagnostic on a run folder as a user runs it (its default open-loop executors
+  # included; fewer window pairs for time): every metric comes back finite, the executors'
+  # errors positive, and the Markdown has both tables.
+  from experiments import replan_agreement as ra  # pylint: disable=import-outside-toplevel
+
+  out = tmp_path / "ra"
+  assert ra.main([smoke_run["run_dir"], "--windows", "64", f"--out={out}"]) == 0
+  (row,) = fileio.read_json(out.with_suffix(".json"))["per_seed"][smoke_run["run_dir"]].values()
+  executed = [f"executed/{name}" for name in ra.EXECUTED]
+  assert set(row) == {*ra.METRICS, *executed}
+  assert all(np.isfinite(row[m]) for m in ra.METRICS if m != "closed_loop")
+  assert all(row[m] > 0 for m in executed), row
+  text = out.with_suffix(".md").read_text()
+  assert "| run | disagreement |" in text
+  assert "| run | executed/chunkflow | executed/temporal_ensemble |" in text
+
+
 def test_eval_checkpoint_reproduces_the_run_s_own_rows(smoke_run, tmp_path):
   # A registered name is built from the run's config, and a bare 'blend' blends against the
   # run's own source (--blend-against=plan by default), so both give the run's chunkflow row.
