@@ -36,6 +36,7 @@ Prints a Markdown table (mean ± 95% CI over the seeds) and writes ``OUT.{json,m
 from __future__ import annotations
 
 import argparse
+import functools
 import pathlib
 import sys
 
@@ -43,6 +44,14 @@ from experiments import common
 
 METRICS = ("disagreement", "error_old", "error_new", "ratio", "closed_loop")
 EXECUTED = ("chunkflow", "temporal_ensemble", "latest", "none")
+
+
+def executed_metric(name: str) -> str:
+  """The result key of executor ``name``'s open-loop error: ``executed/NAME``."""
+  return f"executed/{name}"
+
+
+EXECUTED_METRICS = tuple(executed_metric(name) for name in EXECUTED)
 STAGES = ("bc_final", "awac_final")
 
 
@@ -108,6 +117,16 @@ def chunk_disagreement(chunks, chunk_valid, S: int) -> float:
   return float(diff[both].mean())
 
 
+@functools.cache
+def _window_chunks():
+  """``bc.clean_window_chunks`` jitted (policy and window static), one wrapper for the module."""
+  import jax  # pylint: disable=import-outside-toplevel
+
+  from cfjax import bc as bc_lib  # pylint: disable=import-outside-toplevel
+
+  return jax.jit(bc_lib.clean_window_chunks, static_argnums=(0, 3))
+
+
 def executed_error(executed, actions, length) -> float:
   """Mean ``|executed - actions|`` over the valid steps ``t < length[i]`` of each episode;
   ``executed``, ``actions`` ``[N, T, A]`` (numpy), ``length [N]``."""
@@ -120,7 +139,7 @@ def executed_error(executed, actions, length) -> float:
 
 
 def executed_errors(chunks, actions, length, executors: dict) -> dict:
-  """``{"executed/NAME": error}``: each executor of ``executors`` fed the chunks ``[N, T, L,
+  """``{executed_metric(NAME): error}``: each executor of ``executors`` fed the chunks ``[N, T, L,
   A]`` (the chunk queried at every step of N episodes) of its query times
   (:func:`cfjax.chunking.execute_chunks`), its ``[N, T, A]`` actions scored against
   ``actions`` by :func:`executed_error`."""
@@ -134,7 +153,7 @@ def executed_errors(chunks, actions, length, executors: dict) -> dict:
   for name, executor in executors.items():
     run = jax.jit(jax.vmap(lambda c, ex=executor: chunking.execute_chunks(ex, c, steps)))
     executed = np.asarray(run(np.asarray(chunks)[:, :: executor.query_period]))
-    out[f"executed/{name}"] = executed_error(executed, actions, length)
+    out[executed_metric(name)] = executed_error(executed, actions, length)
   return out
 
 
@@ -147,7 +166,6 @@ def open_loop_errors(policy, params, demos, config, episodes: int) -> dict:
   import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
 
-  from cfjax import bc as bc_lib  # pylint: disable=import-outside-toplevel
   from cfjax import data as data_lib  # pylint: disable=import-outside-toplevel
   from cfjax import executors as executors_lib  # pylint: disable=import-outside-toplevel
   from cfjax import normalization  # pylint: disable=import-outside-toplevel
@@ -159,7 +177,7 @@ def open_loop_errors(policy, params, demos, config, episodes: int) -> dict:
   # slice_chunk_pair's window 0 starts S steps before its t: the windows starting at each t
   pair = jax.vmap(lambda e, t: data_lib.slice_chunk_pair(demos, e, t + spec.S, spec, p))
   batch = pair(grid[0].ravel(), grid[1].ravel())
-  chunks = jax.jit(bc_lib.clean_window_chunks, static_argnums=(0, 3))(policy, params, batch, 0)
+  chunks = _window_chunks()(policy, params, batch, 0)
   actions = normalization.normalized_actions(policy.config, demos.actions)
   return executed_errors(
     np.asarray(chunks[0]).reshape(num, steps, spec.L, -1),
@@ -183,7 +201,6 @@ def run_agreement(
   import jax  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
 
-  from cfjax import bc as bc_lib  # pylint: disable=import-outside-toplevel
   from cfjax import data as data_lib  # pylint: disable=import-outside-toplevel
   from cfjax import finished_runs  # pylint: disable=import-outside-toplevel
 
@@ -192,8 +209,7 @@ def run_agreement(
   batch = data_lib.sample_chunk_pairs(
     jax.random.PRNGKey(key), demos.as_jax(), spec, policy.config.p, windows
   )
-  chunks = jax.jit(bc_lib.clean_window_chunks, static_argnums=(0, 3))
-  (old, _, y_old), (new, _, y_new) = (chunks(policy, params, batch, k) for k in (0, 1))
+  (old, _, y_old), (new, _, y_new) = (_window_chunks()(policy, params, batch, k) for k in (0, 1))
   mask = np.asarray(batch.target_mask)
   arrays = [np.asarray(x) for x in (old, new, y_old, y_new)]
   out = overlap_agreement(*arrays, mask[:, 0], mask[:, 1], spec.S)
@@ -251,7 +267,7 @@ def main(argv=None) -> int:
     }
     for run in args.runs
   }
-  executed = [f"executed/{name}" for name in EXECUTED] if args.executed_episodes else []
+  executed = list(EXECUTED_METRICS) if args.executed_episodes else []
   table = {
     run: {m: common.summary([v[m] for v in by_seed.values()]) for m in (*METRICS, *executed)}
     for run, by_seed in per_seed.items()

@@ -685,10 +685,9 @@ def test_replan_agreement_runs_on_a_finished_run_with_its_defaults(smoke_run, tm
   out = tmp_path / "ra"
   assert ra.main([smoke_run["run_dir"], "--windows", "64", f"--out={out}"]) == 0
   (row,) = fileio.read_json(out.with_suffix(".json"))["per_seed"][smoke_run["run_dir"]].values()
-  executed = [f"executed/{name}" for name in ra.EXECUTED]
-  assert set(row) == {*ra.METRICS, *executed}
+  assert set(row) == {*ra.METRICS, *ra.EXECUTED_METRICS}
   assert all(np.isfinite(row[m]) for m in ra.METRICS if m != "closed_loop")
-  assert all(row[m] > 0 for m in executed), row
+  assert all(row[m] > 0 for m in ra.EXECUTED_METRICS), row
   text = out.with_suffix(".md").read_text()
   assert "| run | disagreement |" in text
   assert "| run | executed/chunkflow | executed/temporal_ensemble |" in text
