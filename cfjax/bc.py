@@ -290,7 +290,7 @@ def flow_bc_loss(
   estimates of both windows (``ĉ = x_t + (1 - t) v`` for ``"velocity"``), mapped to the
   normalised action units the Gaussian head's terms use (so the seam compares one absolute
   time under both windows' residual offsets). Scheduled sampling reads the EMA actor's
-  deterministic chunk (:meth:`FlowPolicy.draw` at temperature 0, K Euler steps), drawn only
+  deterministic chunk (:meth:`FlowPolicy.draw` at temperature 0), drawn only
   when there is a history to corrupt. With ``config.rtc_train_delay`` D, each window's first
   ``d ~ U{0..D}`` positions are given clean (``x = z``, flow time 1: :func:`flow.prefix_times`)
   and every term's mask leaves them out (training-time RTC, Black et al. 2025).
@@ -441,8 +441,8 @@ def _fit(policy, params, batch: data_lib.ChunkPairBatch):
 def clean_window_chunks(policy, params, batch: data_lib.ChunkPairBatch, window: int = 1):
   """The policy on window ``window`` (0 or 1, S steps later) of ``batch`` with its clean
   history, in normalised action units: ``(mean, log_std, target)``, each ``[B, L, A]`` (the BC
-  fit's inputs). The flow head has no mean: its deterministic chunk (temperature 0) stands in,
-  with ``log_std`` None."""
+  fit's inputs). For the flow head its deterministic chunk (temperature 0,
+  ``--flow-deterministic``) stands in for the mean, with ``log_std`` None."""
   state = tuple(
     x[:, window] for x in (batch.obs, batch.history, batch.history_mask, batch.instruction)
   )

@@ -77,7 +77,7 @@ import pathlib
 import re
 import shutil
 import time
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import jax
 import numpy as np
@@ -389,6 +389,7 @@ def restore(
   *,
   expect: Mapping[str, Any] | None = None,
   stage: str | None = None,
+  read_meta: Callable[[dict], dict] | None = None,
 ) -> tuple[Any, dict]:
   """Restores a checkpoint into the structure, shapes and placement of ``target_pytree``.
 
@@ -406,9 +407,12 @@ def restore(
       jax array leaves give the restored arrays' sharding.
     expect: meta fields that must match, e.g. ``expect_from(this_runs_meta)``.
     stage: the stage; None means the latest stage with a good checkpoint (as ``latest()``).
+    read_meta: the stored meta as this code reads it, compared with ``expect`` (e.g. a config
+      field added since the checkpoint was written set to what it meant then); None: as stored.
 
   Returns:
-    ``(state, meta)``: the restored pytree (same structure as ``target_pytree``) and the meta.
+    ``(state, meta)``: the restored pytree (same structure as ``target_pytree``) and the
+    stored meta.
   """
   stage = _resolve_stage(manager, stage)
   step = check_int("step", step, 0)
@@ -423,7 +427,7 @@ def restore(
     )
   manager.orbax_manager(stage).reload()
   meta, layout = _read_json_items(manager, stage, step)
-  check_match(step_dir, meta, layout, target_pytree, expect)
+  check_match(step_dir, read_meta(meta) if read_meta else meta, layout, target_pytree, expect)
   # orbax restores into np.ndarray but not into numpy scalars: ask for 0-d arrays, convert back.
   orbax_target = jax.tree.map(
     lambda x: np.asarray(x) if isinstance(x, np.generic) else x, target_pytree
@@ -451,6 +455,7 @@ def restore_latest(
   *,
   expect: Mapping[str, Any] | None = None,
   stage: str | None = None,
+  read_meta: Callable[[dict], dict] | None = None,
 ) -> tuple[int, Any, dict] | None:
   """Restores the newest checkpoint of a stage that reads back, falling back past corrupt ones.
 
@@ -460,7 +465,7 @@ def restore_latest(
   is not refused.
 
   Args:
-    manager, target_pytree, expect: as :func:`restore`.
+    manager, target_pytree, expect, read_meta: as :func:`restore`.
     stage: the stage; None means the latest stage with a good checkpoint.
 
   Returns:
@@ -473,7 +478,9 @@ def restore_latest(
     stage = found[1]["stage"]
   for step in reversed(good_steps(manager, stage)):
     try:
-      state, meta = restore(manager, step, target_pytree, expect=expect, stage=stage)
+      state, meta = restore(
+        manager, step, target_pytree, expect=expect, stage=stage, read_meta=read_meta
+      )
     except CheckpointCorruptError as e:
       # Its meta reads but its arrays do not: out of the stage's tree with it, so that the
       # resumed run can save this step again (a readable-looking folder would block it).

@@ -199,6 +199,16 @@ class TrainConfig:
     choices=flow.TIME_DISTS,
     since="the flow head's time distribution",
   )
+  flow_deterministic: str = _flag(
+    "the chunk --policy-head=flow executes when drawn deterministically (evaluation, and the "
+    "executors but rtc, rtc_train and bid): mean (the clean-chunk estimate at flow time 0 from "
+    "zero noise, the head's conditional mean, as the Gaussian head executes its mean; one "
+    "network call) or ode (the --flow-steps Euler steps from zero noise: the earlier draw)",
+    "mean",
+    choices=networks.FLOW_DETERMINISTIC,
+    since="the flow head's mean chunk",
+    before="ode",
+  )
   log_std_min: float = _flag(
     "lower bound of the policy's log-std (normalised action units with --normalize)",
     -5.0,

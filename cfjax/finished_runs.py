@@ -6,6 +6,8 @@ contrasting executor (BID's forward contrast) is evaluated against. Used by
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 
 from cfjax import awac as awac_lib
@@ -69,6 +71,25 @@ def restore_finished(run_dir, stage: str):
       )
     state, _ = ckpt.restore(manager, found[0], target, stage=stage)
   return config, env, demos, policy, critics, state.params
+
+
+def with_flow_deterministic(policy, value: str):
+  """``policy`` (a restored flow policy) with its deterministic chunk ``value``
+  (``NetworkConfig.flow_deterministic``: ``"mean"`` or ``"ode"``); no parameter changes, so a
+  checkpoint is evaluated under either. :class:`cfjax.errors.RunConfigError` for another head
+  or value."""
+  if value not in networks.FLOW_DETERMINISTIC:
+    raise errors.RunConfigError(
+      f"flow_deterministic must be one of {networks.FLOW_DETERMINISTIC}, got {value!r}"
+    )
+  if policy.config.head != "flow":
+    raise errors.RunConfigError(
+      f"flow_deterministic={value!r} needs a flow policy; this run has the "
+      f"{policy.config.head} head"
+    )
+  return dataclasses.replace(
+    policy, config=dataclasses.replace(policy.config, flow_deterministic=value)
+  )
 
 
 def contrast_params(run_dir, stage: str, executors):

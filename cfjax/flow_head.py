@@ -171,6 +171,15 @@ class FlowPolicy:
       lambda x, t: self.velocity(*state, x, t), noise, self.config.flow_steps
     )
 
+  def mean_normalized(self, params, obs, history, history_mask, instruction):
+    """The head's conditional mean chunk ``[B, L, A]`` (normalised): its clean estimate at flow
+    time 0 from zero noise. At t = 0 the input ``x_0 = ε`` carries nothing of the chunk, so
+    the denoiser's training optimum there is ``E[c | o, h, l]`` whatever ε; ε = 0 is the
+    noise's own mean. For ``flow_output="velocity"`` it is ``v(0, 0)``, the same estimate."""
+    shape = (obs.shape[0], *self.chunk_shape)
+    x_0, t = jnp.zeros(shape, obs.dtype), jnp.zeros(shape[:1], obs.dtype)
+    return self.denoise(params, obs, history, history_mask, instruction, x_0, t)[0]
+
   def _noise(self, obs, key, temperature: float):
     """``temperature · ε [B, L, A]``, one key per chunk (``jax.random.split(key, B)``); zeros
     at ``temperature == 0``."""
@@ -183,10 +192,13 @@ class FlowPolicy:
 
   def draw(self, params, obs, history, history_mask, instruction, key, temperature: float):
     """A raw chunk ``[B, L, A]`` from noise ``temperature · ε`` (ε standard normal, one key per
-    chunk from ``jax.random.split(key, B)``); ``temperature == 0`` integrates from 0, the one
-    deterministic chunk of the state."""
-    noise = self._noise(obs, key, temperature)
-    z = self.sample_normalized(params, obs, history, history_mask, instruction, noise)
+    chunk from ``jax.random.split(key, B)``). ``temperature == 0`` gives the one deterministic
+    chunk of the state, ``config.flow_deterministic``'s: the conditional mean
+    (:meth:`mean_normalized`, ``"mean"``) or the Euler integral from zero noise (``"ode"``)."""
+    state = (params, obs, history, history_mask, instruction)
+    if networks.deterministic(temperature) and self.config.flow_deterministic == "mean":
+      return self.raw_chunk(obs, self.mean_normalized(*state))
+    z = self.sample_normalized(*state, self._noise(obs, key, temperature))
     return self.raw_chunk(obs, z)
 
   def draw_guided(

@@ -55,6 +55,7 @@ HEADS = ("gaussian", "flow")
 FLOW_OUTPUTS = ("clean", "velocity")
 FLOW_TRUNKS = ("joint", "residual")
 FLOW_TIME_INPUTS = ("chunk", "position")
+FLOW_DETERMINISTIC = ("mean", "ode")  # the flow head's chunk at temperature 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,11 +94,14 @@ class NetworkConfig:
     head: the chunk head, ``"gaussian"`` (this module's :class:`Policy`) or ``"flow"`` (a
       flow-matching velocity field, :class:`cfjax.flow_head.FlowPolicy`; MLP trunk only);
       :func:`cfjax.heads.make_policy` builds either.
-    flow_steps, flow_output, flow_trunk, flow_time_input, flow_time_dist: the flow head's
-      (docs/design.md §10) Euler steps K per chunk, output (``"clean"``: the clean chunk ĉ and
-      a log-std per entry; or ``"velocity"``), trunk (``"joint"`` or ``"residual"``), flow-time
-      input (``"chunk"``, or ``"position"``: flow checkpoints from before the field) and the
-      distribution of its training flow times (:func:`cfjax.flow.sample_times`).
+    flow_steps, flow_output, flow_trunk, flow_time_input, flow_time_dist, flow_deterministic:
+      the flow head's (docs/design.md §10) Euler steps K per chunk, output (``"clean"``: the
+      clean chunk ĉ and a log-std per entry; or ``"velocity"``), trunk (``"joint"`` or
+      ``"residual"``), flow-time input (``"chunk"``, or ``"position"``: flow checkpoints from
+      before the field), the distribution of its training flow times
+      (:func:`cfjax.flow.sample_times`) and its chunk at temperature 0 (``"mean"``: the clean
+      estimate at flow time 0, the conditional mean; or ``"ode"``, the Euler integral from
+      zero noise: flow checkpoints from before the field).
     normalize_history: with an action normaliser, the networks read the executed-action
       history in the same normalised coordinates as the chunk targets
       (:func:`normalized_history`: relative to the residual offset, then ``(h - shift) /
@@ -132,6 +136,7 @@ class NetworkConfig:
   flow_trunk: str = "joint"
   flow_time_input: str = "chunk"
   flow_time_dist: str = "uniform"
+  flow_deterministic: str = "mean"
 
   def __post_init__(self):
     for name in (
@@ -192,6 +197,7 @@ class NetworkConfig:
       ("flow_trunk", FLOW_TRUNKS),
       ("flow_time_input", FLOW_TIME_INPUTS),
       ("flow_time_dist", flow.TIME_DISTS),
+      ("flow_deterministic", FLOW_DETERMINISTIC),
     ):
       if (value := getattr(self, name)) not in allowed:
         raise ValueError(f"NetworkConfig.{name} must be one of {allowed}, got {value!r}")
@@ -221,13 +227,15 @@ class NetworkConfig:
   def from_dict(cls, d: dict[str, Any]) -> "NetworkConfig":
     d = dict(d)
     d.setdefault("normalize_history", False)  # written before the field: raw histories
-    if d.get("head") == "flow":
-      if "flow_output" not in d:
-        raise ValueError(
-          "this flow-head checkpoint predates NetworkConfig.flow_output (and the flow head's "
-          "present time features): cfjax cannot rebuild its network; train it again"
-        )
-      d.setdefault("flow_time_input", "position")  # flow checkpoints before the field
+    if d.get("head") == "flow" and "flow_output" not in d:
+      raise ValueError(
+        "this flow-head checkpoint predates NetworkConfig.flow_output (and the flow head's "
+        "present time features): cfjax cannot rebuild its network; train it again"
+      )
+    # Written before the field: what those runs did (the run config's before= values; the
+    # Gaussian head reads neither).
+    d.setdefault("flow_time_input", "position")
+    d.setdefault("flow_deterministic", "ode")  # the Euler integral from zero noise
     for name in _TUPLE_FIELDS:
       if name in d:
         d[name] = tuple(d[name])

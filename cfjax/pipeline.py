@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import logging
 import math
 import pathlib
@@ -158,6 +159,15 @@ def _check_finite(stage: str, step: int, metrics: dict, manager) -> None:
   )
 
 
+def stored_meta_as_read(meta: dict) -> dict:
+  """A checkpoint's meta with its network config as this code reads it
+  (:meth:`cfjax.networks.NetworkConfig.from_dict`: a field added since the checkpoint was
+  written takes what those runs did), so a run resumes across a newer network field."""
+  if not isinstance(meta.get("network"), dict):
+    return meta
+  return {**meta, "network": networks.NetworkConfig.from_dict(meta["network"]).to_dict()}
+
+
 def _resume_stage(manager, stage: str, state, expect: dict, log: RunLogger | None):
   """Restores ``stage``'s ``*_final`` checkpoint, else its newest good one, into ``state``.
 
@@ -168,11 +178,12 @@ def _resume_stage(manager, stage: str, state, expect: dict, log: RunLogger | Non
   """
   if manager is None:
     return state, 0, False
-  final = ckpt.restore_latest(manager, state, expect=expect, stage=f"{stage}_final")
+  restore = functools.partial(ckpt.restore_latest, expect=expect, read_meta=stored_meta_as_read)
+  final = restore(manager, state, stage=f"{stage}_final")
   if final is not None:  # (an unreadable final is set aside; the stage's own ones follow)
     stage_report.info(log, f"{stage}: finished earlier (step {final[0]}); using {stage}_final")
     return final[1], final[0], True
-  found = ckpt.restore_latest(manager, state, expect=expect, stage=stage)
+  found = restore(manager, state, stage=stage)
   if found is None:
     if log is not None:
       log.drop(stage)  # rows of a start killed before its first checkpoint

@@ -15,7 +15,8 @@ default the run's ``--blend-against``), ``alpha=``, ``m=``. Prints a Markdown ta
 writes ``OUT.md`` and ``OUT.json`` (``--out``). ``--video N`` also renders the first N evaluated
 episodes per executor into ``OUT-videos/``. ``--sample`` executes the policy's samples (the
 Gaussian head's ``mean + std · ε``, the flow head's integral from ``ε``; ε standard normal,
-fresh at every decision) instead of its deterministic chunk (the mean; the integral from 0).
+fresh at every decision) instead of its deterministic chunk (the mean; for the flow head its
+``--flow-deterministic`` one, the checkpoint's unless given).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import sys
 
 import cfjax  # noqa: F401  (XLA flags before jax)
 
-from cfjax import chunking, finished_runs, pipeline, run_folder, train, video
+from cfjax import chunking, finished_runs, networks, pipeline, run_folder, train, video
 from cfjax import config as config_lib
 from cfjax import executors as executors_lib
 from experiments import common
@@ -100,6 +101,13 @@ def main(argv=None) -> int:
     help="execute samples of the policy (noise ε ~ N(0, I) at every decision) instead of its "
     "deterministic chunk",
   )
+  parser.add_argument(
+    "--flow-deterministic",
+    default=None,
+    choices=networks.FLOW_DETERMINISTIC,
+    help="a flow run's deterministic chunk (mean or ode, as cfjax.train's flag; default: the "
+    "checkpoint's, ode for flow runs from before the flag)",
+  )
   args = parser.parse_args(argv)
   if args.video < 0:
     parser.error(f"--video must be >= 0, got {args.video}")
@@ -110,6 +118,8 @@ def main(argv=None) -> int:
   try:
     backend = video.gl_backend() if args.video else None  # before any work
     config, env, _, policy, _, params = finished_runs.restore_finished(args.run, args.stage)
+    if args.flow_deterministic is not None:
+      policy = finished_runs.with_flow_deterministic(policy, args.flow_deterministic)
   except train.USER_ERRORS as e:
     return _error(str(e))
   try:

@@ -6,7 +6,7 @@ ensembling averages every chunk that covers a step, ``none`` (O = 0) never has t
 mixes matters: two chunks that err the same way agree, two that err differently do not. This
 measures it where the answer is known: on pairs of demonstration windows S steps apart (clean
 histories, the same windows for every run of a seed), each run's deterministic chunks at
-both queries (the Gaussian head's mean; the flow head's Euler integral from zero noise), in
+both queries (the Gaussian head's mean; the flow head's ``--flow-deterministic`` chunk), in
 normalised action units over the valid overlap entries:
 
 * ``disagreement``: ``|c_new[j] - c_old[S + j]|``, j < O, what the two queries disagree on;
@@ -74,6 +74,13 @@ def build_parser() -> argparse.ArgumentParser:
   )
   parser.add_argument(
     "--seeds", default="", help="comma-separated seeds filling each run's {seed} (see above)"
+  )
+  parser.add_argument(
+    "--flow-deterministic",
+    default=None,
+    choices=("mean", "ode"),
+    help="the flow runs' deterministic chunk (cfjax.train's flag; default: each checkpoint's; "
+    "Gaussian runs execute their mean either way)",
   )
   parser.add_argument("--out", default="runs/replan_agreement", help="OUT.json / OUT.md")
   return parser
@@ -194,10 +201,13 @@ def run_agreement(
   key: int,
   closed_loop: int = 0,
   executed_episodes: int = 0,
+  flow_deterministic: str | None = None,
 ) -> dict:
   """:func:`overlap_agreement` of ``run_dir``'s ``stage`` policy on ``windows`` pairs, with
   ``closed_loop`` > 0 the :func:`chunk_disagreement` of as many blend rollouts, and with
-  ``executed_episodes`` > 0 its :func:`open_loop_errors`."""
+  ``executed_episodes`` > 0 its :func:`open_loop_errors`. ``flow_deterministic``: a flow
+  policy's deterministic chunk (:func:`cfjax.finished_runs.with_flow_deterministic`; None:
+  the checkpoint's)."""
   import jax  # pylint: disable=import-outside-toplevel
   import numpy as np  # pylint: disable=import-outside-toplevel
 
@@ -205,6 +215,8 @@ def run_agreement(
   from cfjax import finished_runs  # pylint: disable=import-outside-toplevel
 
   config, env, demos, policy, _, params = finished_runs.restore_finished(run_dir, stage)
+  if flow_deterministic is not None and policy.config.head == "flow":
+    policy = finished_runs.with_flow_deterministic(policy, flow_deterministic)
   spec = config.spec
   batch = data_lib.sample_chunk_pairs(
     jax.random.PRNGKey(key), demos.as_jax(), spec, policy.config.p, windows
@@ -262,6 +274,7 @@ def main(argv=None) -> int:
         args.seed,
         args.closed_loop,
         args.executed_episodes,
+        args.flow_deterministic,
       )
       for s in seeds
     }

@@ -13,6 +13,7 @@ import textwrap
 import time
 
 import cfjax  # noqa: F401  (XLA flags before jax)
+from dataclasses import replace as dataclasses_replace
 from cfjax import checkpoint as ck
 from cfjax.chunking import ChunkSpec
 
@@ -390,6 +391,29 @@ def test_mismatch_refusal_names_each_field(run, state):
       "network": {"hidden": (8, 8), "head": "gaussian"},
     },
   )
+
+
+def test_a_checkpoint_written_before_a_network_field_matches_as_the_run_reads_it(run, state):
+  from cfjax import networks, pipeline
+
+  net = networks.NetworkConfig(L=10, p=4, head="flow", flow_time_input="chunk")
+  stored = net.to_dict()
+  del stored["flow_deterministic"]  # written before the field
+  meta = {**_meta(), "network": stored}
+  ck.save(run, 4, stage="bc", state_pytree=state, meta=meta)
+  older = dataclasses_replace(net, flow_deterministic="ode")  # what this run reads it as
+  expect = ck.expect_from({**meta, "network": older.to_dict()})
+  with pytest.raises(ck.CheckpointMismatchError, match="checkpoint has no network.flow_determ"):
+    ck.restore(run, 4, state, expect=expect)
+  read = pipeline.stored_meta_as_read
+  restored, got = ck.restore(run, 4, state, expect=expect, read_meta=read)
+  assert got["network"] == stored  # the meta returned is the stored one
+  assert ck.restore_latest(run, state, expect=expect, read_meta=read)[0] == 4
+  # Read as the present default it would not match what the run reads it as.
+  with pytest.raises(ck.CheckpointMismatchError, match="flow_deterministic='mean'"):
+    ck.restore(
+      run, 4, state, expect=ck.expect_from({**meta, "network": net.to_dict()}), read_meta=read
+    )
 
 
 def test_shape_mismatch_names_leaf_and_shapes(run, state):

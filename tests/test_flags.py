@@ -102,7 +102,20 @@ def test_a_stored_config_may_lack_only_the_fields_added_after_it_was_written():
   # A field whose default changed what new runs do reads as what the older runs did.
   older = flags.with_older_values(config_lib.TrainConfig, old)
   assert older["flow_time_input"] == "position" and older["policy_head"] == "gaussian"
+  assert older["flow_deterministic"] == "ode"
   assert config_lib.TrainConfig().flow_time_input == "chunk"
+  assert config_lib.TrainConfig().flow_deterministic == "mean"
+  # A network field's reading of older checkpoints (NetworkConfig.from_dict) is the flag's
+  # before= value, so a resumed older run builds the network its checkpoints match.
+  from cfjax import networks
+
+  shared = {f.name for f in dataclasses.fields(networks.NetworkConfig)} & set(since)
+  assert {"flow_time_input", "flow_deterministic"} <= shared
+  bare = networks.NetworkConfig.from_dict(
+    {"L": 10, "p": 4, "hidden_sizes": [8], "head": "flow", "flow_output": "clean"}
+  )
+  for name in shared:
+    assert getattr(bare, name) == older[name], name
   with pytest.raises(ValueError, match="needs since="):
     flags.flag_field("x", 1, range=flags.ANY, before=2)
   del old["bc_beta"]  # a field every stored config must name

@@ -65,7 +65,7 @@ def test_flow_policy_velocity_and_draws_under_jit_and_vmap():
   v_other = policy.velocity(params, obs, history, mask, instruction, x_t, jnp.full((3,), 0.7))
   assert float(jnp.max(jnp.abs(v_other - v))) > 1e-4
   # A draw is keyed: the same key gives the same chunk, another key another; temperature 0 is
-  # the Euler integral from zero noise (no key used).
+  # the head's conditional mean (no key used), below.
   draw = jax.jit(policy.draw, static_argnums=6)
   key = jax.random.PRNGKey(2)
   a = draw(params, obs, history, mask, instruction, key, 1.0)
@@ -74,17 +74,49 @@ def test_flow_policy_velocity_and_draws_under_jit_and_vmap():
   np.testing.assert_array_equal(a, b)
   assert float(jnp.max(jnp.abs(a - c))) > 1e-4
   zero = policy.draw(params, obs, history, mask, instruction, key, 0.0)
-  by_hand = flow.euler_sample(
-    lambda x, t: policy.velocity(params, obs, history, mask, instruction, x, t),
-    jnp.zeros((3, 6, A)),
-    4,
+  euler = lambda p, k: flow.euler_sample(  # noqa: E731  (K Euler steps from zero noise)
+    lambda x, t: p.velocity(params, obs, history, mask, instruction, x, t), jnp.zeros((3, 6, A)), k
   )
-  np.testing.assert_allclose(zero, by_hand, rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(zero, euler(policy, 1), rtol=1e-5, atol=1e-6)
+  ode = heads.make_policy(_config(flow_deterministic="ode"), OBS, A, VOCAB)
+  ode_zero = ode.draw(params, obs, history, mask, instruction, key, 0.0)
+  np.testing.assert_allclose(ode_zero, euler(ode, 4), rtol=1e-5, atol=1e-6)
+  assert float(jnp.max(jnp.abs(ode_zero - zero))) > 1e-4
+  np.testing.assert_array_equal(ode.draw(params, obs, history, mask, instruction, key, 1.0), a)
   # vmapped over an outer axis of single states it equals the batch.
   one = jax.vmap(
     lambda o, h, m, i: policy.draw(params, o[None], h[None], m[None], i[None], key, 0.0)[0]
   )(obs, history, mask, instruction)
   np.testing.assert_allclose(one, zero, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("output", networks.FLOW_OUTPUTS)
+def test_the_deterministic_chunk_is_the_clean_estimate_at_flow_time_0_from_zero_noise(output):
+  # Hand-derived: a clean-output head's Euler step from x = 0 at t = 0 with dt = 1 lands on
+  # ĉ(0, 0) (x_1 = 0 + 1 · (ĉ - 0) / (1 - 0)); a velocity head's clean estimate at t = 0 is
+  # x_0 + v = v(0, 0). Either is the network's output at x_t = 0, t = 0, mapped to raw units.
+  policy = heads.make_policy(
+    _config(flow_output=output, action_shift=(0.1, -0.2, 0.3), action_scale=(2.0, 0.5, 1.0)),
+    OBS,
+    A,
+    VOCAB,
+  )
+  params = policy.init(jax.random.PRNGKey(4))
+  obs, history, mask, instruction = _state(jax.random.PRNGKey(5))
+  out, _ = policy.module.apply(
+    params, obs, history, mask, instruction, jnp.zeros((3, 6, A)), jnp.zeros((3,))
+  )
+  by_hand = np.asarray(out) * np.array([2.0, 0.5, 1.0]) + np.array([0.1, -0.2, 0.3])
+  draw = jax.jit(policy.draw, static_argnums=6)
+  got = draw(params, obs, history, mask, instruction, jax.random.PRNGKey(6), 0.0)
+  np.testing.assert_allclose(got, by_hand, rtol=1e-5, atol=1e-6)
+  # One chunk per state under vmap, as the batch.
+  one = jax.vmap(
+    lambda o, h, m, i: policy.draw(params, o[None], h[None], m[None], i[None], None, 0.0)[0]
+  )(obs, history, mask, instruction)
+  np.testing.assert_allclose(one, got, rtol=1e-5, atol=1e-6)
+  with pytest.raises(ValueError, match=r"flow_deterministic must be one of \('mean', 'ode'\)"):
+    _config(flow_deterministic="median")
 
 
 def test_the_head_s_data_space_is_the_normalised_chunk_relative_to_the_residual_offset():
@@ -340,10 +372,13 @@ def test_flow_checkpoints_from_before_the_chunk_time_input_keep_their_network():
   del old["flow_time_input"]
   stored = networks.NetworkConfig.from_dict(old)
   assert stored.flow_time_input == "position"
+  # and its deterministic chunk stays the Euler integral it was evaluated with.
+  del old["flow_deterministic"]
+  assert networks.NetworkConfig.from_dict(old).flow_deterministic == "ode"
   assert shape(heads.make_policy(stored, OBS, A, VOCAB)) == (trunk_in + 6 * 8, 32)
   gaussian = networks.NetworkConfig(L=6, p=2).to_dict()
   del gaussian["flow_time_input"]
-  assert networks.NetworkConfig.from_dict(gaussian).flow_time_input == "chunk"  # unused
+  assert networks.NetworkConfig.from_dict(gaussian).flow_time_input == "position"  # unused
   with pytest.raises(ValueError, match=r"flow_time_input must be one of \('chunk', 'position'\)"):
     _config(flow_time_input="token")
 
@@ -427,7 +462,22 @@ def test_cli_flow_head_trains_by_bc_and_awac_and_evaluates(tmp_path, capsys):
   assert awac_rows and all(np.isfinite(m.get("awac/actor_loss", 0.0)) for m in awac_rows)
   assert 0.0 <= results["final"]["chunkflow"]["success"] <= 1.0
   stored = json.loads((out / "config.json").read_text())
-  assert stored["policy_head"] == "flow"
+  assert stored["policy_head"] == "flow" and stored["flow_deterministic"] == "mean"
+  # Its checkpoint re-evaluated as a user does: by default its own row; under the Euler
+  # integral from zero noise other actions.
+  from experiments import eval_checkpoint  # pylint: disable=import-outside-toplevel
+
+  ev = tmp_path / "ev"
+  again = ["--run", str(out), "--stage", "awac_final", "--executors", "chunkflow", f"--out={ev}"]
+  rows = {}
+  for extra in ([], ["--flow-deterministic", "ode"]):
+    assert eval_checkpoint.main([*again, *extra]) == 0
+    rows[len(extra)] = json.loads(ev.with_suffix(".json").read_text())["table"]["chunkflow"]
+  own = results["final"]["chunkflow"]
+  assert {k: rows[0][k] for k in own if not k.startswith("arl")} == {
+    k: own[k] for k in own if not k.startswith("arl")
+  }
+  assert rows[2]["msd1"] != own["msd1"]
   # Resuming it as a Gaussian run is refused, naming the flag.
   capsys.readouterr()
   gaussian = [*argv[:2], "--eval-executors=chunkflow,none", "--policy-head=gaussian"]

@@ -693,7 +693,7 @@ def test_replan_agreement_runs_on_a_finished_run_with_its_defaults(smoke_run, tm
   assert "| run | executed/chunkflow | executed/temporal_ensemble |" in text
 
 
-def test_eval_checkpoint_reproduces_the_run_s_own_rows(smoke_run, tmp_path):
+def test_eval_checkpoint_reproduces_the_run_s_own_rows(smoke_run, tmp_path, capsys):
   # A registered name is built from the run's config, and a bare 'blend' blends against the
   # run's own source (--blend-against=plan by default), so both give the run's chunkflow row.
   from experiments import eval_checkpoint  # pylint: disable=import-outside-toplevel
@@ -717,6 +717,11 @@ def test_eval_checkpoint_reproduces_the_run_s_own_rows(smoke_run, tmp_path):
   sampled = fileio.read_json(out.with_suffix(".json"))
   assert sampled["config"]["deterministic"] is False
   assert sampled["table"]["chunkflow"]["msd1"] != table["chunkflow"]["msd1"]
+  # --flow-deterministic names a flow head's chunk: refused for this Gaussian run, one line.
+  assert eval_checkpoint.main([*argv, "--flow-deterministic", "mean"]) == 2
+  assert "flow_deterministic='mean' needs a flow policy; this run has the gaussian head" in (
+    capsys.readouterr().err
+  )
 
 
 def test_sigterm_and_sigint_save_stop_in_one_line_and_resume_to_the_same_metrics(
