@@ -310,7 +310,7 @@ def flow_bc_loss(
   obs = flat(batch.obs)
   z = policy.normalized_chunk(obs, flat(batch.target))
   noise = jax.random.normal(key_noise, z.shape, z.dtype)
-  t = flow.sample_times(key_time, num * 2, net.flow_time_dist, z.dtype)
+  t = flow.sample_times(key_time, num * 2, net.flow_time_dist, z.dtype, net.flow_time_zero)
   mask = batch.target_mask
   if config.rtc_train_delay:  # training-time RTC: a clean prefix of d ~ U{0..D} positions
     d = jax.random.randint(jax.random.fold_in(key, 3), (num * 2,), 0, config.rtc_train_delay + 1)

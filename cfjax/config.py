@@ -199,6 +199,14 @@ class TrainConfig:
     choices=flow.TIME_DISTS,
     since="the flow head's time distribution",
   )
+  flow_time_zero: float = _flag(
+    "the share of --policy-head=flow's training flow times set to 0 (pure noise), where the "
+    "clean estimate is the conditional mean --flow-deterministic=mean executes; the rest "
+    "follow --flow-time-dist",
+    0.0,
+    range=flags.Range(0, 1, high_open=True),
+    since="the flow head's zero-time share",
+  )
   flow_deterministic: str = _flag(
     "the chunk --policy-head=flow executes when drawn deterministically (evaluation, and the "
     "executors but rtc, rtc_train and bid): mean (the clean-chunk estimate at flow time 0 from "

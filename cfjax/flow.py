@@ -44,17 +44,29 @@ def interpolate(noise: jax.Array, chunk: jax.Array, t: jax.Array) -> jax.Array:
   return (1.0 - tt) * noise + tt * chunk
 
 
-def sample_times(key: jax.Array, num: int, dist: str, dtype=jnp.float32) -> jax.Array:
+def sample_times(
+  key: jax.Array, num: int, dist: str, dtype=jnp.float32, zero_share: float = 0.0
+) -> jax.Array:
   """Flow times ``t [num]`` of training pairs: ``"uniform"`` on ``[0, 1)``, or ``"beta"``, π0's
   (Black et al., 2024), which weights the noisy end: ``t = s (1 - u)`` with ``u ~ Beta(a, 1)``,
   ``(a, s) =`` :data:`BETA_TIME`, so ``p(t) = (a / s) (1 - t / s)^(a - 1)`` on ``[0, s]`` and
-  ``E[t] = s / (a + 1)`` (0.4). Unknown ``dist``: ValueError naming the allowed ones."""
+  ``E[t] = s / (a + 1)`` (0.4). With ``zero_share`` q > 0 each time is instead 0 with
+  probability q (the pure-noise end, where the clean estimate is the conditional mean a
+  ``flow_deterministic="mean"`` head executes; the draw from ``fold_in(key, 1)``, so q = 0
+  gives the plain distribution's times). Unknown ``dist`` or q outside [0, 1): ValueError."""
+  if not 0.0 <= zero_share < 1.0:
+    raise ValueError(f"zero_share must be in [0, 1), got {zero_share!r}")
   if dist == "uniform":
-    return jax.random.uniform(key, (num,), dtype)
-  if dist == "beta":
+    t = jax.random.uniform(key, (num,), dtype)
+  elif dist == "beta":
     a, s = BETA_TIME
-    return s * (1.0 - jax.random.beta(key, a, 1.0, (num,), dtype))
-  raise ValueError(f"flow time distribution must be one of {TIME_DISTS}, got {dist!r}")
+    t = s * (1.0 - jax.random.beta(key, a, 1.0, (num,), dtype))
+  else:
+    raise ValueError(f"flow time distribution must be one of {TIME_DISTS}, got {dist!r}")
+  if zero_share == 0.0:
+    return t
+  at_zero = jax.random.uniform(jax.random.fold_in(key, 1), (num,)) < zero_share
+  return jnp.where(at_zero, jnp.zeros_like(t), t)
 
 
 def velocity_target(noise: jax.Array, chunk: jax.Array) -> jax.Array:

@@ -77,7 +77,7 @@ def chunk_gaussian(policy, params, obs, history, history_mask, instruction, chun
   z = policy.normalized_chunk(obs, chunk)
   key_noise, key_time = jax.random.split(key)
   noise = jax.random.normal(key_noise, z.shape, z.dtype)
-  t = flow.sample_times(key_time, z.shape[0], net.flow_time_dist, z.dtype)
+  t = flow.sample_times(key_time, z.shape[0], net.flow_time_dist, z.dtype, net.flow_time_zero)
   x_t = flow.interpolate(noise, z, t)
   clean, log_std = policy.denoise(params, obs, history, history_mask, instruction, x_t, t)
   return policy.raw_chunk(obs, clean), normalization.raw_log_std(net, log_std)

@@ -102,6 +102,8 @@ class NetworkConfig:
       (:func:`cfjax.flow.sample_times`) and its chunk at temperature 0 (``"mean"``: the clean
       estimate at flow time 0, the conditional mean; or ``"ode"``, the Euler integral from
       zero noise: flow checkpoints from before the field).
+    flow_time_zero: the share of the flow head's training flow times set to 0 (the
+      ``zero_share`` of :func:`cfjax.flow.sample_times`).
     normalize_history: with an action normaliser, the networks read the executed-action
       history in the same normalised coordinates as the chunk targets
       (:func:`normalized_history`: relative to the residual offset, then ``(h - shift) /
@@ -137,6 +139,7 @@ class NetworkConfig:
   flow_time_input: str = "chunk"
   flow_time_dist: str = "uniform"
   flow_deterministic: str = "mean"
+  flow_time_zero: float = 0.0
 
   def __post_init__(self):
     for name in (
@@ -207,6 +210,10 @@ class NetworkConfig:
       raise ValueError(
         f"NetworkConfig.log_std_min must be < log_std_max, got "
         f"log_std_min={self.log_std_min!r}, log_std_max={self.log_std_max!r}"
+      )
+    if not 0.0 <= float(self.flow_time_zero) < 1.0:
+      raise ValueError(
+        f"NetworkConfig.flow_time_zero must be in [0, 1), got {self.flow_time_zero!r}"
       )
     if not float(self.obs_clip) > 0:
       raise ValueError(f"NetworkConfig.obs_clip must be > 0, got {self.obs_clip!r}")

@@ -60,6 +60,20 @@ def test_training_times_follow_their_distribution_by_hand():
   assert (beta < 0.05).mean() == pytest.approx(1 - (1 - 0.05 / s) ** 1.5, abs=2e-3)
   with pytest.raises(ValueError, match=r"one of \('uniform', 'beta'\), got 'normal'"):
     flow.sample_times(jax.random.PRNGKey(0), 4, "normal")
+  # A zero share q: each time is 0 with probability q, the others keep their distribution
+  # (uniform: the nonzero ones have mean 1/2); q = 0 gives the plain times.
+  mixed = np.asarray(
+    jax.jit(flow.sample_times, static_argnums=(1, 2, 3, 4))(
+      jax.random.PRNGKey(0), n, "uniform", jnp.float32, 0.25
+    )
+  )
+  assert (mixed == 0).mean() == pytest.approx(0.25, abs=3e-3)
+  assert mixed[mixed > 0].mean() == pytest.approx(0.5, abs=3e-3)
+  np.testing.assert_array_equal(mixed[mixed > 0], uniform[mixed > 0])
+  plain = flow.sample_times(jax.random.PRNGKey(0), n, "uniform", zero_share=0.0)
+  np.testing.assert_array_equal(plain, uniform)
+  with pytest.raises(ValueError, match=r"zero_share must be in \[0, 1\), got 1.0"):
+    flow.sample_times(jax.random.PRNGKey(0), 4, "uniform", zero_share=1.0)
 
 
 def test_euler_integrates_a_constant_and_the_straight_path_field_exactly():

@@ -224,16 +224,22 @@ def test_flow_bc_loss_is_the_flow_matching_loss_plus_the_terms_on_the_clean_esti
 _TIMES_BY_HAND = {  # the training flow times of 8 pairs from a key (cfjax.flow.sample_times)
   "uniform": lambda k: jax.random.uniform(k, (8,)),
   "beta": lambda k: 0.999 * (1.0 - jax.random.beta(k, 1.5, 1.0, (8,))),
+  # uniform, each time 0 where a second uniform from fold_in(key, 1) is below the share 0.5
+  "uniform, zero 0.5": lambda k: jnp.where(
+    jax.random.uniform(jax.random.fold_in(k, 1), (8,)) < 0.5, 0.0, jax.random.uniform(k, (8,))
+  ),
 }
 
 
-@pytest.mark.parametrize("time_dist", ["uniform", "beta"])
+@pytest.mark.parametrize("time_dist", list(_TIMES_BY_HAND))
 def test_a_clean_output_flow_bc_loss_is_the_bc_likelihood_of_its_clean_estimate(time_dist):
   # flow_output="clean": the network's ĉ and log-std at (x_t, t) take the Gaussian head's
   # whole L_sup. With the λ terms off and the MSE, that is the squared error of ĉ (summed
   # over valid entries) averaged over the two windows and the batch, by hand; t is drawn from
   # the head's flow_time_dist.
-  policy = heads.make_policy(_config(p=0, flow_time_dist=time_dist), OBS, A, VOCAB)
+  dist, _, zero = time_dist.partition(", zero ")
+  net = _config(p=0, flow_time_dist=dist, flow_time_zero=float(zero or 0))
+  policy = heads.make_policy(net, OBS, A, VOCAB)
   params = policy.init(jax.random.PRNGKey(0))
   assert "log_std" in params["params"] and "clean" in params["params"]
   batch = _pair_batch(jax.random.PRNGKey(6), p=0)
