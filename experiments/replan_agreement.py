@@ -56,6 +56,8 @@ STAGES = ("bc_final", "awac_final")
 
 
 def build_parser() -> argparse.ArgumentParser:
+  from cfjax import networks  # pylint: disable=import-outside-toplevel
+
   parser = argparse.ArgumentParser(
     prog="python -m experiments.replan_agreement", description=__doc__.split("\n")[0]
   )
@@ -78,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
   parser.add_argument(
     "--flow-deterministic",
     default=None,
-    choices=("mean", "ode"),
+    choices=networks.FLOW_DETERMINISTIC,
     help="the flow runs' deterministic chunk (cfjax.train's flag; default: each checkpoint's; "
     "Gaussian runs execute their mean either way)",
   )

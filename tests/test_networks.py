@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cfjax import networks, normalization
+from cfjax import networks, normalization, running_stats
 from cfjax import critics as critics_lib
 
 OBS, A, P, L, VOCAB, W, B = 7, 2, 3, 5, 6, 4, 3
@@ -148,18 +148,20 @@ def test_factories_are_hashable_and_validate():
 class RunningStatsTest(chex.TestCase):
   @chex.variants(with_jit=True, without_jit=True)
   def test_running_stats_by_hand(self):
-    update = self.variant(networks.update_running_stats)
-    stats = networks.init_running_stats(1)
+    update = self.variant(running_stats.update_running_stats)
+    stats = running_stats.init_running_stats(1)
     stats = update(stats, jnp.asarray([[1.0], [3.0]]))
     stats = update(stats, jnp.asarray([[5.0], [100.0]]), jnp.asarray([1.0, 0.0]))
     # Seen 1, 3, 5 (100 masked out): mean 3, population var (4 + 0 + 4) / 3 = 8/3.
     np.testing.assert_allclose(stats.mean, [3.0], rtol=1e-6)
     np.testing.assert_allclose(stats.std**2, [8.0 / 3.0], rtol=1e-6)
     np.testing.assert_allclose(stats.count, 3.0)
-    z = self.variant(networks.normalize)(stats, jnp.asarray([[3.0 + np.sqrt(8.0 / 3.0)]]))
+    z = self.variant(running_stats.normalize)(stats, jnp.asarray([[3.0 + np.sqrt(8.0 / 3.0)]]))
     np.testing.assert_allclose(z, [[1.0]], rtol=1e-5)
-    fresh = networks.init_running_stats(2)
-    np.testing.assert_allclose(networks.normalize(fresh, jnp.asarray([2.0, -3.0])), [2.0, -3.0])
+    fresh = running_stats.init_running_stats(2)
+    np.testing.assert_allclose(
+      running_stats.normalize(fresh, jnp.asarray([2.0, -3.0])), [2.0, -3.0]
+    )
 
 
 def test_normalised_action_and_history_coordinates_by_hand():
