@@ -30,6 +30,7 @@ from flax import struct
 from cfjax import data as data_lib
 from cfjax import distributed
 from cfjax import flow
+from cfjax import flow_head
 from cfjax import heads
 from cfjax import history as history_lib
 from cfjax import loss_checks
@@ -283,7 +284,8 @@ def flow_bc_loss(
   """The flow head's ``L_sup`` + prior (docs/design.md §10); returns ``(loss, metrics)``.
 
   Each window's target chunk, in the head's data space (:meth:`FlowPolicy.normalized_chunk`),
-  gets its own noise ε and flow time ``t ~ U[0, 1]``. The likelihood term: for
+  gets its own noise ε and flow time t (:func:`cfjax.flow_head.training_noise_and_times`: the
+  head's time distribution and zero-time share). The likelihood term: for
   ``flow_output="clean"`` the BC likelihood (``--bc-loss``, the Gaussian head's) of the chunk
   under the head's clean estimate ``ĉ`` and log-std at ``(x_t, t)``; for ``"velocity"`` the
   flow-matching loss (``bc/flow``). The continuity and seam terms act on the clean-chunk
@@ -309,8 +311,7 @@ def flow_bc_loss(
   flat, unflat = _pair_axes(num)
   obs = flat(batch.obs)
   z = policy.normalized_chunk(obs, flat(batch.target))
-  noise = jax.random.normal(key_noise, z.shape, z.dtype)
-  t = flow.sample_times(key_time, num * 2, net.flow_time_dist, z.dtype, net.flow_time_zero)
+  noise, t = flow_head.training_noise_and_times(net, key_noise, key_time, z)
   mask = batch.target_mask
   if config.rtc_train_delay:  # training-time RTC: a clean prefix of d ~ U{0..D} positions
     d = jax.random.randint(jax.random.fold_in(key, 3), (num * 2,), 0, config.rtc_train_delay + 1)

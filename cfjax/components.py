@@ -122,6 +122,7 @@ def network_config(c, demos: DemoSet | None = None, env: Any = None) -> networks
     flow_time_dist=c.flow_time_dist,
     flow_deterministic=c.flow_deterministic,
     flow_time_zero=c.flow_time_zero,
+    flow_time_zero_input=c.flow_time_zero_input,
     log_std_min=c.log_std_min,
     **extra,
   )

@@ -207,6 +207,14 @@ class TrainConfig:
     range=flags.Range(0, 1, high_open=True),
     since="the flow head's zero-time share",
   )
+  flow_time_zero_input: str = _flag(
+    "the noisy chunk the --flow-time-zero pairs read: zero (x = 0, the input the mean chunk of "
+    "--flow-deterministic=mean is computed from) or noise (x = ε, as any pair at flow time 0)",
+    "zero",
+    choices=networks.FLOW_ZERO_INPUTS,
+    since="the zero-time share's zero input",
+    before="noise",
+  )
   flow_deterministic: str = _flag(
     "the chunk --policy-head=flow executes when drawn deterministically (evaluation, and the "
     "executors but rtc, rtc_train and bid): mean (the clean-chunk estimate at flow time 0 from "

@@ -244,6 +244,22 @@ class FlowPolicy:
     return self.raw_chunk(obs, z)
 
 
+def training_noise_and_times(
+  config: networks.NetworkConfig, key_noise: jax.Array, key_time: jax.Array, z: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+  """The noise ``ε [B, L, A]`` and flow times ``t [B]`` of the flow head's training pairs for
+  the normalised chunks ``z [B, L, A]`` (BC's and AWAC's likelihood, docs/design.md §10): ε
+  standard normal from ``key_noise``, ``t`` from :func:`cfjax.flow.sample_times` of ``key_time``
+  with the config's distribution and zero-time share. With ``flow_time_zero`` > 0 and
+  ``flow_time_zero_input="zero"`` the pairs at t = 0 get ``ε = 0``: they train the estimate
+  at the very input :meth:`FlowPolicy.mean_normalized` reads."""
+  noise = jax.random.normal(key_noise, z.shape, z.dtype)
+  t = flow.sample_times(key_time, z.shape[0], config.flow_time_dist, z.dtype, config.flow_time_zero)
+  if config.flow_time_zero > 0 and config.flow_time_zero_input == "zero":
+    noise = jnp.where((t == 0.0)[:, None, None], jnp.zeros_like(noise), noise)
+  return noise, t
+
+
 def make_flow_policy(
   config: networks.NetworkConfig, obs_size: int, action_size: int, instruction_vocab
 ) -> FlowPolicy:

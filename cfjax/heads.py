@@ -64,9 +64,9 @@ def chunk_gaussian(policy, params, obs, history, history_mask, instruction, chun
   likelihood terms read for the raw chunk ``chunk [B, L, A]`` at the decision state: the
   Gaussian head's own ``apply`` (``chunk`` and ``key`` unused); for a clean-output flow head
   its denoiser at ``x_t = (1 - t) ε + t z`` of the chunk's normalised ``z``, with ``ε`` and
-  ``t`` (the head's training distribution, :func:`cfjax.flow.sample_times`) per chunk from
-  ``key`` (the same key gives the same ``(ε, t)``, so two params' Gaussians are comparable).
-  A velocity-output flow head has no log-std: refused."""
+  ``t`` (the head's training pairs', :func:`cfjax.flow_head.training_noise_and_times`) per
+  chunk from ``key`` (the same key gives the same ``(ε, t)``, so two params' Gaussians are
+  comparable). A velocity-output flow head has no log-std: refused."""
   if head_of(policy) != "flow":
     return policy.apply(params, obs, history, history_mask, instruction)
   net = policy.config
@@ -76,8 +76,7 @@ def chunk_gaussian(policy, params, obs, history, history_mask, instruction, chun
     )
   z = policy.normalized_chunk(obs, chunk)
   key_noise, key_time = jax.random.split(key)
-  noise = jax.random.normal(key_noise, z.shape, z.dtype)
-  t = flow.sample_times(key_time, z.shape[0], net.flow_time_dist, z.dtype, net.flow_time_zero)
+  noise, t = flow_head.training_noise_and_times(net, key_noise, key_time, z)
   x_t = flow.interpolate(noise, z, t)
   clean, log_std = policy.denoise(params, obs, history, history_mask, instruction, x_t, t)
   return policy.raw_chunk(obs, clean), normalization.raw_log_std(net, log_std)

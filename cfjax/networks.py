@@ -54,6 +54,7 @@ FLOW_OUTPUTS = ("clean", "velocity")
 FLOW_TRUNKS = ("joint", "residual")
 FLOW_TIME_INPUTS = ("chunk", "position")
 FLOW_DETERMINISTIC = ("mean", "ode")  # the flow head's chunk at temperature 0
+FLOW_ZERO_INPUTS = ("zero", "noise")  # the noisy chunk of its zero-time training share
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,6 +103,9 @@ class NetworkConfig:
       zero noise: flow checkpoints from before the field).
     flow_time_zero: the share of the flow head's training flow times set to 0 (the
       ``zero_share`` of :func:`cfjax.flow.sample_times`).
+    flow_time_zero_input: the noisy chunk those pairs read (with ``flow_time_zero`` > 0):
+      ``"zero"``, ``x_0 = 0``, the input the mean chunk is computed from; or ``"noise"``, ``x_0
+      = ε`` as any pair at t = 0 (flow checkpoints from before the field).
     normalize_history: with an action normaliser, the networks read the executed-action
       history in the same normalised coordinates as the chunk targets
       (:func:`normalized_history`: relative to the residual offset, then ``(h - shift) /
@@ -138,6 +142,7 @@ class NetworkConfig:
   flow_time_dist: str = "uniform"
   flow_deterministic: str = "mean"
   flow_time_zero: float = 0.0
+  flow_time_zero_input: str = "zero"
 
   def __post_init__(self):
     for name in (
@@ -199,6 +204,7 @@ class NetworkConfig:
       ("flow_time_input", FLOW_TIME_INPUTS),
       ("flow_time_dist", flow.TIME_DISTS),
       ("flow_deterministic", FLOW_DETERMINISTIC),
+      ("flow_time_zero_input", FLOW_ZERO_INPUTS),
     ):
       if (value := getattr(self, name)) not in allowed:
         raise ValueError(f"NetworkConfig.{name} must be one of {allowed}, got {value!r}")
@@ -241,6 +247,7 @@ class NetworkConfig:
     # Gaussian head reads neither).
     d.setdefault("flow_time_input", "position")
     d.setdefault("flow_deterministic", "ode")  # the Euler integral from zero noise
+    d.setdefault("flow_time_zero_input", "noise")  # the zero-time share read ε
     for name in _TUPLE_FIELDS:
       if name in d:
         d[name] = tuple(d[name])

@@ -119,6 +119,48 @@ def test_the_deterministic_chunk_is_the_clean_estimate_at_flow_time_0_from_zero_
     _config(flow_deterministic="median")
 
 
+@pytest.mark.parametrize("share, zero_input", [(0.5, "zero"), (0.5, "noise"), (0.0, "zero")])
+def test_the_zero_time_share_trains_the_mean_chunk_at_its_own_input(share, zero_input):
+  # Hand-derived: the training pairs' ε is the standard normal of key_noise and t the head's
+  # sample_times of key_time. With a share q > 0 read at "zero", the pairs at t = 0 get ε = 0,
+  # so x_t = 0 there and the denoiser's estimate on them is the mean chunk
+  # (mean_normalized) itself; "noise" and q = 0 leave ε as drawn (q = 0: the earlier pairs).
+  net = _config(flow_time_zero=share, flow_time_zero_input=zero_input)
+  policy = heads.make_policy(net, OBS, A, VOCAB)
+  params = policy.init(jax.random.PRNGKey(0))
+  state = _state(jax.random.PRNGKey(1), batch=16)
+  z = jax.random.normal(jax.random.PRNGKey(2), (16, 6, A))
+  k_noise, k_time = jax.random.PRNGKey(3), jax.random.PRNGKey(4)
+  pairs = jax.jit(lambda kn: flow_head.training_noise_and_times(net, kn, k_time, z))
+  noise, t = pairs(k_noise)
+  drawn = jax.random.normal(k_noise, z.shape)
+  np.testing.assert_array_equal(t, flow.sample_times(k_time, 16, "uniform", zero_share=share))
+  at_zero = np.asarray(t) == 0
+  if share and zero_input == "zero":
+    assert 0 < at_zero.sum() < 16
+    np.testing.assert_array_equal(noise[at_zero], 0.0)
+    np.testing.assert_array_equal(noise[~at_zero], drawn[~at_zero])
+    x_t = flow.interpolate(noise, z, t)
+    np.testing.assert_array_equal(x_t[at_zero], 0.0)
+    estimate, _ = policy.denoise(params, *state, x_t, t)
+    mean = policy.mean_normalized(params, *state)
+    np.testing.assert_allclose(estimate[at_zero], mean[at_zero], rtol=1e-5, atol=1e-6)
+    # AWAC's likelihood (heads.chunk_gaussian) reads the same pairs from its key's split.
+    chunk = policy.raw_chunk(state[0], z)
+    got, _ = heads.chunk_gaussian(policy, params, *state, chunk, jax.random.PRNGKey(5))
+    kn, kt = jax.random.split(jax.random.PRNGKey(5))
+    e, tt = flow_head.training_noise_and_times(net, kn, kt, z)
+    by_hand, _ = policy.denoise(params, *state, flow.interpolate(e, z, tt), tt)
+    np.testing.assert_allclose(got, policy.raw_chunk(state[0], by_hand), rtol=1e-5, atol=1e-5)
+  else:
+    np.testing.assert_array_equal(noise, drawn)
+  # One key per row under vmap gives each row its own pairs, as the batch of one key would.
+  batched = jax.vmap(lambda kn: pairs(kn)[0])(jax.random.split(k_noise, 2))
+  np.testing.assert_array_equal(batched[0], pairs(jax.random.split(k_noise, 2)[0])[0])
+  with pytest.raises(ValueError, match=r"flow_time_zero_input must be one of \('zero', 'noise'\)"):
+    _config(flow_time_zero_input="eps")
+
+
 def test_the_head_s_data_space_is_the_normalised_chunk_relative_to_the_residual_offset():
   cfg = _config(
     action_shift=(1.0, -2.0, 0.5), action_scale=(2.0, 0.5, 4.0), residual_obs_index=(0, -1, 2)
@@ -231,14 +273,22 @@ _TIMES_BY_HAND = {  # the training flow times of 8 pairs from a key (cfjax.flow.
 }
 
 
-@pytest.mark.parametrize("time_dist", list(_TIMES_BY_HAND))
-def test_a_clean_output_flow_bc_loss_is_the_bc_likelihood_of_its_clean_estimate(time_dist):
+@pytest.mark.parametrize(
+  "time_dist, zero_input",
+  [(name, "zero") for name in _TIMES_BY_HAND] + [("uniform, zero 0.5", "noise")],
+)
+def test_a_clean_output_flow_bc_loss_is_the_bc_likelihood_of_its_clean_estimate(
+  time_dist, zero_input
+):
   # flow_output="clean": the network's ĉ and log-std at (x_t, t) take the Gaussian head's
   # whole L_sup. With the λ terms off and the MSE, that is the squared error of ĉ (summed
   # over valid entries) averaged over the two windows and the batch, by hand; t is drawn from
-  # the head's flow_time_dist.
+  # the head's flow_time_dist. The pairs of a zero-time share read x = 0 (the default
+  # flow_time_zero_input) or ε.
   dist, _, zero = time_dist.partition(", zero ")
-  net = _config(p=0, flow_time_dist=dist, flow_time_zero=float(zero or 0))
+  net = _config(
+    p=0, flow_time_dist=dist, flow_time_zero=float(zero or 0), flow_time_zero_input=zero_input
+  )
   policy = heads.make_policy(net, OBS, A, VOCAB)
   params = policy.init(jax.random.PRNGKey(0))
   assert "log_std" in params["params"] and "clean" in params["params"]
@@ -257,7 +307,11 @@ def test_a_clean_output_flow_bc_loss_is_the_bc_likelihood_of_its_clean_estimate(
   obs = batch.obs.reshape(8, OBS)
   z = policy.normalized_chunk(obs, batch.target.reshape(8, 6, A))
   t = _TIMES_BY_HAND[time_dist](k_time)
-  x_t = flow.interpolate(jax.random.normal(k_noise, z.shape), z, t)
+  noise = jax.random.normal(k_noise, z.shape)
+  if zero and zero_input == "zero":
+    noise = noise * (t != 0)[:, None, None]
+    assert 0 < int((t == 0).sum()) < 8  # both kinds of pair are in the batch
+  x_t = flow.interpolate(noise, z, t)
   flat = lambda x: x.reshape((8,) + x.shape[2:])  # noqa: E731
   state = (obs, flat(batch.history), flat(batch.history_mask), flat(batch.instruction))
   clean, log_std = policy.denoise(params, *state, x_t, t)
@@ -381,6 +435,9 @@ def test_flow_checkpoints_from_before_the_chunk_time_input_keep_their_network():
   # and its deterministic chunk stays the Euler integral it was evaluated with.
   del old["flow_deterministic"]
   assert networks.NetworkConfig.from_dict(old).flow_deterministic == "ode"
+  # and a zero-time share, if it had one, keeps reading the noise it was trained on.
+  del old["flow_time_zero_input"]
+  assert networks.NetworkConfig.from_dict(old).flow_time_zero_input == "noise"
   assert shape(heads.make_policy(stored, OBS, A, VOCAB)) == (trunk_in + 6 * 8, 32)
   gaussian = networks.NetworkConfig(L=6, p=2).to_dict()
   del gaussian["flow_time_input"]
