@@ -203,9 +203,10 @@ class TrainConfig:
     "the share of --policy-head=flow's training flow times set to 0 (pure noise), where the "
     "clean estimate is the conditional mean --flow-deterministic=mean executes; the rest "
     "follow --flow-time-dist",
-    0.0,
+    0.9,
     range=flags.Range(0, 1, high_open=True),
     since="the flow head's zero-time share",
+    before=0.0,
   )
   flow_time_zero_input: str = _flag(
     "the noisy chunk the --flow-time-zero pairs read: zero (x = 0, the input the mean chunk of "

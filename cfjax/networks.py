@@ -141,7 +141,7 @@ class NetworkConfig:
   flow_time_input: str = "chunk"
   flow_time_dist: str = "uniform"
   flow_deterministic: str = "mean"
-  flow_time_zero: float = 0.0
+  flow_time_zero: float = 0.9
   flow_time_zero_input: str = "zero"
 
   def __post_init__(self):
@@ -247,6 +247,7 @@ class NetworkConfig:
     # Gaussian head reads neither).
     d.setdefault("flow_time_input", "position")
     d.setdefault("flow_deterministic", "ode")  # the Euler integral from zero noise
+    d.setdefault("flow_time_zero", 0.0)  # no zero-time share
     d.setdefault("flow_time_zero_input", "noise")  # the zero-time share read ε
     for name in _TUPLE_FIELDS:
       if name in d:

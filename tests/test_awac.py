@@ -331,7 +331,9 @@ def test_a_flow_head_s_actor_loss_is_the_gaussian_terms_on_its_denoiser_at_one_n
   from cfjax import flow, heads, normalization
 
   ep = _episodes()
-  net = networks.NetworkConfig(L=SPEC.L, p=2, hidden_sizes=(16,), head="flow", flow_steps=2)
+  net = networks.NetworkConfig(
+    L=SPEC.L, p=2, hidden_sizes=(16,), head="flow", flow_steps=2, flow_time_zero=0.0
+  )  # t ~ U[0, 1] by hand below; the zero-time share's pairs: test_flow_head
   policy = heads.make_policy(net, OBS, A, 2)
   params = policy.init(jax.random.PRNGKey(0))
   old = jax.tree_util.tree_map(lambda x: x * 1.1, params)

@@ -103,6 +103,7 @@ def test_a_stored_config_may_lack_only_the_fields_added_after_it_was_written():
   older = flags.with_older_values(config_lib.TrainConfig, old)
   assert older["flow_time_input"] == "position" and older["policy_head"] == "gaussian"
   assert older["flow_deterministic"] == "ode"
+  assert older["flow_time_zero"] == 0.0 and config_lib.TrainConfig().flow_time_zero == 0.9
   assert config_lib.TrainConfig().flow_time_input == "chunk"
   assert config_lib.TrainConfig().flow_deterministic == "mean"
   # A network field's reading of older checkpoints (NetworkConfig.from_dict) is the flag's

@@ -18,7 +18,9 @@ OBS, A, VOCAB = 5, 3, 7
 
 
 def _config(**kw):
+  # No zero-time share unless a test asks (the by-hand pairs draw t ~ U[0, 1]).
   base = dict(L=6, p=2, hidden_sizes=(32,), embed_size=8, head="flow", flow_steps=4)
+  base["flow_time_zero"] = 0.0
   return networks.NetworkConfig(**{**base, **kw})
 
 
