@@ -102,7 +102,8 @@ class NetworkConfig:
       estimate at flow time 0, the conditional mean; or ``"ode"``, the Euler integral from
       zero noise: flow checkpoints from before the field).
     flow_time_zero: the share of the flow head's training flow times set to 0 (the
-      ``zero_share`` of :func:`cfjax.flow.sample_times`).
+      ``zero_share`` of :func:`cfjax.flow.sample_times`; flow checkpoints from before the
+      field: 0).
     flow_time_zero_input: the noisy chunk those pairs read (with ``flow_time_zero`` > 0):
       ``"zero"``, ``x_0 = 0``, the input the mean chunk is computed from; or ``"noise"``, ``x_0
       = ε`` as any pair at t = 0 (flow checkpoints from before the field).
