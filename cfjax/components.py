@@ -5,6 +5,7 @@ rollout loop (:func:`rollout_loop`)."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -93,9 +94,15 @@ def network_config(c, demos: DemoSet | None = None, env: Any = None) -> networks
   With ``--residual-actions`` (needs ``env``) the chunk means are relative to the observed
   joint positions (``env.residual_obs_index``). With ``--normalize`` (and ``demos``) the
   observation and action normalisers come from the demonstrations' valid steps; the action's
-  from the policy's targets (relative ones with ``--residual-actions``).
+  from the policy's targets (relative ones with ``--residual-actions``). A run config field
+  named as a NetworkConfig field (``--trunk``, ``--log-std-min``, every ``--flow-*`` flag)
+  passes through as it is.
   """
-  extra: dict[str, Any] = {}
+  extra: dict[str, Any] = {
+    f.name: getattr(c, f.name)
+    for f in dataclasses.fields(networks.NetworkConfig)
+    if f.name in {g.name for g in dataclasses.fields(c)}
+  }
   if c.residual_actions and env is not None:
     index = getattr(env, "residual_obs_index", None)
     if index is None:
@@ -113,16 +120,6 @@ def network_config(c, demos: DemoSet | None = None, env: Any = None) -> networks
     L=c.chunk_len,
     p=c.history_len,
     hidden_sizes=c.hidden_sizes,
-    trunk=c.trunk,
     head=c.policy_head,
-    flow_steps=c.flow_steps,
-    flow_output=c.flow_output,
-    flow_trunk=c.flow_trunk,
-    flow_time_input=c.flow_time_input,
-    flow_time_dist=c.flow_time_dist,
-    flow_deterministic=c.flow_deterministic,
-    flow_time_zero=c.flow_time_zero,
-    flow_time_zero_input=c.flow_time_zero_input,
-    log_std_min=c.log_std_min,
     **extra,
   )
