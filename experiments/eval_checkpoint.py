@@ -11,11 +11,14 @@ Executors (default: the run's ``--eval-executors``): a name of ``cfjax.executors
 ``temporal_ensemble``, ...), built from the run's config exactly as the run built it, or
 ``name:kind key=value ...`` with ``kind`` a ``cfjax.chunking`` executor kind and optional
 ``O=``, ``L=``, ``d=`` (chunk geometry; default the run's), ``against=`` (blend source;
-default the run's ``--blend-against``), ``alpha=``, ``m=``. Prints a Markdown table and
-writes ``OUT.md`` and ``OUT.json`` (``--out``). ``--video N`` also renders the first N evaluated
-episodes per executor into ``OUT-videos/``. ``--sample`` executes the policy's samples (the
-Gaussian head's ``mean + std · ε``, the flow head's integral from ``ε``; ε standard normal,
-fresh at every decision) instead of its deterministic chunk (the mean; for the flow head its
+default the run's ``--blend-against``) and any option of the kind by its name
+(``cfjax.chunking.make_executor``: ``alpha=``, ``m=``, ``max_guidance=``, ``num_samples=``,
+``guidance_schedule=``, ...; the kind's default otherwise, not the run's flag), e.g.
+``"rtc_b50:rtc max_guidance=50"``. Prints a Markdown table and writes ``OUT.md`` and
+``OUT.json`` (``--out``). ``--video N`` also renders the first N evaluated episodes per
+executor into ``OUT-videos/``. ``--sample`` executes the policy's samples (the Gaussian head's
+``mean + std · ε``, the flow head's integral from ``ε``; ε standard normal, fresh at every
+decision) instead of its deterministic chunk (the mean; for the flow head its
 ``--flow-deterministic`` one, the checkpoint's unless given).
 """
 
@@ -33,6 +36,21 @@ from cfjax import executors as executors_lib
 from experiments import common
 
 
+# the executor options a text spec may set: every kind option but the filter object
+TEXT_OPTIONS = tuple(key for key in chunking.OPTION_CHECKS if key != "post_filter")
+
+
+def _option_value(text: str):
+  """An option's text as the number it spells (int, else float), else as the text itself;
+  :func:`cfjax.chunking.make_executor` checks it against the kind's allowed values."""
+  for kind in (int, float):
+    try:
+      return kind(text)
+    except ValueError:
+      pass
+  return text
+
+
 def parse_executor(text: str, base: chunking.ChunkSpec, config) -> tuple[str, chunking.Executor]:
   """``"name"`` (a ``cfjax.executors`` name) or ``"name:kind key=value ..."`` -> (name,
   Executor), on the run's ``config`` (``base``: its geometry at the evaluated delay)."""
@@ -47,18 +65,22 @@ def parse_executor(text: str, base: chunking.ChunkSpec, config) -> tuple[str, ch
   words = rest.split()
   if not name or not words:
     raise ValueError(f"executor needs a name and a kind, got {text!r}")
+  malformed = [w for w in words[1:] if "=" not in w]
+  if malformed:
+    raise ValueError(f"executor options are key=value, got {malformed} in {text!r}")
   kind, options = words[0], dict(w.split("=", 1) for w in words[1:])
   geometry = {k: int(options.pop(k, getattr(base, k))) for k in ("L", "O", "d")}
-  kwargs = {}
   if "against" in options:
-    kwargs["blend_against"] = options.pop("against")
+    options["blend_against"] = options.pop("against")
   elif kind in chunking.KINDS and "blend_against" in chunking.KINDS[kind].defaults:
-    kwargs["blend_against"] = config.blend_against  # the run's blend source
-  for key in ("alpha", "m"):
-    if key in options:
-      kwargs[key] = float(options.pop(key))
-  if options:
-    raise ValueError(f"unknown executor options {sorted(options)} in {text!r}")
+    options["blend_against"] = config.blend_against  # the run's blend source
+  unknown = sorted(set(options) - set(TEXT_OPTIONS))
+  if unknown:
+    raise ValueError(
+      f"unknown executor options {unknown} in {text!r}; allowed: L, O, d, against, "
+      f"{', '.join(TEXT_OPTIONS)}"
+    )
+  kwargs = {key: _option_value(value) for key, value in options.items()}
   return name, chunking.make_executor(kind, chunking.ChunkSpec(**geometry), **kwargs)
 
 

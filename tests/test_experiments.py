@@ -7,6 +7,7 @@ import json
 import math
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -490,6 +491,36 @@ def test_eval_checkpoint_faults_are_one_error_line(tmp_path, capsys):
   assert eval_checkpoint.main(["--run", str(run), "--stage", "awac_final"]) == 2
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 1 and "has no demos.hdf5" in err[0], err
+
+
+def test_eval_checkpoint_executor_specs_set_any_kind_option_by_name():
+  from cfjax import chunking  # pylint: disable=import-outside-toplevel
+  from experiments import eval_checkpoint  # pylint: disable=import-outside-toplevel
+
+  run = config_lib.TrainConfig(blend_against="plan")
+  base = chunking.ChunkSpec(10, 8)
+
+  def built(text):
+    return eval_checkpoint.parse_executor(text, base, run)
+
+  name, rtc = built("rtc_b50:rtc max_guidance=50")
+  assert name == "rtc_b50" and rtc.max_guidance == 50.0 and rtc.guidance_schedule == "exp"
+  assert built("r:rtc")[1].max_guidance == chunking.DEFAULT_MAX_GUIDANCE  # the kind's default
+  bid = built("b:bid num_samples=4 guidance_schedule=linear d=1")[1]
+  assert (bid.num_samples, bid.guidance_schedule, bid.spec.d) == (4, "linear", 1)
+  assert built("x:blend")[1].blend_against == "plan"  # the run's blend source
+  raw = built("x:blend against=raw O=4")[1]
+  assert (raw.blend_against, raw.spec.O, raw.query_period) == ("raw", 4, 6)
+  assert built("e:ema alpha=0.5")[1].alpha == 0.5
+  for text, says in [
+    ("r:rtc max_guidance=-1", "max_guidance (RTC's guidance-weight clip β) must be > 0"),
+    ("r:rtc num_samples=4", "executor 'rtc' got unknown options ['num_samples']"),
+    ("r:rtc beta=4", "unknown executor options ['beta'] in 'r:rtc beta=4'; allowed: L, O, d"),
+    ("r:rtc fast", "executor options are key=value, got ['fast']"),
+    ("b:bid num_samples=4.5", "num_samples (BID's draws per decision) must be an int >= 1"),
+  ]:
+    with pytest.raises(ValueError, match=re.escape(says)):
+      built(text)
 
 
 def test_train_config_reports_the_cli_s_reason():
