@@ -19,7 +19,8 @@ default the run's ``--blend-against``) and any option of the kind by its name
 executor into ``OUT-videos/``. ``--sample`` executes the policy's samples (the Gaussian head's
 ``mean + std · ε``, the flow head's integral from ``ε``; ε standard normal, fresh at every
 decision) instead of its deterministic chunk (the mean; for the flow head its
-``--flow-deterministic`` one, the checkpoint's unless given).
+``--flow-deterministic`` one, the checkpoint's unless given). ``--arl`` also times each
+executor's policy call at batch 1 (its ARL column).
 """
 
 from __future__ import annotations
@@ -118,6 +119,12 @@ def main(argv=None) -> int:
   )
   parser.add_argument("--video-format", default="auto", choices=video.FORMATS)
   parser.add_argument(
+    "--arl",
+    action="store_true",
+    help="also time each executor's policy call at batch 1: its ARL, ms per executed action "
+    "(cfjax.timing.arl; for rtc and bid the whole guided or N-sample draw)",
+  )
+  parser.add_argument(
     "--sample",
     action="store_true",
     help="execute samples of the policy (noise ε ~ N(0, I) at every decision) instead of its "
@@ -169,6 +176,7 @@ def main(argv=None) -> int:
     deterministic=not args.sample,
     return_trajectories=bool(args.video),
     record_qpos=bool(args.video),  # the videos are of these episodes
+    measure_arl=args.arl,
   )
   command = common.command_line("experiments.eval_checkpoint", argv)
   text = "\n".join(

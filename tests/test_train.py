@@ -700,8 +700,10 @@ def test_eval_checkpoint_reproduces_the_run_s_own_rows(smoke_run, tmp_path, caps
 
   out = tmp_path / "ev"
   argv = ["--run", smoke_run["run_dir"], "--stage", "awac_final", f"--out={out}"]
-  assert eval_checkpoint.main([*argv, "--executors", "chunkflow", "cf:blend", "none"]) == 0
+  assert eval_checkpoint.main([*argv, "--arl", "--executors", "chunkflow", "cf:blend", "none"]) == 0
   table = fileio.read_json(out.with_suffix(".json"))["table"]
+  assert all(row["arl"] > 0 for row in table.values())  # --arl: seconds per executed action
+  assert "ARL" in out.with_suffix(".md").read_text()
 
   def same(row, want):  # every metric of the run's row but the timed ones (ARL)
     keys = [k for k in want if not k.startswith("arl")]
@@ -717,6 +719,7 @@ def test_eval_checkpoint_reproduces_the_run_s_own_rows(smoke_run, tmp_path, caps
   sampled = fileio.read_json(out.with_suffix(".json"))
   assert sampled["config"]["deterministic"] is False
   assert sampled["table"]["chunkflow"]["msd1"] != table["chunkflow"]["msd1"]
+  assert "arl" not in sampled["table"]["chunkflow"]  # timed only when asked
   # --flow-deterministic names a flow head's chunk: refused for this Gaussian run, one line.
   assert eval_checkpoint.main([*argv, "--flow-deterministic", "mean"]) == 2
   assert "flow_deterministic='mean' needs a flow policy; this run has the gaussian head" in (
