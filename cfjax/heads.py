@@ -127,11 +127,10 @@ def draw_for(
   warm = 1.0 if networks.deterministic(temperature) else temperature
   n = executor.num_samples
 
-  def draws(p, first):  # [N, B, L, A]
+  def draws(p, first):  # [N, B, L, A]: the N draws batched, key first + i for draw i
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(first + jnp.arange(n))
     rest = (obs, history, history_mask, instruction)
-    return jnp.stack(
-      [draw(policy, p, *rest, jax.random.fold_in(key, first + i), warm) for i in range(n)]
-    )
+    return jax.vmap(lambda k: draw(policy, p, *rest, k, warm))(keys)
 
   samples = draws(params, 0)
   net = getattr(policy, "config", None)
