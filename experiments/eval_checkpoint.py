@@ -70,7 +70,10 @@ def parse_executor(text: str, base: chunking.ChunkSpec, config) -> tuple[str, ch
   if malformed:
     raise ValueError(f"executor options are key=value, got {malformed} in {text!r}")
   kind, options = words[0], dict(w.split("=", 1) for w in words[1:])
-  geometry = {k: int(options.pop(k, getattr(base, k))) for k in ("L", "O", "d")}
+  try:
+    geometry = {k: int(options.pop(k, getattr(base, k))) for k in ("L", "O", "d")}
+  except ValueError:
+    raise ValueError(f"executor geometry L=, O= and d= must be ints, got {text!r}") from None
   if "against" in options:
     options["blend_against"] = options.pop("against")
   elif kind in chunking.KINDS and "blend_against" in chunking.KINDS[kind].defaults:
@@ -121,8 +124,8 @@ def main(argv=None) -> int:
   parser.add_argument(
     "--arl",
     action="store_true",
-    help="also time each executor's policy call at batch 1: its ARL, ms per executed action "
-    "(cfjax.timing.arl; for rtc and bid the whole guided or N-sample draw)",
+    help="also time each executor's policy call at batch 1: the table's ARL column, ms per "
+    "executed action (cfjax.timing.arl; for rtc and bid the whole guided or N-sample draw)",
   )
   parser.add_argument(
     "--sample",

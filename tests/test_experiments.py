@@ -517,6 +517,7 @@ def test_eval_checkpoint_executor_specs_set_any_kind_option_by_name():
     ("r:rtc num_samples=4", "executor 'rtc' got unknown options ['num_samples']"),
     ("r:rtc beta=4", "unknown executor options ['beta'] in 'r:rtc beta=4'; allowed: L, O, d"),
     ("r:rtc fast", "executor options are key=value, got ['fast']"),
+    ("r:rtc O=six", "executor geometry L=, O= and d= must be ints, got 'r:rtc O=six'"),
     ("b:bid num_samples=4.5", "num_samples (BID's draws per decision) must be an int >= 1"),
   ]:
     with pytest.raises(ValueError, match=re.escape(says)):
