@@ -98,10 +98,11 @@ def network_config(c, demos: DemoSet | None = None, env: Any = None) -> networks
   named as a NetworkConfig field (``--trunk``, ``--log-std-min``, every ``--flow-*`` flag)
   passes through as it is.
   """
+  run_fields = {f.name for f in dataclasses.fields(c)}
   extra: dict[str, Any] = {
     f.name: getattr(c, f.name)
     for f in dataclasses.fields(networks.NetworkConfig)
-    if f.name in {g.name for g in dataclasses.fields(c)}
+    if f.name in run_fields
   }
   if c.residual_actions and env is not None:
     index = getattr(env, "residual_obs_index", None)
